@@ -1,0 +1,633 @@
+"""Analytical table–structure model: closed-loop frequency responses (Xu 2022, Ch. 3).
+
+Loop (SI inside)::
+
+    r ─►(+)─ e ─► CF·Gp ─ v ─► e^{-sτ} ─► valve_gain·Gv(s) ─ x_v ─► Kv ─ Q ─► actuator ─► table(+specimen) ─► x_t
+         ▲ −                                                                                                 │
+         └───────────────────────────────────────────────────────────────────────────────────────────────────┘
+
+Flow balance with the natural velocity feedback (control–structure interaction)::
+
+    Q = A·s·(x_t − x_f) + (Ka·s + Cl)·P_L,      F = A·P_L = Z(s)·x_t
+
+where Z(s) = F/x_t is the dynamic stiffness the actuator sees (table, specimen, table-to-ground
+spring) and x_f the reaction mass under the actuator (``Mf``; rigid ground when 0). With
+Z = D/N (N the fixed-base specimen polynomial) and no foundation the closed loop is::
+
+    x_t/r = A·K0·Gv·N / ( (A²·s·N + (Ka·s + Cl)·D) + A·K0·Gv·N )     K0 = valve_gain·CF·Gp·Kv
+
+which is Eq. 3.12 for N = 1, D = Mt·s² + Ct·s (first-order valve, Gv = 1/(Td·s + 1)). The
+zeros N(s) = 0 put the notch at the fixed-base specimen frequency. ``docs/model.md`` has
+the derivation.
+
+Two independent constructions:
+
+* :func:`frf` (``method="poly"``): closed-form polynomials, batched over parameter sets
+  (:func:`frf_batch`) and evaluated at all frequencies with one matrix product — the fast path.
+* :func:`state_space` (``method="ss"``): the full coupled mass, damping and stiffness
+  matrices (Eq. 3.5 with the stiffness matrix corrected), oil column, valve and controller
+  interconnected with python-control. The digital loop (``loop_rate > 0``) uses this path:
+  zero-order-hold discretization of the plant and the computation delay as ``z^-d``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from stsi_hil.errors import ModelError
+from stsi_hil.profiles import SystemParameters
+
+__all__ = [
+    "OUTPUTS",
+    "FRF",
+    "frf",
+    "frf_batch",
+    "loop_polynomials",
+    "open_loop_frf",
+    "dynamic_stiffness",
+    "g_st",
+    "g_at",
+    "g_oil",
+    "state_space",
+    "oil_column_formula_hz",
+    "oil_column_poles_hz",
+    "closed_loop_poles",
+    "specimen_frequencies_hz",
+]
+
+#: Outputs of the closed-loop model, each per unit reference displacement.
+OUTPUTS = {
+    "table_displacement": "x_t/r (m/m)",
+    "table_acceleration": "a_t/r (m/s² per m)",
+    "specimen_relative": "top-DOF displacement relative to the table / r (m/m)",
+    "valve_command": "controller output v/r (V/m)",
+    "spool": "valve opening / r (fraction of full opening per m)",
+    "load_pressure": "P_L/r (Pa/m)",
+}
+
+
+# ---------------------------------------------------------------- polynomial arithmetic
+# Coefficient arrays are lowest power first, shape (P, n): P parameter sets.
+
+
+def _p(*coeffs) -> np.ndarray:
+    arrs = np.broadcast_arrays(*[np.atleast_1d(np.asarray(c, dtype=float)) for c in coeffs])
+    return np.stack(arrs, axis=-1)
+
+
+def _mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    a, b = np.atleast_2d(a), np.atleast_2d(b)
+    P = max(a.shape[0], b.shape[0])
+    out = np.zeros((P, a.shape[1] + b.shape[1] - 1))
+    for i in range(a.shape[1]):
+        out[:, i : i + b.shape[1]] += a[:, i : i + 1] * b
+    return out
+
+
+def _add(*polys: np.ndarray) -> np.ndarray:
+    polys = [np.atleast_2d(q) for q in polys]
+    P = max(q.shape[0] for q in polys)
+    n = max(q.shape[1] for q in polys)
+    out = np.zeros((P, n))
+    for q in polys:
+        out[:, : q.shape[1]] += q
+    return out
+
+
+def _scale(a: np.ndarray, c) -> np.ndarray:
+    return np.atleast_2d(a) * np.asarray(c, dtype=float).reshape(-1, 1)
+
+
+def _shift(a: np.ndarray, k: int = 1) -> np.ndarray:
+    """Multiply by s**k."""
+    a = np.atleast_2d(a)
+    return np.concatenate([np.zeros((a.shape[0], k)), a], axis=1)
+
+
+def _powers(f_hz: np.ndarray, n: int) -> np.ndarray:
+    s = 2j * np.pi * np.asarray(f_hz, dtype=float)
+    return s[None, :] ** np.arange(n)[:, None]  # (n, F)
+
+
+def _evaluate(poly: np.ndarray, S: np.ndarray) -> np.ndarray:
+    """Evaluate (P, n) polynomials on powers S (n, F): two real matrix products."""
+    poly = np.atleast_2d(poly)
+    Sn = S[: poly.shape[1]]
+    return poly @ Sn.real + 1j * (poly @ Sn.imag)
+
+
+# ---------------------------------------------------------------- the loop polynomials
+
+
+@dataclass
+class LoopPolynomials:
+    """Polynomials (lowest power first, shape (P, n)) of the loop.
+
+    Attributes
+    ----------
+    N : specimen polynomial; Z(s) = D/N.
+    D : dynamic-stiffness numerator.
+    W : A·N (·Zf with a foundation): flow-balance weight.
+    Pq : actuator polynomial, Q·W = Pq·x_t (valve closed: open-loop oil-column modes).
+    Vn, Vd : valve numerator/denominator, opening = valve_gain·Vn/Vd·v.
+    K0 : (P,) forward gain valve_gain·CF·Gp·Kv (m²/s).
+    delay : (P,) pure forward delay (s).
+    """
+
+    N: np.ndarray
+    D: np.ndarray
+    W: np.ndarray
+    Pq: np.ndarray
+    Vn: np.ndarray
+    Vd: np.ndarray
+    K0: np.ndarray
+    delay: np.ndarray
+
+    @property
+    def ol_num(self) -> np.ndarray:
+        """Open loop L = x_t/e, numerator (without the delay)."""
+        return _scale(_mul(self.Vn, self.W), self.K0)
+
+    @property
+    def ol_den(self) -> np.ndarray:
+        return _mul(self.Vd, self.Pq)
+
+    @property
+    def cl_den(self) -> np.ndarray:
+        """Closed-loop denominator (valid without pure delay)."""
+        return _add(self.ol_den, self.ol_num)
+
+
+def _mdof_polys(p: SystemParameters) -> tuple[np.ndarray, np.ndarray]:
+    """N(s) and s⁴-term numerator for an MDOF specimen, from characteristic polynomials.
+
+    (Ms²+Cs+K)⁻¹ = [I 0](sI − As)⁻¹[0; M⁻¹]; with c = [1ᵀM, 0], b = [0; 1]:
+    1ᵀM(Ms²+Cs+K)⁻¹M1 = c·adj(sI − As)·b / det(sI − As), and
+    c·adj(sI − As)·b = det(sI − As + b·c) − det(sI − As).
+    """
+    n = p.n_dof
+    Minv = np.linalg.inv(p.Ms)
+    As = np.block([[np.zeros((n, n)), np.eye(n)], [-Minv @ p.Ks, -Minv @ p.Cs]])
+    one = np.ones(n)
+    c = np.concatenate([one @ p.Ms, np.zeros(n)])
+    b = np.concatenate([np.zeros(n), one])
+    N = np.poly(As)[::-1]  # lowest first, monic in s^(2n)
+    G = (np.poly(As - np.outer(b, c))[::-1] - N)[: 2 * n]
+    return N[None, :], G[None, :]
+
+
+def loop_polynomials(p: SystemParameters | dict) -> LoopPolynomials:
+    """Build the loop polynomials for one parameter set or a batch.
+
+    Parameters
+    ----------
+    p : SystemParameters or dict
+        One set, or a dict of arrays (P,) with keys ``Mt Ct A Ka Cl K0 Td`` and optionally
+        ``Mst Kst Cst added_mass Kt delay valve_fn valve_zeta Mf Kf Cf`` (SDOF or bare only).
+    """
+    if isinstance(p, SystemParameters):
+        if p.n_dof > 1:
+            N, G = _mdof_polys(p)
+            mtot = float(p.Ms.sum())
+            Mt = p.Mt + p.added_mass
+            base = _p(p.Kt, p.Ct, Mt + mtot)
+            D = _add(_mul(base, N), -_shift(G, 4))
+            return _finish(
+                dict(A=p.A, Ka=p.Ka, Cl=p.Cl, K0=p.K0, Td=p.Td, delay=p.delay,
+                     valve_fn=p.valve_fn, valve_zeta=p.valve_zeta, Mf=p.Mf, Kf=p.Kf, Cf=p.Cf),
+                N, D,
+            )
+        d = dict(
+            Mt=p.Mt + p.added_mass, Ct=p.Ct, A=p.A, Ka=p.Ka, Cl=p.Cl, K0=p.K0, Td=p.Td,
+            Kt=p.Kt, delay=p.delay, valve_fn=p.valve_fn, valve_zeta=p.valve_zeta,
+            Mf=p.Mf, Kf=p.Kf, Cf=p.Cf,
+        )
+        if p.n_dof == 1:
+            d.update(Mst=p.Ms[0, 0], Kst=p.Ks[0, 0], Cst=p.Cs[0, 0])
+        p = d
+    q = {k: np.atleast_1d(np.asarray(v, dtype=float)) for k, v in p.items()}
+    z = np.zeros_like(q["Mt"])
+    Mt = q["Mt"] + q.get("added_mass", z)
+    Kt, Ct = q.get("Kt", z), q["Ct"]
+    if "Mst" in q:
+        Mst, Kst, Cst = q["Mst"], q["Kst"], q["Cst"]
+        N = _p(Kst, Cst, Mst)
+        D = _add(_mul(_p(Kst + Kt, Cst + Ct, Mt), N), -_mul(_p(Kst, Cst), _p(Kst, Cst)))
+    else:
+        N = _p(np.ones_like(Mt))
+        D = _p(Kt, Ct, Mt)
+    return _finish(q, N, D)
+
+
+def _finish(q: dict, N: np.ndarray, D: np.ndarray) -> LoopPolynomials:
+    g = lambda k, d=0.0: np.atleast_1d(np.asarray(q.get(k, d), dtype=float))  # noqa: E731
+    A, Ka, Cl = g("A"), g("Ka"), g("Cl")
+    act = _p(Cl, Ka)  # Ka·s + Cl
+    Mf = g("Mf")
+    if np.any(Mf > 0):
+        if not np.all(Mf > 0):
+            raise ModelError("a batch must have a foundation mass in every set or in none")
+        Zf = _p(g("Kf"), g("Cf"), Mf)
+        W = _scale(_mul(N, Zf), A)
+        Pq = _add(_scale(_shift(_add(_mul(N, Zf), D)), A**2), _mul(_mul(act, D), Zf))
+    else:
+        W = _scale(N, A)
+        Pq = _add(_scale(_shift(N), A**2), _mul(act, D))
+    fn = g("valve_fn")
+    if np.any(fn > 0):
+        if not np.all(fn > 0):
+            raise ModelError("a batch must use the second-order valve in every set or in none")
+        w = 2 * np.pi * fn
+        Vn = _p(w**2)
+        Vd = _p(w**2, 2 * g("valve_zeta", 0.7) * w, np.ones_like(w))
+    else:
+        Vn = _p(np.ones_like(A))
+        Vd = _p(np.ones_like(A), g("Td"))
+    return LoopPolynomials(N=N, D=D, W=W, Pq=Pq, Vn=Vn, Vd=Vd, K0=g("K0"), delay=g("delay"))
+
+
+# ---------------------------------------------------------------- frequency responses
+
+
+@dataclass
+class FRF:
+    """A frequency response: frequencies (Hz) and complex values.
+
+    Attributes
+    ----------
+    frequency_hz : numpy.ndarray
+    response : numpy.ndarray
+        Complex response, same length.
+    output : str
+        What it is (a key of :data:`OUTPUTS`, or a free label for measured data).
+    coherence : numpy.ndarray or None
+        Coherence per line for measured FRFs.
+    """
+
+    frequency_hz: np.ndarray
+    response: np.ndarray
+    output: str = "table_displacement"
+    coherence: np.ndarray | None = None
+
+    @property
+    def magnitude(self) -> np.ndarray:
+        return np.abs(self.response)
+
+    @property
+    def magnitude_db(self) -> np.ndarray:
+        return 20 * np.log10(np.maximum(np.abs(self.response), 1e-300))
+
+    @property
+    def phase_deg(self) -> np.ndarray:
+        """Unwrapped phase in degrees, starting near 0 at low frequency."""
+        ph = np.unwrap(np.angle(self.response))
+        if ph.size and ph[0] > np.pi / 2:
+            ph -= 2 * np.pi
+        return np.degrees(ph)
+
+
+def _closed_loop_from_polys(lp: LoopPolynomials, f_hz: np.ndarray) -> dict[str, np.ndarray]:
+    f_hz = np.asarray(f_hz, dtype=float)
+    n = max(lp.ol_den.shape[1], lp.ol_num.shape[1], lp.D.shape[1], lp.N.shape[1])
+    S = _powers(f_hz, n)
+    num = _evaluate(lp.ol_num, S)
+    den = _evaluate(lp.ol_den, S)
+    if np.any(lp.delay > 0):
+        num = num * np.exp(-2j * np.pi * lp.delay[:, None] * f_hz[None, :])
+    H = num / (den + num)
+    return {"H": H, "S": S, "num": num, "den": den}
+
+
+def frf_batch(params: dict, f_hz, output: str = "table_displacement") -> np.ndarray:
+    """Closed-loop FRF for many parameter sets at once (the fast path).
+
+    Parameters
+    ----------
+    params : dict of array_like
+        Parameter arrays of shape (P,) in SI; see :func:`loop_polynomials`.
+    f_hz : array_like
+        Frequencies (Hz), shape (F,).
+    output : str
+        ``table_displacement`` or ``table_acceleration``.
+
+    Returns
+    -------
+    numpy.ndarray
+        Complex array (P, F).
+    """
+    lp = loop_polynomials(params)
+    H = _closed_loop_from_polys(lp, f_hz)["H"]
+    if output == "table_acceleration":
+        return H * (2j * np.pi * np.asarray(f_hz))[None, :] ** 2
+    if output != "table_displacement":
+        raise ModelError(f"frf_batch gives table_displacement or table_acceleration, not {output!r}")
+    return H
+
+
+def dynamic_stiffness(p: SystemParameters, f_hz) -> np.ndarray:
+    """Z(jω) = F/x_t (N/m) the actuator sees: table, payload and specimen."""
+    lp = loop_polynomials(p)
+    S = _powers(f_hz, max(lp.D.shape[1], lp.N.shape[1]))
+    return (_evaluate(lp.D, S) / _evaluate(lp.N, S))[0]
+
+
+def g_st(p: SystemParameters, f_hz) -> np.ndarray:
+    """Eq. 3.8: table displacement per actuator force, x_t/F (m/N)."""
+    return 1.0 / dynamic_stiffness(p, f_hz)
+
+
+def g_at(p: SystemParameters, f_hz) -> np.ndarray:
+    """Eq. 3.11 (derived): table velocity per valve flow, with the natural velocity feedback.
+
+    ``s·x_t/Q = s·Ga·Gst / (1 + Ga·Gst·A·s)`` with Ga = A/(Ka·s + Cl); (m/s)/(m³/s).
+    Rigid ground under the actuator.
+    """
+    s = 2j * np.pi * np.asarray(f_hz, dtype=float)
+    Ga = p.A / (p.Ka * s + p.Cl)
+    Gst = g_st(p, f_hz)
+    return s * Ga * Gst / (1 + Ga * Gst * p.A * s)
+
+
+def g_oil(p: SystemParameters, f_hz) -> np.ndarray:
+    """Open loop (valve closed): table displacement per external force on the table (m/N).
+
+    ``(Ka·s + Cl) / ((Ka·s + Cl)·Z + A²·s)``; for the bare table this is the thesis'
+    G_oil of Ch. 4 (whose first printed form drops the Cl·Mt·s term its second form keeps).
+    """
+    s = 2j * np.pi * np.asarray(f_hz, dtype=float)
+    Z = dynamic_stiffness(p, f_hz)
+    return (p.Ka * s + p.Cl) / ((p.Ka * s + p.Cl) * Z + p.A**2 * s)
+
+
+def open_loop_frf(p: SystemParameters, f_hz) -> np.ndarray:
+    """Loop transfer L(jω) = x_t/e, continuous model, delay included."""
+    r = _closed_loop_from_polys(loop_polynomials(p), f_hz)
+    return (r["num"] / r["den"])[0]
+
+
+def frf(
+    p: SystemParameters,
+    f_hz,
+    output: str = "table_displacement",
+    *,
+    method: str | None = None,
+) -> FRF:
+    """Closed-loop frequency response from reference displacement to ``output``.
+
+    Parameters
+    ----------
+    p : SystemParameters
+    f_hz : array_like
+        Frequencies (Hz).
+    output : str
+        A key of :data:`OUTPUTS`.
+    method : {"poly", "ss"}, optional
+        Construction; default ``poly`` for a continuous loop, ``ss`` (required) when
+        ``p.loop_rate > 0`` (digital controller).
+
+    Returns
+    -------
+    FRF
+    """
+    if output not in OUTPUTS:
+        raise ModelError(f"unknown output {output!r} (choose from {', '.join(OUTPUTS)})")
+    f_hz = np.asarray(f_hz, dtype=float)
+    if method is None:
+        method = "ss" if p.loop_rate > 0 else "poly"
+    if method == "ss":
+        return FRF(f_hz, _ss_frf(p, f_hz, output), output)
+    if method != "poly":
+        raise ModelError(f"unknown method {method!r}")
+    if p.loop_rate > 0:
+        raise ModelError("the digital loop (loop_rate > 0) is built by method='ss'")
+    lp = loop_polynomials(p)
+    r = _closed_loop_from_polys(lp, f_hz)
+    H = r["H"][0]
+    s = 2j * np.pi * f_hz
+    if output == "table_displacement":
+        out = H
+    elif output == "table_acceleration":
+        out = s**2 * H
+    elif output == "valve_command":
+        out = p.CF * p.Gp * (1 - H)
+    elif output == "spool":
+        S = r["S"]
+        gv = (_evaluate(lp.Vn, S) / _evaluate(lp.Vd, S))[0] * np.exp(-s * p.delay)
+        out = p.valve_gain * gv * p.CF * p.Gp * (1 - H)
+    elif output == "load_pressure":
+        out = dynamic_stiffness(p, f_hz) * H / p.A
+    else:  # specimen_relative (top DOF)
+        if p.n_dof == 0:
+            raise ModelError("specimen_relative needs a flexible specimen (sdof or mdof)")
+        out = _specimen_relative(p, s) * H
+    return FRF(f_hz, out, output)
+
+
+def _specimen_relative(p: SystemParameters, s: np.ndarray) -> np.ndarray:
+    """u_top/x_t = −[(Ms²+Cs+K)⁻¹ M 1]_top · s²."""
+    one = np.ones(p.n_dof)
+    out = np.empty(s.shape, dtype=complex)
+    for i, si in enumerate(s):
+        u = np.linalg.solve(p.Ms * si**2 + p.Cs * si + p.Ks, p.Ms @ one)
+        out[i] = -u[-1] * si**2
+    return out
+
+
+# ---------------------------------------------------------------- state-space construction
+
+
+def mechanical_matrices(p: SystemParameters) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[str]]:
+    """Mass, damping and stiffness matrices of the coupled system in absolute coordinates.
+
+    DOF order: table, specimen DOFs (absolute), foundation (when ``Mf > 0``). For an SDOF
+    specimen this is Eq. 3.5 (DOFs swapped) with the stiffness matrix corrected: the
+    table's diagonal term is K_st (+ K_t), not K_t in the specimen's.
+    """
+    n = p.n_dof
+    one = np.ones(n)
+    names = ["table"] + [f"specimen{i + 1}" for i in range(n)]
+    M = np.zeros((n + 1, n + 1))
+    C = np.zeros_like(M)
+    K = np.zeros_like(M)
+    M[0, 0] = p.Mt + p.added_mass
+    C[0, 0] = p.Ct
+    K[0, 0] = p.Kt
+    if n:
+        M[1:, 1:] = p.Ms
+        for X, S in ((C, p.Cs), (K, p.Ks)):
+            X[1:, 1:] += S
+            X[0, 0] += one @ S @ one
+            X[0, 1:] -= one @ S
+            X[1:, 0] -= S @ one
+    if p.Mf > 0:
+        M, C, K = (np.pad(X, ((0, 1), (0, 1))) for X in (M, C, K))
+        M[-1, -1], C[-1, -1], K[-1, -1] = p.Mf, p.Cf, p.Kf
+        names.append("foundation")
+    return M, C, K, names
+
+
+def state_space(p: SystemParameters):
+    """Open-loop plant from controller output v (V) to measured signals, with python-control.
+
+    States: mechanical displacements and velocities, actuator force F = A·P_L, valve
+    opening (and its rate for the second-order valve). Outputs, in order: table
+    displacement, table acceleration, specimen top relative displacement (0 if none),
+    load pressure, valve opening.
+
+    Returns
+    -------
+    control.StateSpace
+        Continuous plant (input v). Pure delay is not included (see :func:`frf`).
+    """
+    import control
+
+    M, C, K, names = mechanical_matrices(p)
+    nm = M.shape[0]
+    Minv = np.linalg.inv(M)
+    # actuator force enters +F on the table, −F on the foundation
+    bF = np.zeros(nm)
+    bF[0] = 1.0
+    if p.Mf > 0:
+        bF[-1] = -1.0
+    second = p.valve_fn > 0
+    nv = 2 if second else 1
+    nx = 2 * nm + 1 + nv
+    iF = 2 * nm
+    iv = iF + 1
+    Amat = np.zeros((nx, nx))
+    Bmat = np.zeros((nx, 1))
+    Amat[:nm, nm : 2 * nm] = np.eye(nm)
+    Amat[nm : 2 * nm, :nm] = -Minv @ K
+    Amat[nm : 2 * nm, nm : 2 * nm] = -Minv @ C
+    Amat[nm : 2 * nm, iF] = Minv @ bF
+    # Ka·dP/dt = Kv·x_v − Cl·P − A·(v_t − v_f), F = A·P
+    Amat[iF, iF] = -p.Cl / p.Ka
+    Amat[iF, iv] = p.A * p.Kv / p.Ka
+    Amat[iF, nm : 2 * nm] = -(p.A**2 / p.Ka) * bF
+    if second:
+        w = 2 * np.pi * p.valve_fn
+        Amat[iv, iv + 1] = 1.0
+        Amat[iv + 1, iv] = -(w**2)
+        Amat[iv + 1, iv + 1] = -2 * p.valve_zeta * w
+        Bmat[iv + 1, 0] = w**2 * p.valve_gain
+    else:
+        Amat[iv, iv] = -1.0 / p.Td
+        Bmat[iv, 0] = p.valve_gain / p.Td
+    Cmat = np.zeros((5, nx))
+    Cmat[0, 0] = 1.0
+    Cmat[1, :] = Amat[nm, :]  # table acceleration = d(v_t)/dt
+    if p.n_dof:
+        Cmat[2, p.n_dof] = 1.0  # top specimen DOF (absolute) minus table
+        Cmat[2, 0] = -1.0
+    Cmat[3, iF] = 1.0 / p.A
+    Cmat[4, iv] = 1.0
+    Dmat = np.zeros((5, 1))
+    # the oil-column row is scaled ~1e9 against the mechanical rows: balance by a diagonal
+    # similarity so frequency responses keep their digits
+    from scipy.linalg import matrix_balance
+
+    _, (T, _) = matrix_balance(Amat, permute=False, separate=True)
+    Ab = Amat * (1.0 / T)[:, None] * T[None, :]
+    Bb = Bmat / T[:, None]
+    Cb = Cmat * T[None, :]
+    return control.ss(Ab, Bb, Cb, Dmat,
+                      inputs=["v"],
+                      outputs=["x_t", "a_t", "u_top", "P_L", "x_v"],
+                      name=f"{p.table_name or 'table'}+{p.specimen_name or 'bare'}")
+
+
+_OUT_INDEX = {"table_displacement": 0, "table_acceleration": 1, "specimen_relative": 2,
+              "load_pressure": 3, "spool": 4}
+
+
+def _ss_frf(p: SystemParameters, f_hz: np.ndarray, output: str) -> np.ndarray:
+    """Closed loop built from :func:`state_space`: v = CF·Gp·(r − x_t) around the plant."""
+    import control
+
+    if output == "specimen_relative" and p.n_dof == 0:
+        raise ModelError("specimen_relative needs a flexible specimen (sdof or mdof)")
+    plant = state_space(p)
+    kc = p.CF * p.Gp
+    w = 2 * np.pi * f_hz
+    if p.loop_rate > 0:
+        T = 1.0 / p.loop_rate
+        d_comp = p.computation_delay if p.computation_delay > 0 else T
+        total = d_comp + p.delay
+        nd = total / T
+        if abs(nd - round(nd)) > 1e-9:
+            raise ModelError(
+                f"with a digital loop at {p.loop_rate:g} Hz, computation_delay + delay "
+                f"({total:g} s) must be a whole number of periods"
+            )
+        plant_d = control.c2d(plant, T, method="zoh")
+        z = np.exp(1j * w * T)
+        G = _eval_ss(plant_d, z)  # (5, F): outputs per v
+        lag = z ** (-round(nd))
+    else:
+        G = _eval_ss(plant, 1j * w)
+        lag = np.exp(-1j * w * p.delay)
+    # v = kc·(r − x_t)·lag applied to the valve; outputs y = G·v_applied
+    L = G[0] * kc * lag
+    e_over_r = 1.0 / (1.0 + L)
+    v_applied = kc * lag * e_over_r
+    if output == "valve_command":
+        return kc * e_over_r
+    if output == "spool":
+        return G[4] * v_applied
+    return G[_OUT_INDEX[output]] * v_applied
+
+
+def _eval_ss(sys, z: np.ndarray) -> np.ndarray:
+    """Evaluate a SISO-input state-space system at complex points: (n_out, F)."""
+    A, B, C, D = (np.asarray(x) for x in (sys.A, sys.B, sys.C, sys.D))
+    n = A.shape[0]
+    out = np.empty((C.shape[0], z.size), dtype=complex)
+    eye = np.eye(n)
+    for k, zk in enumerate(z):
+        x = np.linalg.solve(zk * eye - A, B[:, 0])
+        out[:, k] = C @ x + D[:, 0]
+    return out
+
+
+# ---------------------------------------------------------------- poles and closed forms
+
+
+def oil_column_formula_hz(p: SystemParameters) -> float:
+    """Closed-form oil-column frequency (1/2π)·√(A²/(Ka·M)) (Hz), M = everything on the table.
+
+    Equivalent to the thesis' f = (A/π)·√(β/(V·m_t)) with Ka = V/(4β).
+    """
+    m = p.Mt + p.specimen_mass
+    return float(np.sqrt(p.A**2 / (p.Ka * m)) / (2 * np.pi))
+
+
+def oil_column_poles_hz(p: SystemParameters) -> float | None:
+    """Oil-column frequency from the open-loop poles (valve closed), or None if overdamped.
+
+    The poles are the roots of the actuator polynomial Pq; the oil-column pair is the
+    complex pair whose natural frequency is nearest the closed-form value.
+    """
+    lp = loop_polynomials(p)
+    roots = np.roots(lp.Pq[0][::-1])
+    pairs = roots[roots.imag > 1e-9 * np.abs(roots).max()]
+    if pairs.size == 0:
+        return None
+    wn = np.abs(pairs) / (2 * np.pi)
+    target = oil_column_formula_hz(p)
+    return float(wn[np.argmin(np.abs(np.log(wn / target)))])
+
+
+def closed_loop_poles(p: SystemParameters) -> np.ndarray:
+    """Closed-loop poles (rad/s) of the continuous loop without pure delay."""
+    lp = loop_polynomials(p)
+    return np.roots(lp.cl_den[0][::-1])
+
+
+def specimen_frequencies_hz(p: SystemParameters) -> np.ndarray:
+    """Fixed-base natural frequencies of the specimen (Hz), undamped."""
+    if p.n_dof == 0:
+        return np.array([])
+    ev = np.linalg.eigvals(np.linalg.solve(p.Ms, p.Ks))
+    return np.sort(np.sqrt(ev.real)) / (2 * np.pi)

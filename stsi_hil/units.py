@@ -1,0 +1,243 @@
+"""Units: parse a unit string, check its dimension, convert a value to SI.
+
+Profiles carry every value with its unit (``{ value = 0.0372, unit = "kip*s^2/in" }``);
+the thesis' kip–inch–second numbers are entered as printed and converted here on load.
+
+Grammar: factors joined by ``*`` or ``/`` (left to right, so ``in^3/s/%`` is
+in³·s⁻¹·%⁻¹), each factor a unit symbol with an optional integer exponent ``^n``;
+parentheses group, e.g. ``in^3/(ksi*s)``. ``1`` is dimensionless.
+
+Dimensions are vectors over (m, kg, s, V). The volt stands as its own base because the
+controller's conversion factor (V per unit of displacement) and the valve gain (% per V)
+carry it; only their product enters the physics. ``%`` is the dimensionless 0.01 (the valve
+opening is a fraction of full opening inside the code).
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import dataclass
+
+from stsi_hil.errors import UnitError
+
+__all__ = ["Unit", "parse_unit", "to_si", "DIMENSIONS", "dimension_name"]
+
+
+@dataclass(frozen=True)
+class Unit:
+    """A parsed unit: SI scale factor and dimension exponents (m, kg, s, V)."""
+
+    scale: float
+    dim: tuple[int, int, int, int]
+
+    def __mul__(self, other: Unit) -> Unit:
+        return Unit(self.scale * other.scale, tuple(a + b for a, b in zip(self.dim, other.dim)))
+
+    def __truediv__(self, other: Unit) -> Unit:
+        return Unit(self.scale / other.scale, tuple(a - b for a, b in zip(self.dim, other.dim)))
+
+    def __pow__(self, n: int) -> Unit:
+        return Unit(self.scale**n, tuple(a * n for a in self.dim))
+
+
+_G = 9.80665
+_LBF = 4.4482216152605  # N, exact by definition of the pound-force
+_IN = 0.0254  # m, exact
+_ONE = Unit(1.0, (0, 0, 0, 0))
+_M = Unit(1.0, (1, 0, 0, 0))
+_KG = Unit(1.0, (0, 1, 0, 0))
+_S = Unit(1.0, (0, 0, 1, 0))
+_V = Unit(1.0, (0, 0, 0, 1))
+_N = _KG * _M / _S**2
+_PA = _N / _M**2
+
+_SYMBOLS: dict[str, Unit] = {
+    "1": _ONE,
+    "%": Unit(0.01, (0, 0, 0, 0)),
+    "rad": _ONE,
+    "deg": Unit(math.pi / 180.0, (0, 0, 0, 0)),
+    # length
+    "m": _M,
+    "mm": Unit(1e-3, _M.dim),
+    "cm": Unit(1e-2, _M.dim),
+    "um": Unit(1e-6, _M.dim),
+    "in": Unit(_IN, _M.dim),
+    "ft": Unit(12 * _IN, _M.dim),
+    # mass
+    "kg": _KG,
+    "t": Unit(1000.0, _KG.dim),
+    "lb": Unit(0.45359237, _KG.dim),
+    # time
+    "s": _S,
+    "ms": Unit(1e-3, _S.dim),
+    "min": Unit(60.0, _S.dim),
+    "Hz": _ONE / _S,
+    # force
+    "N": _N,
+    "kN": Unit(1e3, _N.dim),
+    "lbf": Unit(_LBF, _N.dim),
+    "kip": Unit(1e3 * _LBF, _N.dim),
+    # pressure
+    "Pa": _PA,
+    "kPa": Unit(1e3, _PA.dim),
+    "MPa": Unit(1e6, _PA.dim),
+    "bar": Unit(1e5, _PA.dim),
+    "psi": Unit(_LBF / _IN**2, _PA.dim),
+    "ksi": Unit(1e3 * _LBF / _IN**2, _PA.dim),
+    # volume and flow
+    "L": Unit(1e-3, (3, 0, 0, 0)),
+    "gal": Unit(231 * _IN**3, (3, 0, 0, 0)),  # US gallon, exactly 231 in³
+    "gpm": Unit(231 * _IN**3 / 60.0, (3, 0, -1, 0)),
+    # acceleration of gravity as a unit (for PGA in g)
+    "g": Unit(_G, (1, 0, -2, 0)),
+    # electrical
+    "V": _V,
+    "mV": Unit(1e-3, _V.dim),
+}
+
+#: Named dimensions that profile keys declare; exponents over (m, kg, s, V).
+DIMENSIONS: dict[str, tuple[int, int, int, int]] = {
+    "dimensionless": (0, 0, 0, 0),
+    "length": (1, 0, 0, 0),
+    "area": (2, 0, 0, 0),
+    "volume": (3, 0, 0, 0),
+    "mass": (0, 1, 0, 0),
+    "time": (0, 0, 1, 0),
+    "frequency": (0, 0, -1, 0),
+    "velocity": (1, 0, -1, 0),
+    "acceleration": (1, 0, -2, 0),
+    "force": (1, 1, -2, 0),
+    "pressure": (-1, 1, -2, 0),
+    "stiffness": (0, 1, -2, 0),
+    "damping": (0, 1, -1, 0),
+    "flow": (3, 0, -1, 0),
+    # V/(4β): volume per pressure
+    "compressibility": (4, -1, 2, 0),
+    # leakage flow per pressure
+    "leakage": (4, -1, 1, 0),
+    # flow per unit of valve opening (opening is dimensionless)
+    "flow_gain": (3, 0, -1, 0),
+    # controller conversion factor: volt per metre of error
+    "conversion": (-1, 0, 0, 1),
+    # valve opening per volt
+    "valve_gain": (0, 0, 0, -1),
+}
+
+_TOKEN = re.compile(r"\s*(\(|\)|\*|/|\^-?\d+|[A-Za-z%]+|1)")
+
+
+def _tokens(text: str) -> list[str]:
+    pos, out = 0, []
+    text = text.replace("·", "*").replace("**", "^")
+    while pos < len(text):
+        m = _TOKEN.match(text, pos)
+        if not m:
+            if text[pos:].strip() == "":
+                break
+            raise UnitError(f"cannot read unit {text!r} at {text[pos:]!r}")
+        out.append(m.group(1))
+        pos = m.end()
+    return out
+
+
+def parse_unit(text: str) -> Unit:
+    """Parse a unit string.
+
+    Parameters
+    ----------
+    text : str
+        For example ``"kip*s^2/in"``, ``"in^3/(ksi*s)"``, ``"L/min"``, ``"1"``.
+
+    Returns
+    -------
+    Unit
+        Scale to SI and dimension exponents.
+
+    Raises
+    ------
+    UnitError
+        If a symbol is unknown or the expression is malformed.
+    """
+    if not isinstance(text, str) or not text.strip():
+        raise UnitError(f"unit must be a non-empty string, got {text!r}")
+    toks = _tokens(text)
+    pos = 0
+
+    def factor() -> Unit:
+        nonlocal pos
+        if pos >= len(toks):
+            raise UnitError(f"unit {text!r} ends early")
+        tok = toks[pos]
+        pos += 1
+        if tok == "(":
+            u = expr()
+            if pos >= len(toks) or toks[pos] != ")":
+                raise UnitError(f"unit {text!r} has an unclosed parenthesis")
+            pos += 1
+        elif tok in _SYMBOLS:
+            u = _SYMBOLS[tok]
+        else:
+            raise UnitError(f"unknown unit symbol {tok!r} in {text!r}")
+        if pos < len(toks) and toks[pos].startswith("^"):
+            u = u ** int(toks[pos][1:])
+            pos += 1
+        return u
+
+    def expr() -> Unit:
+        nonlocal pos
+        u = factor()
+        while pos < len(toks) and toks[pos] in "*/":
+            op = toks[pos]
+            pos += 1
+            u = u * factor() if op == "*" else u / factor()
+        return u
+
+    u = expr()
+    if pos != len(toks):
+        raise UnitError(f"unit {text!r} has trailing {''.join(toks[pos:])!r}")
+    return u
+
+
+def dimension_name(dim: tuple) -> str:
+    """Name a dimension vector, or spell it out if it has no name."""
+    for name, d in DIMENSIONS.items():
+        if tuple(d) == tuple(dim):
+            return name
+    parts = [f"{b}^{e}" for b, e in zip(("m", "kg", "s", "V"), dim) if e]
+    return "*".join(parts) or "dimensionless"
+
+
+def to_si(value, unit: str, dimension: str):
+    """Convert ``value`` given in ``unit`` to SI, checking it is a ``dimension``.
+
+    Parameters
+    ----------
+    value : float or array_like
+        The number(s) as written.
+    unit : str
+        Their unit.
+    dimension : str
+        A key of :data:`DIMENSIONS` the quantity must have.
+
+    Returns
+    -------
+    float or numpy.ndarray
+        The value in SI units.
+
+    Raises
+    ------
+    UnitError
+        If the unit cannot be parsed or does not fit ``dimension``.
+    """
+    u = parse_unit(unit)
+    want = DIMENSIONS[dimension]
+    if tuple(u.dim) != tuple(want):
+        raise UnitError(
+            f"unit {unit!r} is a {dimension_name(u.dim)}, expected a {dimension}"
+        )
+    if isinstance(value, (int, float)):
+        return float(value) * u.scale
+    import numpy as np
+
+    return np.asarray(value, dtype=float) * u.scale
