@@ -174,7 +174,8 @@ def _mdof_polys(p: SystemParameters) -> tuple[np.ndarray, np.ndarray]:
     c = np.concatenate([one @ p.Ms, np.zeros(n)])
     b = np.concatenate([np.zeros(n), one])
     N = np.poly(As)[::-1]  # lowest first, monic in s^(2n)
-    G = (np.poly(As - np.outer(b, c))[::-1] - N)[: 2 * n]
+    # c·b = 0, so the s^(2n-1) term vanishes: drop its round-off
+    G = (np.poly(As - np.outer(b, c))[::-1] - N)[: 2 * n - 1]
     return N[None, :], G[None, :]
 
 
@@ -195,14 +196,37 @@ def loop_polynomials(p: SystemParameters | dict) -> LoopPolynomials:
             base = _p(p.Kt, p.Ct, Mt + mtot)
             D = _add(_mul(base, N), -_shift(G, 4))
             return _finish(
-                dict(A=p.A, Ka=p.Ka, Cl=p.Cl, K0=p.K0, Td=p.Td, delay=p.delay,
-                     valve_fn=p.valve_fn, valve_zeta=p.valve_zeta, Mf=p.Mf, Kf=p.Kf, Cf=p.Cf),
-                N, D,
+                dict(
+                    A=p.A,
+                    Ka=p.Ka,
+                    Cl=p.Cl,
+                    K0=p.K0,
+                    Td=p.Td,
+                    delay=p.delay,
+                    valve_fn=p.valve_fn,
+                    valve_zeta=p.valve_zeta,
+                    Mf=p.Mf,
+                    Kf=p.Kf,
+                    Cf=p.Cf,
+                ),
+                N,
+                D,
             )
         d = dict(
-            Mt=p.Mt + p.added_mass, Ct=p.Ct, A=p.A, Ka=p.Ka, Cl=p.Cl, K0=p.K0, Td=p.Td,
-            Kt=p.Kt, delay=p.delay, valve_fn=p.valve_fn, valve_zeta=p.valve_zeta,
-            Mf=p.Mf, Kf=p.Kf, Cf=p.Cf,
+            Mt=p.Mt + p.added_mass,
+            Ct=p.Ct,
+            A=p.A,
+            Ka=p.Ka,
+            Cl=p.Cl,
+            K0=p.K0,
+            Td=p.Td,
+            Kt=p.Kt,
+            delay=p.delay,
+            valve_fn=p.valve_fn,
+            valve_zeta=p.valve_zeta,
+            Mf=p.Mf,
+            Kf=p.Kf,
+            Cf=p.Cf,
         )
         if p.n_dof == 1:
             d.update(Mst=p.Ms[0, 0], Kst=p.Ks[0, 0], Cst=p.Cs[0, 0])
@@ -322,7 +346,9 @@ def frf_batch(params: dict, f_hz, output: str = "table_displacement") -> np.ndar
     if output == "table_acceleration":
         return H * (2j * np.pi * np.asarray(f_hz))[None, :] ** 2
     if output != "table_displacement":
-        raise ModelError(f"frf_batch gives table_displacement or table_acceleration, not {output!r}")
+        raise ModelError(
+            f"frf_batch gives table_displacement or table_acceleration, not {output!r}"
+        )
     return H
 
 
@@ -438,7 +464,9 @@ def _specimen_relative(p: SystemParameters, s: np.ndarray) -> np.ndarray:
 # ---------------------------------------------------------------- state-space construction
 
 
-def mechanical_matrices(p: SystemParameters) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[str]]:
+def mechanical_matrices(
+    p: SystemParameters,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[str]]:
     """Mass, damping and stiffness matrices of the coupled system in absolute coordinates.
 
     DOF order: table, specimen DOFs (absolute), foundation (when ``Mf > 0``). For an SDOF
@@ -532,14 +560,24 @@ def state_space(p: SystemParameters):
     Ab = Amat * (1.0 / T)[:, None] * T[None, :]
     Bb = Bmat / T[:, None]
     Cb = Cmat * T[None, :]
-    return control.ss(Ab, Bb, Cb, Dmat,
-                      inputs=["v"],
-                      outputs=["x_t", "a_t", "u_top", "P_L", "x_v"],
-                      name=f"{p.table_name or 'table'}+{p.specimen_name or 'bare'}")
+    return control.ss(
+        Ab,
+        Bb,
+        Cb,
+        Dmat,
+        inputs=["v"],
+        outputs=["x_t", "a_t", "u_top", "P_L", "x_v"],
+        name=f"{p.table_name or 'table'}+{p.specimen_name or 'bare'}",
+    )
 
 
-_OUT_INDEX = {"table_displacement": 0, "table_acceleration": 1, "specimen_relative": 2,
-              "load_pressure": 3, "spool": 4}
+_OUT_INDEX = {
+    "table_displacement": 0,
+    "table_acceleration": 1,
+    "specimen_relative": 2,
+    "load_pressure": 3,
+    "spool": 4,
+}
 
 
 def _ss_frf(p: SystemParameters, f_hz: np.ndarray, output: str) -> np.ndarray:
@@ -603,15 +641,22 @@ def oil_column_formula_hz(p: SystemParameters) -> float:
     return float(np.sqrt(p.A**2 / (p.Ka * m)) / (2 * np.pi))
 
 
+def _plant_matrices(p: SystemParameters) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    sys = state_space(p)
+    nv = 2 if p.valve_fn > 0 else 1
+    return np.asarray(sys.A), np.asarray(sys.B), np.asarray(sys.C), nv
+
+
 def oil_column_poles_hz(p: SystemParameters) -> float | None:
     """Oil-column frequency from the open-loop poles (valve closed), or None if overdamped.
 
-    The poles are the roots of the actuator polynomial Pq; the oil-column pair is the
-    complex pair whose natural frequency is nearest the closed-form value.
+    The valve-closed poles are the eigenvalues of the plant without its valve states; the
+    oil-column pair is the complex pair whose natural frequency is nearest the closed-form
+    value :func:`oil_column_formula_hz`.
     """
-    lp = loop_polynomials(p)
-    roots = np.roots(lp.Pq[0][::-1])
-    pairs = roots[roots.imag > 1e-9 * np.abs(roots).max()]
+    A, _, _, nv = _plant_matrices(p)
+    ev = np.linalg.eigvals(A[:-nv, :-nv])
+    pairs = ev[ev.imag > 1e-9 * np.abs(ev).max()]
     if pairs.size == 0:
         return None
     wn = np.abs(pairs) / (2 * np.pi)
@@ -620,9 +665,12 @@ def oil_column_poles_hz(p: SystemParameters) -> float | None:
 
 
 def closed_loop_poles(p: SystemParameters) -> np.ndarray:
-    """Closed-loop poles (rad/s) of the continuous loop without pure delay."""
-    lp = loop_polynomials(p)
-    return np.roots(lp.cl_den[0][::-1])
+    """Closed-loop poles (rad/s) of the continuous loop without pure delay.
+
+    Eigenvalues of A − B·CF·Gp·C_x (unity displacement feedback around the plant).
+    """
+    A, B, C, _ = _plant_matrices(p)
+    return np.linalg.eigvals(A - p.CF * p.Gp * np.outer(B[:, 0], C[0]))
 
 
 def specimen_frequencies_hz(p: SystemParameters) -> np.ndarray:

@@ -67,7 +67,11 @@ TABLE_KEYS: dict[str, dict[str, tuple[str, bool, str]]] = {
         "Kt": ("stiffness", False, "table-to-ground horizontal stiffness (0 = none)"),
         "Kt_reference": ("stiffness", False, "table stiffness quoted by the source, not modelled"),
         "delay": ("time", False, "pure transport delay in the forward path"),
-        "valve_fn": ("frequency", False, "second-order servovalve natural frequency (0 = first order)"),
+        "valve_fn": (
+            "frequency",
+            False,
+            "second-order servovalve natural frequency (0 = first order)",
+        ),
         "valve_zeta": ("dimensionless", False, "second-order servovalve damping ratio"),
         "Mf": ("mass", False, "reaction (foundation) mass under the actuator (0 = rigid)"),
         "Kf": ("stiffness", False, "foundation-to-ground stiffness"),
@@ -222,6 +226,29 @@ class SystemParameters:
         """Total specimen mass moving with the table at low frequency (kg)."""
         return float(self.added_mass + self.Ms.sum())
 
+    @property
+    def rated_flow(self) -> float:
+        """No-load flow at full valve opening (m³/s): the profile's ``[limits] rated_flow``.
+
+        Raises
+        ------
+        ProfileError
+            If the table profile declares no rated flow.
+        """
+        q = self.limits.get("rated_flow")
+        if not q:
+            raise ProfileError(f"table {self.table_name!r}: [limits] rated_flow is needed here")
+        return float(q)
+
+    @property
+    def volts_per_full_opening(self) -> float:
+        """Controller output (V) that opens the valve fully: rated_flow/(valve_gain·Kv).
+
+        The wire protocol and the plant take the valve command as a fraction u of full
+        opening (±1); u = v / volts_per_full_opening keeps Q = Kv·valve_gain·v = rated_flow·u.
+        """
+        return self.rated_flow / (self.valve_gain * self.Kv)
+
     def with_(self, **changes) -> SystemParameters:
         """A copy with some fields changed (SI)."""
         return replace(self, **changes)
@@ -265,7 +292,7 @@ def _read_toml(path: Path) -> dict:
 def _quantity(path: Path, where: str, raw, dimension: str, matrix: bool = False) -> Quantity:
     if not isinstance(raw, dict) or set(raw) - {"value", "unit", "note"} or "value" not in raw:
         raise ProfileError(
-            f"{path}: {where}: expected {{ value = ..., unit = \"...\" }}, got {raw!r}"
+            f'{path}: {where}: expected {{ value = ..., unit = "..." }}, got {raw!r}'
         )
     if "unit" not in raw:
         raise ProfileError(f"{path}: {where}: value has no unit")
@@ -358,12 +385,14 @@ def load_table(name_or_path: str | Path, _seen: tuple = ()) -> Profile:
         parent = meta["extends"]
         if not isinstance(parent, str):
             raise ProfileError(f"{path}: [table] extends must be a profile name")
-        if not (Path(parent).suffix == ".toml"):
-            pass
         ppath = path.parent / f"{parent}.toml" if "/" not in parent else Path(parent)
-        base_values = load_table(ppath if ppath.is_file() else parent, _seen + (path.resolve(),)).values
+        base_values = load_table(
+            ppath if ppath.is_file() else parent, _seen + (path.resolve(),)
+        ).values
     values = _load_sections(path, data, TABLE_KEYS, base_values)
-    return Profile(name=meta.get("name", path.stem), path=path, kind="table", values=values, meta=meta)
+    return Profile(
+        name=meta.get("name", path.stem), path=path, kind="table", values=values, meta=meta
+    )
 
 
 def load_specimen(name_or_path: str | Path | None) -> Profile:
@@ -380,17 +409,23 @@ def load_specimen(name_or_path: str | Path | None) -> Profile:
         )
     values = _load_sections(path, data, {"parameters": SPECIMEN_KEYS[kind]}, None)
     if kind == "rigid" and ("mass" in values) == ("weight" in values):
-        raise ProfileError(f"{path}: [parameters] a rigid specimen needs exactly one of mass, weight")
+        raise ProfileError(
+            f"{path}: [parameters] a rigid specimen needs exactly one of mass, weight"
+        )
     if kind == "mdof":
         shapes = {k: np.shape(values[k].si) for k in ("M", "K", "C")}
         if len(set(shapes.values())) != 1:
-            raise ProfileError(f"{path}: [parameters] M, K, C must have the same shape, got {shapes}")
+            raise ProfileError(
+                f"{path}: [parameters] M, K, C must have the same shape, got {shapes}"
+            )
         for k in ("M", "K", "C"):
             m = np.asarray(values[k].si)
             if not np.allclose(m, m.T, rtol=1e-9, atol=0):
                 raise ProfileError(f"{path}: [parameters] {k} must be symmetric")
             eig = np.linalg.eigvalsh(m)
-            if (k in ("M", "K") and eig.min() <= 0) or (k == "C" and eig.min() < -1e-12 * abs(eig).max()):
+            if (k in ("M", "K") and eig.min() <= 0) or (
+                k == "C" and eig.min() < -1e-12 * abs(eig).max()
+            ):
                 raise ProfileError(
                     f"{path}: [parameters] {k} must be positive {'semi-' if k == 'C' else ''}definite"
                 )
@@ -398,14 +433,21 @@ def load_specimen(name_or_path: str | Path | None) -> Profile:
 
 
 def _symbol_owner(table: Profile, specimen: Profile, symbol: str) -> tuple[Profile, str]:
-    for prof, schema in ((table, TABLE_KEYS), (specimen, {"parameters": SPECIMEN_KEYS.get(specimen.kind, {})})):
-        for sec, keys in schema.items():
+    for prof, schema in (
+        (table, TABLE_KEYS),
+        (specimen, {"parameters": SPECIMEN_KEYS.get(specimen.kind, {})}),
+    ):
+        for keys in schema.values():
             if symbol in keys:
                 return prof, keys[symbol][0]
-    raise ProfileError(f"--set: unknown parameter {symbol!r} for table {table.name!r} and specimen {specimen.name!r}")
+    raise ProfileError(
+        f"--set: unknown parameter {symbol!r} for table {table.name!r} and specimen {specimen.name!r}"
+    )
 
 
-def apply_overrides(table: Profile, specimen: Profile, overrides: dict[str, str] | list[str]) -> None:
+def apply_overrides(
+    table: Profile, specimen: Profile, overrides: dict[str, str] | list[str]
+) -> None:
     """Apply ``NAME=VALUE`` overrides in place; VALUE is read in the declared unit.
 
     A symbol the profile does not declare yet takes the SI unit of its dimension.
@@ -429,11 +471,24 @@ def apply_overrides(table: Profile, specimen: Profile, overrides: dict[str, str]
 
 
 _SI_UNITS = {
-    "dimensionless": "1", "length": "m", "area": "m^2", "mass": "kg", "time": "s",
-    "frequency": "Hz", "velocity": "m/s", "acceleration": "m/s^2", "force": "N",
-    "pressure": "Pa", "stiffness": "N/m", "damping": "N*s/m", "flow": "m^3/s",
-    "compressibility": "m^3/Pa", "leakage": "m^3/(Pa*s)", "flow_gain": "m^3/s",
-    "conversion": "V/m", "valve_gain": "1/V",
+    "dimensionless": "1",
+    "length": "m",
+    "area": "m^2",
+    "mass": "kg",
+    "time": "s",
+    "frequency": "Hz",
+    "velocity": "m/s",
+    "acceleration": "m/s^2",
+    "force": "N",
+    "pressure": "Pa",
+    "stiffness": "N/m",
+    "damping": "N*s/m",
+    "flow": "m^3/s",
+    "compressibility": "m^3/Pa",
+    "leakage": "m^3/(Pa*s)",
+    "flow_gain": "m^3/s",
+    "conversion": "V/m",
+    "valve_gain": "1/V",
 }
 
 
@@ -466,13 +521,32 @@ def system_from_profiles(table: Profile, specimen: Profile) -> SystemParameters:
     limits = {k: table.values[k].si for k in TABLE_KEYS["limits"] if k in table.values}
     limits.setdefault("max_opening", 1.0)
     return SystemParameters(
-        Mt=g("Mt"), Ct=g("Ct"), A=g("A"), Ka=g("Ka"), Cl=g("Cl"), Kv=g("Kv"), Td=g("Td"),
-        valve_gain=g("valve_gain"), CF=g("CF"), Gp=g("Gp"),
-        Ms=Ms, Cs=Cs, Ks=Ks, added_mass=float(added),
-        Kt=g("Kt"), delay=g("delay"), loop_rate=g("loop_rate"),
-        computation_delay=g("computation_delay"), valve_fn=g("valve_fn"),
-        valve_zeta=g("valve_zeta"), Mf=g("Mf"), Kf=g("Kf"), Cf=g("Cf"),
-        limits=limits, table_name=table.name, specimen_name=specimen.name,
+        Mt=g("Mt"),
+        Ct=g("Ct"),
+        A=g("A"),
+        Ka=g("Ka"),
+        Cl=g("Cl"),
+        Kv=g("Kv"),
+        Td=g("Td"),
+        valve_gain=g("valve_gain"),
+        CF=g("CF"),
+        Gp=g("Gp"),
+        Ms=Ms,
+        Cs=Cs,
+        Ks=Ks,
+        added_mass=float(added),
+        Kt=g("Kt"),
+        delay=g("delay"),
+        loop_rate=g("loop_rate"),
+        computation_delay=g("computation_delay"),
+        valve_fn=g("valve_fn"),
+        valve_zeta=g("valve_zeta"),
+        Mf=g("Mf"),
+        Kf=g("Kf"),
+        Cf=g("Cf"),
+        limits=limits,
+        table_name=table.name,
+        specimen_name=specimen.name,
     )
 
 

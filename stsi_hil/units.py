@@ -233,9 +233,7 @@ def to_si(value, unit: str, dimension: str):
     u = parse_unit(unit)
     want = DIMENSIONS[dimension]
     if tuple(u.dim) != tuple(want):
-        raise UnitError(
-            f"unit {unit!r} is a {dimension_name(u.dim)}, expected a {dimension}"
-        )
+        raise UnitError(f"unit {unit!r} is a {dimension_name(u.dim)}, expected a {dimension}")
     if isinstance(value, (int, float)):
         return float(value) * u.scale
     import numpy as np
