@@ -104,6 +104,7 @@ DIMENSIONS: dict[str, tuple[int, int, int, int]] = {
     "volume": (3, 0, 0, 0),
     "mass": (0, 1, 0, 0),
     "time": (0, 0, 1, 0),
+    "time_squared": (0, 0, 2, 0),
     "frequency": (0, 0, -1, 0),
     "velocity": (1, 0, -1, 0),
     "acceleration": (1, 0, -2, 0),

@@ -1,0 +1,233 @@
+"""FRF measurement from time histories: H1, H2, coherence, random error; periodic multisine.
+
+Methods (Bendat & Piersol; Pintelon & Schoukens):
+
+* :func:`welch_frf` — Welch averaging with a Hann window and 50 % overlap by default,
+  cross and auto spectra averaged by the **mean** (the median is biased for complex
+  spectra). H1 = G_xy/G_xx (noise on the output), H2 = G_yy/G_yx (noise on the input),
+  γ² = |G_xy|²/(G_xx·G_yy). Normalized random error of |H1| per line
+  ε = √((1 − γ²)/(2·γ²·n_d)) with n_d the *independent* averages: overlapped Hann segments
+  are not independent, so n_d counts the non-overlapping length (record/nperseg).
+* :func:`multisine_frf` — for a periodic excitation (random-phase multisine, whole periods):
+  discard transient periods, FFT each period with no window (no leakage), average the
+  spectra over periods, H = Ȳ/X̄ on the excited lines, and the noise variance of H from the
+  period-to-period scatter (σ²_H = σ²_Y/(P·|X̄|²) for a noise-free reference).
+
+Both return :class:`MeasuredFRF`, an :class:`~stsi_hil.model.FRF` with the extra columns.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import signal
+
+from stsi_hil.errors import InputDataError
+from stsi_hil.model import FRF
+
+__all__ = ["MeasuredFRF", "welch_frf", "multisine_frf"]
+
+
+@dataclass
+class MeasuredFRF(FRF):
+    """A measured FRF.
+
+    Attributes
+    ----------
+    random_error : numpy.ndarray
+        Normalized random error (standard deviation / |H|) of the magnitude per line; the
+        phase standard deviation in radians is about the same number.
+    n_averages : int
+        Independent averages (Welch: non-overlapping segments; multisine: periods).
+    estimator : str
+        ``"H1"``, ``"H2"`` or ``"multisine"``.
+    h2 : numpy.ndarray or None
+        The H2 estimate beside H1 (Welch only).
+    """
+
+    random_error: np.ndarray | None = None
+    n_averages: int = 0
+    estimator: str = "H1"
+    h2: np.ndarray | None = None
+
+    @property
+    def sigma(self) -> np.ndarray:
+        """Absolute standard deviation of the complex estimate per line."""
+        return self.random_error * np.abs(self.response)
+
+    def band(self, fmin: float, fmax: float) -> MeasuredFRF:
+        """The lines with fmin ≤ f ≤ fmax."""
+        m = (self.frequency_hz >= fmin) & (self.frequency_hz <= fmax)
+        pick = lambda a: None if a is None else a[m]  # noqa: E731
+        return MeasuredFRF(
+            self.frequency_hz[m],
+            self.response[m],
+            self.output,
+            pick(self.coherence),
+            pick(self.random_error),
+            self.n_averages,
+            self.estimator,
+            pick(self.h2),
+        )
+
+
+def _check(x: np.ndarray, y: np.ndarray, fs: float, what: str) -> tuple[np.ndarray, np.ndarray]:
+    x = np.asarray(x, dtype=float)
+    y = np.asarray(y, dtype=float)
+    if x.ndim != 1 or x.shape != y.shape:
+        raise InputDataError(
+            f"{what}: reference and response must be 1-D of equal length, got {x.shape}, {y.shape}"
+        )
+    if not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
+        raise InputDataError(f"{what}: reference or response contains NaN or infinity")
+    if not (np.isfinite(fs) and fs > 0):
+        raise InputDataError(f"{what}: sample rate must be positive, got {fs}")
+    return x, y
+
+
+def welch_frf(
+    reference,
+    response,
+    fs: float,
+    *,
+    nperseg: int | None = None,
+    overlap: float = 0.5,
+    window: str = "hann",
+    estimator: str = "H1",
+    detrend: str | bool = "constant",
+    fmin: float | None = None,
+    fmax: float | None = None,
+) -> MeasuredFRF:
+    """Estimate the FRF response/reference by Welch averaging.
+
+    Parameters
+    ----------
+    reference, response : array_like
+        Input and output time histories, same length, sampled at ``fs``.
+    fs : float
+        Sample rate (Hz).
+    nperseg : int, optional
+        Segment length; default ``min(n // 8, 8·fs)`` (at least 8 averages, at most
+        0.125 Hz resolution).
+    overlap : float
+        Fraction of segment overlap (0 ≤ overlap < 1).
+    window : str
+        Window name for :func:`scipy.signal.get_window`.
+    estimator : {"H1", "H2"}
+        Which estimate goes in ``response``; the other is kept in ``h2``/coherence.
+    fmin, fmax : float, optional
+        Keep only lines in this band (Hz); the DC line is always dropped.
+
+    Raises
+    ------
+    InputDataError
+        Mismatched or non-finite data, or a record too short for the segment length.
+    """
+    x, y = _check(reference, response, fs, "welch_frf")
+    n = x.size
+    if nperseg is None:
+        nperseg = int(min(n // 8, 8 * fs))
+    if nperseg < 16 or nperseg > n:
+        raise InputDataError(
+            f"welch_frf: record of {n} samples is too short for segments of {nperseg} "
+            f"(resolution {fs / max(nperseg, 1):.3g} Hz)"
+        )
+    if not 0 <= overlap < 1:
+        raise InputDataError(f"welch_frf: overlap must be in [0, 1), got {overlap}")
+    noverlap = int(round(overlap * nperseg))
+    kw = dict(
+        fs=fs, window=window, nperseg=nperseg, noverlap=noverlap, detrend=detrend, average="mean"
+    )
+    f, Gxx = signal.welch(x, **kw)
+    _, Gyy = signal.welch(y, **kw)
+    _, Gxy = signal.csd(x, y, **kw)  # conj(X)·Y
+    keep = f > 0
+    if fmin is not None:
+        keep &= f >= fmin
+    if fmax is not None:
+        keep &= f <= fmax
+    f, Gxx, Gyy, Gxy = f[keep], Gxx[keep], Gyy[keep], Gxy[keep]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        H1 = Gxy / Gxx
+        H2 = Gyy / np.conj(Gxy)
+        coh = np.clip(np.abs(Gxy) ** 2 / (Gxx * Gyy), 0.0, 1.0)
+    n_d = max(1, n // nperseg)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        eps = np.sqrt((1 - coh) / (2 * coh * n_d))
+    if estimator not in ("H1", "H2"):
+        raise InputDataError(f"welch_frf: estimator must be H1 or H2, got {estimator!r}")
+    H = H1 if estimator == "H1" else H2
+    return MeasuredFRF(
+        f, H, "table_displacement", coh, eps, n_d, estimator, H2 if estimator == "H1" else H1
+    )
+
+
+def multisine_frf(
+    reference,
+    response,
+    fs: float,
+    *,
+    period_samples: int,
+    discard_periods: int = 1,
+    lines: np.ndarray | None = None,
+    fmin: float | None = None,
+    fmax: float | None = None,
+) -> MeasuredFRF:
+    """Estimate the FRF from a periodic excitation by period averaging.
+
+    Parameters
+    ----------
+    reference, response : array_like
+        Time histories holding whole periods of a periodic reference.
+    fs : float
+        Sample rate (Hz).
+    period_samples : int
+        Samples per period.
+    discard_periods : int
+        Leading periods dropped as transient.
+    lines : array_like of int, optional
+        FFT bins that are excited; default: every bin where the reference spectrum is
+        above 1e-6 of its maximum.
+    fmin, fmax : float, optional
+        Band to keep (Hz).
+
+    Notes
+    -----
+    The coherence column is derived from the period scatter as 1/(1 + P·(σ_H/|H|)²), the
+    coherence Welch with P averages would show for the same noise; ``random_error`` is
+    σ_H/|H| of the averaged estimate.
+    """
+    x, y = _check(reference, response, fs, "multisine_frf")
+    N = int(period_samples)
+    if N < 8:
+        raise InputDataError(f"multisine_frf: period of {N} samples is too short")
+    P = x.size // N - discard_periods
+    if P < 2:
+        raise InputDataError(
+            f"multisine_frf: need at least 2 periods after discarding {discard_periods}, "
+            f"record holds {x.size / N:.2f} periods of {N} samples"
+        )
+    start = discard_periods * N
+    X = np.fft.rfft(x[start : start + P * N].reshape(P, N), axis=1)
+    Y = np.fft.rfft(y[start : start + P * N].reshape(P, N), axis=1)
+    f = np.fft.rfftfreq(N, 1.0 / fs)
+    Xm, Ym = X.mean(axis=0), Y.mean(axis=0)
+    if lines is None:
+        amp = np.abs(Xm)
+        lines = np.nonzero(amp > 1e-6 * amp.max())[0]
+    lines = np.asarray(lines, dtype=int)
+    lines = lines[lines > 0]
+    if fmin is not None:
+        lines = lines[f[lines] >= fmin]
+    if fmax is not None:
+        lines = lines[f[lines] <= fmax]
+    if lines.size == 0:
+        raise InputDataError("multisine_frf: no excited lines in the band")
+    H = Ym[lines] / Xm[lines]
+    # period-to-period scatter of the per-period FRF estimates Y_p/X_p
+    Hp = Y[:, lines] / X[:, lines]
+    var_H = np.var(Hp, axis=0, ddof=1) / P  # variance of the mean
+    rel = np.sqrt(var_H) / np.maximum(np.abs(H), 1e-300)
+    coh = 1.0 / (1.0 + rel**2 * P)
+    return MeasuredFRF(f[lines], H, "table_displacement", coh, rel, P, "multisine", None)

@@ -1,0 +1,289 @@
+"""Run logs: every control cycle to HDF5, written off the loop thread.
+
+Layout (one file per run)::
+
+    /                    attrs: table, specimen, device, profile (TOML text), software_version,
+                                loop_rate_hz, started_utc, complete (bool), final_state, gains…
+    /cycles/data         float64 (cycles × channels), chunked and gzip'd; attribute
+                         ``channels`` (JSON list) names the columns, ``units`` their units:
+                         time (s), reference (m), command (valve, fraction of full opening),
+                         table_displacement (m), table_acceleration (m/s²),
+                         load_pressure (Pa), valve (spool, fraction), state (enum code)
+    /events              fixed-length JSON rows {time, kind, message}
+
+The loop thread only appends a tuple to a list (≈ 0.3 µs); a writer thread swaps the list
+out every ``flush_interval`` (default 25 ms) and appends it in SWMR mode, flushing each
+time, so a run killed with SIGKILL leaves a readable file that lacks at most the last
+interval or so. One 2-D dataset (not one per channel) keeps each flush to three HDF5 calls:
+a busy loop thread hands the writer the GIL only every few milliseconds, so the number of
+calls per flush, not the bytes, bounds how far the file can lag. Files are pinned to the HDF5 1.10 format so MATLAB and older h5py
+read them. A finished run sets ``complete = True``.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from stsi_hil.errors import InputDataError, StsiError
+
+__all__ = ["CHANNELS", "RunLogWriter", "RunRecord", "read_run"]
+
+CHANNELS = (
+    "time",
+    "reference",
+    "command",
+    "table_displacement",
+    "table_acceleration",
+    "load_pressure",
+    "valve",
+    "state",
+)
+
+
+UNITS = {
+    "time": "s",
+    "reference": "m",
+    "command": "1",
+    "table_displacement": "m",
+    "table_acceleration": "m/s^2",
+    "load_pressure": "Pa",
+    "valve": "1",
+    "state": "1",
+}
+
+
+class RunLogError(StsiError, OSError):
+    """A run log cannot be created or written."""
+
+
+class RunLogWriter:
+    """Append control cycles to an HDF5 run log from a background thread.
+
+    Parameters
+    ----------
+    path : str or Path
+        New file; an existing file is never overwritten.
+    attrs : dict
+        Root attributes (strings, numbers); dicts and lists are stored as JSON.
+    channels : sequence of str
+        Column names, in the order :meth:`append` receives them.
+    flush_interval : float
+        Seconds between writes to disk (bounds what a SIGKILL can lose).
+
+    Examples
+    --------
+    >>> with RunLogWriter(path, attrs={"table": "nbut"}) as log:   # doctest: +SKIP
+    ...     log.append((t, r, u, x, a, p, s, state))
+    """
+
+    def __init__(
+        self,
+        path: str | Path,
+        *,
+        attrs: dict | None = None,
+        channels: tuple[str, ...] = CHANNELS,
+        flush_interval: float = 0.025,
+        chunk: int = 1024,
+    ) -> None:
+        import h5py
+
+        self.path = Path(path)
+        if self.path.exists():
+            raise RunLogError(f"{self.path}: run log exists already; not overwriting it")
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.channels = tuple(channels)
+        self._pending: list[tuple] = []
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._events: list[dict] = []
+        self._error: BaseException | None = None
+        self._closed = False
+        self.flush_interval = float(flush_interval)
+        try:
+            self._file = h5py.File(self.path, "w-", libver=("v110", "v110"))
+        except OSError as err:
+            raise RunLogError(f"{self.path}: cannot create run log: {err}") from err
+        for k, v in (attrs or {}).items():
+            self._file.attrs[k] = json.dumps(v) if isinstance(v, (dict, list, tuple)) else v
+        self._file.attrs["complete"] = False
+        # fixed-length rows: SWMR can append to a dataset but not grow variable-length data
+        self._ev_ds = self._file.create_dataset(
+            "events", shape=(0,), maxshape=(None,), dtype="S256", chunks=(64,)
+        )
+        self._ev_written = 0
+        g = self._file.create_group("cycles")
+        nc = len(self.channels)
+        self._ds = g.create_dataset(
+            "data",
+            shape=(0, nc),
+            maxshape=(None, nc),
+            dtype="f8",
+            chunks=(chunk, nc),
+            compression="gzip",
+            compression_opts=1,
+        )
+        self._ds.attrs["channels"] = json.dumps(list(self.channels))
+        self._ds.attrs["units"] = json.dumps([UNITS.get(c, "") for c in self.channels])
+        self._file.swmr_mode = True
+        self._n = 0
+        self._thread = threading.Thread(target=self._run, name="runlog-writer", daemon=True)
+        self._thread.start()
+
+    # -- loop-thread side: cheap
+    def append(self, row: tuple) -> None:
+        """Queue one cycle (a tuple in channel order); never blocks on disk."""
+        self._pending.append(row)
+
+    def event(self, t: float, kind: str, message: str) -> None:
+        """Record an event (state change, trip, overrun …)."""
+        with self._lock:
+            self._events.append({"time": float(t), "kind": kind, "message": message})
+
+    # -- writer thread
+    def _drain(self) -> None:
+        rows, self._pending = self._pending, []
+        if rows:
+            block = np.asarray(rows, dtype=float).reshape(len(rows), len(self.channels))
+            n0, n1 = self._n, self._n + block.shape[0]
+            self._ds.resize((n1, block.shape[1]))
+            self._ds[n0:n1] = block
+            self._ds.flush()
+            self._n = n1
+        with self._lock:
+            new = self._events[self._ev_written :]
+        if new:
+            n0 = self._ev_written
+            self._ev_ds.resize((n0 + len(new),))
+            self._ev_ds[n0:] = [json.dumps(e)[:256].encode() for e in new]
+            self._ev_ds.flush()
+            self._ev_written += len(new)
+        self._file.flush()
+
+    def _run(self) -> None:
+        try:
+            while not self._stop.wait(self.flush_interval):
+                self._drain()
+            self._drain()
+        except BaseException as err:  # reported by close(); never kills the loop thread
+            self._error = err
+
+    @property
+    def samples(self) -> int:
+        """Cycles written to disk so far."""
+        return self._n
+
+    def close(self, *, final_state: str | None = None) -> None:
+        """Flush everything, mark the run complete, close the file (idempotent)."""
+        if self._closed:
+            return
+        self._closed = True
+        self._stop.set()
+        self._thread.join()
+        try:
+            self._file.close()
+            if self._error is None:
+                import h5py
+
+                # attributes cannot be written in SWMR mode: reopen to mark completion
+                with h5py.File(self.path, "r+", libver=("v110", "v110")) as fh:
+                    fh.attrs["complete"] = True
+                    if final_state is not None:
+                        fh.attrs["final_state"] = final_state
+        finally:
+            if self._error is not None:
+                raise RunLogError(
+                    f"{self.path}: writing the run log failed: {self._error}"
+                ) from self._error
+
+    def __enter__(self) -> RunLogWriter:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def __del__(self):
+        if not getattr(self, "_closed", True):
+            import warnings
+
+            warnings.warn(f"run log {self.path} was not closed", ResourceWarning, stacklevel=1)
+
+
+@dataclass
+class RunRecord:
+    """A run log read back: channels in SI, root attributes, events."""
+
+    path: Path
+    channels: dict[str, np.ndarray]
+    attrs: dict
+    events: list = field(default_factory=list)
+
+    @property
+    def fs(self) -> float:
+        """Sample (loop) rate (Hz), from the attribute or the time channel."""
+        if "loop_rate_hz" in self.attrs:
+            return float(self.attrs["loop_rate_hz"])
+        t = self.channels["time"]
+        return float(1.0 / np.median(np.diff(t)))
+
+    @property
+    def complete(self) -> bool:
+        return bool(self.attrs.get("complete", False))
+
+    def __len__(self) -> int:
+        return len(self.channels.get("time", ()))
+
+
+def read_run(path: str | Path) -> RunRecord:
+    """Read a run log, complete or cut short by a crash.
+
+    Raises
+    ------
+    InputDataError
+        If the file is not a run log (one line naming the file and what is missing).
+    """
+    import h5py
+
+    path = Path(path)
+    try:
+        fh = h5py.File(path, "r", libver=("v110", "v110"), swmr=True)
+    except (OSError, ValueError) as err:
+        raise InputDataError(f"{path}: not a readable HDF5 run log ({err})") from None
+    with fh:
+        if "cycles" not in fh:
+            raise InputDataError(f"{path}: not a run log: no /cycles group")
+        g = fh["cycles"]
+        if "data" not in g or "channels" not in g["data"].attrs:
+            raise InputDataError(f"{path}: not a run log: no /cycles/data with channel names")
+        names = json.loads(g["data"].attrs["channels"])
+        data = np.asarray(g["data"][()])
+        ch = {k: data[:, j] for j, k in enumerate(names)}
+        missing = [c for c in ("time", "reference", "table_displacement") if c not in ch]
+        if missing:
+            raise InputDataError(f"{path}: /cycles lacks {', '.join(missing)}")
+        attrs = {}
+        for k, v in fh.attrs.items():
+            if isinstance(v, bytes):
+                v = v.decode()
+            if isinstance(v, np.generic):
+                v = v.item()
+            attrs[k] = v
+        events = [json.loads(e.decode()) for e in fh["events"][()]] if "events" in fh else []
+    return RunRecord(path=path, channels=ch, attrs=attrs, events=events)
+
+
+def default_run_path(folder: str | Path = "runs", stem: str = "run") -> Path:
+    """A new, unused file name ``runs/run-YYYYmmdd-HHMMSS[-n].h5``."""
+    folder = Path(folder)
+    base = time.strftime(f"{stem}-%Y%m%d-%H%M%S")
+    p = folder / f"{base}.h5"
+    k = 1
+    while p.exists():
+        p = folder / f"{base}-{k}.h5"
+        k += 1
+    return p

@@ -1,0 +1,220 @@
+"""Safety: the run state machine, per-cycle limit checks, the ramp to rest, pre-flight.
+
+States::
+
+    DISARMED ──arm──► ARMED ──start──► RUNNING ──end of profile──► COMPLETE
+        ▲                │                │
+        │                └─────abort──────┤──abort/trip──► ABORTING / TRIPPED ──at rest──► (disarm)
+        └────────────────────────────────────────────────────────────────────────┘
+
+Nothing moves unless ARMED or RUNNING. An abort (operator) or a trip (a limit) switches the
+reference to :class:`RestRamp`: the reference keeps its position and velocity at that
+instant and decelerates with a raised-cosine velocity profile to a stop — never a step —
+then holds; the controller then disarms the device. Limits are declarations
+(:class:`Limits`) checked once per cycle by :class:`LimitMonitor`.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from stsi_hil.errors import StsiError
+
+__all__ = ["State", "Limits", "Trip", "LimitMonitor", "RestRamp", "PreflightError", "preflight"]
+
+
+class State(enum.IntEnum):
+    """Run states (the integer goes into the run log's ``state`` channel)."""
+
+    DISARMED = 0
+    ARMED = 1
+    RUNNING = 2
+    COMPLETE = 3
+    ABORTING = 4
+    TRIPPED = 5
+
+
+class PreflightError(StsiError, ValueError):
+    """A profile's demand exceeds a table limit; the message names limit, time and value."""
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Per-cycle limits (SI). ``inf`` disables one.
+
+    Attributes
+    ----------
+    stroke : float
+        |table displacement| limit (m).
+    velocity : float
+        |table velocity| limit (m/s); default rated flow / piston area.
+    acceleration : float
+        |table acceleration| limit (m/s²).
+    following_error : float
+        |reference − displacement| limit (m).
+    saturation_time : float
+        Longest continuous valve saturation (s).
+    feedback_timeout_cycles : int
+        Missing feedback frames in a row before a trip.
+    """
+
+    stroke: float = math.inf
+    velocity: float = math.inf
+    acceleration: float = math.inf
+    following_error: float = math.inf
+    saturation_time: float = 0.5
+    feedback_timeout_cycles: int = 5
+
+    @classmethod
+    def for_table(cls, p, **overrides) -> Limits:
+        """Limits of a table's profile: stroke, rated flow / A, acceleration; following error
+        default 20 % of the stroke."""
+        lim = p.limits
+        stroke = lim.get("stroke", math.inf)
+        vel = lim.get("max_velocity") or (
+            lim["rated_flow"] / p.A if lim.get("rated_flow") else math.inf
+        )
+        acc = lim.get("max_acceleration", math.inf)
+        fe = 0.2 * stroke if math.isfinite(stroke) else math.inf
+        d = dict(stroke=stroke, velocity=vel, acceleration=acc, following_error=fe)
+        d.update(overrides)
+        return cls(**d)
+
+
+@dataclass(frozen=True)
+class Trip:
+    """Why a run tripped: which limit, when, what value."""
+
+    limit: str
+    time: float
+    value: float
+    bound: float
+
+    def __str__(self) -> str:
+        return f"{self.limit} limit tripped at t = {self.time:.3f} s: {self.value:.4g} beyond {self.bound:.4g}"
+
+
+class LimitMonitor:
+    """Checks one cycle of feedback against :class:`Limits`.
+
+    Velocity is the measured one when the device reports it, otherwise a backward
+    difference of displacement (one period).
+    """
+
+    __slots__ = ("lim", "T", "_x_prev", "_sat_since", "_missing", "margins")
+
+    def __init__(self, limits: Limits, period: float):
+        self.lim = limits
+        self.T = period
+        self._x_prev = None
+        self._sat_since = None
+        self._missing = 0
+        # fraction of each limit used so far (the console shows these)
+        self.margins = {"stroke": 0.0, "velocity": 0.0, "acceleration": 0.0, "following_error": 0.0}
+
+    def feedback_missing(self, t: float) -> Trip | None:
+        self._missing += 1
+        if self._missing >= self.lim.feedback_timeout_cycles:
+            return Trip("feedback_timeout", t, self._missing, self.lim.feedback_timeout_cycles)
+        return None
+
+    def check(
+        self, t: float, r: float, x: float, a: float, saturated: bool, v: float | None = None
+    ) -> Trip | None:
+        self._missing = 0
+        lim = self.lim
+        if v is None:
+            v = 0.0 if self._x_prev is None else (x - self._x_prev) / self.T
+        self._x_prev = x
+        m = self.margins
+        for name, val, bound in (
+            ("stroke", abs(x), lim.stroke),
+            ("velocity", abs(v), lim.velocity),
+            ("acceleration", abs(a), lim.acceleration),
+            ("following_error", abs(r - x), lim.following_error),
+        ):
+            frac = val / bound
+            if frac > m[name]:
+                m[name] = frac
+            if val > bound:
+                return Trip(name, t, val, bound)
+        if saturated:
+            if self._sat_since is None:
+                self._sat_since = t
+            elif t - self._sat_since > lim.saturation_time:
+                return Trip("valve_saturation", t, t - self._sat_since, lim.saturation_time)
+        else:
+            self._sat_since = None
+        return None
+
+
+class RestRamp:
+    """Reference from (x0, v0) to rest: raised-cosine velocity decay over ``duration``.
+
+    r(τ) = x0 + v0/2·(τ + D/π·sin(πτ/D)) for 0 ≤ τ ≤ D, then x0 + v0·D/2. Continuous in
+    position and velocity at τ = 0 and τ = D; peak deceleration π·|v0|/(2D).
+    """
+
+    def __init__(
+        self, x0: float, v0: float, *, max_acceleration: float = math.inf, min_duration: float = 0.2
+    ):
+        self.x0, self.v0 = float(x0), float(v0)
+        need = (
+            math.pi * abs(v0) / (2 * max_acceleration) if math.isfinite(max_acceleration) else 0.0
+        )
+        self.duration = max(min_duration, 2 * need)  # half the limit, for margin
+
+    def __call__(self, tau: float) -> float:
+        D = self.duration
+        if tau >= D:
+            return self.x0 + self.v0 * D / 2
+        return self.x0 + 0.5 * self.v0 * (tau + D / math.pi * math.sin(math.pi * tau / D))
+
+    def at_rest(self, tau: float) -> bool:
+        return tau >= self.duration
+
+
+def preflight(reference: np.ndarray, fs: float, limits: Limits, *, where: str = "profile") -> dict:
+    """Refuse a reference whose demand exceeds stroke, velocity (flow) or acceleration.
+
+    Parameters
+    ----------
+    reference : array
+        Demanded table displacement (m) at ``fs``.
+    limits : Limits
+
+    Returns
+    -------
+    dict
+        Peak demands (m, m/s, m/s²) and the fraction of each limit they use.
+
+    Raises
+    ------
+    PreflightError
+        Naming the limit, the time and the value.
+    """
+    r = np.asarray(reference, dtype=float)
+    if r.size < 3 or not np.all(np.isfinite(r)):
+        raise PreflightError(f"{where}: reference is empty or not finite")
+    v = np.gradient(r, 1.0 / fs)
+    a = np.gradient(v, 1.0 / fs)
+    out = {}
+    for name, sig, bound, unit in (
+        ("stroke", r, limits.stroke, "m"),
+        ("velocity", v, limits.velocity, "m/s"),
+        ("acceleration", a, limits.acceleration, "m/s^2"),
+    ):
+        i = int(np.argmax(np.abs(sig)))
+        peak = float(abs(sig[i]))
+        out[f"peak_{name}"] = peak
+        out[f"{name}_used"] = peak / bound if math.isfinite(bound) else 0.0
+        if peak > bound:
+            raise PreflightError(
+                f"{where}: demand exceeds the {name} limit at t = {i / fs:.3f} s: "
+                f"{peak:.4g} {unit} > {bound:.4g} {unit}"
+            )
+    return out

@@ -1,0 +1,88 @@
+"""Limits, the ramp to rest, and pre-flight."""
+
+import math
+
+import numpy as np
+import pytest
+
+from stsi_hil.profiles import load_system
+from stsi_hil.safety import LimitMonitor, Limits, PreflightError, RestRamp, preflight
+
+
+def test_table_limits_from_profile():
+    p = load_system("nbut")
+    lim = Limits.for_table(p)
+    assert lim.stroke == pytest.approx(0.125)
+    assert lim.velocity == pytest.approx((500e-3 / 60) / (10 * 0.0254**2))  # rated flow / A
+    assert lim.following_error == pytest.approx(0.025)
+
+
+@pytest.mark.parametrize(
+    "limit, kwargs",
+    [
+        ("stroke", dict(x=0.2)),
+        ("following_error", dict(r=0.05, x=0.0)),
+        ("acceleration", dict(a=100.0)),
+        ("velocity", dict(v=5.0)),
+    ],
+)
+def test_each_limit_trips(limit, kwargs):
+    mon = LimitMonitor(
+        Limits(stroke=0.1, velocity=1.0, acceleration=50.0, following_error=0.01), 1e-3
+    )
+    args = dict(t=1.0, r=0.0, x=0.0, a=0.0, saturated=False, v=0.0)
+    args.update(kwargs)
+    if "r" in kwargs and "x" not in kwargs:
+        args["x"] = 0.0
+    if limit != "following_error":
+        args["r"] = args["x"]
+    trip = mon.check(**args)
+    assert trip is not None and trip.limit == limit
+
+
+def test_saturation_must_last_before_it_trips():
+    mon = LimitMonitor(Limits(saturation_time=0.1), 1e-3)
+    trips = [mon.check(t=k * 1e-3, r=0, x=0, a=0, saturated=True, v=0) for k in range(200)]
+    first = next(i for i, t in enumerate(trips) if t)
+    assert 100 <= first <= 102
+
+
+def test_feedback_timeout_counts_missing_frames():
+    mon = LimitMonitor(Limits(feedback_timeout_cycles=3), 1e-3)
+    assert mon.feedback_missing(0.001) is None
+    assert mon.feedback_missing(0.002) is None
+    assert mon.feedback_missing(0.003).limit == "feedback_timeout"
+
+
+def test_rest_ramp_is_smooth_and_stops():
+    x0, v0, amax = 0.01, 0.3, 5.0
+    ramp = RestRamp(x0, v0, max_acceleration=amax)
+    tau = np.linspace(0, ramp.duration * 1.5, 3001)
+    r = np.array([ramp(t) for t in tau])
+    dt = tau[1] - tau[0]
+    v = np.gradient(r, dt)
+    a = np.gradient(v, dt)
+    assert r[0] == pytest.approx(x0)
+    assert v[1] == pytest.approx(v0, rel=1e-3)  # no velocity step at the switch
+    assert abs(v[-1]) < 1e-9  # at rest
+    assert np.max(np.abs(a)) <= amax  # deceleration within the limit
+    # closed form of the stop position: x0 + v0·D/2
+    assert r[-1] == pytest.approx(x0 + v0 * ramp.duration / 2)
+
+
+def test_preflight_refuses_over_stroke_naming_limit_time_value():
+    fs = 1000.0
+    t = np.arange(0, 2, 1 / fs)
+    r = 0.2 * np.sin(2 * np.pi * 0.5 * t)  # 200 mm on a ±125 mm table
+    with pytest.raises(PreflightError, match=r"stroke limit at t = 0\.500 s: 0\.2 m > 0\.125 m"):
+        preflight(r, fs, Limits.for_table(load_system("nbut")))
+
+
+def test_preflight_refuses_too_fast_and_reports_use():
+    fs = 1000.0
+    t = np.arange(0, 2, 1 / fs)
+    lim = Limits(stroke=0.125, velocity=0.5, acceleration=math.inf)
+    ok = preflight(0.001 * np.sin(2 * np.pi * 5 * t), fs, lim)
+    assert ok["velocity_used"] == pytest.approx(0.001 * 2 * np.pi * 5 / 0.5, rel=1e-3)
+    with pytest.raises(PreflightError, match="velocity limit"):
+        preflight(0.02 * np.sin(2 * np.pi * 5 * t), fs, lim)
