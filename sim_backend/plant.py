@@ -1,0 +1,715 @@
+"""Time-domain servo-hydraulic plant: table, specimen, oil column and servovalve, with the
+nonlinear effects the linear model leaves out.
+
+The plant is built from the same :class:`~stsi_hil.profiles.SystemParameters` as
+:mod:`stsi_hil.model` and integrates, at a fixed internal step (≥ 10 kHz by default, RK4)::
+
+    M·q̈ + C·q̇ + K·q = b_F·(A·P_L − F_friction)          mechanical DOFs (absolute)
+    Ka·dP_L/dt = Q(spool, P_L) − A·(ẋ_t − ẋ_f) − Cl·P_L    oil column (thesis Eq. 3.10)
+    Td·ṡ = u(t − τ) − s            or   s̈ + 2ζω·ṡ + ω²·s = ω²·u(t − τ)   servovalve
+
+DOFs: table, (specimen base, with connection compliance), specimen DOFs, (foundation /
+reaction mass, when ``Mf > 0``). ``b_F`` puts the actuator force on the table and its
+reaction on the foundation. The spool ``s`` and the command ``u`` are fractions of full
+opening (the project's valve convention): the linear flow is ``Q = rated_flow·s``, which is
+the model's ``Kv·valve_gain·v`` with ``u = v / volts_per_full_opening``.
+
+With :class:`PlantEffects` all off the plant is the thesis' linear model; the
+small-amplitude test checks its FRF against :func:`stsi_hil.model.frf`. Effects that the
+parameters already carry (second-order valve ``valve_fn``, transport ``delay``,
+table-to-ground ``Kt``, foundation ``Mf/Kf/Cf``, MDOF specimens) are taken from them; the
+others are switched on in :class:`PlantEffects`. ``docs/time-domain.md`` documents them.
+
+Example
+-------
+>>> from stsi_hil.profiles import load_system
+>>> plant = Plant(load_system("nbut", "nbut-sdof"))
+>>> m = plant.step(0.01)          # 1 % opening for one 1 ms control period
+>>> plant.time
+0.001
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, fields, replace
+from typing import NamedTuple
+
+import numpy as np
+
+from sim_backend import _kernels as _k
+from stsi_hil.errors import ModelError
+from stsi_hil.profiles import G_STANDARD, SystemParameters
+
+__all__ = [
+    "DEFAULT_SUPPLY_PRESSURE",
+    "Measurement",
+    "PlantEffects",
+    "Plant",
+    "simulate_closed_loop",
+    "fixed_base_response",
+]
+
+#: Supply pressure used by the flow law when the table profile declares none (Pa). The
+#: thesis gives none; 21 MPa (3000 psi) is the common industrial supply of such tables.
+DEFAULT_SUPPLY_PRESSURE = 21.0e6
+
+
+class Measurement(NamedTuple):
+    """Signals at the end of one control period (SI).
+
+    Displacement, velocity, acceleration and pressure carry the sensor filter, noise and
+    quantization when those effects are on; the others are exact.
+    """
+
+    table_displacement: float  #: m
+    table_velocity: float  #: m/s
+    table_acceleration: float  #: m/s², absolute
+    load_pressure: float  #: Pa, P_L = F/A
+    spool: float  #: fraction of full opening (limited at the end stops when saturation is on)
+    specimen_relative: float  #: m, top specimen DOF minus table (0 without a flexible specimen)
+    saturated: bool  #: command or spool reached ±max_opening during the period
+
+
+@dataclass(frozen=True)
+class PlantEffects:
+    """Effects beyond the thesis' linear model; every one is off by default.
+
+    Attributes
+    ----------
+    spool_saturation : bool
+        Limit the command and the spool at ±``max_opening`` of the table's ``[limits]``
+        (default 1 = full opening): the flow saturates at ``rated_flow·max_opening``.
+    flow_law : bool
+        Square-root orifice law Q = Q_nl·s·√(1 − sgn(s)·P_L/P_s) (thesis Fig. 3.5, §5.3).
+    supply_pressure : float or None
+        P_s (Pa); ``None`` takes ``[limits] supply_pressure`` or :data:`DEFAULT_SUPPLY_PRESSURE`.
+    flow_limit : float
+        Cap on |Q| (m³/s) from the pump/accumulators; 0 = none.
+    coulomb_force : float
+        Coulomb friction on the actuator (N), regularized as F_c·tanh(v/``coulomb_velocity``).
+    coulomb_velocity : float
+        Regularization velocity (m/s) of the Coulomb friction.
+    viscous_friction : float
+        Extra viscous friction on the actuator (N·s/m), on top of the table's Ct.
+    chamber_half_length : float
+        Effective half length V0/A of each actuator chamber (m); > 0 makes the oil stiffen
+        towards the stroke ends, Ka_eff = Ka·(1 − (x/L)²). 0 = constant Ka (thesis).
+    connection_stiffness, connection_damping : float
+        Specimen-to-table connection (N/m, N·s/m); stiffness 0 = rigid connection.
+    connection_mass : float or None
+        Mass of the specimen base above the connection (kg); ``None`` = the specimen's
+        ``base_mass`` / rigid payload (``added_mass``), which then no longer rides rigidly on
+        the table.
+    displacement_noise, acceleration_noise, pressure_noise : float
+        Standard deviation of white measurement noise (m, m/s², Pa).
+    displacement_resolution, acceleration_resolution, pressure_resolution : float
+        Quantization step of the measured channel (m, m/s², Pa); 0 = none.
+    sensor_filter_hz : float
+        Cut-off (Hz) of a second-order Butterworth anti-alias/sensor filter on the measured
+        displacement, velocity, acceleration and pressure; 0 = none.
+    """
+
+    spool_saturation: bool = False
+    flow_law: bool = False
+    supply_pressure: float | None = None
+    flow_limit: float = 0.0
+    coulomb_force: float = 0.0
+    coulomb_velocity: float = 1e-3
+    viscous_friction: float = 0.0
+    chamber_half_length: float = 0.0
+    connection_stiffness: float = 0.0
+    connection_damping: float = 0.0
+    connection_mass: float | None = None
+    displacement_noise: float = 0.0
+    acceleration_noise: float = 0.0
+    pressure_noise: float = 0.0
+    displacement_resolution: float = 0.0
+    acceleration_resolution: float = 0.0
+    pressure_resolution: float = 0.0
+    sensor_filter_hz: float = 0.0
+
+    #: the unit (dimension name of :mod:`stsi_hil.units`) of each numeric field
+    DIMENSIONS = {
+        "supply_pressure": "pressure",
+        "flow_limit": "flow",
+        "coulomb_force": "force",
+        "coulomb_velocity": "velocity",
+        "viscous_friction": "damping",
+        "chamber_half_length": "length",
+        "connection_stiffness": "stiffness",
+        "connection_damping": "damping",
+        "connection_mass": "mass",
+        "displacement_noise": "length",
+        "acceleration_noise": "acceleration",
+        "pressure_noise": "pressure",
+        "displacement_resolution": "length",
+        "acceleration_resolution": "acceleration",
+        "pressure_resolution": "pressure",
+        "sensor_filter_hz": "frequency",
+    }
+
+    def __post_init__(self):
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, bool) or v is None:
+                continue
+            if not math.isfinite(v) or v < 0:
+                raise ModelError(f"plant effect {f.name}: must be finite and >= 0, got {v!r}")
+        if self.coulomb_velocity <= 0:
+            raise ModelError("plant effect coulomb_velocity: must be positive")
+        if self.supply_pressure is not None and self.supply_pressure <= 0:
+            raise ModelError("plant effect supply_pressure: must be positive")
+
+    def with_(self, **changes) -> PlantEffects:
+        """A copy with some fields changed."""
+        unknown = set(changes) - {f.name for f in fields(self)}
+        if unknown:
+            raise ModelError(
+                f"unknown plant effect {sorted(unknown)[0]!r} "
+                f"(known: {', '.join(f.name for f in fields(self))})"
+            )
+        return replace(self, **changes)
+
+    def as_dict(self) -> dict:
+        """Field values (SI), for logs and file attributes."""
+        return asdict(self)
+
+    @property
+    def any_on(self) -> bool:
+        """True when any effect differs from the linear thesis model."""
+        return self != PlantEffects()
+
+    @classmethod
+    def valve_nonlinear(cls, **changes) -> PlantEffects:
+        """The thesis' §5.3 valve nonlinearity: spool saturation and the square-root flow law."""
+        return cls(spool_saturation=True, flow_law=True, **changes)
+
+    @classmethod
+    def typical(cls, p: SystemParameters, **changes) -> PlantEffects:
+        """Every effect on, with example magnitudes for a table like ``p`` (assumptions).
+
+        Spool saturation and flow law; Coulomb friction 1 % of the moving weight; chamber
+        half length 1.08 × the half stroke (the thesis' 13 in over a 12 in stroke); 16-bit
+        displacement over the stroke with 1 LSB rms noise, 0.002 g noise on a 16-bit ±10 g
+        accelerometer, 10 kPa pressure noise; 300 Hz second-order sensor filter.
+        Connection compliance is not included (it needs a base mass).
+        """
+        stroke = float(p.limits.get("stroke", 0.1))
+        moving = p.Mt + p.specimen_mass
+        dlsb = 2 * stroke / 2**16
+        alsb = 20 * G_STANDARD / 2**16
+        base = dict(
+            spool_saturation=True,
+            flow_law=True,
+            coulomb_force=0.01 * moving * G_STANDARD,
+            coulomb_velocity=1e-3,
+            chamber_half_length=1.08 * stroke,
+            displacement_noise=dlsb,
+            displacement_resolution=dlsb,
+            acceleration_noise=0.002 * G_STANDARD,
+            acceleration_resolution=alsb,
+            pressure_noise=1e4,
+            pressure_resolution=1e3,
+            sensor_filter_hz=300.0,
+        )
+        base.update(changes)
+        return cls(**base)
+
+
+def _mechanics(p: SystemParameters, eff: PlantEffects):
+    """Mass, damping, stiffness (absolute DOFs) and force vector; DOF names and indices."""
+    n = p.n_dof
+    conn = eff.connection_stiffness > 0
+    names = ["table"]
+    if conn:
+        names.append("specimen_base")
+    names += [f"specimen{i + 1}" for i in range(n)]
+    if p.Mf > 0:
+        names.append("foundation")
+    nm = len(names)
+    M = np.zeros((nm, nm))
+    C = np.zeros((nm, nm))
+    K = np.zeros((nm, nm))
+    M[0, 0] = p.Mt
+    C[0, 0] = p.Ct
+    K[0, 0] = p.Kt
+    j = 0  # the DOF the specimen stands on
+    if conn:
+        mb = p.added_mass if eff.connection_mass is None else eff.connection_mass
+        if mb <= 0:
+            raise ModelError(
+                "connection compliance needs a specimen base mass: set the specimen's "
+                "base_mass or the plant effect connection_mass"
+            )
+        j = 1
+        M[1, 1] = mb
+        for X, c in ((K, eff.connection_stiffness), (C, eff.connection_damping)):
+            X[0, 0] += c
+            X[1, 1] += c
+            X[0, 1] -= c
+            X[1, 0] -= c
+        if eff.connection_mass is not None:
+            M[0, 0] += p.added_mass  # the rigid payload stays on the table
+    else:
+        M[0, 0] += p.added_mass
+    if n:
+        s = slice(j + 1, j + 1 + n)
+        one = np.ones(n)
+        M[s, s] = p.Ms
+        for X, S in ((C, p.Cs), (K, p.Ks)):
+            X[s, s] += S
+            X[j, j] += one @ S @ one
+            X[j, s] -= one @ S
+            X[s, j] -= S @ one
+    bF = np.zeros(nm)
+    bF[0] = 1.0
+    ifound = -1
+    if p.Mf > 0:
+        ifound = nm - 1
+        M[-1, -1] = p.Mf
+        C[-1, -1] = p.Cf
+        K[-1, -1] = p.Kf
+        bF[-1] = -1.0
+    itop = j + n if n else -1
+    return M, C, K, bF, names, ifound, itop
+
+
+class Plant:
+    """The table as a real-time loop sees it: one call advances one control period.
+
+    Parameters
+    ----------
+    params : SystemParameters
+        Table, specimen and options (SI), e.g. from :func:`stsi_hil.profiles.load_system`.
+        Needs ``[limits] rated_flow`` (the valve convention).
+    control_period : float
+        Period of :meth:`step` (s); the command is held over it (zero-order hold).
+    internal_rate : float
+        Minimum internal integration rate (Hz); the step is control_period / n with the
+        smallest whole n that reaches it.
+    effects : PlantEffects, optional
+        Nonlinear and sensor effects; default all off (the thesis' linear model).
+    seed : int, optional
+        Seed of the sensor noise.
+
+    Raises
+    ------
+    ModelError
+        If the parameters or effects cannot be simulated at this step (RK4 would be
+        unstable, missing base mass, ...).
+    """
+
+    def __init__(
+        self,
+        params: SystemParameters,
+        *,
+        control_period: float = 1e-3,
+        internal_rate: float = 10_000.0,
+        effects: PlantEffects | None = None,
+        seed: int | None = None,
+    ):
+        if not (control_period > 0 and math.isfinite(control_period)):
+            raise ModelError(f"control_period must be positive, got {control_period!r}")
+        if not (internal_rate > 0 and math.isfinite(internal_rate)):
+            raise ModelError(f"internal_rate must be positive, got {internal_rate!r}")
+        self.params = params
+        self.effects = effects if effects is not None else PlantEffects()
+        self.control_period = float(control_period)
+        self.n_substeps = max(1, math.ceil(control_period * internal_rate - 1e-9))
+        self.internal_step = self.control_period / self.n_substeps
+        self.seed = seed
+        self._build()
+        self.reset()
+
+    # ------------------------------------------------------------------ construction
+    def _build(self) -> None:
+        p, e = self.params, self.effects
+        M, C, K, bF, names, ifound, itop = _mechanics(p, e)
+        nm = len(names)
+        Minv = np.linalg.inv(M)
+        self.mechanical_dofs = tuple(names)
+        self._MK = np.ascontiguousarray(Minv @ K)
+        self._MC = np.ascontiguousarray(Minv @ C)
+        self._mb = np.ascontiguousarray(Minv @ bF)
+        second = p.valve_fn > 0
+        self.n_states = 2 * nm + 2 + (1 if second else 0)
+        self.state_names = tuple(
+            [f"x_{n}" for n in names]
+            + [f"v_{n}" for n in names]
+            + ["load_pressure", "spool"]
+            + (["spool_rate"] if second else [])
+        )
+        self.max_opening = float(p.limits.get("max_opening", 1.0))
+        self.supply_pressure = float(
+            e.supply_pressure
+            if e.supply_pressure is not None
+            else p.limits.get("supply_pressure") or DEFAULT_SUPPLY_PRESSURE
+        )
+        fp = np.zeros(_k.N_FP)
+        fp[_k.F_A] = p.A
+        fp[_k.F_KA] = p.Ka
+        fp[_k.F_CL] = p.Cl
+        fp[_k.F_QR] = p.rated_flow
+        fp[_k.F_SMAX] = self.max_opening
+        fp[_k.F_PS] = self.supply_pressure
+        fp[_k.F_TD] = p.Td
+        fp[_k.F_WV] = 2 * math.pi * p.valve_fn
+        fp[_k.F_ZV] = p.valve_zeta
+        fp[_k.F_FC] = e.coulomb_force
+        fp[_k.F_VS] = e.coulomb_velocity
+        fp[_k.F_CV] = e.viscous_friction
+        fp[_k.F_QLIM] = e.flow_limit
+        fp[_k.F_LH] = e.chamber_half_length if e.chamber_half_length > 0 else 1.0
+        h = self.internal_step
+        nd = int(round(p.delay / h)) if p.delay > 0 else 0
+        if p.delay > 0 and abs(nd * h - p.delay) > 1e-6 * max(p.delay, h) + 1e-12:
+            raise ModelError(
+                f"transport delay {p.delay:g} s is not a whole number of internal steps "
+                f"({h:g} s); change delay or internal_rate"
+            )
+        self.delay_steps = nd
+        ip = np.zeros(_k.N_IP, dtype=np.int64)
+        ip[_k.I_NM] = nm
+        ip[_k.I_IFOUND] = ifound
+        ip[_k.I_VORDER] = 2 if second else 1
+        ip[_k.I_SAT] = int(e.spool_saturation)
+        ip[_k.I_FLOWLAW] = int(e.flow_law)
+        ip[_k.I_FRIC] = int(e.coulomb_force > 0 or e.viscous_friction > 0)
+        ip[_k.I_QLIM] = int(e.flow_limit > 0)
+        ip[_k.I_CHAMBER] = int(e.chamber_half_length > 0)
+        ip[_k.I_ITOP] = itop
+        ip[_k.I_ND] = nd
+        ip[_k.I_FILT] = int(e.sensor_filter_hz > 0)
+        self._fp, self._ip = fp, ip
+        self._fb = np.array([1.0, 0.0, 0.0])
+        self._fa = np.array([1.0, 0.0, 0.0])
+        if e.sensor_filter_hz > 0:
+            from scipy.signal import butter
+
+            fs = 1.0 / h
+            if e.sensor_filter_hz >= 0.45 * fs:
+                raise ModelError(
+                    f"sensor_filter_hz {e.sensor_filter_hz:g} Hz is too close to the internal "
+                    f"Nyquist frequency ({fs / 2:g} Hz)"
+                )
+            b, a = butter(2, e.sensor_filter_hz, fs=fs)
+            self._fb, self._fa = np.asarray(b, float), np.asarray(a, float)
+        self._noise_std = np.array(
+            [e.displacement_noise, 0.0, e.acceleration_noise, e.pressure_noise]
+        )
+        self._qstep = np.array(
+            [e.displacement_resolution, 0.0, e.acceleration_resolution, e.pressure_resolution]
+        )
+        self._noisy = bool(np.any(self._noise_std > 0))
+        self._check_stability()
+
+    def jacobian(self) -> np.ndarray:
+        """State matrix of the plant linearized at rest (1/s), by central differences."""
+        n = self.n_states
+        x0 = np.zeros(n)
+        scale = np.full(n, 1e-6)
+        scale[2 * len(self.mechanical_dofs)] = 1.0  # pressure state, Pa
+        J = np.empty((n, n))
+        dp, dm = np.empty(n), np.empty(n)
+        for i in range(n):
+            xp, xm = x0.copy(), x0.copy()
+            xp[i] += scale[i]
+            xm[i] -= scale[i]
+            _k.rhs(xp, 0.0, self._fp, self._ip, self._MK, self._MC, self._mb, dp)
+            _k.rhs(xm, 0.0, self._fp, self._ip, self._MK, self._MC, self._mb, dm)
+            J[:, i] = (dp - dm) / (2 * scale[i])
+        return J
+
+    def _check_stability(self) -> None:
+        lam = np.linalg.eigvals(self.jacobian())
+        worst = float(np.max(np.abs(lam))) * self.internal_step
+        # RK4's stability region reaches |λh| ≈ 2.8 on both axes; keep a margin
+        if worst > 2.0:
+            raise ModelError(
+                f"internal step {self.internal_step:g} s is too long for the fastest plant "
+                f"mode ({np.max(np.abs(lam)) / (2 * math.pi):.0f} Hz): raise internal_rate"
+                " (or a regularization such as coulomb_velocity)"
+            )
+
+    # ------------------------------------------------------------------ state
+    def reset(self) -> None:
+        """Back to rest at t = 0: every state zero, delay line and filters empty, noise
+        reseeded."""
+        self._x = np.zeros(self.n_states)
+        self._dbuf = np.zeros(max(self.delay_steps, 1))
+        self._istate = np.zeros(1, dtype=np.int64)
+        self._fz = np.zeros((4, 2))
+        self._work = np.zeros((5, self.n_states))
+        self._out = np.zeros(_k.N_OUT)
+        self._meas = np.zeros(_k.N_OUT)
+        self._zero_noise = np.zeros(4)
+        self._rng = np.random.default_rng(self.seed)
+        self._k = 0
+        # signals at rest
+        _k._sample(
+            self._x, False, self._fp, self._ip, self._MK, self._MC, self._mb, self._fz, self._out
+        )
+
+    @property
+    def time(self) -> float:
+        """Simulated time (s): control periods advanced times the control period."""
+        return self._k * self.control_period
+
+    @property
+    def state(self) -> np.ndarray:
+        """A copy of the state vector (SI, order :attr:`state_names`)."""
+        return self._x.copy()
+
+    def _noise(self) -> np.ndarray:
+        if not self._noisy:
+            return self._zero_noise
+        return self._rng.standard_normal(4) * self._noise_std
+
+    def measure(self) -> Measurement:
+        """The measured signals now, without advancing (draws new sensor noise)."""
+        _k._measure(self._out, self._noise(), self._qstep, self._meas)
+        return self._measurement(self._meas)
+
+    @staticmethod
+    def _measurement(m: np.ndarray) -> Measurement:
+        v = m.tolist()
+        return Measurement(v[0], v[1], v[2], v[3], v[4], v[5], v[6] > 0.5)
+
+    # ------------------------------------------------------------------ stepping
+    def step(self, u: float) -> Measurement:
+        """Apply valve command ``u`` (fraction of full opening) for one control period.
+
+        Parameters
+        ----------
+        u : float
+            Normalized valve command, held over the period (±1 = full opening).
+
+        Returns
+        -------
+        Measurement
+            The signals at the end of the period.
+        """
+        _k.step(
+            self._x,
+            float(u),
+            self.n_substeps,
+            self.internal_step,
+            self._fp,
+            self._ip,
+            self._MK,
+            self._MC,
+            self._mb,
+            self._dbuf,
+            self._istate,
+            self._fb,
+            self._fa,
+            self._fz,
+            self._work,
+            self._out,
+            self._noise(),
+            self._qstep,
+            self._meas,
+        )
+        self._k += 1
+        m = self._meas.tolist()  # Python floats in one call
+        return Measurement(m[0], m[1], m[2], m[3], m[4], m[5], m[6] > 0.5)
+
+    def run(self, u_sequence) -> dict[str, np.ndarray]:
+        """Apply a sequence of commands, one per control period (the offline batch).
+
+        Row k of every array is what :meth:`step` would return for ``u_sequence[k]``
+        (the signals at the end of period k); ``time`` is that instant. The plant's state
+        and time advance as with repeated :meth:`step` calls.
+
+        Returns
+        -------
+        dict of numpy.ndarray
+            ``time`` (s), ``command`` (fraction), the :class:`Measurement` fields and
+            ``foundation_displacement`` (m, 0 on rigid ground).
+        """
+        u = np.ascontiguousarray(np.asarray(u_sequence, dtype=float).ravel())
+        if not np.all(np.isfinite(u)):
+            raise ModelError("valve command sequence must be finite")
+        n = u.size
+        noise = self._noise_block(n)
+        res = np.zeros((n, _k.N_OUT))
+        _k.run_open(
+            self._x,
+            u,
+            self.n_substeps,
+            self.internal_step,
+            self._fp,
+            self._ip,
+            self._MK,
+            self._MC,
+            self._mb,
+            self._dbuf,
+            self._istate,
+            self._fb,
+            self._fa,
+            self._fz,
+            self._work,
+            self._out,
+            noise,
+            self._qstep,
+            res,
+        )
+        t = (self._k + 1 + np.arange(n)) * self.control_period
+        self._k += n
+        return self._pack(t, res, command=u)
+
+    def _noise_block(self, n: int) -> np.ndarray:
+        if not self._noisy:
+            return np.zeros((n, 4))
+        return self._rng.standard_normal((n, 4)) * self._noise_std
+
+    @staticmethod
+    def _pack(t, res, **extra) -> dict[str, np.ndarray]:
+        out = {"time": t, **extra}
+        for i, name in enumerate(Measurement._fields):
+            out[name] = res[:, i] > 0.5 if name == "saturated" else res[:, i].copy()
+        out["foundation_displacement"] = res[:, _k.O_XF].copy()
+        return out
+
+    def _run_closed(self, ref: np.ndarray, kc_u: float, ncomp: int) -> dict[str, np.ndarray]:
+        n = ref.size
+        noise = self._noise_block(n)
+        meas0 = np.zeros(_k.N_OUT)
+        _k._measure(self._out, noise[0], self._qstep, meas0)
+        res = np.zeros((n, _k.N_OUT))
+        ucmd = np.zeros(n)
+        _k.run_closed(
+            self._x,
+            ref,
+            kc_u,
+            ncomp,
+            meas0,
+            self.n_substeps,
+            self.internal_step,
+            self._fp,
+            self._ip,
+            self._MK,
+            self._MC,
+            self._mb,
+            self._dbuf,
+            self._istate,
+            self._fb,
+            self._fa,
+            self._fz,
+            self._work,
+            self._out,
+            noise,
+            self._qstep,
+            res,
+            ucmd,
+        )
+        t0 = self._k
+        self._k += max(n - 1, 0)
+        t = (t0 + np.arange(n)) * self.control_period
+        return self._pack(t, res, command=ucmd)
+
+
+def simulate_closed_loop(
+    params: SystemParameters,
+    reference,
+    *,
+    effects: PlantEffects | None = None,
+    seed: int | None = None,
+    internal_rate: float = 10_000.0,
+    control_period: float | None = None,
+    computation_delay: float | None = None,
+) -> dict[str, np.ndarray]:
+    """Offline run of the thesis' digital P loop around the plant.
+
+    At sample k the controller reads the measured table displacement x_k, computes
+    v_k = CF·Gp·(r_k − x_k) (V) and the command u_k = v_k / volts_per_full_opening, which
+    is applied (held) from one computation delay later — the loop that
+    :func:`stsi_hil.model.frf` models with ``loop_rate > 0``.
+
+    Parameters
+    ----------
+    params : SystemParameters
+    reference : array_like
+        Reference table displacement r_k (m), one value per control period from t = 0.
+    effects : PlantEffects, optional
+    seed : int, optional
+        Sensor-noise seed.
+    internal_rate : float
+        Minimum internal integration rate (Hz).
+    control_period : float, optional
+        Controller period (s); default 1/``params.loop_rate``, or 1 ms if that is 0.
+    computation_delay : float, optional
+        Delay from sampling to applying the command (s), a whole number of periods;
+        default ``params.computation_delay`` or, if 0, one period (as the model).
+
+    Returns
+    -------
+    dict of numpy.ndarray
+        Per sample k (t = k·T): ``time``, ``reference`` (m), ``valve_command`` (V, computed
+        at k), ``command`` (fraction, computed at k), the :class:`Measurement` fields at k,
+        ``foundation_displacement``.
+    """
+    ref = np.ascontiguousarray(np.asarray(reference, dtype=float).ravel())
+    if ref.size == 0 or not np.all(np.isfinite(ref)):
+        raise ModelError("reference must be a non-empty finite sequence")
+    if control_period is None:
+        control_period = 1.0 / params.loop_rate if params.loop_rate > 0 else 1e-3
+    if computation_delay is None:
+        computation_delay = (
+            params.computation_delay if params.computation_delay > 0 else control_period
+        )
+    nc = computation_delay / control_period
+    if abs(nc - round(nc)) > 1e-9 or nc < 0:
+        raise ModelError(
+            f"computation_delay {computation_delay:g} s must be a whole number of control "
+            f"periods ({control_period:g} s)"
+        )
+    plant = Plant(
+        params,
+        control_period=control_period,
+        internal_rate=internal_rate,
+        effects=effects,
+        seed=seed,
+    )
+    vpfo = params.volts_per_full_opening
+    kc = params.CF * params.Gp
+    out = plant._run_closed(ref, kc / vpfo, int(round(nc)))
+    out["reference"] = ref
+    out["valve_command"] = out["command"] * vpfo
+    return out
+
+
+def fixed_base_response(params: SystemParameters, ground_displacement, dt: float) -> np.ndarray:
+    """Top-DOF displacement relative to the ground of the specimen on rigid ground.
+
+    The same structure as on the table, its base following ``ground_displacement`` (m,
+    sampled at ``dt``) exactly: M·ü + C·u̇ + K·u = −M·1·ẍ_g, solved exactly for a
+    piecewise-linear ground displacement (first-order hold, so ẍ_g is never formed).
+
+    Returns
+    -------
+    numpy.ndarray
+        Relative displacement of the top DOF (m), same length.
+    """
+    from scipy.signal import StateSpace, lsim
+
+    n = params.n_dof
+    if n == 0:
+        raise ModelError("fixed_base_response needs a flexible specimen (sdof or mdof)")
+    xg = np.asarray(ground_displacement, dtype=float)
+    Minv = np.linalg.inv(params.Ms)
+    one = np.ones(n)
+    # absolute coordinates y: M·ÿ + C·(ẏ − 1ẋ_g) + K·(y − 1x_g) = 0. The states
+    # z1 = y, z2 = ẏ − M⁻¹C1·x_g keep ẋ_g out of the input: ż1 = z2 + c1·x_g,
+    # ż2 = −M⁻¹K·z1 − M⁻¹C·z2 + (k1 − M⁻¹C·c1)·x_g with c1 = M⁻¹C1, k1 = M⁻¹K1
+    A = np.block([[np.zeros((n, n)), np.eye(n)], [-Minv @ params.Ks, -Minv @ params.Cs]])
+    c1 = Minv @ params.Cs @ one
+    k1 = Minv @ params.Ks @ one
+    B = np.concatenate([c1, k1 - Minv @ params.Cs @ c1])[:, None]
+    Cm = np.zeros((1, 2 * n))
+    Cm[0, n - 1] = 1.0
+    D = np.array([[-1.0]])
+    t = np.arange(xg.size) * dt
+    _, y, _ = lsim(StateSpace(A, B, Cm, D), xg, t, interp=True)
+    return np.asarray(y, dtype=float)

@@ -1,0 +1,456 @@
+"""``stsi simulate``: an offline closed-loop run of the time-domain plant (no bus).
+
+The thesis' digital P loop (v = CF·Gp·(r − x_t), applied one period later) drives the
+plant of :mod:`sim_backend.plant` with a reference from ``--input``: a record file, the
+name of a shipped record, ``kanai-tajimi:...`` or a signal spec (``sweep:0.5-40Hz:60s:2mm``).
+It writes the time histories (HDF5 or CSV by extension) and prints a summary: peak table
+and specimen response (also of the same specimen on rigid ground), tracking error and
+valve saturation time.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+from dataclasses import fields
+from pathlib import Path
+
+import numpy as np
+
+from stsi_hil.errors import InputDataError, ProfileError
+
+#: output columns: name -> (unit, description)
+COLUMNS = {
+    "time": ("s", "time of the sample"),
+    "reference": ("m", "reference table displacement"),
+    "table_displacement": ("m", "measured table displacement"),
+    "table_velocity": ("m/s", "table velocity"),
+    "table_acceleration": ("m/s^2", "measured absolute table acceleration"),
+    "load_pressure": ("Pa", "actuator load pressure"),
+    "spool": ("1", "spool opening, fraction of full opening"),
+    "valve_command": ("V", "controller output v = CF*Gp*e"),
+    "command": ("1", "valve command u, fraction of full opening"),
+    "saturated": ("1", "1 while the command or spool is at the opening limit"),
+    "specimen_relative": ("m", "top specimen DOF relative to the table"),
+    "specimen_relative_fixed_base": ("m", "the same specimen on rigid ground, same reference"),
+    "foundation_displacement": ("m", "reaction-mass displacement"),
+}
+
+_PRESETS = ("none", "valve", "typical")
+_TRUE = {"on", "true", "yes", "1"}
+_FALSE = {"off", "false", "no", "0"}
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "simulate",
+        help="offline closed-loop time-domain run of the plant",
+        description="An offline closed-loop run of the time-domain plant (no bus): the thesis' P loop, "
+        "a reference from --input, time histories to --out, a summary on stdout.",
+    )
+    p.add_argument("--table", required=True, help="table profile name or .toml path")
+    p.add_argument(
+        "--specimen", default=None, help="specimen profile name or .toml path (default: bare)"
+    )
+    p.add_argument(
+        "--input",
+        required=True,
+        metavar="SIGNAL_OR_RECORD",
+        help="record file (.AT2, .csv, .txt), a shipped record name, kanai-tajimi:seed=1:pga=0.3g:20s, "
+        "or a signal spec: sine:7Hz:10s:1mm, sweep:0.5-40Hz:60s:2mm[:law=linear], "
+        "random:0.5-40Hz:30s:1mm[:seed=N], multisine:0.5-40Hz:2s:1mm:periods=10, ramp:2s:10mm",
+    )
+    p.add_argument(
+        "--scale", type=float, default=1.0, help="multiply the reference by X (after --pga)"
+    )
+    p.add_argument("--pga", default=None, help="scale a record to this PGA, e.g. 0.3g")
+    p.add_argument(
+        "--peak-displacement", default=None, help="scale the reference to this peak, e.g. 50mm"
+    )
+    p.add_argument(
+        "--record-units",
+        default=None,
+        help="units of a text record without them, e.g. 'g' or 's,g'",
+    )
+    p.add_argument(
+        "--record-dt", default=None, help="sample interval of a one-column text record, e.g. 0.005s"
+    )
+    p.add_argument(
+        "--highpass",
+        default="0.1Hz",
+        help="high-pass corner of the record integration (default 0.1Hz)",
+    )
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="override a profile parameter (in its declared unit) or a plant effect "
+        "(value with a unit, e.g. coulomb_force=2kN, flow_law=on); repeatable",
+    )
+    p.add_argument(
+        "--effects",
+        choices=_PRESETS,
+        default="none",
+        help="effect preset before --set: none (thesis linear model, default), "
+        "valve (saturation + flow law), typical (every effect, example magnitudes)",
+    )
+    p.add_argument(
+        "--rate",
+        type=float,
+        default=None,
+        help="control rate in Hz (default: the profile's loop_rate, or 1000)",
+    )
+    p.add_argument(
+        "--internal-rate",
+        type=float,
+        default=10_000.0,
+        help="minimum internal integration rate in Hz (default 10000)",
+    )
+    p.add_argument("--seed", type=int, default=0, help="sensor-noise seed")
+    p.add_argument(
+        "--out", type=Path, default=None, help="time histories: .h5/.hdf5 (HDF5) or .csv"
+    )
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.add_argument("--plot", type=Path, default=None, help="plot of the run (PNG/SVG/PDF)")
+    p.set_defaults(func=cmd_simulate)
+
+
+def split_overrides(items: list[str]) -> tuple[list[str], dict]:
+    """Split ``--set`` items into profile overrides and plant-effect values (SI)."""
+    from sim_backend.plant import PlantEffects
+    from stsi_hil.signals import parse_quantity
+
+    names = {f.name: f for f in fields(PlantEffects)}
+    profile, effects = [], {}
+    for item in items:
+        if "=" not in item:
+            raise ProfileError(f"--set {item!r}: expected NAME=VALUE")
+        k, v = (s.strip() for s in item.split("=", 1))
+        if k not in names:
+            profile.append(item)
+            continue
+        if k in ("spool_saturation", "flow_law"):
+            if v.lower() not in _TRUE | _FALSE:
+                raise ProfileError(f"--set {k}={v}: expected on or off")
+            effects[k] = v.lower() in _TRUE
+            continue
+        dim = PlantEffects.DIMENSIONS[k]
+        try:
+            effects[k] = parse_quantity(v, dim, where=f"--set {k}: ")[0]
+        except InputDataError as err:
+            raise ProfileError(str(err)) from None
+    return profile, effects
+
+
+def _rate(v: float, what: str) -> float:
+    if not (v > 0 and math.isfinite(v)):
+        raise ProfileError(f"{what}: must be a positive number of Hz, got {v}")
+    return float(v)
+
+
+def _optional_quantity(text: str | None, dim: str, what: str) -> float | None:
+    from stsi_hil.signals import parse_quantity
+
+    if text is None:
+        return None
+    v = parse_quantity(text, dim, where=f"{what}: ")[0]
+    if not (v > 0 and math.isfinite(v)):
+        raise InputDataError(f"{what}: must be positive, got {text!r}")
+    return v
+
+
+def _out_kind(path: Path | None, what: str, allowed: dict[str, str]) -> str | None:
+    if path is None:
+        return None
+    kind = allowed.get(path.suffix.lower())
+    if kind is None:
+        raise ProfileError(f"{what} {path}: unknown extension (use {', '.join(allowed)})")
+    return kind
+
+
+def cmd_simulate(args) -> int:
+    from sim_backend.plant import PlantEffects, fixed_base_response, simulate_closed_loop
+    from stsi_hil.profiles import load_system
+    from stsi_hil.records import load_excitation
+
+    out_kind = _out_kind(args.out, "--out", {".h5": "hdf5", ".hdf5": "hdf5", ".csv": "csv"})
+    _out_kind(args.plot, "--plot", {".png": "png", ".svg": "svg", ".pdf": "pdf"})
+    if not math.isfinite(args.scale) or args.scale == 0:
+        raise ProfileError(f"--scale: must be a finite non-zero number, got {args.scale}")
+    prof_items, eff_items = split_overrides(args.overrides)
+    p = load_system(args.table, args.specimen, prof_items)
+    rate = (
+        _rate(args.rate, "--rate")
+        if args.rate is not None
+        else (p.loop_rate if p.loop_rate > 0 else 1000.0)
+    )
+    internal = _rate(args.internal_rate, "--internal-rate")
+    p = p.with_(loop_rate=rate)
+    if args.effects == "valve":
+        eff = PlantEffects.valve_nonlinear()
+    elif args.effects == "typical":
+        eff = PlantEffects.typical(p)
+    else:
+        eff = PlantEffects()
+    eff = eff.with_(**eff_items)
+
+    ex = load_excitation(
+        args.input,
+        fs=rate,
+        units=args.record_units,
+        dt=_optional_quantity(args.record_dt, "time", "--record-dt"),
+        pga=_optional_quantity(args.pga, "acceleration", "--pga"),
+        peak_displacement=_optional_quantity(
+            args.peak_displacement, "length", "--peak-displacement"
+        ),
+        highpass_hz=_highpass(args.highpass),
+    )
+    ref = ex.displacement * args.scale
+    res = simulate_closed_loop(p, ref, effects=eff, seed=args.seed, internal_rate=internal)
+    if p.n_dof:
+        res["specimen_relative_fixed_base"] = fixed_base_response(p, ref, 1.0 / rate)
+    else:
+        res.pop("specimen_relative", None)
+    if p.Mf <= 0:
+        res.pop("foundation_displacement", None)
+    summary = summarize(
+        p,
+        res,
+        rate=rate,
+        internal_rate=internal,
+        effects=eff,
+        description=ex.description,
+        scale=args.scale,
+        meta=ex.meta,
+    )
+    if out_kind == "hdf5":
+        write_hdf5(args.out, res, summary)
+    elif out_kind == "csv":
+        write_csv(args.out, res)
+    if args.plot:
+        plot_run(args.plot, res, summary)
+    summary["files"] = {k: str(v) for k, v in (("out", args.out), ("plot", args.plot)) if v}
+    if args.json:
+        json.dump(summary, sys.stdout, indent=2)
+        print()
+    else:
+        _print_summary(summary)
+    return 0
+
+
+def _highpass(text: str) -> float:
+    from stsi_hil.signals import parse_quantity
+
+    v = parse_quantity(text, "frequency", where="--highpass: ")[0]
+    if not (v >= 0 and math.isfinite(v)):
+        raise InputDataError(f"--highpass: must be >= 0, got {text!r}")
+    return v
+
+
+def _peak(x) -> float:
+    return float(np.max(np.abs(x))) if len(x) else 0.0
+
+
+def summarize(
+    p,
+    res: dict,
+    *,
+    rate: float,
+    internal_rate: float,
+    effects,
+    description: str,
+    scale: float,
+    meta: dict,
+) -> dict:
+    """The run's summary: peaks (SI), tracking error, saturation time, specimen response."""
+    from stsi_hil.profiles import G_STANDARD
+
+    T = 1.0 / rate
+    err = res["reference"] - res["table_displacement"]
+    sat = res["saturated"]
+    peaks = {
+        "reference_displacement_m": _peak(res["reference"]),
+        "table_displacement_m": _peak(res["table_displacement"]),
+        "table_velocity_m_s": _peak(res["table_velocity"]),
+        "table_acceleration_m_s2": _peak(res["table_acceleration"]),
+        "table_acceleration_g": _peak(res["table_acceleration"]) / G_STANDARD,
+        "load_pressure_pa": _peak(res["load_pressure"]),
+        "spool": _peak(res["spool"]),
+        "valve_command_v": _peak(res["valve_command"]),
+    }
+    out = {
+        "table": p.table_name,
+        "specimen": p.specimen_name,
+        "input": description,
+        "scale": scale,
+        "duration_s": len(res["time"]) * T,
+        "control_rate_hz": rate,
+        "internal_rate_hz": internal_rate,
+        "effects": {
+            k: v
+            for k, v in effects.as_dict().items()
+            if v not in (False, 0.0, None)
+            and not (k == "coulomb_velocity" and effects.coulomb_force == 0)
+        },
+        "peaks": peaks,
+        "tracking_error": {"rms_m": float(np.sqrt(np.mean(err**2))), "peak_m": _peak(err)},
+        "valve_saturation": {
+            "time_s": float(np.count_nonzero(sat) * T),
+            "fraction": float(np.count_nonzero(sat) / max(len(sat), 1)),
+        },
+        "limits": {},
+    }
+    stroke = p.limits.get("stroke")
+    if stroke:
+        out["limits"]["stroke_m"] = float(stroke)
+        out["limits"]["stroke_exceeded"] = bool(peaks["table_displacement_m"] > stroke)
+    out["limits"]["no_load_velocity_m_s"] = (
+        p.rated_flow * float(p.limits.get("max_opening", 1.0)) / p.A
+    )
+    if "pga" in meta:
+        out["record_pga_m_s2"] = float(meta["pga"]) * scale
+    if "specimen_relative_fixed_base" in res:
+        on_table = _peak(res["specimen_relative"])
+        ground = _peak(res["specimen_relative_fixed_base"])
+        out["specimen_response"] = {
+            "peak_relative_on_table_m": on_table,
+            "peak_relative_on_rigid_ground_m": ground,
+            "ratio_table_to_ground": on_table / ground if ground > 0 else None,
+        }
+    return out
+
+
+def _print_summary(s: dict) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    c = Console()
+    t = Table(
+        title=f"{s['table']} + {s['specimen']}: {s['input']} x {s['scale']:g}, {s['duration_s']:.3g} s"
+    )
+    t.add_column("quantity")
+    t.add_column("peak", justify="right")
+    pk = s["peaks"]
+    rows = [
+        ("reference displacement", f"{pk['reference_displacement_m'] * 1e3:.4g} mm"),
+        ("table displacement", f"{pk['table_displacement_m'] * 1e3:.4g} mm"),
+        ("table velocity", f"{pk['table_velocity_m_s']:.4g} m/s"),
+        ("table acceleration", f"{pk['table_acceleration_g']:.4g} g"),
+        ("load pressure", f"{pk['load_pressure_pa'] / 1e6:.4g} MPa"),
+        ("spool opening", f"{pk['spool'] * 100:.4g} %"),
+        ("valve command", f"{pk['valve_command_v']:.4g} V"),
+        (
+            "tracking error (peak / rms)",
+            f"{s['tracking_error']['peak_m'] * 1e3:.4g} / {s['tracking_error']['rms_m'] * 1e3:.4g} mm",
+        ),
+        (
+            "valve saturation time",
+            f"{s['valve_saturation']['time_s']:.4g} s ({s['valve_saturation']['fraction'] * 100:.3g} %)",
+        ),
+    ]
+    if "specimen_response" in s:
+        sr = s["specimen_response"]
+        rows += [
+            ("specimen relative, on the table", f"{sr['peak_relative_on_table_m'] * 1e3:.4g} mm"),
+            (
+                "specimen relative, rigid ground",
+                f"{sr['peak_relative_on_rigid_ground_m'] * 1e3:.4g} mm",
+            ),
+            (
+                "ratio table / ground",
+                f"{sr['ratio_table_to_ground']:.3g}" if sr["ratio_table_to_ground"] else "—",
+            ),
+        ]
+    for r in rows:
+        t.add_row(*r)
+    c.print(t)
+    if s["limits"].get("stroke_exceeded"):
+        c.print(
+            f"warning: peak table displacement exceeds the stroke ±{s['limits']['stroke_m'] * 1e3:.4g} mm"
+        )
+    c.print(
+        "effects: "
+        + (
+            ", ".join(
+                f"{k}={v:g}" if not isinstance(v, bool) else k for k, v in s["effects"].items()
+            )
+            or "none (thesis linear model)"
+        )
+    )
+    for k, v in s.get("files", {}).items():
+        c.print(f"{k}: {v}")
+
+
+def write_hdf5(path: Path, res: dict, summary: dict) -> None:
+    """Time histories as one dataset each (with ``unit`` attributes), summary as JSON
+    attribute; written atomically, HDF5 1.10 format so older readers open it."""
+    import h5py
+
+    from stsi_hil import __version__
+    from stsi_hil.io import atomic_path
+
+    with atomic_path(path) as tmp, h5py.File(tmp, "w", libver=("v110", "v110")) as f:
+        f.attrs["format"] = "stsi-hil simulate"
+        f.attrs["version"] = __version__
+        f.attrs["summary"] = json.dumps(summary)
+        for k, (unit, desc) in COLUMNS.items():
+            if k not in res:
+                continue
+            data = np.asarray(res[k])
+            data = data.astype(np.uint8) if data.dtype == bool else data.astype(np.float64)
+            ds = f.create_dataset(
+                k, data=data, compression="gzip", compression_opts=4, shuffle=True
+            )
+            ds.attrs["unit"] = unit
+            ds.attrs["description"] = desc
+
+
+def write_csv(path: Path, res: dict) -> None:
+    """Time histories as CSV columns ``name (unit)``, written atomically."""
+    from stsi_hil.io import atomic_write
+
+    cols = [k for k in COLUMNS if k in res]
+    data = np.column_stack([np.asarray(res[k], dtype=float) for k in cols])
+    with atomic_write(path, newline="") as fh:
+        fh.write(",".join(f"{k} ({COLUMNS[k][0]})" for k in cols) + "\n")
+        np.savetxt(fh, data, delimiter=",", fmt="%.9g")
+
+
+def plot_run(path: Path, res: dict, summary: dict) -> None:
+    """Reference and table displacement, table acceleration, specimen response, spool."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from stsi_hil.io import atomic_path
+
+    t = res["time"]
+    n = 4 if "specimen_relative" in res else 3
+    fig, ax = plt.subplots(n, 1, figsize=(9, 2.2 * n + 0.6), sharex=True)
+    ax[0].plot(t, res["reference"] * 1e3, lw=0.8, label="reference")
+    ax[0].plot(t, res["table_displacement"] * 1e3, lw=0.8, label="table")
+    ax[0].set_ylabel("displacement (mm)")
+    ax[0].legend(loc="upper right", fontsize=8)
+    ax[1].plot(t, res["table_acceleration"] / 9.80665, lw=0.6)
+    ax[1].set_ylabel("table acc. (g)")
+    i = 2
+    if "specimen_relative" in res:
+        ax[i].plot(t, res["specimen_relative_fixed_base"] * 1e3, lw=0.8, label="on rigid ground")
+        ax[i].plot(t, res["specimen_relative"] * 1e3, lw=0.8, label="on the table")
+        ax[i].set_ylabel("specimen rel. (mm)")
+        ax[i].legend(loc="upper right", fontsize=8)
+        i += 1
+    ax[i].plot(t, res["spool"] * 100, lw=0.6)
+    ax[i].set_ylabel("spool (%)")
+    ax[i].set_xlabel("time (s)")
+    for a in ax:
+        a.grid(alpha=0.3)
+    fig.suptitle(f"{summary['table']} + {summary['specimen']}: {summary['input']}", fontsize=10)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110, format=path.suffix.lstrip(".").lower())
+    plt.close(fig)
