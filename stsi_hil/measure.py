@@ -231,3 +231,70 @@ def multisine_frf(
     rel = np.sqrt(var_H) / np.maximum(np.abs(H), 1e-300)
     coh = 1.0 / (1.0 + rel**2 * P)
     return MeasuredFRF(f[lines], H, "table_displacement", coh, rel, P, "multisine", None)
+
+
+def run_frf(
+    record,
+    *,
+    method: str | None = None,
+    resolution: float | None = None,
+    fmin: float | None = None,
+    fmax: float | None = None,
+    output: str = "table_displacement",
+) -> MeasuredFRF:
+    """The FRF reference → ``output`` of a run log (:class:`~stsi_hil.runlog.RunRecord`).
+
+    Only cycles the controller ran the profile in (state RUNNING) enter. The method and its
+    settings come from the run's ``frf`` attribute (the test profile's ``[frf]``) unless
+    given: ``welch`` with ``resolution`` (Hz, default 0.25) and 50 % Hann overlap, or
+    ``multisine`` with the period recorded for the reference.
+    """
+    import json
+
+    from stsi_hil.safety import State
+
+    attrs = record.attrs
+    settings = attrs.get("frf", "{}")
+    settings = json.loads(settings) if isinstance(settings, str) else dict(settings)
+    method = method or settings.get("method", "welch")
+    if method == "none":
+        method = "welch"
+    fmin = settings.get("f_min") if fmin is None else fmin
+    fmax = settings.get("f_max") if fmax is None else fmax
+    ch = record.channels
+    running = (
+        ch["state"] == float(State.RUNNING) if "state" in ch else np.ones(len(ch["time"]), bool)
+    )
+    idx = np.nonzero(running)[0]
+    if idx.size < 16:
+        raise InputDataError(
+            f"{record.path}: the run holds {idx.size} running cycles; too few for an FRF"
+        )
+    sl = slice(idx[0], idx[-1] + 1)
+    x, y = ch["reference"][sl], ch[output][sl]
+    fs = record.fs
+    where = str(record.path)
+    try:
+        if method == "multisine":
+            meta = attrs.get("reference_meta", "{}")
+            meta = json.loads(meta) if isinstance(meta, str) else dict(meta)
+            if "period_samples" not in meta:
+                raise InputDataError(
+                    f"{where}: multisine FRF needs the reference period (reference_meta)"
+                )
+            return multisine_frf(
+                x,
+                y,
+                fs,
+                period_samples=int(meta["period_samples"]),
+                discard_periods=1,
+                lines=np.asarray(meta.get("lines")) if meta.get("lines") else None,
+                fmin=fmin,
+                fmax=fmax,
+            )
+        res = resolution or settings.get("resolution", 0.25)
+        return welch_frf(x, y, fs, nperseg=int(round(fs / res)), fmin=fmin, fmax=fmax)
+    except InputDataError as err:
+        if str(err).startswith(where):
+            raise
+        raise InputDataError(f"{where}: {err}") from None

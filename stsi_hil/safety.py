@@ -70,9 +70,10 @@ class Limits:
     feedback_timeout_cycles: int = 5
 
     @classmethod
-    def for_table(cls, p, **overrides) -> Limits:
+    def for_table(cls, p, **tighter) -> Limits:
         """Limits of a table's profile: stroke, rated flow / A, acceleration; following error
-        default 20 % of the stroke."""
+        default 20 % of the stroke. ``tighter`` values (a test profile's ``[limits]``) can
+        only tighten them: the smaller of the two wins."""
         lim = p.limits
         stroke = lim.get("stroke", math.inf)
         vel = lim.get("max_velocity") or (
@@ -80,8 +81,16 @@ class Limits:
         )
         acc = lim.get("max_acceleration", math.inf)
         fe = 0.2 * stroke if math.isfinite(stroke) else math.inf
-        d = dict(stroke=stroke, velocity=vel, acceleration=acc, following_error=fe)
-        d.update(overrides)
+        d = dict(
+            stroke=stroke,
+            velocity=vel,
+            acceleration=acc,
+            following_error=fe,
+            saturation_time=0.5,
+            feedback_timeout_cycles=5,
+        )
+        for k, v in tighter.items():
+            d[k] = min(d[k], v)
         return cls(**d)
 
 
@@ -93,8 +102,11 @@ class Trip:
     time: float
     value: float
     bound: float
+    detail: str = ""
 
     def __str__(self) -> str:
+        if self.detail:
+            return f"{self.limit} tripped at t = {self.time:.3f} s: {self.detail}"
         return f"{self.limit} limit tripped at t = {self.time:.3f} s: {self.value:.4g} beyond {self.bound:.4g}"
 
 
@@ -117,15 +129,20 @@ class LimitMonitor:
         self.margins = {"stroke": 0.0, "velocity": 0.0, "acceleration": 0.0, "following_error": 0.0}
 
     def feedback_missing(self, t: float) -> Trip | None:
+        """Count one cycle without fresh feedback; a trip after the configured run."""
         self._missing += 1
         if self._missing >= self.lim.feedback_timeout_cycles:
             return Trip("feedback_timeout", t, self._missing, self.lim.feedback_timeout_cycles)
         return None
 
+    def feedback_ok(self) -> None:
+        """Fresh feedback arrived: the run of missing cycles ends."""
+        self._missing = 0
+
     def check(
         self, t: float, r: float, x: float, a: float, saturated: bool, v: float | None = None
     ) -> Trip | None:
-        self._missing = 0
+        """Check one cycle; returns the first limit exceeded, or None."""
         lim = self.lim
         if v is None:
             v = 0.0 if self._x_prev is None else (x - self._x_prev) / self.T

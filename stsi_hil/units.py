@@ -73,6 +73,7 @@ _SYMBOLS: dict[str, Unit] = {
     "ms": Unit(1e-3, _S.dim),
     "min": Unit(60.0, _S.dim),
     "Hz": _ONE / _S,
+    "kHz": Unit(1e3, (0, 0, -1, 0)),
     # force
     "N": _N,
     "kN": Unit(1e3, _N.dim),

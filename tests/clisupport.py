@@ -1,12 +1,11 @@
-"""Shared test helpers."""
+"""Helpers for tests that run the real ``stsi`` command line (imported by test modules;
+kept out of conftest.py so its module name cannot collide with another folder's)."""
 
 from __future__ import annotations
 
 import subprocess
 import sys
 from pathlib import Path
-
-import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -32,8 +31,3 @@ def assert_one_line_error(proc: subprocess.CompletedProcess, *needles: str) -> N
     assert "Traceback" not in proc.stderr
     for n in needles:
         assert n in lines[0], (n, lines[0])
-
-
-@pytest.fixture
-def cli():
-    return run_cli

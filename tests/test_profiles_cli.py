@@ -9,7 +9,7 @@ import pytest
 from stsi_hil import model
 from stsi_hil.profiles import load_system
 
-from conftest import REPO, assert_one_line_error, run_cli
+from clisupport import REPO, assert_one_line_error, run_cli
 
 NBUT = (REPO / "profiles" / "tables" / "nbut.toml").read_text()
 

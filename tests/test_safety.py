@@ -50,8 +50,12 @@ def test_saturation_must_last_before_it_trips():
 def test_feedback_timeout_counts_missing_frames():
     mon = LimitMonitor(Limits(feedback_timeout_cycles=3), 1e-3)
     assert mon.feedback_missing(0.001) is None
+    # checking the held sample must not reset the run of missing feedback
+    assert mon.check(t=0.001, r=0, x=0, a=0, saturated=False) is None
     assert mon.feedback_missing(0.002) is None
     assert mon.feedback_missing(0.003).limit == "feedback_timeout"
+    mon.feedback_ok()
+    assert mon.feedback_missing(0.004) is None
 
 
 def test_rest_ramp_is_smooth_and_stops():
@@ -86,3 +90,11 @@ def test_preflight_refuses_too_fast_and_reports_use():
     assert ok["velocity_used"] == pytest.approx(0.001 * 2 * np.pi * 5 / 0.5, rel=1e-3)
     with pytest.raises(PreflightError, match="velocity limit"):
         preflight(0.02 * np.sin(2 * np.pi * 5 * t), fs, lim)
+
+
+def test_a_test_profile_can_only_tighten_table_limits():
+    p = load_system("nbut")
+    lim = Limits.for_table(p, stroke=0.5, following_error=0.001, saturation_time=2.0)
+    assert lim.stroke == pytest.approx(0.125)  # not loosened to 0.5 m
+    assert lim.following_error == pytest.approx(0.001)
+    assert lim.saturation_time == pytest.approx(0.5)

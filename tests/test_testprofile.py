@@ -6,7 +6,7 @@ import pytest
 from stsi_hil.errors import ProfileError
 from stsi_hil.testprofile import load_test_profile
 
-from conftest import REPO
+from clisupport import REPO
 
 SHIPPED = sorted(p.stem for p in (REPO / "profiles" / "tests").glob("*.toml"))
 

@@ -1,0 +1,671 @@
+"""The stsi-hil wire protocol: messages, scaling, rolling counter, CRC-8, serial framing and
+frame accounting.
+
+``stsi_hil.dbc`` (next to this module) is the single source of truth for identifiers,
+signal positions and scaling: at import the DBC is read with cantools and every layout
+below is taken from it, and the enumerations here are checked against its value tables.
+Encoding and decoding on the hot path use those layouts over one 64-bit integer (a few
+microseconds per frame, against 2–7 µs for cantools); the tests check them byte for byte
+against cantools. ``docs/protocol.md`` is the specification for a device implementer.
+
+Frame rules (every message):
+
+* classic CAN, 11-bit identifier, 8 data bytes, Intel (little-endian) signal layout;
+* bits 52–55: 4-bit rolling counter, incremented by the sender per transmission of that
+  identifier (mod 16);
+* byte 7: CRC-8/AUTOSAR (polynomial 0x2F, init 0xFF, final XOR 0xFF, not reflected) over
+  the identifier as two big-endian bytes followed by data bytes 0–6.
+
+Serial links carry the same 8 bytes in a frame ``identifier (2 bytes, big-endian) | data
+(8) | CRC-16/CCITT-FALSE (2, big-endian)``, COBS-encoded and terminated by one zero byte.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+
+from drivers.errors import ProtocolError
+
+__all__ = [
+    "DBC_PATH",
+    "load_database",
+    "DeviceState",
+    "FaultCode",
+    "Request",
+    "AckResult",
+    "SignalLayout",
+    "MessageLayout",
+    "LAYOUTS",
+    "CONTROL",
+    "FAULT",
+    "COMMAND",
+    "FEEDBACK_MOTION",
+    "FEEDBACK_HYDRAULIC",
+    "HEARTBEAT",
+    "CONTROLLER_IDS",
+    "DEVICE_IDS",
+    "crc8",
+    "frame_crc",
+    "seal",
+    "check_frame",
+    "frame_counter",
+    "crc16",
+    "cobs_encode",
+    "cobs_decode",
+    "encode_serial_frame",
+    "SerialDeframer",
+    "unwrap",
+    "Verdict",
+    "LinkStats",
+    "FrameAccounting",
+]
+
+#: The DBC file that defines the protocol.
+DBC_PATH = Path(__file__).with_name("stsi_hil.dbc")
+
+FRAME_LENGTH = 8
+COUNTER_START = 52
+COUNTER_BITS = 4
+COUNTER_MODULO = 1 << COUNTER_BITS
+CRC_START = 56
+
+
+class DeviceState(enum.IntEnum):
+    """Device state machine (HEARTBEAT.state, FEEDBACK_HYDRAULIC.state)."""
+
+    BOOT = 0
+    DISARMED = 1
+    ARMED = 2
+    FAULT = 3
+    ESTOP = 4
+
+
+class FaultCode(enum.IntEnum):
+    """Fault codes (FAULT.fault_code, HEARTBEAT.fault_code)."""
+
+    NONE = 0
+    WATCHDOG = 1
+    ESTOP = 2
+    SUPPLY_PRESSURE = 3
+    LINK = 4
+    STROKE_LIMIT = 5
+    TRANSDUCER = 6
+    INTERNAL = 7
+
+
+class Request(enum.IntEnum):
+    """CONTROL.request opcodes."""
+
+    ARM = 1
+    DISARM = 2
+    ESTOP = 3
+    RESET = 4
+    PING = 5
+
+
+class AckResult(enum.IntEnum):
+    """HEARTBEAT.ack_result: how the device answered the last request."""
+
+    OK = 0
+    REFUSED_STATE = 1
+    REFUSED_INTERLOCK = 2
+    UNKNOWN_REQUEST = 3
+
+
+# ---------------------------------------------------------------------------- CRC-8
+
+
+def _crc8_table(poly: int) -> tuple[int, ...]:
+    table = []
+    for byte in range(256):
+        crc = byte
+        for _ in range(8):
+            crc = ((crc << 1) ^ poly) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
+        table.append(crc)
+    return tuple(table)
+
+
+_CRC8_TABLE = _crc8_table(0x2F)
+
+
+def crc8(data: bytes | bytearray | Iterable[int], *, init: int = 0xFF) -> int:
+    """CRC-8/AUTOSAR of ``data`` (poly 0x2F, init 0xFF, final XOR 0xFF; check value of
+    ``b"123456789"`` is 0xDF)."""
+    crc = init
+    table = _CRC8_TABLE
+    for b in data:
+        crc = table[crc ^ b]
+    return crc ^ 0xFF
+
+
+def frame_crc(can_id: int, data: bytes | bytearray) -> int:
+    """The frame CRC: CRC-8/AUTOSAR over ``can_id`` (2 bytes, big-endian) + ``data[0:7]``."""
+    table = _CRC8_TABLE
+    crc = table[0xFF ^ ((can_id >> 8) & 0xFF)]
+    crc = table[crc ^ (can_id & 0xFF)]
+    for i in range(7):
+        crc = table[crc ^ data[i]]
+    return crc ^ 0xFF
+
+
+def frame_counter(data: bytes | bytearray) -> int:
+    """The rolling counter of a frame (bits 52–55)."""
+    return data[6] >> 4
+
+
+def seal(can_id: int, word: int, counter: int) -> bytes:
+    """Put the rolling counter and the CRC into a payload given as a 64-bit integer."""
+    word = (word & ~(0xFF << CRC_START | 0xF << COUNTER_START)) | ((counter & 0xF) << COUNTER_START)
+    data = bytearray(word.to_bytes(8, "little"))
+    data[7] = frame_crc(can_id, data)
+    return bytes(data)
+
+
+def check_frame(can_id: int, data: bytes | bytearray) -> bool:
+    """True if ``data`` is 8 bytes and its CRC matches identifier and payload."""
+    return len(data) == FRAME_LENGTH and frame_crc(can_id, data) == data[7]
+
+
+# ---------------------------------------------------------------------------- layouts
+
+
+@dataclass(frozen=True)
+class SignalLayout:
+    """Position and scaling of one signal, as the DBC declares it.
+
+    Physical value = raw · ``scale`` + ``offset``; raw = round((value − offset)/scale),
+    saturated to the declared physical range [``minimum``, ``maximum``].
+    """
+
+    name: str
+    start: int
+    length: int
+    signed: bool
+    scale: float
+    offset: float
+    minimum: float
+    maximum: float
+    unit: str
+
+    @property
+    def mask(self) -> int:
+        return (1 << self.length) - 1
+
+    @property
+    def raw_min(self) -> int:
+        lo = -(1 << (self.length - 1)) if self.signed else 0
+        return max(lo, math.ceil(round((self.minimum - self.offset) / self.scale, 6)))
+
+    @property
+    def raw_max(self) -> int:
+        hi = (1 << (self.length - 1)) - 1 if self.signed else self.mask
+        return min(hi, math.floor(round((self.maximum - self.offset) / self.scale, 6)))
+
+    @property
+    def is_integer(self) -> bool:
+        """A plain integer field (scale 1, offset 0): decoded as ``int``."""
+        return self.scale == 1 and self.offset == 0
+
+    def to_raw(self, value: float) -> int:
+        """Raw integer for a physical value (rounded, saturated to the range)."""
+        try:
+            raw = round((value - self.offset) / self.scale)
+        except (ValueError, OverflowError, TypeError) as err:
+            raise ProtocolError(f"signal {self.name}: cannot encode {value!r}") from err
+        lo, hi = self.raw_min, self.raw_max
+        return lo if raw < lo else hi if raw > hi else raw
+
+    def from_raw(self, raw: int) -> float | int:
+        if self.is_integer:
+            return raw
+        return raw * self.scale + self.offset
+
+
+class MessageLayout:
+    """One message of the DBC: identifier and signal layouts, with fast encode/decode.
+
+    ``payload`` lists the signals other than ``counter`` and ``crc`` in DBC order; the
+    tuple forms of :meth:`pack` and :meth:`unpack` use that order.
+    """
+
+    def __init__(self, name: str, frame_id: int, signals: list[SignalLayout], sender: str):
+        self.name = name
+        self.frame_id = frame_id
+        self.sender = sender
+        self.signals = {s.name: s for s in signals}
+        self.payload = tuple(s for s in signals if s.name not in ("counter", "crc"))
+        self.names = tuple(s.name for s in self.payload)
+        c, k = self.signals.get("counter"), self.signals.get("crc")
+        if not (c and c.start == COUNTER_START and c.length == COUNTER_BITS):
+            raise ProtocolError(f"{DBC_PATH.name}: {name}: counter must be bits 52-55")
+        if not (k and k.start == CRC_START and k.length == 8):
+            raise ProtocolError(f"{DBC_PATH.name}: {name}: crc must be bits 56-63")
+        # precomputed per-signal constants for the hot path
+        self._enc = tuple(
+            (s.start, s.mask, s.scale, s.offset, s.raw_min, s.raw_max) for s in self.payload
+        )
+        self._dec = tuple(
+            (
+                s.start,
+                s.mask,
+                (1 << (s.length - 1)) if s.signed else 0,
+                1 << s.length,
+                s.scale,
+                s.offset,
+                s.is_integer,
+            )
+            for s in self.payload
+        )
+
+    def __repr__(self) -> str:
+        return f"MessageLayout({self.name}, 0x{self.frame_id:03X})"
+
+    def pack(self, values: tuple | list, counter: int) -> bytes:
+        """Encode the payload signals (in :attr:`names` order) and seal the frame."""
+        word = 0
+        try:
+            for (start, mask, scale, offset, lo, hi), v in zip(self._enc, values, strict=True):
+                raw = round((v - offset) / scale)
+                if raw < lo:
+                    raw = lo
+                elif raw > hi:
+                    raw = hi
+                word |= (raw & mask) << start
+        except (ValueError, OverflowError, TypeError) as err:
+            raise ProtocolError(f"{self.name}: cannot encode {values!r}: {err}") from err
+        return seal(self.frame_id, word, counter)
+
+    def encode(self, values: Mapping[str, float], *, counter: int) -> bytes:
+        """Encode from a mapping of signal name to physical value (missing ones are 0)."""
+        unknown = set(values) - set(self.names) - {"counter", "crc"}
+        if unknown:
+            raise ProtocolError(f"{self.name}: unknown signal(s) {', '.join(sorted(unknown))}")
+        return self.pack(tuple(values.get(n, 0) for n in self.names), counter)
+
+    def unpack(self, data: bytes | bytearray) -> tuple:
+        """Decode the payload signals (in :attr:`names` order); the CRC is not checked."""
+        word = int.from_bytes(data, "little")
+        out = []
+        for start, mask, sign, span, scale, offset, integer in self._dec:
+            raw = (word >> start) & mask
+            if sign and raw & sign:
+                raw -= span
+            out.append(raw if integer else raw * scale + offset)
+        return tuple(out)
+
+    def decode(self, data: bytes | bytearray) -> dict[str, float | int]:
+        """Decode to a dict (payload signals plus ``counter`` and ``crc``)."""
+        if len(data) != FRAME_LENGTH:
+            raise ProtocolError(f"{self.name}: expected 8 data bytes, got {len(data)}")
+        values = dict(zip(self.names, self.unpack(data), strict=True))
+        values["counter"] = frame_counter(data)
+        values["crc"] = data[7]
+        return values
+
+
+def load_database(path: str | Path = DBC_PATH):
+    """The protocol as a cantools database (``strict=True``: overlapping signals fail)."""
+    import cantools
+
+    try:
+        return cantools.database.load_file(str(path), strict=True)
+    except Exception as err:  # cantools raises several parse error types
+        raise ProtocolError(f"{path}: cannot read the protocol DBC: {err}") from err
+
+
+def _layouts_from_dbc() -> dict[str, MessageLayout]:
+    db = load_database()
+    layouts = {}
+    for m in db.messages:
+        if m.length != FRAME_LENGTH or m.is_extended_frame or m.is_fd:
+            raise ProtocolError(f"{DBC_PATH.name}: {m.name}: must be a classic 8-byte frame")
+        sigs = []
+        for s in m.signals:
+            if s.byte_order != "little_endian" or s.is_float:
+                raise ProtocolError(f"{DBC_PATH.name}: {m.name}.{s.name}: must be Intel integer")
+            sigs.append(
+                SignalLayout(
+                    name=s.name,
+                    start=s.start,
+                    length=s.length,
+                    signed=s.is_signed,
+                    scale=float(s.scale),
+                    offset=float(s.offset),
+                    minimum=float(s.minimum if s.minimum is not None else -math.inf),
+                    maximum=float(s.maximum if s.maximum is not None else math.inf),
+                    unit=s.unit or "",
+                )
+            )
+        layouts[m.name] = MessageLayout(m.name, m.frame_id, sigs, m.senders[0])
+    _check_enums(db)
+    return layouts
+
+
+def _check_enums(db) -> None:
+    """The Python enumerations must say what the DBC's value tables say."""
+    checks = [
+        ("HEARTBEAT", "state", DeviceState),
+        ("FEEDBACK_HYDRAULIC", "state", DeviceState),
+        ("HEARTBEAT", "fault_code", FaultCode),
+        ("FAULT", "fault_code", FaultCode),
+        ("CONTROL", "request", Request),
+        ("HEARTBEAT", "ack_result", AckResult),
+    ]
+    for msg, sig, enum_cls in checks:
+        choices = db.get_message_by_name(msg).get_signal_by_name(sig).choices or {}
+        table = {int(k): str(v) for k, v in choices.items()}
+        expected = {int(e): e.name for e in enum_cls}
+        if table != expected:
+            raise ProtocolError(
+                f"{DBC_PATH.name}: {msg}.{sig} value table {table} does not match {enum_cls.__name__}"
+            )
+
+
+#: Every message of the protocol, by name.
+LAYOUTS: dict[str, MessageLayout] = _layouts_from_dbc()
+CONTROL = LAYOUTS["CONTROL"]
+FAULT = LAYOUTS["FAULT"]
+COMMAND = LAYOUTS["COMMAND"]
+FEEDBACK_MOTION = LAYOUTS["FEEDBACK_MOTION"]
+FEEDBACK_HYDRAULIC = LAYOUTS["FEEDBACK_HYDRAULIC"]
+HEARTBEAT = LAYOUTS["HEARTBEAT"]
+#: identifiers sent by each side
+CONTROLLER_IDS = frozenset(m.frame_id for m in LAYOUTS.values() if m.sender == "CONTROLLER")
+DEVICE_IDS = frozenset(m.frame_id for m in LAYOUTS.values() if m.sender == "DEVICE")
+
+
+def unwrap(raw: int, bits: int, reference: int) -> int:
+    """The integer nearest ``reference`` whose low ``bits`` bits are ``raw``."""
+    span = 1 << bits
+    half = span >> 1
+    return reference + ((raw - reference + half) % span) - half
+
+
+# ---------------------------------------------------------------------------- serial
+
+
+def _crc16_table() -> tuple[int, ...]:
+    table = []
+    for byte in range(256):
+        crc = byte << 8
+        for _ in range(8):
+            crc = ((crc << 1) ^ 0x1021) & 0xFFFF if crc & 0x8000 else (crc << 1) & 0xFFFF
+        table.append(crc)
+    return tuple(table)
+
+
+_CRC16_TABLE = _crc16_table()
+
+
+def crc16(data: bytes | bytearray, *, init: int = 0xFFFF) -> int:
+    """CRC-16/CCITT-FALSE (poly 0x1021, init 0xFFFF, no reflection, no final XOR; check
+    value of ``b"123456789"`` is 0x29B1)."""
+    crc = init
+    table = _CRC16_TABLE
+    for b in data:
+        crc = ((crc << 8) & 0xFFFF) ^ table[(crc >> 8) ^ b]
+    return crc
+
+
+def cobs_encode(data: bytes | bytearray) -> bytes:
+    """Consistent Overhead Byte Stuffing (Cheshire & Baker 1999), canonical form: the result
+    has no zero byte; the delimiter is not included."""
+    out = bytearray()
+    block = bytearray()
+    n = len(data)
+    for i, b in enumerate(data):
+        if b == 0:
+            out.append(len(block) + 1)
+            out += block
+            block.clear()
+        else:
+            block.append(b)
+            if len(block) == 0xFE:
+                out.append(0xFF)
+                out += block
+                block.clear()
+                if i == n - 1:
+                    return bytes(out)  # a full block ends the data: no empty block after it
+    out.append(len(block) + 1)
+    out += block
+    return bytes(out)
+
+
+def cobs_decode(data: bytes | bytearray) -> bytes:
+    """Inverse of :func:`cobs_encode` (input without the delimiter).
+
+    Raises
+    ------
+    ProtocolError
+        If ``data`` is not a valid COBS block.
+    """
+    out = bytearray()
+    i, n = 0, len(data)
+    while i < n:
+        code = data[i]
+        if code == 0:
+            raise ProtocolError("COBS: zero byte inside a frame")
+        end = i + code
+        if end > n:
+            raise ProtocolError("COBS: block runs past the end of the frame")
+        block = data[i + 1 : end]
+        if 0 in block:
+            raise ProtocolError("COBS: zero byte inside a frame")
+        out += block
+        i = end
+        if code != 0xFF and i < n:
+            out.append(0)
+    return bytes(out)
+
+
+SERIAL_BODY = 2 + FRAME_LENGTH + 2
+
+
+def encode_serial_frame(can_id: int, data: bytes | bytearray) -> bytes:
+    """One serial frame: COBS(id_hi, id_lo, data[8], crc16_hi, crc16_lo) + b"\\x00"."""
+    body = bytearray(((can_id >> 8) & 0xFF, can_id & 0xFF))
+    body += data
+    c = crc16(body)
+    body.append(c >> 8)
+    body.append(c & 0xFF)
+    return cobs_encode(body) + b"\x00"
+
+
+class SerialDeframer:
+    """Splits a byte stream into frames at zero bytes and checks COBS, length and CRC-16.
+
+    :meth:`feed` returns ``(can_id, data)`` for good frames and ``None`` for each bad one.
+    Until the first good frame, bad data is taken for a partial frame at the start of the
+    stream and dropped silently (counted in :attr:`discarded`).
+    """
+
+    def __init__(self, *, max_frame: int = 64):
+        self._buf = bytearray()
+        self._synced = False
+        self.max_frame = max_frame
+        self.discarded = 0
+
+    def feed(self, chunk: bytes | bytearray) -> list[tuple[int, bytes] | None]:
+        buf = self._buf
+        buf += chunk
+        out: list[tuple[int, bytes] | None] = []
+        start = 0
+        while True:
+            end = buf.find(0, start)
+            if end < 0:
+                break
+            raw = buf[start:end]
+            start = end + 1
+            if not raw:
+                continue  # idle delimiter
+            out.append(self._frame(raw))
+        del buf[:start]
+        if len(buf) > self.max_frame:  # garbage with no delimiter: drop it
+            buf.clear()
+            out.append(self._bad())
+        return [f for f in out if f is not False]
+
+    def _bad(self):
+        if not self._synced:
+            self.discarded += 1
+            return False
+        return None
+
+    def _frame(self, raw: bytes | bytearray):
+        try:
+            body = cobs_decode(raw)
+        except ProtocolError:
+            return self._bad()
+        if len(body) != SERIAL_BODY or crc16(body[:-2]) != (body[-2] << 8 | body[-1]):
+            return self._bad()
+        self._synced = True
+        return (body[0] << 8 | body[1], bytes(body[2:-2]))
+
+
+# ---------------------------------------------------------------------------- accounting
+
+
+class Verdict(enum.IntEnum):
+    """What the rolling counter says about a received frame."""
+
+    OK = 0  #: next in sequence (possibly after a gap, counted lost)
+    LATE = 1  #: an older frame that was counted missing: it arrived out of order
+    REPEATED = 2  #: the same counter again (or an old frame not missing): a duplicate
+
+
+@dataclass
+class LinkStats:
+    """Frame counters of one receiving side (all counts since open or reset).
+
+    Attributes
+    ----------
+    tx_frames, rx_frames : int
+        Frames sent and frames received of this protocol.
+    tx_dropped : int
+        Frames the transport could not take at once (full queue); dropped, never waited on.
+    lost : int
+        Frames missing from a rolling-counter sequence (gaps).
+    repeated : int
+        Duplicate frames (same counter again), discarded.
+    late : int
+        Frames that arrived after a newer frame of the same message.
+    corrupted : int
+        Frames with a wrong CRC, length or serial framing.
+    foreign : int
+        Frames with identifiers this side does not receive (other traffic on the bus).
+    bad_run, longest_bad_run : int
+        Current and longest run of consecutive bad frames (lost, repeated, late, corrupted).
+    """
+
+    tx_frames: int = 0
+    tx_dropped: int = 0
+    rx_frames: int = 0
+    lost: int = 0
+    repeated: int = 0
+    late: int = 0
+    corrupted: int = 0
+    foreign: int = 0
+    bad_run: int = 0
+    longest_bad_run: int = 0
+
+    def as_dict(self) -> dict[str, int]:
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+
+@dataclass
+class _Sequence:
+    last: int
+    missing: set[int] = field(default_factory=set)
+
+
+class FrameAccounting:
+    """Rolling-counter and CRC bookkeeping of received frames; a run of bad frames is a fault.
+
+    Parameters
+    ----------
+    max_bad_run : int
+        Number of consecutive bad frames (lost, repeated, late or corrupted, no good frame
+        in between) that latches :attr:`fault`. 0 disables it.
+    """
+
+    def __init__(self, *, max_bad_run: int = 5):
+        if max_bad_run < 0:
+            raise ValueError("max_bad_run must be >= 0")
+        self.max_bad_run = int(max_bad_run)
+        self.stats = LinkStats()
+        self.fault = False
+        self._seq: dict[int, _Sequence] = {}
+
+    def reset(self) -> None:
+        """Clear counters, sequences and the latched fault."""
+        self.stats = LinkStats()
+        self.fault = False
+        self._seq.clear()
+
+    def resync(self) -> None:
+        """Forget the counter sequences (keep the counts): the next frame of each message
+        starts a new sequence. For a receiver that knows it missed an unknown number."""
+        self._seq.clear()
+        self.stats.bad_run = 0
+
+    def clear_fault(self) -> None:
+        self.fault = False
+        self.stats.bad_run = 0
+
+    def _bad(self, n: int = 1) -> None:
+        st = self.stats
+        st.bad_run += n
+        if st.bad_run > st.longest_bad_run:
+            st.longest_bad_run = st.bad_run
+        if self.max_bad_run and st.bad_run >= self.max_bad_run:
+            self.fault = True
+
+    def corrupted(self) -> None:
+        """Record a frame that failed its CRC, length or framing check."""
+        self.stats.rx_frames += 1
+        self.stats.corrupted += 1
+        self._bad()
+
+    def foreign(self) -> None:
+        self.stats.foreign += 1
+
+    def counter(self, can_id: int, counter: int) -> Verdict:
+        """Record a frame with a good CRC and judge its rolling counter."""
+        st = self.stats
+        st.rx_frames += 1
+        seq = self._seq.get(can_id)
+        if seq is None:
+            self._seq[can_id] = _Sequence(counter)
+            st.bad_run = 0
+            return Verdict.OK
+        d = (counter - seq.last) % COUNTER_MODULO
+        if d == 0:
+            st.repeated += 1
+            self._bad()
+            return Verdict.REPEATED
+        if d < COUNTER_MODULO // 2:
+            if d > 1:
+                st.lost += d - 1
+                seq.missing.update((seq.last + i) % COUNTER_MODULO for i in range(1, d))
+            seq.last = counter
+            # counters half a cycle behind are no longer distinguishable: forget them
+            seq.missing = {
+                c for c in seq.missing if (counter - c) % COUNTER_MODULO < COUNTER_MODULO // 2
+            }
+            if d > 1:
+                self._bad(d - 1)  # the gap may complete a run; this frame itself is good
+            st.bad_run = 0
+            return Verdict.OK
+        if counter in seq.missing:
+            seq.missing.discard(counter)
+            st.lost -= 1
+            st.late += 1
+            self._bad()
+            return Verdict.LATE
+        st.repeated += 1
+        self._bad()
+        return Verdict.REPEATED

@@ -1,0 +1,646 @@
+"""The simulated servo controller: the device side of the wire protocol around the plant.
+
+It speaks :mod:`drivers.protocol` over any :class:`~drivers.link.FrameLink` (CAN through
+python-can, serial through pyserial or a pty) and drives :class:`sim_backend.plant.Plant`,
+so the controller cannot tell it from a real servovalve controller.
+
+Clock modes
+-----------
+``lockstep``
+    The plant advances one loop period per valid command: command k makes tick k+1.
+    Deterministic and as fast as the bus allows (what CI uses). A repeated command k
+    (the driver retrying because feedback k+1 was lost) is answered with feedback k+1
+    again, not with another tick.
+``realtime``
+    The plant advances on the device's monotonic clock, one tick per period, with or
+    without commands; a command that misses its tick is late and the previous one is held.
+
+At tick k+1 the device samples the plant (which has run the period [kT, (k+1)T] under the
+command held since tick k), sends feedback k+1, and takes command k as the new held
+command: one period of computation delay, as :func:`sim_backend.plant.simulate_closed_loop`.
+
+Safety (docs/protocol.md, "State machine")
+------------------------------------------
+* Valve commands are refused unless ARMED: the valve stays closed and the feedback says
+  ``command_refused``.
+* Watchdog: armed and no valid command for ``watchdog_periods`` ticks (real time), or for
+  ``lockstep_timeout`` seconds (lockstep) -> valve to zero, FAULT, a FAULT frame.
+* E-stop request -> valve to zero, ESTOP (latched until RESET).
+* Supply pressure below ``supply_low`` of nominal -> FAULT SUPPLY_PRESSURE; arming and
+  reset are refused while it lasts.
+* Table beyond the stroke (``[limits] stroke``) -> FAULT STROKE_LIMIT.
+* A run of ``max_bad_run`` bad received frames while armed -> FAULT LINK.
+
+Fault injection is declared with :class:`FaultInjection`.
+"""
+
+from __future__ import annotations
+
+import math
+import random
+import threading
+import time
+import warnings
+from dataclasses import dataclass, field, fields
+
+from drivers.link import FrameLink, RawFrame
+from drivers.protocol import (
+    COMMAND,
+    CONTROL,
+    CONTROLLER_IDS,
+    FAULT,
+    FEEDBACK_HYDRAULIC,
+    FEEDBACK_MOTION,
+    HEARTBEAT,
+    AckResult,
+    DeviceState,
+    FaultCode,
+    FrameAccounting,
+    LinkStats,
+    Request,
+    Verdict,
+    check_frame,
+    unwrap,
+)
+from stsi_hil.errors import ModelError
+from stsi_hil.profiles import SystemParameters
+
+__all__ = ["CLOCKS", "CHANNELS", "FaultInjection", "DeviceCounters", "SimulatedServoController"]
+
+CLOCKS = ("lockstep", "realtime")
+#: sensor channels that can be made stuck or spiking, with their default spike size (SI)
+CHANNELS = {
+    "table_displacement": 1e-3,
+    "table_acceleration": 200.0,
+    "load_pressure": 5e6,
+    "spool": 0.5,
+}
+_PERIOD = HEARTBEAT.signals["period"]
+_COMMAND_ID = COMMAND.frame_id
+_CONTROL_ID = CONTROL.frame_id
+
+
+@dataclass(frozen=True)
+class FaultInjection:
+    """Faults the simulated device injects (all off by default).
+
+    Frame faults act on the frames the device sends (feedback, heartbeat, fault):
+
+    Attributes
+    ----------
+    drop : float
+        Probability that a frame is not sent.
+    duplicate : float
+        Probability that a frame is sent twice (same counter: a repeated frame).
+    corrupt : float
+        Probability that one random bit of a frame is flipped after its CRC was computed.
+    delay : float
+        Probability that a frame is held back until ``delay_frames`` more frames of the
+        same message have been sent (it arrives late, out of order).
+    delay_frames : int
+        How far a delayed frame falls behind.
+    command_drop : float
+        Probability that a frame from the controller is ignored (loss towards the device).
+    stuck : str or None
+        Sensor channel (see :data:`CHANNELS`) that freezes at its value of cycle
+        ``stuck_at``.
+    stuck_at : int
+        Device cycle from which the channel is stuck.
+    spike : str or None
+        Sensor channel that gets a one-sample spike every ``spike_every`` cycles.
+    spike_every : int
+        Cycles between spikes.
+    spike_size : float or None
+        Spike size (SI); None = the channel's default in :data:`CHANNELS`.
+    supply_loss_at : int or None
+        Device cycle at which the supply pressure starts to collapse.
+    supply_decay : float
+        Time constant of the collapse (s).
+    seed : int or None
+        Seed of the random choices.
+    """
+
+    drop: float = 0.0
+    duplicate: float = 0.0
+    corrupt: float = 0.0
+    delay: float = 0.0
+    delay_frames: int = 2
+    command_drop: float = 0.0
+    stuck: str | None = None
+    stuck_at: int = 0
+    spike: str | None = None
+    spike_every: int = 100
+    spike_size: float | None = None
+    supply_loss_at: int | None = None
+    supply_decay: float = 0.02
+    seed: int | None = None
+
+    def __post_init__(self):
+        for name in ("drop", "duplicate", "corrupt", "delay", "command_drop"):
+            v = getattr(self, name)
+            if not (0.0 <= v <= 1.0):
+                raise ModelError(
+                    f"fault injection {name} must be a probability in [0, 1], got {v!r}"
+                )
+        for name in ("stuck", "spike"):
+            v = getattr(self, name)
+            if v is not None and v not in CHANNELS:
+                raise ModelError(
+                    f"fault injection {name}={v!r}: unknown channel (one of {', '.join(CHANNELS)})"
+                )
+        if self.delay_frames < 1:
+            raise ModelError("fault injection delay_frames must be >= 1")
+        if self.spike_every < 1:
+            raise ModelError("fault injection spike_every must be >= 1")
+        if self.supply_decay <= 0:
+            raise ModelError("fault injection supply_decay must be positive")
+
+    @property
+    def frame_faults(self) -> bool:
+        return bool(self.drop or self.duplicate or self.corrupt or self.delay)
+
+    @classmethod
+    def field_names(cls) -> tuple[str, ...]:
+        return tuple(f.name for f in fields(cls))
+
+
+@dataclass
+class DeviceCounters(LinkStats):
+    """The device's own counters: received-frame accounting plus what it did.
+
+    Attributes
+    ----------
+    ticks : int
+        Plant periods advanced.
+    commands : int
+        Valid commands taken (for the current cycle).
+    commands_late, commands_future : int
+        Commands for a cycle already past / not yet reached (discarded).
+    commands_missed : int
+        Armed real-time ticks without the command (the previous one was held).
+    commands_refused : int
+        Non-zero commands while not armed.
+    repeats_answered : int
+        Lockstep: repeated commands answered with the same feedback again.
+    overruns : int
+        Real-time ticks the device itself was late for (not held against the controller).
+    injected : dict
+        Faults injected, by kind.
+    """
+
+    ticks: int = 0
+    commands: int = 0
+    commands_late: int = 0
+    commands_future: int = 0
+    commands_missed: int = 0
+    commands_refused: int = 0
+    repeats_answered: int = 0
+    overruns: int = 0
+    injected: dict = field(default_factory=dict)
+
+
+class SimulatedServoController:
+    """A servovalve controller around the simulated plant, on a frame link.
+
+    Parameters
+    ----------
+    link : FrameLink
+        Transport (the device owns it and closes it).
+    params : SystemParameters
+        Table and specimen (SI).
+    clock : {"lockstep", "realtime"}
+    rate : float, optional
+        Loop rate (Hz); default ``params.loop_rate`` or 1000 Hz. The heartbeat carries
+        the period in whole microseconds (245 Hz to 1 MHz).
+    watchdog_periods : int
+        Real time: armed ticks in a row without a valid command before the watchdog fault.
+    lockstep_timeout : float
+        Lockstep: s armed without a valid command before the watchdog fault.
+    heartbeat_interval : float
+        s between periodic heartbeats.
+    max_bad_run : int
+        Bad received frames in a row that fault an armed device (0 = off).
+    supply_low : float
+        Fraction of nominal supply pressure below which the device faults.
+    faults : FaultInjection, optional
+    effects : sim_backend.plant.PlantEffects, optional
+        Plant effects (nonlinearities, sensor noise).
+    plant : object, optional
+        A ready plant with ``step(u) -> Measurement``, ``measure()`` and
+        ``supply_pressure``; default a :class:`~sim_backend.plant.Plant` of ``params``.
+    seed : int, optional
+        Seed of the plant's sensor noise.
+    """
+
+    def __init__(
+        self,
+        link: FrameLink,
+        params: SystemParameters,
+        *,
+        clock: str = "lockstep",
+        rate: float | None = None,
+        watchdog_periods: int = 20,
+        lockstep_timeout: float = 1.0,
+        heartbeat_interval: float = 0.1,
+        max_bad_run: int = 5,
+        supply_low: float = 0.5,
+        faults: FaultInjection | None = None,
+        effects=None,
+        plant=None,
+        seed: int | None = None,
+    ):
+        if clock not in CLOCKS:
+            raise ModelError(f"clock must be one of {', '.join(CLOCKS)}, got {clock!r}")
+        if rate is None:
+            rate = params.loop_rate if params.loop_rate > 0 else 1000.0
+        period_us = round(1e6 / rate) if rate > 0 and math.isfinite(rate) else 0
+        if not (1 <= period_us <= _PERIOD.raw_max):
+            raise ModelError(
+                f"loop rate {rate!r} Hz is outside what the protocol carries (245 Hz to 1 MHz)"
+            )
+        if watchdog_periods < 1:
+            raise ModelError("watchdog_periods must be >= 1")
+        if not lockstep_timeout > 0 or not heartbeat_interval > 0:
+            raise ModelError("lockstep_timeout and heartbeat_interval must be positive")
+        self.link = link
+        self.params = params
+        self.clock = clock
+        self.lockstep = clock == "lockstep"
+        self.period = period_us * 1e-6
+        self.rate = 1.0 / self.period
+        self.watchdog_periods = int(watchdog_periods)
+        self.lockstep_timeout = float(lockstep_timeout)
+        self.heartbeat_interval = float(heartbeat_interval)
+        self.supply_low = float(supply_low)
+        self.faults = faults or FaultInjection()
+        if plant is None:
+            from sim_backend.plant import Plant
+
+            plant = Plant(params, control_period=self.period, effects=effects, seed=seed)
+        self.plant = plant
+        self.supply_nominal = float(getattr(plant, "supply_pressure", 21e6))
+        self.stroke = float(params.limits.get("stroke") or 0.0)
+        self._acct = FrameAccounting(max_bad_run=max_bad_run)
+        self._acct.stats = DeviceCounters()
+        self._rng = random.Random(self.faults.seed)
+        self._tx_counter: dict[int, int] = {}
+        self._held: dict[int, list[list]] = {}
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._closed = False
+        self.error: BaseException | None = None
+        # device state
+        self.state = DeviceState.DISARMED
+        self.fault_code = FaultCode.NONE
+        self.cycle = 0
+        self._u_held = 0.0
+        self._command: float | None = None  # valid command for the current cycle
+        self._missed = 0
+        self._last_valid = time.monotonic()
+        self._ack_seq = 0
+        self._ack_result = AckResult.OK
+        self.supply_pressure = self.supply_nominal
+        self._supply_loss_time: float | None = None
+        self._stuck_value: float | None = None
+        m = plant.measure()
+        self._sample = (
+            m.table_displacement,
+            m.table_acceleration,
+            m.load_pressure,
+            m.spool,
+            bool(m.saturated),
+        )
+        self._flags = (False, False)  # refused, held
+
+    def __repr__(self) -> str:
+        return (
+            f"SimulatedServoController({self.link.name!r}, {self.clock}, "
+            f"{self.rate:g} Hz, {self.state.name})"
+        )
+
+    # ------------------------------------------------------------------ lifecycle
+    @property
+    def stats(self) -> DeviceCounters:
+        return self._acct.stats  # type: ignore[return-value]
+
+    def start(self) -> SimulatedServoController:
+        """Serve on a background thread (the device's one thread) until :meth:`close`."""
+        if self._thread is None:
+            self._thread = threading.Thread(
+                target=self._run, name=f"stsi-sim {self.link.name}", daemon=True
+            )
+            self._thread.start()
+        return self
+
+    def _run(self) -> None:
+        try:
+            self.serve(self._stop)
+        except BaseException as err:  # kept for the owner: a dead device thread must show
+            self.error = err
+            if not self._stop.is_set():
+                warnings.warn(f"{self!r} stopped: {err}", RuntimeWarning, stacklevel=1)
+
+    def stop(self) -> None:
+        """Ask :meth:`serve` to return."""
+        self._stop.set()
+
+    def close(self) -> None:
+        """Stop serving and close the link (idempotent)."""
+        if self._closed:
+            return
+        self._closed = True
+        self._stop.set()
+        if self._thread is not None and self._thread is not threading.current_thread():
+            self._thread.join(timeout=5.0)
+        self.link.close()
+
+    def __enter__(self) -> SimulatedServoController:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------ serving
+    def serve(self, stop: threading.Event) -> None:
+        """Run the device until ``stop`` is set (blocking)."""
+        link = self.link
+        now = time.monotonic()
+        next_beat = now
+        next_tick = now + self.period
+        self._last_valid = now
+        if self.lockstep:
+            self._send_feedback()
+        while not stop.is_set():
+            now = time.monotonic()
+            if not self.lockstep and now >= next_tick:
+                behind = int((now - next_tick) / self.period)
+                if behind > 100:  # the process was stopped: resynchronize, do not burst
+                    self.stats.overruns += behind
+                    next_tick += behind * self.period
+                self._tick(on_time=behind == 0)
+                next_tick += self.period
+                continue
+            if now >= next_beat:
+                self._send_heartbeat()
+                next_beat = now + self.heartbeat_interval
+            if self.lockstep and self.state == DeviceState.ARMED:
+                if now - self._last_valid > self.lockstep_timeout:
+                    missed = int((now - self._last_valid) / self.period)
+                    self._fault(FaultCode.WATCHDOG, detail=min(missed, 0xFFFF))
+            until = next_beat if self.lockstep else min(next_beat, next_tick)
+            frame = link.recv(min(max(until - now, 0.0), 0.05))
+            if frame is not None:
+                self._on_frame(frame)
+
+    # ------------------------------------------------------------------ the plant
+    def _tick(self, *, on_time: bool = True) -> None:
+        """Advance one period: step the plant, send feedback k+1, take command k."""
+        st = self.stats
+        cmd = self._command
+        self._command = None
+        held = refused = False
+        if self.state == DeviceState.ARMED:
+            if cmd is not None:
+                u_next = cmd
+                self._missed = 0
+            else:
+                u_next = self._u_held
+                held = True
+                if on_time:
+                    self._missed += 1
+                    st.commands_missed += 1
+                else:
+                    st.overruns += 1
+        else:
+            u_next = 0.0
+            if cmd is not None and cmd != 0.0:
+                refused = True
+                st.commands_refused += 1
+        inj = self.faults
+        factor = 1.0
+        if inj.supply_loss_at is not None and self.cycle >= inj.supply_loss_at:
+            if self._supply_loss_time is None:
+                self._supply_loss_time = self.cycle * self.period
+            dt = self.cycle * self.period - self._supply_loss_time
+            self.supply_pressure = self.supply_nominal * math.exp(-dt / inj.supply_decay)
+            # the valve's flow scales with the square root of the pressure drop it sees
+            factor = math.sqrt(max(self.supply_pressure, 0.0) / self.supply_nominal)
+        m = self.plant.step(self._u_held * factor)
+        self.cycle += 1
+        st.ticks += 1
+        x, a, p, s = m.table_displacement, m.table_acceleration, m.load_pressure, m.spool
+        if not all(map(math.isfinite, (x, a, p, s))):
+            self._fault(FaultCode.INTERNAL)
+            x = a = p = s = 0.0
+        self._u_held = u_next
+        if self.state == DeviceState.ARMED:
+            if held and self._missed >= self.watchdog_periods:
+                self._fault(FaultCode.WATCHDOG, detail=min(self._missed, 0xFFFF))
+            elif self.stroke and abs(x) > self.stroke:
+                self._fault(FaultCode.STROKE_LIMIT, detail=min(int(abs(x) * 1e3), 0xFFFF))
+        if self._supply_is_low() and self.state in (DeviceState.ARMED, DeviceState.DISARMED):
+            self._fault(
+                FaultCode.SUPPLY_PRESSURE, detail=min(int(self.supply_pressure / 1e5), 0xFFFF)
+            )
+        x, a, p, s = self._sensors(x, a, p, s)
+        self._sample = (x, a, p, s, bool(m.saturated))
+        self._flags = (refused, held)
+        self._send_feedback()
+
+    def _supply_is_low(self) -> bool:
+        return self.supply_pressure < self.supply_low * self.supply_nominal
+
+    def _sensors(self, x: float, a: float, p: float, s: float) -> tuple[float, ...]:
+        inj = self.faults
+        if inj.stuck is None and inj.spike is None:
+            return x, a, p, s
+        values = dict(zip(CHANNELS, (x, a, p, s), strict=True))
+        if inj.stuck is not None and self.cycle >= inj.stuck_at:
+            if self._stuck_value is None:
+                self._stuck_value = values[inj.stuck]
+                self._count("stuck")
+            values[inj.stuck] = self._stuck_value
+        if inj.spike is not None and self.cycle % inj.spike_every == 0:
+            size = inj.spike_size if inj.spike_size is not None else CHANNELS[inj.spike]
+            values[inj.spike] += size
+            self._count("spike")
+        return tuple(values.values())
+
+    def _fault(self, code: FaultCode, *, detail: int = 0) -> None:
+        """Latch a fault: valve to zero, FAULT (or ESTOP) state, a FAULT frame."""
+        self._u_held = 0.0
+        self._command = None
+        self.state = DeviceState.ESTOP if code == FaultCode.ESTOP else DeviceState.FAULT
+        self.fault_code = code
+        self._emit(FAULT, (int(code), self.cycle & 0xFFFF, int(detail), int(self.state)))
+        self._send_heartbeat()
+
+    # ------------------------------------------------------------------ frames in
+    def _on_frame(self, frame: RawFrame) -> None:
+        inj = self.faults
+        if inj.command_drop and self._rng.random() < inj.command_drop:
+            self._count("command_drop")
+            return
+        acct = self._acct
+        if not frame.ok:
+            acct.corrupted()
+        elif frame.can_id not in CONTROLLER_IDS:
+            acct.foreign()
+            return
+        elif not check_frame(frame.can_id, frame.data):
+            acct.corrupted()
+        else:
+            cid, data = frame.can_id, frame.data
+            verdict = acct.counter(cid, data[6] >> 4)
+            if verdict != Verdict.REPEATED:
+                if cid == _COMMAND_ID:
+                    self._on_command(*COMMAND.unpack(data))
+                elif cid == _CONTROL_ID:
+                    self._on_control(*CONTROL.unpack(data))
+        if acct.fault:
+            acct.clear_fault()
+            if self.state == DeviceState.ARMED:
+                self._fault(FaultCode.LINK, detail=min(acct.stats.longest_bad_run, 0xFFFF))
+
+    def _on_command(self, cycle16: int, u: float) -> None:
+        st = self.stats
+        cycle = unwrap(cycle16, 16, self.cycle)
+        if cycle == self.cycle:
+            st.commands += 1
+            self._last_valid = time.monotonic()
+            self._command = u
+            if self.lockstep:
+                self._tick()
+        elif cycle == self.cycle - 1 and self.lockstep:
+            # the driver did not get feedback k+1 and asks again: answer, do not tick
+            st.repeats_answered += 1
+            self._last_valid = time.monotonic()
+            self._send_feedback()
+        elif cycle < self.cycle:
+            st.commands_late += 1
+        else:
+            st.commands_future += 1
+
+    def _on_control(self, request: int, seq: int) -> None:
+        state = self.state
+        result = AckResult.OK
+        if request == Request.ARM:
+            if state == DeviceState.DISARMED:
+                if self._supply_is_low():
+                    result = AckResult.REFUSED_INTERLOCK
+                else:
+                    self.state = DeviceState.ARMED
+                    self._u_held = 0.0
+                    self._missed = 0
+                    self._last_valid = time.monotonic()
+            elif state != DeviceState.ARMED:
+                result = AckResult.REFUSED_STATE
+        elif request == Request.DISARM:
+            if state == DeviceState.ARMED:
+                self.state = DeviceState.DISARMED
+                self._u_held = 0.0
+            elif state != DeviceState.DISARMED:
+                result = AckResult.REFUSED_STATE
+        elif request == Request.ESTOP:
+            if state != DeviceState.ESTOP:
+                self._fault(FaultCode.ESTOP)
+        elif request == Request.RESET:
+            if state in (DeviceState.FAULT, DeviceState.ESTOP):
+                if self._supply_is_low():
+                    result = AckResult.REFUSED_INTERLOCK
+                else:
+                    self.state = DeviceState.DISARMED
+                    self.fault_code = FaultCode.NONE
+                    self._u_held = 0.0
+                    self._acct.clear_fault()
+            elif state == DeviceState.ARMED:
+                result = AckResult.REFUSED_STATE
+        elif request != Request.PING:
+            result = AckResult.UNKNOWN_REQUEST
+        self._ack_seq, self._ack_result = seq, result
+        if self.lockstep:
+            # the last sample again, with the new state, before the acknowledgement: a
+            # controller that just joined (or armed) starts from it
+            self._send_feedback()
+        self._send_heartbeat()
+
+    # ------------------------------------------------------------------ frames out
+    def _send_heartbeat(self) -> None:
+        self._emit(
+            HEARTBEAT,
+            (
+                int(self.state),
+                int(self.lockstep),
+                int(self._ack_result),
+                int(self.fault_code),
+                self._ack_seq,
+                self.cycle & 0xFFFF,
+                self.period,
+            ),
+        )
+
+    def _send_feedback(self) -> None:
+        x, a, p, s, sat = self._sample
+        refused, held = self._flags
+        c8 = self.cycle & 0xFF
+        self._emit(FEEDBACK_MOTION, (c8, x, a))
+        self._emit(
+            FEEDBACK_HYDRAULIC,
+            (
+                c8,
+                p,
+                s,
+                int(self.state),
+                int(sat),
+                int(refused),
+                int(held),
+                int(self._supply_is_low()),
+            ),
+        )
+
+    def _count(self, kind: str) -> None:
+        inj = self.stats.injected
+        inj[kind] = inj.get(kind, 0) + 1
+
+    def _emit(self, layout, values: tuple) -> None:
+        can_id = layout.frame_id
+        c = (self._tx_counter.get(can_id, -1) + 1) & 0xF
+        self._tx_counter[can_id] = c
+        data = layout.pack(values, c)
+        st = self.stats
+        inj = self.faults
+        if inj.frame_faults:
+            rnd = self._rng.random
+            if inj.drop and rnd() < inj.drop:
+                self._count("drop")
+                return
+            if inj.corrupt and rnd() < inj.corrupt:
+                bit = self._rng.randrange(64)
+                buf = bytearray(data)
+                buf[bit >> 3] ^= 1 << (bit & 7)
+                data = bytes(buf)
+                self._count("corrupt")
+            if inj.delay and rnd() < inj.delay:
+                self._held.setdefault(can_id, []).append([inj.delay_frames, data])
+                self._count("delay")
+                return
+        self._transmit(can_id, data)
+        if inj.duplicate and self._rng.random() < inj.duplicate:
+            self._count("duplicate")
+            self._transmit(can_id, data)
+        st.tx_frames += 1
+
+    def _transmit(self, can_id: int, data: bytes) -> None:
+        if not self.link.send(can_id, data):
+            self.stats.tx_dropped += 1
+        held = self._held.get(can_id)
+        if held:
+            due = []
+            for item in held:
+                item[0] -= 1
+                if item[0] <= 0:
+                    due.append(item)
+            for item in due:
+                held.remove(item)
+                self.link.send(can_id, item[1])

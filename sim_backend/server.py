@@ -1,0 +1,171 @@
+"""Running the simulated servo controller: in-process for ``sim:`` URLs, or as its own
+process behind ``stsi sim``.
+
+``sim:TABLE?OPTIONS`` options (besides the :class:`~drivers.device.Device` ones):
+
+========================  ================================================================
+``specimen``              specimen profile (default bare table)
+``clock``                 ``lockstep`` (default) or ``realtime``
+``transport``             ``can`` (python-can ``virtual`` bus, default) or ``serial`` (a pty)
+``rate``                  loop rate, Hz (default the table's ``loop_rate`` or 1000)
+``watchdog``              real-time watchdog, periods (default 20)
+``lockstep_timeout``      lockstep watchdog, s (default 1)
+``heartbeat_interval``    s (default 0.1)
+``supply_low``            low supply-pressure fault threshold, fraction (default 0.5)
+``effects``               ``none`` (default) or ``typical`` (:meth:`PlantEffects.typical`)
+``seed``                  seed of sensor noise and injected faults
+fault injection           every :class:`~sim_backend.device.FaultInjection` field:
+                          ``drop``, ``duplicate``, ``corrupt``, ``delay``, ``delay_frames``,
+                          ``command_drop``, ``stuck``, ``stuck_at``, ``spike``,
+                          ``spike_every``, ``spike_size``, ``supply_loss_at``,
+                          ``supply_decay``
+========================  ================================================================
+"""
+
+from __future__ import annotations
+
+import uuid
+
+from drivers.errors import DriverUrlError
+from drivers.registry import DeviceUrl, as_float, as_int, device_options, parse_url
+from sim_backend.device import CHANNELS, CLOCKS, FaultInjection, SimulatedServoController
+from stsi_hil.errors import StsiError
+
+__all__ = ["SIM_OPTIONS", "simulator_from_options", "open_sim"]
+
+_INJECTION_FLOATS = (
+    "drop",
+    "duplicate",
+    "corrupt",
+    "delay",
+    "command_drop",
+    "spike_size",
+    "supply_decay",
+)
+_INJECTION_INTS = ("delay_frames", "stuck_at", "spike_every", "supply_loss_at")
+SIM_OPTIONS = (
+    (
+        "specimen",
+        "clock",
+        "transport",
+        "rate",
+        "watchdog",
+        "lockstep_timeout",
+        "heartbeat_interval",
+        "supply_low",
+        "effects",
+        "seed",
+    )
+    + _INJECTION_FLOATS
+    + _INJECTION_INTS
+    + ("stuck", "spike")
+)
+
+
+def simulator_from_options(u: DeviceUrl, table: str, opts: dict, link_factory):
+    """Build a :class:`SimulatedServoController` from URL-style options (popped from
+    ``opts``); ``link_factory(transport)`` gives its link."""
+    from sim_backend.plant import PlantEffects
+    from stsi_hil.profiles import load_system
+
+    specimen = opts.pop("specimen", None) or None
+    clock = opts.pop("clock", "lockstep")
+    if clock not in CLOCKS:
+        raise u.error(f"option clock={clock!r}: expected one of {', '.join(CLOCKS)}")
+    transport = opts.pop("transport", "can")
+    if transport not in ("can", "serial"):
+        raise u.error(f"option transport={transport!r}: expected can or serial")
+    kw: dict = {"clock": clock}
+    if "rate" in opts:
+        kw["rate"] = as_float(u, "rate", opts.pop("rate"), positive=True)
+    if "watchdog" in opts:
+        kw["watchdog_periods"] = as_int(u, "watchdog", opts.pop("watchdog"), minimum=1)
+    for key in ("lockstep_timeout", "heartbeat_interval"):
+        if key in opts:
+            kw[key] = as_float(u, key, opts.pop(key), positive=True)
+    if "supply_low" in opts:
+        kw["supply_low"] = as_float(u, "supply_low", opts.pop("supply_low"), minimum=0)
+    seed = as_int(u, "seed", opts.pop("seed"), minimum=0) if "seed" in opts else None
+    kw["seed"] = seed
+    inj: dict = {"seed": seed}
+    for key in _INJECTION_FLOATS:
+        if key in opts:
+            inj[key] = as_float(u, key, opts.pop(key), minimum=None if key == "spike_size" else 0)
+    for key in _INJECTION_INTS:
+        if key in opts:
+            inj[key] = as_int(u, key, opts.pop(key), minimum=0)
+    for key in ("stuck", "spike"):
+        if key in opts:
+            v = opts.pop(key)
+            if v not in CHANNELS:
+                raise u.error(f"option {key}={v!r}: expected one of {', '.join(CHANNELS)}")
+            inj[key] = v
+    effects_name = opts.pop("effects", "none")
+    if opts:
+        raise u.error(f"unknown option(s) {', '.join(sorted(opts))}")
+    try:
+        params = load_system(table, specimen)
+        if effects_name == "typical":
+            kw["effects"] = PlantEffects.typical(params)
+        elif effects_name != "none":
+            raise u.error(f"option effects={effects_name!r}: expected none or typical")
+        faults = FaultInjection(**inj)
+    except StsiError as err:
+        raise DriverUrlError(f"device URL {u.url!r}: {err}") from err
+    link = link_factory(transport)
+    try:
+        return SimulatedServoController(link, params, faults=faults, **kw)
+    except StsiError as err:
+        link.close()
+        raise DriverUrlError(f"device URL {u.url!r}: {err}") from err
+    except BaseException:
+        link.close()
+        raise
+
+
+def open_sim(u: DeviceUrl, overrides: dict):
+    """The ``sim:`` backend: start a simulated device on a private in-process transport
+    and return the controller's :class:`~drivers.device.Device` for it, open.
+
+    The simulator runs on one thread of its own and is closed with the device; it is
+    reachable as ``device.simulator``.
+    """
+    from drivers.can_driver import CanDevice, CanLink
+    from drivers.protocol import CONTROLLER_IDS
+    from drivers.serial_driver import SerialDevice, SerialLink
+
+    opts = dict(u.options)
+    dev_kw = device_options(u, opts)
+    dev_kw.update(overrides)
+    channel = f"stsi-sim-{uuid.uuid4().hex[:12]}"
+    chosen: dict = {}
+
+    def link_factory(transport: str):
+        chosen["transport"] = transport
+        if transport == "can":
+            return CanLink("virtual", channel, receive=CONTROLLER_IDS, name=f"{u.url} (device)")
+        link = SerialLink("pty", name=f"{u.url} (device)")
+        chosen["pty"] = link.pty_path
+        return link
+
+    sim = simulator_from_options(u, u.target, opts, link_factory)
+    try:
+        if chosen["transport"] == "can":
+            dev = CanDevice("virtual", channel, url=u.url, **dev_kw)
+        else:
+            dev = SerialDevice(chosen["pty"], url=u.url, **dev_kw)
+    except BaseException:
+        sim.close()
+        raise
+    dev.simulator = sim
+    dev._owned.append(sim)
+    sim.start()
+    dev.open()  # closes the simulator too if no answer comes
+    return dev
+
+
+def parse_sim_url(url: str) -> DeviceUrl:
+    u = parse_url(url)
+    if u.scheme != "sim":
+        raise u.error("expected a sim: URL")
+    return u

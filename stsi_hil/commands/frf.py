@@ -1,0 +1,126 @@
+"""``stsi frf``: the measured FRF of a run log, its coherence and indicators, against the model."""
+
+from __future__ import annotations
+
+import csv
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+
+def register(sub) -> None:
+    p = sub.add_parser("frf", help="measured FRF, coherence and indicators of a run log")
+    p.add_argument("run", type=Path, help="HDF5 run log (stsi run --out)")
+    p.add_argument(
+        "--method", choices=("welch", "multisine"), help="default: the test profile's [frf] method"
+    )
+    p.add_argument("--resolution", type=float, help="Welch frequency resolution (Hz)")
+    p.add_argument("--json", action="store_true", help="print a JSON object")
+    p.add_argument("--plot", type=Path, help="write measured vs model Bode diagram with coherence")
+    p.add_argument(
+        "--csv",
+        type=Path,
+        help="write frequency_hz,magnitude,phase_deg,coherence,random_error rows",
+    )
+    p.add_argument(
+        "--no-model", action="store_true", help="do not compare with the analytical model"
+    )
+    p.set_defaults(func=cmd_frf)
+
+
+def _model_for_run(rec):
+    from stsi_hil.errors import ProfileError
+    from stsi_hil.profiles import load_system
+
+    table, specimen = rec.attrs.get("table"), rec.attrs.get("specimen")
+    if not table:
+        return None
+    try:
+        p = load_system(table, None if specimen in (None, "", "bare") else specimen)
+    except ProfileError:
+        return None
+    gains = json.loads(rec.attrs.get("gains", "{}"))
+    return p.with_(loop_rate=rec.fs, Gp=gains.get("Gp", p.Gp))
+
+
+def cmd_frf(args) -> int:
+    from stsi_hil import model
+    from stsi_hil.errors import InputDataError
+    from stsi_hil.indicators import indicators
+    from stsi_hil.io import atomic_write
+    from stsi_hil.measure import run_frf
+    from stsi_hil.plots import bode
+    from stsi_hil.runlog import read_run
+
+    if args.resolution is not None and not args.resolution > 0:
+        raise InputDataError(f"--resolution must be positive, got {args.resolution}")
+    rec = read_run(args.run)
+    m = run_frf(rec, method=args.method, resolution=args.resolution)
+    ind = indicators(m.frequency_hz, m.response)
+    summary = {
+        "run": str(args.run),
+        "table": rec.attrs.get("table"),
+        "specimen": rec.attrs.get("specimen"),
+        "method": m.estimator,
+        "averages": m.n_averages,
+        "lines": int(m.frequency_hz.size),
+        "indicators": ind.as_dict(),
+    }
+    p = None if args.no_model else _model_for_run(rec)
+    if p is not None:
+        Hm = model.frf(p, m.frequency_hz).response
+        good = m.coherence > 0.95
+        d_db = 20 * np.log10(np.abs(m.response) / np.abs(Hm))
+        d_deg = np.degrees(np.angle(m.response / Hm))
+        summary["model"] = {
+            "indicators": indicators(m.frequency_hz, Hm, stable=None).as_dict(),
+            "lines_coherence_above_0.95": int(good.sum()),
+            "max_abs_db_where_coherent": float(np.max(np.abs(d_db[good]))) if good.any() else None,
+            "max_abs_deg_where_coherent": float(np.max(np.abs(d_deg[good])))
+            if good.any()
+            else None,
+        }
+    if args.csv:
+        with atomic_write(args.csv, newline="") as fh:
+            w = csv.writer(fh)
+            w.writerow(["frequency_hz", "magnitude", "phase_deg", "coherence", "random_error"])
+            for row in zip(m.frequency_hz, m.magnitude, m.phase_deg, m.coherence, m.random_error):
+                w.writerow([f"{v:.10g}" for v in row])
+    if args.plot:
+        curves = [
+            (f"measured ({m.estimator}, {m.n_averages} averages)", m.frequency_hz, m.response)
+        ]
+        if p is not None:
+            curves.append(
+                ("model (digital loop)", m.frequency_hz, model.frf(p, m.frequency_hz).response)
+            )
+        bode(
+            curves,
+            args.plot,
+            title=f"{args.run.name}: {rec.attrs.get('table')} + {rec.attrs.get('specimen')}",
+            coherence=(m.frequency_hz, m.coherence),
+        )
+        summary["plot"] = str(args.plot)
+    if args.json:
+        json.dump(summary, sys.stdout, indent=2)
+        print()
+    else:
+        from stsi_hil.commands.model import _print_indicators
+
+        _print_indicators(
+            {
+                "table": summary["table"],
+                "specimen": summary["specimen"],
+                "indicators": summary["indicators"],
+                "files": {},
+            }
+        )
+        if "model" in summary:
+            mm = summary["model"]
+            print(
+                f"against the model: {mm['lines_coherence_above_0.95']} lines with coherence > 0.95, "
+                f"max |Δ| {mm['max_abs_db_where_coherent']:.3f} dB, {mm['max_abs_deg_where_coherent']:.2f}°"
+            )
+    return 0

@@ -1,0 +1,110 @@
+"""``stsi run``: execute a test profile on a device, with the operator console or unattended."""
+
+from __future__ import annotations
+
+import json
+import signal
+import sys
+from pathlib import Path
+
+from stsi_hil.errors import ProfileError
+
+
+def register(sub) -> None:
+    p = sub.add_parser("run", help="run a test profile on a device (operator console)")
+    p.add_argument("profile", help="test profile name (profiles/tests) or .toml path")
+    p.add_argument(
+        "--device",
+        required=True,
+        help="device URL, e.g. sim:nbut?specimen=nbut-sdof, can:pcan:PCAN_USBBUS1",
+    )
+    p.add_argument(
+        "--table", help="table profile (default: the sim: URL's table; required for hardware)"
+    )
+    p.add_argument("--specimen", help="specimen profile (default: the sim: URL's specimen)")
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="override a table/specimen parameter (as in stsi model)",
+    )
+    p.add_argument("--out", type=Path, help="run log file (default runs/<profile>-<time>.h5)")
+    p.add_argument("--yes", action="store_true", help="arm and start without asking")
+    p.add_argument("--no-console", action="store_true", help="no live console (unattended)")
+    p.add_argument("--json", action="store_true", help="print the run summary as JSON")
+    p.add_argument(
+        "--realtime",
+        action="store_true",
+        help="pace the loop in real time (default: lockstep devices run as fast as they answer)",
+    )
+    p.add_argument(
+        "--rt-priority", type=int, help="ask for SCHED_FIFO at this priority (real time)"
+    )
+    p.set_defaults(func=cmd_run)
+
+
+def system_for_device(url: str, table: str | None, specimen: str | None, overrides):
+    """Table and specimen for a device URL: a ``sim:`` URL names its own."""
+    from drivers.registry import parse_url
+    from stsi_hil.profiles import load_system
+
+    u = parse_url(url)
+    if u.scheme == "sim":
+        table = table or u.target
+        specimen = specimen or u.options.get("specimen")
+    if not table:
+        raise ProfileError(
+            f"--table is required with device {url!r} (only sim: URLs name their table)"
+        )
+    return load_system(table, specimen, overrides)
+
+
+def cmd_run(args) -> int:
+    from drivers.registry import open_device
+    from stsi_hil.controller import Controller
+    from stsi_hil.runlog import default_run_path
+    from stsi_hil.testprofile import load_test_profile
+
+    tp = load_test_profile(args.profile)
+    p = system_for_device(args.device, args.table, args.specimen, args.overrides)
+    out = args.out or default_run_path("runs", tp.name)
+    if out.exists():
+        raise ProfileError(f"--out {out}: file exists; not overwriting a run log")
+    interactive = not args.no_console and sys.stdin.isatty() and sys.stdout.isatty()
+    if not interactive and not args.yes:
+        raise ProfileError(
+            "unattended run (no console or no terminal) needs --yes to arm and start"
+        )
+    # pre-flight happens in Controller() before the device is armed; open the device after
+    # the profile and table are known to be good
+    with open_device(args.device) as dev:
+        c = Controller(
+            dev,
+            p,
+            tp,
+            run_path=out,
+            realtime=True if args.realtime else None,
+            rt_priority=args.rt_priority,
+            device_url=args.device,
+        )
+        if interactive:
+            from stsi_hil.console import run_with_console
+
+            summary = run_with_console(c)
+        else:
+            previous = signal.signal(signal.SIGINT, lambda *_: c.request_abort("Ctrl-C"))
+            try:
+                summary = c.run().as_dict()
+            finally:
+                signal.signal(signal.SIGINT, previous)
+    if args.json:
+        json.dump(summary, sys.stdout, indent=2)
+        print()
+    else:
+        trips = "; ".join(summary["trips"]) or "none"
+        print(
+            f"{summary['state']}: {summary['samples']} cycles logged to {summary['run_file']}; trips: {trips}"
+        )
+    return 0 if summary["state"] == "COMPLETE" else 1

@@ -1,0 +1,145 @@
+"""``stsi sim``: run the simulated servo controller as its own process.
+
+It serves the wire protocol on any python-can channel or serial port, so a controller in
+another process (or on another machine, over a real bus) talks to it as to a real device::
+
+    stsi sim --bus serial:pty --table nbut --specimen nbut-sdof      # prints the pty path
+    stsi sim --bus can:socketcan:vcan0 --table nbut --clock realtime
+    stsi sim --bus can:remote:ws://127.0.0.1:54701/ --table eerc     # python-can-remote
+
+``can:virtual:...`` works only inside one process: across processes use a serial pty,
+socketcan, or a loopback python-can server. SIGINT/SIGTERM stop it cleanly (exit 0).
+"""
+
+from __future__ import annotations
+
+import signal
+import threading
+from urllib.parse import urlencode
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "sim",
+        help="run the simulated servo controller on a CAN channel or serial port",
+        description=(
+            "Serve the stsi-hil wire protocol as a simulated servo controller around the "
+            "time-domain plant. --bus takes can:INTERFACE:CHANNEL[?opts] or "
+            "serial:PORT[?baud=N]; serial:pty creates a pseudo-terminal pair and prints the "
+            "path for the controller to open."
+        ),
+    )
+    p.add_argument("--bus", required=True, metavar="URL", help="device-side transport URL")
+    p.add_argument("--table", required=True, help="table profile name or .toml path")
+    p.add_argument("--specimen", default=None, help="specimen profile (default: bare table)")
+    p.add_argument(
+        "--clock",
+        choices=("lockstep", "realtime"),
+        default="lockstep",
+        help="lockstep: one plant period per command (default); realtime: own clock",
+    )
+    p.add_argument("--rate", type=float, default=None, help="loop rate, Hz (default 1000)")
+    p.add_argument(
+        "--watchdog",
+        type=int,
+        default=None,
+        metavar="PERIODS",
+        help="real-time watchdog: armed periods without a command (default 20)",
+    )
+    p.add_argument(
+        "--lockstep-timeout",
+        type=float,
+        default=None,
+        metavar="S",
+        help="lockstep watchdog: armed seconds without a command (default 1)",
+    )
+    p.add_argument(
+        "--effects",
+        choices=("none", "typical"),
+        default="none",
+        help="plant effects (default none: the linear thesis model)",
+    )
+    p.add_argument("--seed", type=int, default=None, help="seed of noise and injected faults")
+    p.add_argument(
+        "--inject",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="fault injection, repeatable: drop, duplicate, corrupt, delay, delay_frames, "
+        "command_drop, stuck, stuck_at, spike, spike_every, spike_size, supply_loss_at, "
+        "supply_decay",
+    )
+    p.add_argument(
+        "--duration",
+        type=float,
+        default=None,
+        metavar="S",
+        help="stop after this many seconds (default: until interrupted)",
+    )
+    p.set_defaults(func=cmd_sim)
+
+
+def cmd_sim(args) -> int:
+    from drivers.errors import DriverUrlError
+    from drivers.registry import DeviceUrl, open_link, parse_url
+    from sim_backend.server import simulator_from_options
+
+    options: dict[str, str] = {"clock": args.clock}
+    if args.specimen:
+        options["specimen"] = args.specimen
+    for key, value in (
+        ("rate", args.rate),
+        ("watchdog", args.watchdog),
+        ("lockstep_timeout", args.lockstep_timeout),
+        ("seed", args.seed),
+    ):
+        if value is not None:
+            options[key] = str(value)
+    if args.effects != "none":
+        options["effects"] = args.effects
+    for item in args.inject:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise DriverUrlError(f"--inject {item!r}: expected KEY=VALUE")
+        options[key.strip()] = value.strip()
+    bus = parse_url(args.bus)
+    if bus.scheme not in ("can", "serial"):
+        raise DriverUrlError(f"--bus {args.bus!r}: expected a can: or serial: URL")
+    u = DeviceUrl(f"sim:{args.table}?{urlencode(options)}", "sim", args.table, options)
+    opts = dict(options)
+    opts["transport"] = bus.scheme
+    sim = simulator_from_options(u, args.table, opts, lambda _t: open_link(args.bus)[0])
+    stop = threading.Event()
+
+    def _stop(signum, frame):
+        stop.set()
+
+    previous = {s: signal.signal(s, _stop) for s in (signal.SIGINT, signal.SIGTERM)}
+    timer = None
+    if args.duration is not None:
+        timer = threading.Timer(max(args.duration, 0.0), stop.set)
+        timer.daemon = True
+        timer.start()
+    link = sim.link
+    where = f"serial:{link.pty_path}" if getattr(link, "pty_path", None) else args.bus
+    p = sim.params
+    print(
+        f"stsi sim: serving {p.table_name} + {p.specimen_name or 'bare'} on {where} "
+        f"({sim.clock} clock, {sim.rate:g} Hz)",
+        flush=True,
+    )
+    try:
+        sim.serve(stop)
+    finally:
+        if timer is not None:
+            timer.cancel()
+        for s, h in previous.items():
+            signal.signal(s, h)
+        sim.close()
+    st = sim.stats
+    print(
+        f"stsi sim: stopped after {st.ticks} ticks, {st.commands} commands, "
+        f"{st.corrupted} corrupted and {st.lost} lost frames received",
+        flush=True,
+    )
+    return 0

@@ -1,0 +1,1 @@
+"""Tests of the device layer: protocol, drivers, simulated servo controller."""

@@ -1,0 +1,138 @@
+"""The simulated servo controller: real-time clock, device-side interlocks, determinism,
+and the driver over a named ``can:virtual`` channel."""
+
+from __future__ import annotations
+
+import uuid
+
+import numpy as np
+import pytest
+
+from device_layer.drivertools import run_p_loop, wait_for
+from drivers import DeviceState, FaultCode, open_device
+from drivers.can_driver import CanLink
+from drivers.protocol import COMMAND, CONTROLLER_IDS
+from sim_backend.device import FaultInjection, SimulatedServoController
+from stsi_hil.errors import ModelError
+
+
+def _codes(dev):
+    return [f.code for f in dev.faults if f.source == "device"]
+
+
+def test_realtime_plant_runs_on_its_own_clock(sim_device):
+    dev = sim_device("clock=realtime")
+    assert not dev.lockstep
+    first = dev.recv_feedback()
+    later = dev.recv_feedback(first.cycle + 20, timeout=2.0)
+    while later.cycle < first.cycle + 20:  # no command needed: the device ticks anyway
+        later = dev.recv_feedback(later.cycle + 1, timeout=2.0)
+    assert later.cycle >= first.cycle + 20
+    assert later.timestamp == pytest.approx(later.cycle * 1e-3)
+
+
+def test_realtime_watchdog_fires_when_the_controller_is_silent(sim_device):
+    dev = sim_device("clock=realtime&watchdog=5")
+    dev.arm()
+    assert wait_for(lambda: "WATCHDOG" in _codes(dev), dev, timeout=5.0)
+    assert wait_for(lambda: dev.state == DeviceState.FAULT, dev)
+    fault = next(f for f in dev.faults if f.code == "WATCHDOG")
+    assert fault.detail >= 5
+    assert dev.simulator.stats.commands_missed >= 5
+    assert dev.stats.commands_held >= 1  # the feedback status told the driver too
+
+
+def test_realtime_loop_tracks_the_reference(sim_device, p_gain):
+    # generous watchdog: this checks the loop, not the machine's scheduling
+    dev = sim_device("clock=realtime&watchdog=500")
+    dev.arm()
+    fb = dev.recv_feedback()
+    start = fb.cycle
+    tail = []
+    while fb.cycle < start + 600:
+        dev.send_command(fb.cycle, p_gain * (0.005 - fb.table_displacement))
+        fb = dev.recv_feedback(fb.cycle + 1, timeout=2.0)
+        if fb.cycle >= start + 400:
+            tail.append(fb.table_displacement)
+    assert fb.state == DeviceState.ARMED
+    # late commands are held, so the transient varies from run to run; the level does not
+    assert np.mean(tail) == pytest.approx(0.005, rel=0.1)
+    sim = dev.simulator.stats
+    assert sim.commands > 0 and sim.ticks >= 600
+
+
+def test_lockstep_is_deterministic(transport, p_gain):
+    ref = 0.003 * np.sin(np.arange(200) * 0.05)
+    runs = []
+    for _ in range(2):
+        with open_device(f"sim:nbut?specimen=nbut-sdof&transport={transport}") as dev:
+            dev.arm()
+            runs.append(
+                [
+                    (f.cycle, f.table_displacement, f.load_pressure)
+                    for f in run_p_loop(dev, p_gain, ref)
+                ]
+            )
+    assert runs[0] == runs[1]
+
+
+def test_stroke_limit_faults_the_device(sim_device):
+    dev = sim_device()
+    dev.arm()
+    fb = dev.recv_feedback()
+    for _ in range(400):  # full opening: 1.3 m/s, past +/-125 mm in about 0.1 s
+        dev.send_command(fb.cycle, 1.0)
+        fb = dev.recv_feedback(fb.cycle + 1)
+        if fb.state != DeviceState.ARMED:
+            break
+    assert fb.state == DeviceState.FAULT
+    assert "STROKE_LIMIT" in _codes(dev)
+    assert abs(fb.table_displacement) > 0.125
+
+
+def test_device_faults_on_a_run_of_corrupted_commands():
+    channel = f"t-{uuid.uuid4().hex[:8]}"
+    from stsi_hil.profiles import load_system
+
+    sim = SimulatedServoController(
+        CanLink("virtual", channel, receive=CONTROLLER_IDS), load_system("nbut"), max_bad_run=3
+    ).start()
+    try:
+        with open_device(f"can:virtual:{channel}") as dev, CanLink("virtual", channel) as noise:
+            dev.arm()
+            bad = bytearray(COMMAND.pack((0, 0.5), 0))
+            bad[7] ^= 0xFF
+            for _ in range(3):
+                noise.send(COMMAND.frame_id, bytes(bad))
+            assert wait_for(lambda: dev.state == DeviceState.FAULT, dev)
+            assert dev.heartbeat.fault_code == FaultCode.LINK
+            assert sim.stats.corrupted == 3
+    finally:
+        sim.close()
+
+
+def test_can_virtual_url_reaches_a_device_on_a_named_channel(p_gain):
+    from stsi_hil.profiles import load_system
+
+    channel = f"bench-{uuid.uuid4().hex[:8]}"
+    link = CanLink("virtual", channel, receive=CONTROLLER_IDS)
+    with SimulatedServoController(link, load_system("nbut", "nbut-sdof")).start() as sim:
+        with open_device(f"can:virtual:{channel}?max_bad_run=3") as dev:
+            dev.arm()
+            fbs = run_p_loop(dev, p_gain, [0.002] * 400)
+            assert fbs[-1].table_displacement == pytest.approx(0.002, abs=2e-4)
+            assert sim.stats.commands == 400
+
+
+def test_injection_options_are_validated():
+    with pytest.raises(ModelError, match="probability"):
+        FaultInjection(drop=1.5)
+    with pytest.raises(ModelError, match="unknown channel"):
+        FaultInjection(stuck="temperature")
+
+
+def test_rate_outside_the_heartbeat_field_is_refused():
+    from stsi_hil.profiles import load_system
+
+    with CanLink("virtual", "rate-check") as link, pytest.raises(ModelError, match="245 Hz"):
+        SimulatedServoController(link, load_system("nbut"), rate=100.0)

@@ -1,0 +1,174 @@
+"""The control loop on the simulated device over the virtual CAN bus: trips, ramp to rest,
+pre-flight, feedback loss, and the FRF it measures against the analytical model."""
+
+import math
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from drivers.registry import open_device
+from stsi_hil import model
+from stsi_hil.controller import Controller
+from stsi_hil.measure import run_frf
+from stsi_hil.profiles import load_system
+from stsi_hil.runlog import read_run
+from stsi_hil.safety import Limits, PreflightError, State
+from stsi_hil.testprofile import load_test_profile
+
+from clisupport import assert_one_line_error, run_cli
+
+URL = "sim:nbut?specimen=nbut-sdof"
+
+
+def _profile(tmp_path, body: str, name="t.toml"):
+    path = tmp_path / name
+    path.write_text(body)
+    return load_test_profile(path)
+
+
+def _sine(freq_hz, amp_mm, duration_s=4.0, limits=""):
+    return f"""
+[test]
+kind = "sine_dwell"
+[signal]
+frequency = {{ value = {freq_hz}, unit = "Hz" }}
+amplitude = {{ value = {amp_mm}, unit = "mm" }}
+duration = {{ value = {duration_s}, unit = "s" }}
+ramp_in = {{ value = 0.5, unit = "s" }}
+[controller]
+loop_rate = {{ value = 1000, unit = "Hz" }}
+[limits]
+{limits}
+"""
+
+
+def _run(tmp_path, tp, url=URL, **kw):
+    p = load_system("nbut", "nbut-sdof")
+    with open_device(url) as dev:
+        c = Controller(dev, p, tp, run_path=tmp_path / "run.h5", **kw)
+        res = c.run()
+        sim_state = dev.heartbeat.state.name if dev.heartbeat else None
+    return res, read_run(tmp_path / "run.h5"), sim_state
+
+
+def _assert_ramped_to_rest(rec, v_bound):
+    ch = rec.channels
+    r, x = ch["reference"], ch["table_displacement"]
+    T = 1.0 / rec.fs
+    # the reference never steps: no jump bigger than the fastest it moved while running
+    assert np.max(np.abs(np.diff(r))) <= v_bound * T * 1.05
+    # the table ends at rest, inside the stroke
+    v_end = np.gradient(x[-100:], T)
+    assert np.max(np.abs(v_end)) < 2e-3
+    assert np.max(np.abs(x)) < 0.125
+
+
+# At 2.9 Hz the NBUT loop with the 7 Hz specimen amplifies ~1.3x (its resonance peak), so a
+# 10 mm reference drives the table to ~13 mm: pre-flight passes, the limit trips in the run.
+@pytest.mark.parametrize(
+    "limit, line",
+    [
+        ("stroke", 'stroke = { value = 12, unit = "mm" }'),
+        ("velocity", 'velocity = { value = 0.2, unit = "m/s" }'),
+        ("acceleration", 'acceleration = { value = 4.0, unit = "m/s^2" }'),
+        ("following_error", 'following_error = { value = 3, unit = "mm" }'),
+    ],
+)
+def test_each_limit_trips_and_ramps_to_rest(tmp_path, limit, line):
+    tp = _profile(tmp_path, _sine(2.9, 10.0, limits=line))
+    res, rec, dev_state = _run(tmp_path, tp)
+    assert res.state == "TRIPPED"
+    assert res.trips and res.trips[0].startswith(limit), res.trips
+    assert any(e["kind"] == "trip" for e in rec.events)
+    assert State.TRIPPED in set(rec.channels["state"].astype(int))
+    v_max = 2 * np.pi * 2.9 * 0.010 * 1.5
+    _assert_ramped_to_rest(rec, v_max)
+    assert dev_state == "DISARMED"
+
+
+def test_valve_saturation_trips(tmp_path):
+    # With P only the valve saturates at ~57 mm of error, beyond the default following-error
+    # limit; to isolate the saturation interlock this run sets its limits explicitly.
+    p = load_system("nbut", "nbut-sdof")
+    lim = Limits(stroke=0.125, velocity=math.inf, acceleration=math.inf, following_error=math.inf,
+                 saturation_time=0.05)
+    res, rec, _ = _run(tmp_path, _profile(tmp_path, _sine(2.9, 60.0)), limits=lim)
+    assert res.state == "TRIPPED" and res.trips[0].startswith("valve_saturation"), res.trips
+    assert np.max(np.abs(rec.channels["command"])) == pytest.approx(1.0)
+    assert np.max(np.abs(rec.channels["table_displacement"])) < p.limits["stroke"]
+
+
+def test_preflight_refuses_over_stroke_before_arming(tmp_path):
+    tp = _profile(tmp_path, _sine(0.5, 200.0, duration_s=6.0))
+    p = load_system("nbut", "nbut-sdof")
+    with open_device(URL) as dev:
+        with pytest.raises(PreflightError, match=r"stroke limit at t = .* s: 0\.2 m > 0\.125 m"):
+            Controller(dev, p, tp, run_path=tmp_path / "run.h5")
+        assert dev.heartbeat.state.name == "DISARMED"  # nothing was armed
+    assert not (tmp_path / "run.h5").exists()
+
+
+def test_cli_preflight_is_one_line_and_writes_no_log(tmp_path):
+    prof = tmp_path / "big.toml"
+    prof.write_text(_sine(0.5, 200.0, duration_s=6.0))
+    out = tmp_path / "r.h5"
+    proc = run_cli("run", str(prof), "--device", URL, "--yes", "--no-console", "--out", str(out))
+    assert_one_line_error(proc, "stroke limit", "0.2 m > 0.125 m")
+    assert not out.exists()
+
+
+def test_feedback_loss_trips_within_the_configured_periods(tmp_path):
+    tp = _profile(tmp_path, _sine(2.0, 2.0, duration_s=20.0, limits="feedback_timeout_cycles = 4"))
+    p = load_system("nbut", "nbut-sdof")
+    with open_device(URL, ack_timeout=0.2) as dev:
+        c = Controller(dev, p, tp, run_path=tmp_path / "run.h5")
+        killed_at = {}
+
+        def kill_device():  # the device dies mid-run (cable pulled, controller crash)
+            while c.status.cycle < 1500:
+                time.sleep(0.001)
+            killed_at["cycle"] = c.status.cycle
+            dev.simulator.close()
+
+        threading.Thread(target=kill_device, daemon=True).start()
+        res = c.run()
+    assert res.state == "TRIPPED"
+    assert res.trips[0].startswith("feedback_timeout"), res.trips
+    rec = read_run(tmp_path / "run.h5")
+    # cycles logged after the device died: the in-flight one plus at most the 4 allowed
+    assert len(rec) - killed_at["cycle"] <= 4 + 2, (len(rec), killed_at)
+
+
+def test_measured_frf_over_the_bus_matches_the_digital_loop_model(tmp_path):
+    # periodic multisine, 2 s period, 10 periods: no leakage, noise from period scatter
+    tp = _profile(
+        tmp_path,
+        """
+[test]
+kind = "multisine"
+[signal]
+f_low = { value = 0.5, unit = "Hz" }
+f_high = { value = 40, unit = "Hz" }
+period = { value = 2, unit = "s" }
+periods = 10
+rms = { value = 1, unit = "mm" }
+seed = 5
+[controller]
+loop_rate = { value = 1000, unit = "Hz" }
+[frf]
+method = "multisine"
+""",
+    )
+    res, rec, _ = _run(tmp_path, tp)
+    assert res.state == "COMPLETE"
+    m = run_frf(rec)
+    p = load_system("nbut", "nbut-sdof").with_(loop_rate=1000.0)
+    H = model.frf(p, m.frequency_hz).response
+    sel = (m.coherence > 0.95) & (m.frequency_hz >= 1) & (m.frequency_hz <= 30)
+    assert sel.sum() > 40
+    d_db = np.abs(20 * np.log10(np.abs(m.response[sel]) / np.abs(H[sel])))
+    d_deg = np.abs(np.degrees(np.angle(m.response[sel] / H[sel])))
+    assert d_db.max() < 0.5, d_db.max()
+    assert d_deg.max() < 3.0, d_deg.max()
