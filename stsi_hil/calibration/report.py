@@ -1,0 +1,257 @@
+"""What a person looks at after a calibration: plots, a Markdown report, a residual table.
+
+* Bode diagram per run: measured lines, the profile as given, the calibrated nominal
+  model ("before") and the model with the named effect ("after");
+* residual vs frequency: |H_model − H_measured| before and after, against the noise floor
+  σ of each line;
+* time-history overlay: measured table displacement and the two models driven by the
+  measured reference (when a time history was given).
+
+Every file goes through :mod:`stsi_hil.io`'s atomic writers.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+
+from stsi_hil.calibration.discover import Calibration
+from stsi_hil.calibration.fit import _Blk
+from stsi_hil.calibration.residual import simulate
+from stsi_hil.calibration.runs import Block
+from stsi_hil.io import atomic_write
+from stsi_hil.plots import _pyplot, save
+
+__all__ = ["model_responses", "overview_plot", "bode_plot", "residual_plot", "time_plot", "write_report", "summary_markdown"]
+
+
+def model_responses(cal: Calibration) -> list[dict[str, np.ndarray]]:
+    """Per run: measured H, σ and the profile / before / after model on the fitted lines."""
+    out = []
+    for i, run in enumerate(cal.runs):
+        b = run.frf
+        blk = [_Blk(i, b, slice(0, 0))]
+        d = {"f": b.f, "measured": b.H, "sigma": b.sigma}
+        d["profile"] = cal.problem_before.responses(cal.theta_profile[None, :], blk)[0][0]
+        d["before"] = cal.problem_before.responses(cal.fit_before.theta[None, :], blk)[0][0]
+        d["after"] = cal.problem_after.responses(cal.fit_after.theta[None, :], blk)[0][0]
+        out.append(d)
+    return out
+
+
+def _phase(H):
+    ph = np.degrees(np.unwrap(np.angle(H)))
+    if ph.size and ph[0] > 90:
+        ph = ph - 360
+    return ph
+
+
+def _label_after(cal: Calibration) -> str:
+    return "with " + " + ".join(cal.effects) if cal.effects else "no effect named"
+
+
+def _bode_axes(ax_m, ax_p, cal, resp):
+    for k, d in enumerate(resp):
+        tag = f" ({k + 1})" if len(resp) > 1 else ""
+        ax_m.plot(d["f"], np.abs(d["measured"]), ".", ms=2.5, color="k", label="measured" + tag if k == 0 or tag else None)
+        ax_p.plot(d["f"], _phase(d["measured"]), ".", ms=2.5, color="k")
+        for key, ls, lab in (("profile", ":", "profile as given"), ("before", "--", "calibrated nominal"), ("after", "-", _label_after(cal))):
+            ax_m.plot(d["f"], np.abs(d[key]), ls, lw=1.2, label=lab if k == 0 else None)
+            ax_p.plot(d["f"], _phase(d[key]), ls, lw=1.2)
+    ax_m.set_xscale("log")
+    ax_m.set_ylabel("amplitude ratio x_t/r")
+    ax_p.set_ylabel("phase (deg)")
+    ax_m.legend(fontsize=7)
+    for ax in (ax_m, ax_p):
+        ax.grid(True, which="both", alpha=0.3)
+
+
+def _residual_axes(ax, cal, resp):
+    for k, d in enumerate(resp):
+        lab = (lambda s: s) if k == 0 else (lambda s: None)  # noqa: E731
+        ax.semilogy(d["f"], np.abs(d["before"] - d["measured"]), "--", lw=1, label=lab("|residual|, calibrated nominal"))
+        ax.semilogy(d["f"], np.abs(d["after"] - d["measured"]), "-", lw=1, label=lab("|residual|, " + _label_after(cal)))
+        ax.semilogy(d["f"], d["sigma"], ":", color="0.3", lw=1.2, label=lab("noise floor σ"))
+    ax.set_xscale("log")
+    ax.set_ylabel("|H_model − H_measured|")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=7)
+
+
+def _time_axes(ax, cal) -> bool:
+    for i, run in enumerate(cal.runs):
+        if run.time is None:
+            continue
+        td = run.time
+        f = td.f[td.excited]
+        blk = [_Blk(i, Block("table_displacement", f, np.zeros(f.size, complex), np.ones(f.size), 1.0, 40.0), slice(0, 0))]
+        Hb = cal.problem_before.responses(cal.fit_before.theta[None, :], blk)[0][0]
+        Ha = cal.problem_after.responses(cal.fit_after.theta[None, :], blk)[0][0]
+        x = np.fft.irfft(td.X, td.n_fft)[: td.n]
+        t = np.arange(td.n) / td.fs
+        mid = td.n // 2
+        w = slice(max(0, mid - int(2.5 * td.fs)), min(td.n, mid + int(2.5 * td.fs)))
+        ax.plot(t[w], 1e3 * x[w], "k", lw=1.0, label="measured")
+        ax.plot(t[w], 1e3 * simulate(run, Hb)[w], "--", lw=1.0, label="calibrated nominal")
+        ax.plot(t[w], 1e3 * simulate(run, Ha)[w], "-", lw=0.8, label=_label_after(cal))
+        ax.set_xlabel("time (s)")
+        ax.set_ylabel(f"table displacement (mm), {Path(run.name).name}")
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=7)
+        return True
+    return False
+
+
+def overview_plot(cal: Calibration, path: str | Path) -> Path:
+    """One figure: Bode (magnitude, phase), residual vs noise floor, time overlay."""
+    plt = _pyplot()
+    resp = model_responses(cal)
+    has_time = any(r.time is not None for r in cal.runs)
+    n = 4 if has_time else 3
+    fig, axes = plt.subplots(n, 1, figsize=(7.5, 2.5 * n + 0.6))
+    _bode_axes(axes[0], axes[1], cal, resp)
+    axes[1].sharex(axes[0])
+    _residual_axes(axes[2], cal, resp)
+    axes[2].set_xlabel("frequency (Hz)")
+    if has_time:
+        _time_axes(axes[3], cal)
+    fig.suptitle(_title(cal), fontsize=9)
+    fig.tight_layout()
+    return save(fig, path)
+
+
+def _title(cal: Calibration) -> str:
+    e = ", ".join(cal.effects) or "no missing effect found"
+    return f"{e}: FRF error {cal.error_before:.3g} → {cal.error_after:.3g} (noise floor {cal.noise_floor:.3g})"
+
+
+def bode_plot(cal: Calibration, path: str | Path) -> Path:
+    plt = _pyplot()
+    fig, (am, ap) = plt.subplots(2, 1, figsize=(7.5, 5.8), sharex=True)
+    _bode_axes(am, ap, cal, model_responses(cal))
+    ap.set_xlabel("frequency (Hz)")
+    fig.suptitle(_title(cal), fontsize=9)
+    fig.tight_layout()
+    return save(fig, path)
+
+
+def residual_plot(cal: Calibration, path: str | Path) -> Path:
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(7.5, 3.6))
+    _residual_axes(ax, cal, model_responses(cal))
+    ax.set_xlabel("frequency (Hz)")
+    fig.tight_layout()
+    return save(fig, path)
+
+
+def time_plot(cal: Calibration, path: str | Path) -> Path | None:
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(7.5, 3.4))
+    if not _time_axes(ax, cal):
+        plt.close(fig)
+        return None
+    fig.tight_layout()
+    return save(fig, path)
+
+
+def _fmt(v, unit=""):
+    if v is None:
+        return "—"
+    return f"{v:.4g} {unit}".strip()
+
+
+def summary_markdown(cal: Calibration) -> str:
+    """A short Markdown report of the calibration."""
+    d = cal.as_dict()
+    lines = ["# Calibration report", ""]
+    lines.append(f"**Missing effect:** {d['effect'] or 'none found'}")
+    if d["ambiguous_with"]:
+        lines.append(f"(nearly as good: {', '.join(d['ambiguous_with'])})")
+    lines += [
+        "",
+        f"Error metric: {d['metric']}.",
+        "",
+        "| | profile as given | calibrated nominal | with the effect | noise floor |",
+        "| --- | --- | --- | --- | --- |",
+        f"| FRF error | {_fmt(d['error_profile'])} | {_fmt(d['error_before'])} | {_fmt(d['error_after'])} | {_fmt(d['noise_floor'])} |",
+        f"| time NRMSE | {_fmt(d['nrmse_time_profile'])} | {_fmt(d['nrmse_time_before'])} | {_fmt(d['nrmse_time_after'])} | {_fmt(d['noise_floor_time'])} |",
+        "",
+        f"Adequacy test ({d['test_before']['test']}, α = {d['test_before']['alpha']:g}): "
+        f"before χ²/dof = {d['test_before']['statistic']:.3g} (p = {d['test_before']['p_value']:.2g}), "
+        f"after χ²/dof = {d['test_after']['statistic']:.3g} (p = {d['test_after']['p_value']:.2g}).",
+        "",
+        "## Parameters",
+        "",
+        "| symbol | value | ± (1σ) | nominal | unit | notes |",
+        "| --- | --- | --- | --- | --- | --- |",
+    ]
+    for name, e in {**d["parameters"], **d["effect_parameters"]}.items():
+        lines.append(
+            f"| {name} | {e['value']:.5g} | {_fmt(e['std'])} | {_fmt(e['nominal'])} | {e['unit']} | {'; '.join(e['flags'])} |"
+        )
+    lines += ["", "## Candidates", "", "| effect | status | FRF error | BIC | ΔBIC | reason |", "| --- | --- | --- | --- | --- | --- |"]
+    for c in d["candidates"]:
+        lines.append(
+            f"| {c['name']} | {c['status']} | {_fmt(c['error'])} | {_fmt(c['score'])} | "
+            f"{_fmt(c['delta_bic'])} | {c['reason']} |"
+        )
+    ev = d["evidence"]
+    lines += [
+        "",
+        "## Evidence of nonlinearity",
+        "",
+        f"- amplitude dependence between runs: {'significant' if ev['amplitude_dependence']['significant'] else 'not significant' if ev['amplitude_dependence']['available'] else 'not available (one level)'}",
+        f"- distortion index per run (limit {ev['distortion_limit']:g}): {', '.join(f'{x:.3g}' for x in ev['distortion_index']) or '—'}",
+        "",
+        "## Runs",
+        "",
+    ]
+    for r in d["runs"]:
+        lines.append(
+            f"- {r['source']}: {r['table']} + {r['specimen']}, band {r['band_hz'][0]:.3g}–{r['band_hz'][1]:.3g} Hz, "
+            f"lines {r['lines']}" + (f", rms reference {1e3 * r['level_rms_m']:.3g} mm" if r["level_rms_m"] else "")
+        )
+    return "\n".join(lines) + "\n"
+
+
+def write_report(cal: Calibration, directory: str | Path) -> dict[str, str]:
+    """Write calibration.json, report.md, residual.csv and the plots into ``directory``."""
+    out = Path(directory)
+    out.mkdir(parents=True, exist_ok=True)
+    files: dict[str, str] = {}
+    resp = model_responses(cal)
+    with atomic_write(out / "residual.csv", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["run", "frequency_hz", "re_measured", "im_measured", "sigma", "abs_residual_before", "abs_residual_after"])
+        for i, d in enumerate(resp):
+            for k in range(d["f"].size):
+                w.writerow([
+                    i + 1, f"{d['f'][k]:.8g}", f"{d['measured'][k].real:.8g}", f"{d['measured'][k].imag:.8g}",
+                    f"{d['sigma'][k]:.4g}", f"{abs(d['before'][k] - d['measured'][k]):.4g}",
+                    f"{abs(d['after'][k] - d['measured'][k]):.4g}",
+                ])
+    files["residual"] = str(out / "residual.csv")
+    files["bode"] = str(bode_plot(cal, out / "bode.png"))
+    files["residual_plot"] = str(residual_plot(cal, out / "residual.png"))
+    tp = time_plot(cal, out / "time.png")
+    if tp is not None:
+        files["time_plot"] = str(tp)
+    with atomic_write(out / "report.md") as fh:
+        fh.write(summary_markdown(cal))
+    files["report"] = str(out / "report.md")
+    with atomic_write(out / "calibration.json") as fh:
+        json.dump(cal.as_dict(), fh, indent=2, default=_json_default)
+        fh.write("\n")
+    files["json"] = str(out / "calibration.json")
+    return files
+
+
+def _json_default(o):
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    raise TypeError(f"not JSON serializable: {type(o).__name__}")

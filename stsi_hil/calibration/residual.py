@@ -1,0 +1,184 @@
+"""Residuals, the noise floor, and the tests that decide what is significant.
+
+**Error metric** (``error_before``/``error_after``): the relative RMS complex error of the
+table-displacement FRF over every fitted line of every run,
+
+    error = sqrt( Σ |H_model − H_measured|² / Σ |H_measured|² ),
+
+the frequency-domain counterpart of a time-domain NRMSE for a flat reference spectrum.
+**Noise floor**: the same expression with each line's standard deviation σ in place of
+the misfit — the error a perfect model would show on these data.
+
+**Adequacy test** (does a significant discrepancy remain?): the whitened residual
+r = (H_model − H_measured)/σ has, for a correct model, mean square c = d/(d − 2) per real
+component (d = 2·(averages − 1), the degrees of freedom of the variance estimate) and its
+lines are correlated through the window (factor κ, Hann ≈ 1.94). The normalized statistic
+X = Σ r²/(c·κ) is then χ²-distributed with n_eff − k degrees of freedom
+(n_eff = observations/κ, k fitted parameters). A discrepancy is significant when
+P(χ² ≥ X) < α (default α = 10⁻³).
+
+**Comparing a candidate effect with the model without it**: an F-test on the normalized
+χ² drop, F = ((X₀ − X₁)/Δk)/(X₁/(n_eff − k₁)), and the Bayesian information criterion
+BIC = X + k·ln(n_eff).
+
+**Amplitude dependence**: two runs of one configuration at different levels agree for a
+linear table; Σ|H_a − H_b|²/(σ_a² + σ_b²) on their common lines, normalized the same way,
+is tested against χ².
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import stats
+
+from stsi_hil.calibration.runs import Run
+
+__all__ = [
+    "ALPHA",
+    "TestResult",
+    "adequacy_test",
+    "f_test",
+    "frf_error",
+    "time_nrmse",
+    "amplitude_dependence",
+]
+
+#: Significance level of the tests.
+ALPHA = 1e-3
+
+
+@dataclass
+class TestResult:
+    """A stated test: statistic, degrees of freedom, p-value, decision."""
+
+    name: str
+    statistic: float
+    dof: float
+    p_value: float
+    significant: bool
+    alpha: float = ALPHA
+
+    def as_dict(self) -> dict:
+        return {
+            "test": self.name,
+            "statistic": float(self.statistic),
+            "dof": float(self.dof),
+            "p_value": float(self.p_value),
+            "alpha": float(self.alpha),
+            "significant": bool(self.significant),
+        }
+
+
+def adequacy_test(chi2_norm: float, n_eff: float, k: int, *, alpha: float = ALPHA) -> TestResult:
+    """χ² test of the normalized whitened residual (see the module docstring)."""
+    dof = max(n_eff - k, 1.0)
+    p = float(stats.chi2.sf(chi2_norm, dof))
+    return TestResult("chi-square of the whitened residual", chi2_norm / dof, dof, p, p < alpha, alpha)
+
+
+def f_test(chi0: float, k0: int, chi1: float, k1: int, n_eff: float) -> tuple[float, float]:
+    """F statistic and p-value for the χ² drop from a model with k0 to one with k1 > k0."""
+    dk = max(k1 - k0, 1)
+    d2 = max(n_eff - k1, 1.0)
+    if chi1 <= 0:
+        return math.inf, 0.0
+    F = max(chi0 - chi1, 0.0) / dk / (chi1 / d2)
+    return float(F), float(stats.f.sf(F, dk, d2))
+
+
+def frf_error(blocks_measured: Sequence, H_models: Sequence[np.ndarray]) -> tuple[float, float]:
+    """(error, noise floor) of the table-displacement FRF (module docstring)."""
+    num = den = fl = 0.0
+    for b, Hm in zip(blocks_measured, H_models):
+        num += float(np.sum(np.abs(Hm - b.H) ** 2))
+        den += float(np.sum(np.abs(b.H) ** 2))
+        fl += float(np.sum(b.sigma**2))
+    return math.sqrt(num / den), math.sqrt(fl / den)
+
+
+def simulate(run: Run, H_lines: np.ndarray) -> np.ndarray:
+    """Model table displacement driven by the measured reference (m), given the model FRF
+    on the run's excited DFT lines (``run.time.f[run.time.excited]``)."""
+    td = run.time
+    Xm = np.zeros(td.f.size, dtype=complex)
+    Xm[td.excited] = H_lines * td.R[td.excited]
+    return np.fft.irfft(Xm, td.n_fft)[: td.n]
+
+
+def time_nrmse(runs: Sequence[Run], H_lines: Sequence[np.ndarray | None]) -> tuple[float | None, float | None]:
+    """Pooled time-domain NRMSE of the simulated table displacement, and its noise floor.
+
+    NRMSE = sqrt(Σ (x − x̂)² / Σ (x − x̄)²) over the samples of every time history;
+    the floor is the measurement-noise variance over the response variance.
+    """
+    num = den = noise = 0.0
+    any_ = False
+    for run, H in zip(runs, H_lines):
+        if run.time is None or H is None:
+            continue
+        any_ = True
+        x = np.fft.irfft(run.time.X, run.time.n_fft)[: run.time.n]
+        xs = simulate(run, H)
+        num += float(np.sum((x - xs) ** 2))
+        den += float(np.sum((x - x.mean()) ** 2))
+        noise += run.time.noise_var * run.time.n
+    if not any_ or den == 0:
+        return None, None
+    return math.sqrt(num / den), math.sqrt(noise / den)
+
+
+def amplitude_dependence(runs: Sequence[Run], *, alpha: float = ALPHA) -> dict:
+    """Compare the displacement FRFs of runs in one configuration at different levels.
+
+    Returns
+    -------
+    dict
+        ``pairs`` (each with the two sources, level ratio, statistic, p_value) and
+        ``significant`` (any pair differs beyond noise), ``available``.
+    """
+    pairs = []
+    for i in range(len(runs)):
+        for j in range(i + 1, len(runs)):
+            a, b = runs[i], runs[j]
+            if a.level is None or b.level is None:
+                continue
+            ratio = max(a.level, b.level) / max(min(a.level, b.level), 1e-300)
+            if ratio < 1.5 or not _same_config(a, b):
+                continue
+            fa, fb = a.frf.f, b.frf.f
+            common, ia, ib = np.intersect1d(np.round(fa, 9), np.round(fb, 9), return_indices=True)
+            if common.size < 3:
+                continue
+            d = a.frf.H[ia] - b.frf.H[ib]
+            v = a.frf.sigma[ia] ** 2 + b.frf.sigma[ib] ** 2
+            c = max(a.frf.c_sigma, b.frf.c_sigma)
+            kappa = max(a.frf.kappa, b.frf.kappa)
+            chi = float(np.sum(np.abs(d) ** 2 / v)) / (c * kappa)
+            dof = 2 * common.size / kappa
+            p = float(stats.chi2.sf(chi, dof))
+            pairs.append(
+                {
+                    "runs": [a.name, b.name],
+                    "level_ratio": ratio,
+                    "statistic": chi / dof,
+                    "p_value": p,
+                    "significant": p < alpha,
+                }
+            )
+    return {
+        "available": bool(pairs),
+        "significant": any(q["significant"] for q in pairs),
+        "pairs": pairs,
+    }
+
+
+def _same_config(a: Run, b: Run) -> bool:
+    pa, pb = a.base, b.base
+    keys = ("Mt", "Ct", "A", "Ka", "Cl", "Kv", "Td", "CF", "Gp", "added_mass", "Kt", "loop_rate")
+    if any(getattr(pa, k) != getattr(pb, k) for k in keys):
+        return False
+    return pa.Ms.shape == pb.Ms.shape and np.array_equal(pa.Ms, pb.Ms) and np.array_equal(pa.Ks, pb.Ks)
