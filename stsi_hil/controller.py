@@ -151,6 +151,11 @@ class Controller:
         s after which the loop disarms even if the table has not come to rest (logged).
     limits : Limits, optional
         Default: the table's, tightened by the profile's ``[limits]``.
+    reference : numpy.ndarray, optional
+        Demanded table displacement (m) at the loop rate, run instead of the profile's
+        signal (the profile still gives gains, limits and FRF settings); pre-flight checks it.
+    reference_meta : dict, optional
+        Facts about that reference kept in the run log (e.g. multisine ``period_samples``).
     """
 
     def __init__(
@@ -168,6 +173,8 @@ class Controller:
         limits: Limits | None = None,
         device_url: str = "",
         feedback_timeout_cycles: int | None = None,
+        reference: np.ndarray | None = None,
+        reference_meta: dict | None = None,
     ):
         self.dev = device
         self.p = params
@@ -194,9 +201,12 @@ class Controller:
         self._abort_reason = "operator abort"
         self._arm = threading.Event()
         self._start = threading.Event()
-        exc = profile.reference(self.fs)
-        self.reference = exc.displacement
-        self.reference_meta = exc.meta
+        if reference is None:
+            exc = profile.reference(self.fs)
+            self.reference, self.reference_meta = exc.displacement, exc.meta
+        else:  # a drive signal (compensation, certification steps) in place of the profile's
+            self.reference = np.asarray(reference, dtype=float)
+            self.reference_meta = dict(reference_meta or {})
         self.r_dot = np.gradient(self.reference, self.T)
         self.r_ddot = np.gradient(self.r_dot, self.T)
         self.status.total_cycles = self.reference.size

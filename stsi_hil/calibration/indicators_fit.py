@@ -75,13 +75,10 @@ class IndicatorFit:
     std_log: dict[str, float] = field(default_factory=dict)
 
 
-def _apply(targets, free, effect, theta, nominal):
+def _apply(targets, free, effect, eps, theta, nominal):
     out = []
     k = len(free)
-    evals = {}
-    if effect is not None:
-        for j, ep in enumerate(effect.parameters_for_indicators):
-            evals[ep.name] = math.exp(theta[k + j])
+    evals = {ep.name: math.exp(theta[k + j]) for j, ep in enumerate(eps)}
     for t in targets:
         p = t.params
         ch = {}
@@ -114,8 +111,8 @@ def fit_indicators(
     effect : Effect, optional
         A linear candidate; its parameters are fitted too.
     effect_parameters : sequence of EffectParameter, optional
-        The effect's parameters (default ``effect.parameters([])`` is not available
-        without runs, so give them).
+        The effect's parameters with their bounds and start values (an effect's own
+        :meth:`~stsi_hil.calibration.effects.Effect.parameters` needs measured runs).
     starts : sequence of sequences, optional
         Start factors (nominal part) to try; default all combinations of 0.3, 1, 3.
     bounds : (float, float)
@@ -125,8 +122,8 @@ def fit_indicators(
         if n not in FREE_SYMBOLS:
             raise ModelError(f"unknown symbol {n!r}")
     eps = list(effect_parameters or [])
-    if effect is not None:
-        effect.parameters_for_indicators = eps  # type: ignore[attr-defined]
+    if effect is not None and effect.nonlinear:
+        raise ModelError(f"{effect.name}: a nonlinear effect needs measured runs, not indicators")
     nominal = {t.label: {n: float(getattr(t.params, n)) for n in free} for t in targets}
     k = len(free)
     lo = [math.log(bounds[0])] * k + [math.log(ep.lower) for ep in eps]
@@ -134,7 +131,7 @@ def fit_indicators(
 
     def resid(theta):
         r = []
-        for t, p, extra in _apply(targets, free, effect, theta, nominal):
+        for t, p, extra in _apply(targets, free, effect, eps, theta, nominal):
             v = model_indicator(p, t.indicator, extra=extra)
             if v is None or not math.isfinite(v) or v <= 0:
                 r.append(30.0)  # the indicator does not exist: a large, finite misfit
@@ -162,7 +159,7 @@ def fit_indicators(
         values[ep.name] = math.exp(th[k + j])
     model = {}
     rel = []
-    for t, p, extra in _apply(targets, free, effect, th, nominal):
+    for t, p, extra in _apply(targets, free, effect, eps, th, nominal):
         v = model_indicator(p, t.indicator, extra=extra)
         model[f"{t.label}: {t.indicator}"] = v
         rel.append((v / t.value - 1) if v else 1.0)

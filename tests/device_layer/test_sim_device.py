@@ -136,3 +136,19 @@ def test_rate_outside_the_heartbeat_field_is_refused():
 
     with CanLink("virtual", "rate-check") as link, pytest.raises(ModelError, match="245 Hz"):
         SimulatedServoController(link, load_system("nbut"), rate=100.0)
+
+
+def test_pressure_and_spool_faults_reach_the_feedback(sim_device, p_gain):
+    # the driver's own checks cover displacement and acceleration; these two are for the
+    # controller's interlocks, so they must show on the wire as injected
+    dev = sim_device("stuck=load_pressure&stuck_at=50")
+    dev.arm()
+    fbs = run_p_loop(dev, p_gain, 0.003 * np.sin(np.arange(200) * 0.05))
+    after = {f.load_pressure for f in fbs if f.cycle >= 50}
+    assert len(after) == 1 and len({f.load_pressure for f in fbs}) > 10
+    dev.close()
+    dev = sim_device("spike=spool&spike_every=40&spike_size=0.5")
+    dev.arm()
+    fbs = run_p_loop(dev, p_gain, [0.002] * 200)
+    jumps = [f.cycle for a, f in zip(fbs, fbs[1:]) if f.spool - a.spool > 0.4]
+    assert jumps == [40, 80, 120, 160, 200]
