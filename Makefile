@@ -15,8 +15,15 @@ $(BIN)/stsi: pyproject.toml
 
 setup: $(BIN)/stsi
 
+# The main job: the simulated NBUT table with the 6.5 t / 7 Hz specimen over the virtual
+# CAN bus, a random-excitation FRF run, the measured FRF against the model, indicators.
+DEVICE := sim:nbut?specimen=nbut-sdof
 demo: setup
-	$(BIN)/stsi model frf --table nbut --specimen nbut-sdof --plot out/nbut-sdof-bode.png --csv out/nbut-sdof-frf.csv
+	mkdir -p out
+	rm -f out/nbut-random-frf.h5   # the demo's own previous run log: runs never overwrite
+	$(BIN)/stsi run nbut-random-frf --device '$(DEVICE)' --yes --no-console --out out/nbut-random-frf.h5
+	$(BIN)/stsi frf out/nbut-random-frf.h5 --plot out/nbut-frf-measured-vs-model.png --csv out/nbut-frf-measured.csv
+	$(BIN)/stsi model frf --table nbut --specimen nbut-sdof --plot out/nbut-sdof-model-bode.png
 	$(BIN)/stsi model sweep --out out/sweeps
 
 test: setup

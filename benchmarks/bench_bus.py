@@ -15,7 +15,7 @@
    frames the loop actually sent (SOF to CRC with the real CRC-15 and bit stuffing, plus
    delimiter, ACK, EOF and intermission).
 
-Run: python benchmarks/bench_bus.py [--cycles N]
+Run: python benchmarks/bench_bus.py [--cycles N] [--repeat R]
 """
 
 from __future__ import annotations
@@ -211,6 +211,19 @@ def lockstep(n: int, *, plant=None, transport: str = "can", keep_frames: bool = 
     return n / total, rtt, frames
 
 
+def plant_step_cost(n: int = 20000) -> float:
+    """s per Plant.step of the benchmark's plant, timed alone."""
+    from sim_backend.plant import Plant
+    from stsi_hil.profiles import load_system
+
+    plant = Plant(load_system("nbut", "nbut-sdof"))
+    plant.step(0.0)
+    t = time.perf_counter()
+    for i in range(n):
+        plant.step(0.001 * (i & 1))
+    return (time.perf_counter() - t) / n
+
+
 # ---------------------------------------------------------------------------- bus load
 
 
@@ -255,6 +268,7 @@ def _ms(x) -> str:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cycles", type=int, default=20000, help="lockstep cycles per run")
+    ap.add_argument("--repeat", type=int, default=3, help="runs of each loop (best is kept)")
     args = ap.parse_args(argv)
     n = args.cycles
 
@@ -272,16 +286,22 @@ def main(argv=None) -> int:
         print(f"{name:34s} {_ms(cost)}")
 
     print("\n== lockstep loop through the virtual bus (command -> 2 feedback frames) ==")
-    results = {}
-    for label, plant, transport in (
+    print(f"(best of {args.repeat} interleaved runs of {n} cycles: the machine is shared)")
+    configs = (
         ("real plant, CAN virtual", None, "can"),
         ("trivial plant, CAN virtual", TrivialPlant(), "can"),
         ("real plant, serial pty", None, "serial"),
-    ):
-        rate, rtt, frames = lockstep(
-            n, plant=plant, transport=transport, keep_frames=label.startswith("real plant, CAN")
-        )
-        results[label] = (rate, rtt, frames)
+    )
+    results: dict[str, tuple] = {}
+    for _ in range(args.repeat):
+        for label, plant, transport in configs:
+            run = lockstep(
+                n, plant=plant, transport=transport, keep_frames=label.startswith("real plant, CAN")
+            )
+            if label not in results or run[0] > results[label][0]:
+                results[label] = run
+    for label, _, _ in configs:
+        rate, rtt, _frames = results[label]
         verdict = "meets" if rate >= TARGET else "MISSES"
         print(
             f"{label:28s} {rate:8.0f} cycles/s ({rate / TARGET:4.2f}x the {TARGET:.0f} target:"
@@ -291,10 +311,7 @@ def main(argv=None) -> int:
             f"{'':28s} round trip median {_ms(np.median(rtt))}  p99 "
             f"{_ms(np.percentile(rtt, 99))}  max {_ms(rtt.max())}"
         )
-    real = results["real plant, CAN virtual"][0]
-    trivial = results["trivial plant, CAN virtual"][0]
-    plant_us = (1 / real - 1 / trivial) * 1e6
-    print(f"plant step share of a real-plant cycle: {plant_us:.1f} us of {1e6 / real:.1f} us")
+    print(f"plant step alone (NBUT + SDOF, 10 internal RK4 steps): {_ms(plant_step_cost())}")
 
     print("\n== bus load of a 1 kHz loop on 1 Mbit/s classic CAN ==")
     frames = results["real plant, CAN virtual"][2]

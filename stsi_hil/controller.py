@@ -274,6 +274,7 @@ class Controller:
         trips: list[Trip] = []
         lateness: list[float] = []
         response: list[float] = []
+        work: list[float] = []
         state = State.DISARMED
         st = self.status
         try:
@@ -335,6 +336,7 @@ class Controller:
             x_last, still = x_offset, 0
             while True:
                 t = (k_arm + k) * self.T  # run-log time; k indexes the profile
+                w0 = time.perf_counter()  # controller work: reference, PID, limits, encode, log
                 # reference
                 if ramp is None and self._abort.is_set() and state == State.RUNNING:
                     state = State.ABORTING
@@ -382,6 +384,7 @@ class Controller:
                 log.append(
                     (t, r, u, x, fb.table_acceleration, fb.load_pressure, fb.spool, float(state))
                 )
+                work.append(time.perf_counter() - w0)
                 # publish for the console: plain attribute writes
                 st.state, st.cycle, st.time, st.reference, st.displacement = state, k, t, r, x
                 st.error, st.valve, st.pressure, st.acceleration = (
@@ -455,7 +458,7 @@ class Controller:
             trips=[str(t) for t in trips],
             samples=log.samples,
             run_file=str(self.run_path),
-            loop=self._loop_stats(lateness, response, os_rt),
+            loop=self._loop_stats(lateness, response, work, os_rt),
             bus=self._bus_stats(),
             preflight=self.preflight,
             events=list(log._events),
@@ -476,13 +479,21 @@ class Controller:
                 pass
         log.close(final_state=state.name)
 
-    def _loop_stats(self, lateness: list[float], response: list[float], os_rt: dict) -> dict:
+    def _loop_stats(
+        self, lateness: list[float], response: list[float], work: list[float], os_rt: dict
+    ) -> dict:
         out = {
             "rate_hz": self.fs,
             "realtime": self.realtime or not self.dev.lockstep,
             "overruns": self.status.overruns,
             **os_rt,
         }
+        if work:
+            wk = np.asarray(work)
+            out.update(
+                work_p50_us=float(np.percentile(wk, 50) * 1e6),
+                work_p99_us=float(np.percentile(wk, 99) * 1e6),
+            )
         if response:  # device-paced: time from feedback arrival to command sent
             rs = np.asarray(response)
             out.update(
