@@ -8,6 +8,8 @@ import subprocess
 import sys
 import time
 
+import pytest
+
 from stsi_hil.runlog import read_run
 
 ANSI = re.compile(r"\x1b\[[0-9;?]*[A-Za-z]|\x1b[()][A-Z0-9]")
@@ -66,71 +68,45 @@ def _stsi(*args):
     return [sys.executable, "-m", "stsi_hil.cli", *args]
 
 
-def test_console_arms_starts_and_aborts_on_escape(tmp_path):
-    out = tmp_path / "run.h5"
+def _start_run(out):
+    """Start ``stsi run`` on a pty, arm and start it from the keyboard; returns the terminal."""
+    # host-paced at 1 kHz against a lockstep device: its 1 s watchdog rides out the stalls of
+    # a loaded test machine that a real-time device's 20 ms one would not
     term = Terminal(
         _stsi(
             "run",
             "nbut-sine-7hz",
             "--device",
-            # host-paced at 1 kHz against a lockstep device: its 1 s watchdog rides out the
-            # stalls of a loaded test machine that a real-time device's 20 ms one would not
             "sim:nbut?specimen=nbut-sdof",
             "--realtime",
             "--out",
             str(out),
         ),
-        cwd=tmp_path,
+        cwd=out.parent,
     )
+    term.wait_for(r"\[a\] arm", timeout=180)  # start-up imports are slow on a loaded machine
+    term.wait_for(r"DISARMED")
+    term.send("a")
+    term.wait_for(r"armed: \[s\] start")
+    term.wait_for(r" ARMED ")
+    term.send("s")
+    term.wait_for(r"RUNNING")
+    return term
+
+
+@pytest.mark.parametrize("key", ["\x1b", "\x03"], ids=["escape", "ctrl-c"])
+def test_console_arms_starts_and_aborts(tmp_path, key):
+    out = tmp_path / "run.h5"
+    term = _start_run(out)
     try:
-        term.wait_for(r"\[a\] arm")
-        term.wait_for(r"DISARMED")
-        term.send("a")
-        term.wait_for(r"armed: \[s\] start")
-        term.wait_for(r" ARMED ")
-        term.send("s")
-        term.wait_for(r"RUNNING")
         time.sleep(1.0)
-        term.send("\x1b")  # Escape
+        term.send(key)  # Escape, or Ctrl-C (a key in raw mode)
         term.wait_for(r"run ended: ABORTED", timeout=30)
         term.send("q")
         assert term.proc.wait(timeout=20) == 1  # not COMPLETE
     finally:
         term.close()
     rec = read_run(out)
-    kinds = [e["kind"] for e in rec.events]
-    assert "abort" in kinds and rec.complete
+    assert any(e["kind"] == "abort" for e in rec.events) and rec.complete
     assert rec.attrs["final_state"] == "ABORTING"
     assert 500 < len(rec) < 10_000  # stopped well before the 10 s profile's end
-
-
-def test_console_ctrl_c_aborts_too(tmp_path):
-    out = tmp_path / "run.h5"
-    term = Terminal(
-        _stsi(
-            "run",
-            "nbut-sine-7hz",
-            "--device",
-            # host-paced at 1 kHz against a lockstep device: its 1 s watchdog rides out the
-            # stalls of a loaded test machine that a real-time device's 20 ms one would not
-            "sim:nbut?specimen=nbut-sdof",
-            "--realtime",
-            "--out",
-            str(out),
-        ),
-        cwd=tmp_path,
-    )
-    try:
-        term.wait_for(r"\[a\] arm")
-        term.send("a")
-        term.wait_for(r"armed: \[s\] start")
-        term.send("s")
-        term.wait_for(r"RUNNING")
-        time.sleep(0.5)
-        term.send("\x03")  # Ctrl-C in raw mode
-        term.wait_for(r"run ended: ABORTED", timeout=30)
-        term.send("q")
-        assert term.proc.wait(timeout=20) == 1
-    finally:
-        term.close()
-    assert any(e["kind"] == "abort" for e in read_run(out).events)
