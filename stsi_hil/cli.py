@@ -15,7 +15,7 @@ from stsi_hil import __version__
 from stsi_hil.errors import StsiError
 
 #: Subcommand modules under :mod:`stsi_hil.commands`, in help order.
-COMMANDS = ("model", "simulate", "sim", "run", "frf", "calibrate")
+COMMANDS = ("model", "simulate", "sim", "run", "frf", "calibrate", "compensate", "certify")
 
 
 class _OneLineParser(argparse.ArgumentParser):

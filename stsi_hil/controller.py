@@ -37,15 +37,16 @@ import numpy as np
 from drivers.device import Device
 from drivers.errors import DriverError, DriverTimeoutError
 from drivers.protocol import DeviceState
+from drivers.registry import parse_url
 from stsi_hil import __version__
-from stsi_hil.errors import StsiError
+from stsi_hil.errors import ProfileError, StsiError
 from stsi_hil.pid import PID
-from stsi_hil.profiles import SystemParameters
+from stsi_hil.profiles import SystemParameters, load_system
 from stsi_hil.runlog import RunLogWriter
 from stsi_hil.safety import LimitMonitor, Limits, RestRamp, State, Trip, preflight
 from stsi_hil.testprofile import TestProfile
 
-__all__ = ["Controller", "LoopStatus", "RunResult", "ControllerError"]
+__all__ = ["Controller", "LoopStatus", "RunResult", "ControllerError", "system_for_device"]
 
 
 class ControllerError(StsiError, RuntimeError):
@@ -99,6 +100,19 @@ class RunResult:
             "preflight": self.preflight,
             "events": self.events,
         }
+
+
+def system_for_device(url: str, table: str | None, specimen: str | None, overrides):
+    """Table and specimen for a device URL: a ``sim:`` URL names its own."""
+    u = parse_url(url)
+    if u.scheme == "sim":
+        table = table or u.target
+        specimen = specimen or u.options.get("specimen")
+    if not table:
+        raise ProfileError(
+            f"--table is required with device {url!r} (only sim: URLs name their table)"
+        )
+    return load_system(table, specimen, overrides)
 
 
 def _apply_os_realtime(rt_priority: int | None) -> dict:
@@ -186,6 +200,10 @@ class Controller:
                 f"profile {profile.name!r} asks for {self.fs:g} Hz but the device runs at {1 / device.period:g} Hz"
             )
         self.realtime = (not device.lockstep) if realtime is None else bool(realtime)
+        # a lockstep device answers when it has computed: a short wait under CPU load would
+        # hold a stale sample and shift the reference against the plant (runs would not
+        # repeat); a real-time device's next tick is one period away
+        self._fb_timeout = 0.5 if device.lockstep else max(2 * self.T, 0.05)
         self.rt_priority = rt_priority
         self.settle_cycles = int(round(settle_time * self.fs))
         self.rest_velocity = float(rest_velocity)
@@ -321,7 +339,7 @@ class Controller:
                 k_arm += 1
                 if self.dev.lockstep:
                     time.sleep(self.T)  # a real-time device paces itself: no sleeping then
-                fb = self.dev.recv_feedback(fb.cycle + 1, timeout=max(self.T * 2, 0.05))
+                fb = self.dev.recv_feedback(fb.cycle + 1, timeout=self._fb_timeout)
             n = self.reference.size
             ramp: RestRamp | None = None
             ramp_k0 = 0
@@ -418,7 +436,7 @@ class Controller:
                     late = time.monotonic() - deadline
                     lateness.append(late)
                 try:
-                    fb = self.dev.recv_feedback(last_fb.cycle + 1, timeout=max(self.T * 2, 0.05))
+                    fb = self.dev.recv_feedback(last_fb.cycle + 1, timeout=self._fb_timeout)
                     if fb.cycle > last_fb.cycle + 1:
                         st.overruns += fb.cycle - last_fb.cycle - 1
                     last_fb = fb

@@ -265,7 +265,7 @@ def profile_dir() -> Path:
 
 def _resolve(name_or_path: str | Path, sub: str) -> Path:
     p = Path(name_or_path)
-    if p.suffix == ".toml" or p.exists() or "/" in str(name_or_path):
+    if p.suffix == ".toml" or p.is_file() or "/" in str(name_or_path):
         if not p.is_file():
             raise ProfileError(f"{p}: no such profile file")
         return p

@@ -58,10 +58,10 @@ from stsi_hil.pid import PIDGains
 from stsi_hil.profiles import SystemParameters, profile_dir
 from stsi_hil.units import to_si
 
-__all__ = ["TestProfile", "load_test_profile", "KINDS"]
+__all__ = ["TestProfile", "load_test_profile", "KINDS", "RAMP_KEYS", "quantity"]
 
 Q = tuple[str, bool]  # (dimension, required)
-_RAMPS = {"ramp_in": ("time", False), "ramp_out": ("time", False)}
+RAMP_KEYS = {"ramp_in": ("time", False), "ramp_out": ("time", False)}
 KINDS: dict[str, dict[str, Q]] = {
     "sine_dwell": {
         "frequency": ("frequency", True),
@@ -213,7 +213,7 @@ class TestProfile:
 
 def _resolve(name_or_path: str | Path) -> Path:
     p = Path(name_or_path)
-    if p.suffix == ".toml" or "/" in str(name_or_path):
+    if p.suffix == ".toml" or p.is_file() or "/" in str(name_or_path):
         if not p.is_file():
             raise ProfileError(f"{p}: no such test profile")
         return p
@@ -226,7 +226,8 @@ def _resolve(name_or_path: str | Path) -> Path:
     return cand
 
 
-def _qty(path: Path, where: str, raw, dim: str) -> float:
+def quantity(path: Path, where: str, raw, dim: str) -> float:
+    """Read one ``{ value, unit }`` entry of a profile as SI, non-negative and finite."""
     if (
         not isinstance(raw, dict)
         or "value" not in raw
@@ -286,12 +287,12 @@ def load_test_profile(name_or_path: str | Path) -> TestProfile:
     kind = head.get("kind")
     if kind not in KINDS:
         raise ProfileError(f"{path}: [test] kind must be one of {', '.join(KINDS)}, got {kind!r}")
-    qkeys = {**KINDS[kind], **_RAMPS}
+    qkeys = {**KINDS[kind], **RAMP_KEYS}
     plain = _PLAIN[kind]
     sig = {}
     for k, raw in data.get("signal", {}).items():
         if k in qkeys:
-            sig[k] = _qty(path, f"[signal] {k}", raw, qkeys[k][0])
+            sig[k] = quantity(path, f"[signal] {k}", raw, qkeys[k][0])
         elif k in plain:
             sig[k] = _plain(path, f"[signal] {k}", raw, plain[k])
         else:
@@ -323,7 +324,7 @@ def load_test_profile(name_or_path: str | Path) -> TestProfile:
             raise ProfileError(
                 f"{path}: [controller] unknown key {k!r} (allowed: {', '.join(_CONTROLLER)})"
             )
-        ctl[k] = _qty(path, f"[controller] {k}", raw, _CONTROLLER[k])
+        ctl[k] = quantity(path, f"[controller] {k}", raw, _CONTROLLER[k])
     if "loop_rate" in ctl and not 50 <= ctl["loop_rate"] <= 10_000:
         raise ProfileError(
             f"{path}: [controller] loop_rate must be 50 Hz … 10 kHz, got {ctl['loop_rate']:g} Hz"
@@ -331,7 +332,7 @@ def load_test_profile(name_or_path: str | Path) -> TestProfile:
     frf = {}
     for k, raw in data.get("frf", {}).items():
         if k in _FRF_Q:
-            frf[k] = _qty(path, f"[frf] {k}", raw, _FRF_Q[k])
+            frf[k] = quantity(path, f"[frf] {k}", raw, _FRF_Q[k])
         elif k == "method":
             if raw not in ("welch", "multisine", "none"):
                 raise ProfileError(
@@ -349,7 +350,7 @@ def load_test_profile(name_or_path: str | Path) -> TestProfile:
     lim = {}
     for k, raw in data.get("limits", {}).items():
         if k in _LIMITS_Q:
-            lim[k] = _qty(path, f"[limits] {k}", raw, _LIMITS_Q[k])
+            lim[k] = quantity(path, f"[limits] {k}", raw, _LIMITS_Q[k])
         elif k == "feedback_timeout_cycles":
             lim[k] = _plain(path, "[limits] feedback_timeout_cycles", raw, int)
         else:

@@ -45,25 +45,9 @@ def register(sub) -> None:
     p.set_defaults(func=cmd_run)
 
 
-def system_for_device(url: str, table: str | None, specimen: str | None, overrides):
-    """Table and specimen for a device URL: a ``sim:`` URL names its own."""
-    from drivers.registry import parse_url
-    from stsi_hil.profiles import load_system
-
-    u = parse_url(url)
-    if u.scheme == "sim":
-        table = table or u.target
-        specimen = specimen or u.options.get("specimen")
-    if not table:
-        raise ProfileError(
-            f"--table is required with device {url!r} (only sim: URLs name their table)"
-        )
-    return load_system(table, specimen, overrides)
-
-
 def cmd_run(args) -> int:
     from drivers.registry import open_device
-    from stsi_hil.controller import Controller
+    from stsi_hil.controller import Controller, system_for_device
     from stsi_hil.runlog import default_run_path
     from stsi_hil.testprofile import load_test_profile
 
