@@ -1,0 +1,240 @@
+"""``stsi compensate``: pre-amplify a test profile's reference and iterate the drive on a
+device until the table reproduces it (time waveform replication)."""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from stsi_hil.errors import InputDataError
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "compensate",
+        help="compensate a profile's reference (inverse FRF + drive iteration) on a device",
+    )
+    p.add_argument("profile", help="test profile name (profiles/tests) or .toml path")
+    p.add_argument("--device", required=True, help="device URL, e.g. sim:nbut?specimen=nbut-sdof")
+    p.add_argument("--table", help="table profile (default: the sim: URL's; required for hardware)")
+    p.add_argument("--specimen", help="specimen profile (default: the sim: URL's)")
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="override a parameter of the model used for the inverse (as in stsi model)",
+    )
+    p.add_argument("--iterations", type=int, default=5, help="most drive updates (default 5)")
+    p.add_argument("--alpha", type=float, default=0.5, help="iteration gain α (default 0.5)")
+    p.add_argument("--gain-limit", type=float, default=4.0, help="largest |L| (default 4)")
+    p.add_argument(
+        "--lambda", dest="lam", type=float, default=1e-3, help="regularization λ (default 1e-3)"
+    )
+    p.add_argument("--f-min", type=float, default=0.0, help="band start (Hz, default 0)")
+    p.add_argument("--f-max", type=float, default=30.0, help="band end (Hz, default 30)")
+    p.add_argument(
+        "--frf-run",
+        type=Path,
+        help="run log whose measured FRF is inverted (default: the model's FRF)",
+    )
+    p.add_argument(
+        "--target-error",
+        type=float,
+        default=0.02,
+        help="stop at this displacement NRMS error (default 0.02)",
+    )
+    p.add_argument(
+        "--initial",
+        choices=("inverse", "reference"),
+        default="inverse",
+        help="first drive: L·target (default) or the target itself",
+    )
+    p.add_argument("--reidentify", action="store_true", help="re-estimate the FRF each run")
+    p.add_argument(
+        "--clip", action="store_true", help="clip over-limit drives (warning) instead of refusing"
+    )
+    p.add_argument(
+        "--out", type=Path, help="final drive file, .csv or .h5 (default <profile>-drive.csv)"
+    )
+    p.add_argument("--plots", type=Path, help="folder for the plots (default <out>-plots)")
+    p.add_argument("--runs", type=Path, help="folder for the run logs (default <out>-runs)")
+    p.add_argument("--json", action="store_true", help="print the per-iteration metrics as JSON")
+    p.set_defaults(func=cmd_compensate)
+
+
+def _check_args(args) -> None:
+    if args.iterations < 0:
+        raise InputDataError(f"--iterations {args.iterations}: must be ≥ 0")
+    for flag, val, ok, need in (
+        ("--alpha", args.alpha, args.alpha > 0, "must be > 0"),
+        ("--gain-limit", args.gain_limit, args.gain_limit >= 1, "must be ≥ 1"),
+        ("--lambda", args.lam, args.lam >= 0, "must be ≥ 0"),
+        ("--target-error", args.target_error, args.target_error >= 0, "must be ≥ 0"),
+        ("--f-min", args.f_min, args.f_min >= 0, "must be ≥ 0 Hz"),
+        ("--f-max", args.f_max, args.f_max > args.f_min, "must be above --f-min"),
+    ):
+        if not (math.isfinite(val) and ok):
+            raise InputDataError(f"{flag} {val:g}: {need}")
+    if args.out is not None and args.out.suffix.lower() not in (".csv", ".h5", ".hdf5"):
+        raise InputDataError(f"--out {args.out}: the drive file must end in .csv or .h5")
+
+
+def write_drive(path: Path, drive: np.ndarray, target: np.ndarray, fs: float, meta: dict) -> Path:
+    """The drive (and its target) as a CSV with units or an HDF5 file, atomically."""
+    t = np.arange(drive.size) / fs
+    if path.suffix.lower() == ".csv":
+        from stsi_hil.datafiles import write_time_history_csv
+
+        return write_time_history_csv(
+            path,
+            {"time": t, "drive": drive, "target": target},
+            units={"time": "s", "drive": "m", "target": "m"},
+            meta={k: str(v) for k, v in meta.items()},
+        )
+    import h5py
+
+    from stsi_hil.io import atomic_path
+
+    with atomic_path(path) as tmp, h5py.File(tmp, "w") as fh:
+        for name, data in (("drive", drive), ("target", target)):
+            ds = fh.create_dataset(name, data=data)
+            ds.attrs["unit"] = "m"
+        fh.attrs["fs_hz"] = fs
+        for k, v in meta.items():
+            fh.attrs[k] = str(v)
+    return path
+
+
+def _plots(folder: Path, target, result, fs: float, name: str) -> list[Path]:
+    from stsi_hil.plots import xy_plot
+
+    folder.mkdir(parents=True, exist_ok=True)
+    t = np.arange(target.size) / fs
+    out = []
+    for h, resp in zip(result.history, result.responses):
+        y = np.asarray(resp["table_displacement"])[: target.size]
+        k = h["iteration"]
+        out.append(
+            xy_plot(
+                [
+                    ("target", t, target * 1e3),
+                    (f"response, iteration {k}", t, y * 1e3),
+                    ("error", t, (target - y) * 1e3),
+                ],
+                folder / f"iteration-{k:02d}.png",
+                xlabel="time (s)",
+                ylabel="table displacement (mm)",
+                title=f"{name}: iteration {k}, NRMS error {100 * h['nrms_displacement']:.2f} %",
+            )
+        )
+    it = np.array([h["iteration"] for h in result.history], float)
+    out.append(
+        xy_plot(
+            [
+                ("displacement", it, [100 * h["nrms_displacement"] for h in result.history]),
+                ("acceleration", it, [100 * h["nrms_acceleration"] for h in result.history]),
+            ],
+            folder / "nrms.png",
+            xlabel="iteration",
+            ylabel="NRMS error (%)",
+            title=f"{name}: convergence",
+        )
+    )
+    return out
+
+
+def cmd_compensate(args) -> int:
+    from drivers.registry import open_device
+    from stsi_hil.compensation import CompensationFilter, DriveWarning, device_runner, iterate
+    from stsi_hil.controller import system_for_device
+    from stsi_hil.safety import Limits
+    from stsi_hil.testprofile import load_test_profile
+
+    _check_args(args)
+    tp = load_test_profile(args.profile)
+    fs = tp.loop_rate()
+    p = system_for_device(args.device, args.table, args.specimen, args.overrides)
+    p = p.with_(loop_rate=fs, Gp=tp.gains(p).Gp)
+    target = tp.reference(fs).displacement
+    options = dict(band=(args.f_min, args.f_max), gain_limit=args.gain_limit, lam=args.lam)
+    if args.frf_run is not None:
+        from stsi_hil.measure import run_frf
+        from stsi_hil.runlog import read_run
+
+        filt = CompensationFilter.from_measured(run_frf(read_run(args.frf_run)), **options)
+    else:
+        filt = CompensationFilter.from_model(p, fs=fs, **options)
+    out = args.out or Path(f"{tp.name}-drive.csv")
+    plots = args.plots or out.with_name(out.stem + "-plots")
+    runs = args.runs or out.with_name(out.stem + "-runs")
+    limits = Limits.for_table(p, **tp.limits)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", DriveWarning)
+        with open_device(args.device) as dev:
+            result = iterate(
+                target,
+                filt,
+                device_runner(dev, p, tp, run_dir=runs),
+                params=p,
+                fs=fs,
+                iterations=args.iterations,
+                alpha=args.alpha,
+                initial=args.initial,
+                target_error=args.target_error,
+                limits=limits,
+                clip=args.clip,
+                reidentify=args.reidentify,
+            )
+    for w in caught:
+        print(f"stsi: warning: {w.message}", file=sys.stderr)
+    write_drive(
+        out,
+        result.drive,
+        target,
+        fs,
+        {
+            "profile": tp.name,
+            "device": args.device,
+            "frf": filt.source,
+            "gain_limit": args.gain_limit,
+            "lambda": args.lam,
+            "alpha": args.alpha,
+            "iteration": result.best_iteration,
+            "stop": result.stop_reason,
+        },
+    )
+    _plots(plots, target, result, fs, tp.name)
+    keys = (
+        "iteration",
+        "nrms_displacement",
+        "nrms_acceleration",
+        "peak_error",
+        "delay_s",
+        "saturation_s",
+        "spectrum_ratio",
+        "peak_drive",
+    )
+    rows = [{k: h[k] for k in keys} for h in result.history]
+    if args.json:
+        json.dump(rows, sys.stdout, indent=2)
+        print()
+    else:
+        print("iter  NRMS disp  NRMS acc  peak err (mm)  delay (ms)  saturated (s)")
+        for r in rows:
+            print(
+                f"{r['iteration']:4d}  {100 * r['nrms_displacement']:8.2f}%  "
+                f"{100 * r['nrms_acceleration']:7.2f}%  {1e3 * r['peak_error']:13.3f}  "
+                f"{1e3 * r['delay_s']:10.1f}  {r['saturation_s']:13.3f}"
+            )
+        print(
+            f"stopped: {result.stop_reason} ({result.stop_detail}); drive of iteration "
+            f"{result.best_iteration} written to {out}; plots in {plots}"
+        )
+    return 1 if result.stop_reason in ("diverging", "limits") else 0

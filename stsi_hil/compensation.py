@@ -1,0 +1,770 @@
+"""Command pre-amplification and drive iteration (time waveform replication).
+
+A position-controlled table reproduces its reference only inside its bandwidth; with a
+flexible specimen the closed-loop FRF H = X_t/R has a deep dip at the specimen's
+fixed-base frequency (the table cancels its own motion there), so the specimen is not
+excited as the earthquake asks. The remedy the field uses is to run a *drive* d that is
+not the target displacement t but one that makes the table reproduce t:
+
+* **pre-amplification** (one shot): d = L·t with the regularized inverse
+  L = conj(H)/(|H|² + λ), gain-limited to ``gain_limit`` and rolled off smoothly outside
+  the band where H is known (coherence good);
+* **iteration**: d_{k+1} = d_k + α·L·(t − y_k), which converges per line when
+  |1 − α·H·L| < 1, i.e. also with a model phase error below 90°.
+
+Every drive is checked before it runs (:func:`check_drive`): predicted with the nonlinear
+plant (``sim_backend``, when installed) or, without it, with the linear model, against
+the valve (opening / flow), stroke, velocity and acceleration limits. An over-limit
+drive is refused with the limit, the time and the value (:class:`DriveRefused`), or run
+clipped when asked, with a warning.
+
+The iteration sees the table only through a *runner*: ``runner(drive) -> response``, a
+callable that runs a drive (m, at the loop rate) and returns a dict with ``time``,
+``table_displacement`` (m, about the starting position), ``table_acceleration`` (m/s²),
+``command`` (fraction of full opening) and ``saturated`` (bool per sample).
+:func:`plant_runner` runs the offline closed loop; :func:`device_runner` runs the drive on
+a device through :class:`stsi_hil.controller.Controller`. The same :func:`iterate` drives
+both.
+
+Example
+-------
+>>> p = load_system("nbut", "nbut-sdof").with_(loop_rate=1000.0)      # doctest: +SKIP
+>>> L = CompensationFilter.from_model(p)                               # doctest: +SKIP
+>>> result = iterate(target, L, plant_runner(p), params=p, fs=1000.0)  # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from stsi_hil.errors import StsiError
+from stsi_hil.profiles import SystemParameters
+
+__all__ = [
+    "CompensationError",
+    "DriveRefused",
+    "DriveWarning",
+    "CompensationFilter",
+    "regularized_inverse",
+    "check_drive",
+    "DriveCheck",
+    "metrics",
+    "iterate",
+    "IterationResult",
+    "plant_runner",
+    "device_runner",
+    "Runner",
+]
+
+#: runner(drive) -> response dict (see the module docstring)
+Runner = Callable[[np.ndarray], dict]
+
+
+class CompensationError(StsiError, ValueError):
+    """Bad compensation input (FRF, band, options)."""
+
+
+class DriveRefused(StsiError, ValueError):
+    """A drive would exceed a table limit; the message names limit, time and value."""
+
+    def __init__(self, message: str, *, limit: str, time: float, value: float, bound: float):
+        super().__init__(message)
+        self.limit, self.time, self.value, self.bound = limit, time, value, bound
+
+
+class DriveWarning(UserWarning):
+    """A drive was clipped to the limits on request."""
+
+
+# ------------------------------------------------------------------ the inverse filter
+def regularized_inverse(H, lam: float, gain_limit: float = math.inf) -> np.ndarray:
+    """L = conj(H)/(|H|² + λ), its magnitude limited to ``gain_limit`` (phase kept).
+
+    Parameters
+    ----------
+    H : array_like of complex
+        FRF (drive → table displacement, m/m).
+    lam : float
+        Regularization λ ≥ 0 (same unit as |H|², here dimensionless).
+    gain_limit : float
+        Largest |L| (dimensionless); ``inf`` = none.
+    """
+    H = np.asarray(H, dtype=complex)
+    if lam < 0 or not gain_limit > 0:
+        raise CompensationError(f"need lambda >= 0 and gain limit > 0 (got {lam}, {gain_limit})")
+    den = np.abs(H) ** 2 + lam
+    with np.errstate(divide="ignore", invalid="ignore"):
+        L = np.where(den > 0, np.conj(H) / np.where(den > 0, den, 1.0), 0.0)
+    mag = np.abs(L)
+    over = mag > gain_limit
+    L[over] *= gain_limit / mag[over]
+    return L
+
+
+def _cosine_step(x: np.ndarray) -> np.ndarray:
+    """0 for x ≤ 0, 1 for x ≥ 1, raised cosine between."""
+    x = np.clip(x, 0.0, 1.0)
+    return 0.5 - 0.5 * np.cos(np.pi * x)
+
+
+@dataclass
+class CompensationFilter:
+    """Regularized, gain-limited inverse of a drive → table displacement FRF.
+
+    Attributes
+    ----------
+    frequency_hz : numpy.ndarray
+        Lines where H is known (Hz, increasing).
+    response : numpy.ndarray
+        H on those lines (m/m).
+    coherence : numpy.ndarray or None
+        γ² per line (measured FRFs); lines below ``min_coherence`` are outside the band.
+    band : (float, float)
+        Band (Hz) in which L is the regularized inverse; below it L blends to 1 (a position
+        loop passes the lowest frequencies), above it L rolls off to 0 over ``rolloff``
+        octaves, so nothing the FRF does not describe is amplified.
+    gain_limit : float
+        Largest |L| (default 4×).
+    lam : float
+        Regularization λ.
+    """
+
+    frequency_hz: np.ndarray
+    response: np.ndarray
+    coherence: np.ndarray | None = None
+    band: tuple[float, float] = (0.0, 30.0)
+    gain_limit: float = 4.0
+    lam: float = 1e-3
+    min_coherence: float = 0.8
+    rolloff: float = 0.5
+    source: str = ""
+
+    def __post_init__(self):
+        f = np.asarray(self.frequency_hz, dtype=float)
+        H = np.asarray(self.response, dtype=complex)
+        if f.ndim != 1 or f.size < 2 or f.size != H.size or np.any(np.diff(f) <= 0):
+            raise CompensationError("FRF needs ≥ 2 increasing frequency lines, one H per line")
+        if not np.all(np.isfinite(H)):
+            raise CompensationError("FRF has non-finite values")
+        lo, hi = map(float, self.band)
+        if not 0 <= lo < hi:
+            raise CompensationError(f"band {lo:g}–{hi:g} Hz: need 0 ≤ f_min < f_max")
+        if not self.gain_limit >= 1.0:
+            raise CompensationError(f"gain limit {self.gain_limit:g}: must be ≥ 1")
+        if self.lam < 0:
+            raise CompensationError(f"lambda {self.lam:g}: must be ≥ 0")
+        self.frequency_hz, self.response = f, H
+        if self.coherence is not None:
+            c = np.asarray(self.coherence, dtype=float)
+            good = f[(c >= self.min_coherence) & (f >= lo) & (f <= hi)]
+            if good.size < 2:
+                raise CompensationError(
+                    f"no band with coherence ≥ {self.min_coherence:g} in {lo:g}–{hi:g} Hz"
+                )
+            # the band is the contiguous good stretch around the lines of best coherence
+            lo, hi = self._good_stretch(f, c, lo, hi)
+            self.coherence = c
+        self.band = (lo, min(hi, float(f[-1])))
+
+    def _good_stretch(self, f, c, lo, hi) -> tuple[float, float]:
+        inside = (f >= lo) & (f <= hi)
+        ok = (c >= self.min_coherence) & inside
+        idx = np.flatnonzero(ok)
+        # the longest run of consecutive good lines
+        breaks = np.flatnonzero(np.diff(idx) > 1)
+        starts = np.r_[0, breaks + 1]
+        ends = np.r_[breaks, idx.size - 1]
+        j = int(np.argmax(ends - starts))
+        a, b = idx[starts[j]], idx[ends[j]]
+        return (float(f[a]) if a > 0 and f[a] > lo else lo), float(f[b])
+
+    # ------------------------------------------------------------- constructors
+    @classmethod
+    def from_model(
+        cls, p: SystemParameters, *, fs: float | None = None, n_lines: int = 4000, **options
+    ) -> CompensationFilter:
+        """The inverse of the modelled closed loop (:func:`stsi_hil.model.frf`) with the
+        digital loop at ``fs`` (default ``p.loop_rate``, else 1 kHz)."""
+        from stsi_hil import model
+
+        fs = float(fs or p.loop_rate or 1000.0)
+        pd = p.with_(loop_rate=fs)
+        f = np.linspace(0.0, fs / 2, n_lines)
+        f[0] = 1e-3  # the state-space FRF at exactly 0 Hz is fine too; avoid the edge case
+        H = model.frf(pd, f, "table_displacement").response
+        return cls(f, H, source=f"model {p.table_name}/{p.specimen_name}", **options)
+
+    @classmethod
+    def from_measured(cls, frf, **options) -> CompensationFilter:
+        """The inverse of a measured FRF (:class:`stsi_hil.measure.MeasuredFRF`); its
+        coherence narrows the band."""
+        f = np.asarray(frf.frequency_hz, dtype=float)
+        H = np.asarray(frf.response, dtype=complex)
+        keep = f > 0
+        coh = None if frf.coherence is None else np.asarray(frf.coherence)[keep]
+        return cls(f[keep], H[keep], coherence=coh, source="measured", **options)
+
+    def with_(self, **changes) -> CompensationFilter:
+        d = {k: getattr(self, k) for k in self.__dataclass_fields__}
+        d.update(changes)
+        return CompensationFilter(**d)
+
+    # ------------------------------------------------------------- evaluation
+    def frf_at(self, f_hz) -> np.ndarray:
+        """H interpolated onto ``f_hz`` (log magnitude and unwrapped phase, so a delay's
+        phase slope is kept); H(0) = H at the first line's magnitude, zero phase."""
+        f = np.asarray(f_hz, dtype=float)
+        mag = np.log(np.maximum(np.abs(self.response), 1e-300))
+        ph = np.unwrap(np.angle(self.response))
+        fl = np.r_[0.0, self.frequency_hz] if self.frequency_hz[0] > 0 else self.frequency_hz
+        ml = np.r_[mag[0], mag] if self.frequency_hz[0] > 0 else mag
+        pl = np.r_[0.0, ph] if self.frequency_hz[0] > 0 else ph
+        return np.exp(np.interp(f, fl, ml)) * np.exp(1j * np.interp(f, fl, pl))
+
+    def window(self, f_hz) -> tuple[np.ndarray, np.ndarray]:
+        """(w_in, w_low): weight of the inverse and of the unit pass-through per line."""
+        f = np.asarray(f_hz, dtype=float)
+        lo, hi = self.band
+        w_hi = 1.0 - _cosine_step(np.log2(np.maximum(f, 1e-12) / hi) / self.rolloff)
+        if lo > 0:
+            w_lo = _cosine_step(
+                np.log2(np.maximum(f, 1e-12) / (lo / 2**self.rolloff)) / self.rolloff
+            )
+        else:
+            w_lo = np.ones_like(f)
+        return w_hi * w_lo, 1.0 - w_lo
+
+    def gain(self, f_hz) -> np.ndarray:
+        """L on ``f_hz``: the regularized, gain-limited inverse inside the band, smoothly
+        blended to 1 below it and to 0 above it."""
+        f = np.asarray(f_hz, dtype=float)
+        w_in, w_low = self.window(f)
+        L = regularized_inverse(self.frf_at(f), self.lam, self.gain_limit)
+        return w_in * L + w_low
+
+    def apply(self, signal, fs: float, *, pad: float = 2.0, taper: float = 0.1) -> np.ndarray:
+        """Filter a time history by L (FFT domain) and return the drive, same length.
+
+        Zero padding of ``pad`` s on both sides keeps the inverse's lead (non-causal part)
+        and its ringing out of the wrapped-around ends; a ``taper`` s cosine at both ends
+        of the result makes the drive start and end at rest.
+        """
+        return _filter(signal, fs, self.gain, pad=pad, taper=taper)
+
+
+def _filter(x, fs: float, gain: Callable, *, pad: float, taper: float) -> np.ndarray:
+    x = np.asarray(x, dtype=float)
+    if x.ndim != 1 or x.size < 4 or not np.all(np.isfinite(x)):
+        raise CompensationError("signal must be a finite 1-D sequence of ≥ 4 samples")
+    n = x.size
+    npad = int(round(pad * fs))
+    nfft = 1 << int(math.ceil(math.log2(n + 2 * npad)))
+    buf = np.zeros(nfft)
+    buf[npad : npad + n] = x
+    f = np.fft.rfftfreq(nfft, 1.0 / fs)
+    y = np.fft.irfft(np.fft.rfft(buf) * gain(f), nfft)[npad : npad + n]
+    m = min(int(round(taper * fs)), n // 4)
+    if m > 1:
+        w = 0.5 - 0.5 * np.cos(np.pi * np.arange(m) / m)
+        y[:m] *= w
+        y[n - m :] *= w[::-1]
+    return y
+
+
+# ------------------------------------------------------------------ drive check
+@dataclass
+class DriveCheck:
+    """Predicted peaks of a drive and the fraction of each limit they use.
+
+    ``peaks`` maps limit → (value, time s, bound); ``used`` maps limit → value/bound;
+    ``predicted_with`` is ``"nonlinear plant"`` or ``"linear model"``; ``warnings`` lists
+    what was clipped.
+    """
+
+    peaks: dict
+    used: dict
+    predicted_with: str
+    saturation_s: float = 0.0
+    warnings: list = field(default_factory=list)
+
+    def as_dict(self) -> dict:
+        return {
+            "predicted_with": self.predicted_with,
+            "saturation_s": self.saturation_s,
+            "used": dict(self.used),
+            "peaks": {
+                k: {"value": v, "time_s": t, "bound": b} for k, (v, t, b) in self.peaks.items()
+            },
+            "warnings": list(self.warnings),
+        }
+
+
+_UNITS = {"opening": "of full opening", "stroke": "m", "velocity": "m/s", "acceleration": "m/s^2"}
+
+
+def _predict(p: SystemParameters, drive: np.ndarray, fs: float, effects) -> tuple[dict, str]:
+    """Predicted table displacement, acceleration and valve opening of a drive."""
+    try:
+        from sim_backend.plant import PlantEffects, simulate_closed_loop
+    except ImportError:  # hardware install without the simulator: the linear model
+        from stsi_hil import model
+
+        pd = p.with_(loop_rate=fs)
+        out = {}
+        for key, name in (
+            ("table_displacement", "table_displacement"),
+            ("table_acceleration", "table_acceleration"),
+            ("spool", "spool"),
+        ):
+            out[key] = _filter(
+                drive,
+                fs,
+                lambda f, n=name: model.frf(pd, np.maximum(f, 1e-3), n).response,
+                pad=1.0,
+                taper=0.0,
+            )
+        out["command"] = _filter(
+            drive,
+            fs,
+            lambda f: (
+                model.frf(pd, np.maximum(f, 1e-3), "valve_command").response
+                / p.volts_per_full_opening
+            ),
+            pad=1.0,
+            taper=0.0,
+        )
+        return out, "linear model"
+    eff = effects if effects is not None else PlantEffects.typical(p)
+    # the check must see the unclipped demand on the valve: predict with saturation on
+    # (the real valve clips) and report the command the controller asked for
+    res = simulate_closed_loop(p.with_(loop_rate=fs), drive, effects=eff, seed=0)
+    return res, "nonlinear plant"
+
+
+def check_drive(
+    drive,
+    p: SystemParameters,
+    fs: float,
+    *,
+    limits=None,
+    effects=None,
+    clip: bool = False,
+    margin: float = 1.0,
+    where: str = "drive",
+) -> tuple[np.ndarray, DriveCheck]:
+    """Check a drive before it runs; refuse it or (``clip=True``) clip it, with a warning.
+
+    Checked: the drive itself against stroke, velocity and acceleration
+    (:func:`stsi_hil.safety.preflight`), and the table's predicted response (nonlinear
+    plant when ``sim_backend`` is importable, else the linear model): valve opening
+    (|command| ≥ max opening = flow demand at or beyond rated flow), stroke, velocity and
+    acceleration.
+
+    Parameters
+    ----------
+    drive : array_like
+        Drive (m) at ``fs``.
+    p : SystemParameters
+    fs : float
+        Loop rate (Hz).
+    limits : stsi_hil.safety.Limits, optional
+        Default: the table's.
+    effects : sim_backend.plant.PlantEffects, optional
+        Plant effects of the prediction; default ``PlantEffects.typical(p)``.
+    clip : bool
+        Clip instead of refusing: the drive is limited to the stroke, and valve, velocity
+        and acceleration exceedances become warnings (the valve saturates physically; the
+        run's saturation-time and limit trips still guard it).
+    margin : float
+        Refuse above ``margin`` × each limit (≤ 1 keeps a reserve).
+
+    Returns
+    -------
+    (numpy.ndarray, DriveCheck)
+        The drive (clipped if asked) and what the check predicted.
+
+    Raises
+    ------
+    DriveRefused
+        Naming the limit, the time and the value.
+    """
+    from stsi_hil.safety import Limits
+
+    d = np.asarray(drive, dtype=float).copy()
+    if d.ndim != 1 or d.size < 4 or not np.all(np.isfinite(d)):
+        raise CompensationError(f"{where}: drive must be a finite 1-D sequence")
+    lim = limits or Limits.for_table(p)
+    msgs: list[str] = []
+    if clip and math.isfinite(lim.stroke) and np.max(np.abs(d)) > margin * lim.stroke:
+        i = int(np.argmax(np.abs(d)))
+        msgs.append(
+            f"{where}: drive clipped to the stroke ±{margin * lim.stroke:.4g} m "
+            f"(peak {abs(d[i]):.4g} m at t = {i / fs:.3f} s)"
+        )
+        d = np.clip(d, -margin * lim.stroke, margin * lim.stroke)
+    res, how = _predict(p, d, fs, effects)
+    x = np.asarray(res["table_displacement"])
+    v = np.gradient(x, 1.0 / fs)
+    a = np.asarray(res["table_acceleration"])
+    u = np.asarray(res["command"])
+    max_open = p.limits.get("max_opening", 1.0)
+    sat = res.get("saturated")
+    sat = np.abs(u) >= max_open if sat is None else np.asarray(sat, dtype=bool)
+    dv = np.gradient(d, 1.0 / fs)
+    da = np.gradient(dv, 1.0 / fs)
+    peaks, used = {}, {}
+    for name, sig, bound in (
+        ("opening", u, max_open),
+        ("stroke", np.maximum(np.abs(x), np.abs(d)), lim.stroke),
+        ("velocity", np.maximum(np.abs(v), np.abs(dv)), lim.velocity),
+        ("acceleration", np.maximum(np.abs(a), np.abs(da)), lim.acceleration),
+    ):
+        i = int(np.argmax(np.abs(sig)))
+        val = float(abs(sig[i]))
+        peaks[name] = (val, i / fs, float(bound))
+        used[name] = val / bound if math.isfinite(bound) else 0.0
+    chk = DriveCheck(peaks, used, how, float(np.count_nonzero(sat) / fs))
+    over = []  # (time of first exceedance, limit, peak value, peak time, bound)
+    for name, sig in (
+        ("opening", np.abs(u)),
+        ("stroke", np.maximum(np.abs(x), np.abs(d))),
+        ("velocity", np.maximum(np.abs(v), np.abs(dv))),
+        ("acceleration", np.maximum(np.abs(a), np.abs(da))),
+    ):
+        val, t_pk, bound = peaks[name]
+        if math.isfinite(bound) and val > margin * bound:
+            first = int(np.argmax(sig > margin * bound))
+            over.append((first / fs, name, val, t_pk, margin * bound))
+    over.sort()
+    for j, (t1, name, val, t_pk, bound) in enumerate(over):
+        what = "valve opening (flow demand vs rated flow)" if name == "opening" else name
+        also = [o[1] for o in over if o[1] != name]
+        msg = (
+            f"{where}: predicted {what} exceeds the limit at t = {t1:.3f} s "
+            f"({val:.4g} {_UNITS[name]} > {bound:.4g} {_UNITS[name]} at its peak, "
+            f"t = {t_pk:.3f} s; {how})"
+            + (f"; also over: {', '.join(also)}" if also and j == 0 else "")
+        )
+        if not clip:
+            raise DriveRefused(msg, limit=name, time=t1, value=val, bound=bound)
+        msgs.append(msg + "; running it clipped as asked")
+    for m in msgs:
+        warnings.warn(m, DriveWarning, stacklevel=2)
+    chk.warnings = msgs
+    return d, chk
+
+
+# ------------------------------------------------------------------ metrics
+def _nrms(err: np.ndarray, ref: np.ndarray) -> float:
+    r = float(np.sqrt(np.mean(ref**2)))
+    return float(np.sqrt(np.mean(err**2)) / r) if r > 0 else math.inf
+
+
+def _delay(target: np.ndarray, y: np.ndarray, fs: float, max_lag: float = 0.5) -> float:
+    """Lag (s) maximizing the cross-correlation; > 0 when the response lags the target."""
+    n = target.size
+    nfft = 1 << int(math.ceil(math.log2(2 * n)))
+    c = np.fft.irfft(np.conj(np.fft.rfft(target, nfft)) * np.fft.rfft(y, nfft), nfft)
+    m = min(int(max_lag * fs), n - 1)
+    lags = np.r_[np.arange(0, m + 1), np.arange(-m, 0)]
+    vals = np.r_[c[: m + 1], c[nfft - m :]]
+    return float(lags[int(np.argmax(vals))] / fs)
+
+
+def metrics(target, response: dict, fs: float, *, band: tuple[float, float] = (0.1, 30.0)) -> dict:
+    """Per-iteration figures of merit.
+
+    Returns
+    -------
+    dict
+        ``nrms_displacement``, ``nrms_acceleration`` (rms error / rms target, the target
+        acceleration being the twice-differentiated target displacement), ``peak_error``
+        (m), ``delay_s`` (cross-correlation lag, > 0 = response late), ``spectrum_ratio``
+        (rms spectrum of the response over the target's, within ``band``), ``saturation_s``
+        (s of valve saturation).
+    """
+    t = np.asarray(target, dtype=float)
+    y = np.asarray(response["table_displacement"], dtype=float)[: t.size]
+    a = np.asarray(response["table_acceleration"], dtype=float)[: t.size]
+    at = np.gradient(np.gradient(t, 1 / fs), 1 / fs)
+    f = np.fft.rfftfreq(t.size, 1 / fs)
+    m = (f >= band[0]) & (f <= band[1])
+    T, Y = np.fft.rfft(t)[m], np.fft.rfft(y)[m]
+    sat = response.get("saturated")
+    if sat is None:
+        sat = np.zeros(t.size, bool)
+    return {
+        "nrms_displacement": _nrms(t - y, t),
+        "nrms_acceleration": _nrms(at - a, at),
+        "peak_error": float(np.max(np.abs(t - y))),
+        "delay_s": _delay(t, y, fs),
+        "spectrum_ratio": float(np.sqrt(np.sum(np.abs(Y) ** 2) / np.sum(np.abs(T) ** 2))),
+        "saturation_s": float(np.count_nonzero(np.asarray(sat)[: t.size]) / fs),
+    }
+
+
+# ------------------------------------------------------------------ iteration
+@dataclass
+class IterationResult:
+    """What :func:`iterate` did.
+
+    Attributes
+    ----------
+    drive : numpy.ndarray
+        The best drive found (lowest displacement NRMS among those run), m.
+    history : list of dict
+        One entry per run: ``iteration`` (0 = initial drive), the :func:`metrics`, the
+        drive's ``peak_drive`` (m) and its ``check``.
+    responses : list of dict
+        The response of each run (for plots).
+    drives : list of numpy.ndarray
+    stop_reason : str
+        ``target_error``, ``diverging``, ``limits`` or ``iterations``.
+    filter : CompensationFilter
+        The filter in use at the end (re-identified if asked).
+    """
+
+    drive: np.ndarray
+    history: list
+    responses: list
+    drives: list
+    stop_reason: str
+    stop_detail: str
+    filter: CompensationFilter
+    best_iteration: int
+
+
+def iterate(
+    target,
+    filt: CompensationFilter,
+    runner: Runner,
+    *,
+    params: SystemParameters,
+    fs: float,
+    iterations: int = 5,
+    alpha: float = 0.5,
+    initial: str = "inverse",
+    target_error: float = 0.02,
+    divergence_factor: float = 1.2,
+    limit_use: float = 0.95,
+    limits=None,
+    effects=None,
+    clip: bool = False,
+    reidentify: bool = False,
+    min_coherence: float = 0.9,
+    keep_responses: bool = True,
+) -> IterationResult:
+    """Drive iteration d_{k+1} = d_k + α·L·(t − y_k) with a stop rule.
+
+    Parameters
+    ----------
+    target : array_like
+        Target table displacement (m) at ``fs``.
+    filt : CompensationFilter
+        L.
+    runner : callable
+        ``runner(drive) -> response`` (:func:`plant_runner`, :func:`device_runner`).
+    params : SystemParameters
+        The table (limits, valve) for the drive checks.
+    iterations : int
+        Most updates after the initial run (runs = iterations + 1).
+    alpha : float
+        Iteration gain α (0 < α ≤ 1 usually; > 2/max(H·L) diverges).
+    initial : {"inverse", "reference"}
+        First drive: L·t (one-shot pre-amplification) or t itself.
+    target_error : float
+        Stop when the displacement NRMS error is at or below this.
+    divergence_factor : float
+        Stop as diverging when the NRMS error exceeds this × the best so far (or is not
+        finite); the best drive is kept.
+    limit_use : float
+        Stop when the next drive would use more than this fraction of a limit (it is not
+        run); the check refuses above 1.
+    clip : bool
+        Clip over-limit drives instead of stopping (warning).
+    reidentify : bool
+        After each run, re-estimate H from (drive, response) by Welch's H1 and use it on
+        the lines whose coherence is ≥ ``min_coherence``.
+
+    Returns
+    -------
+    IterationResult
+    """
+    t = np.asarray(target, dtype=float)
+    if not 0 < alpha:
+        raise CompensationError(f"alpha {alpha:g}: must be > 0")
+    if iterations < 0:
+        raise CompensationError(f"iterations {iterations}: must be ≥ 0")
+    if initial not in ("inverse", "reference"):
+        raise CompensationError(f"initial {initial!r}: 'inverse' or 'reference'")
+    d = filt.apply(t, fs) if initial == "inverse" else t.copy()
+    history, responses, drives = [], [], []
+    best, best_k, best_d = math.inf, 0, d
+    stop, detail = "iterations", f"{iterations} iterations done"
+    try:
+        d, chk = check_drive(
+            d, params, fs, limits=limits, effects=effects, clip=clip, where="initial drive"
+        )
+    except DriveRefused as err:
+        raise DriveRefused(
+            f"{err} — lower the target or the gain limit",
+            limit=err.limit,
+            time=err.time,
+            value=err.value,
+            bound=err.bound,
+        ) from None
+    k = 0
+    while True:
+        resp = runner(d)
+        met = metrics(t, resp, fs, band=filt.band)
+        entry = {
+            "iteration": k,
+            **met,
+            "peak_drive": float(np.max(np.abs(d))),
+            "check": chk.as_dict(),
+        }
+        history.append(entry)
+        drives.append(d)
+        if keep_responses:
+            responses.append(resp)
+        e = met["nrms_displacement"]
+        if e < best:
+            best, best_k, best_d = e, k, d
+        if not math.isfinite(e) or e > divergence_factor * best:
+            stop, detail = (
+                "diverging",
+                (
+                    f"NRMS error {e:.3g} at iteration {k} > {divergence_factor:g} × best {best:.3g} "
+                    f"(iteration {best_k}); reduce alpha"
+                ),
+            )
+            break
+        if e <= target_error:
+            stop, detail = "target_error", f"NRMS error {e:.3g} ≤ {target_error:g}"
+            break
+        if k >= iterations:
+            break
+        if reidentify:
+            filt = _reidentify(filt, d, resp, fs, min_coherence)
+        y = np.asarray(resp["table_displacement"], dtype=float)[: t.size]
+        d_next = d + alpha * filt.apply(t - y, fs, taper=0.0)
+        try:
+            d_next, chk = check_drive(
+                d_next,
+                params,
+                fs,
+                limits=limits,
+                effects=effects,
+                clip=clip,
+                margin=limit_use if not clip else 1.0,
+                where=f"drive {k + 1}",
+            )
+        except DriveRefused as err:
+            stop, detail = "limits", str(err)
+            break
+        d = d_next
+        k += 1
+    return IterationResult(best_d, history, responses, drives, stop, detail, filt, best_k)
+
+
+def _reidentify(filt: CompensationFilter, d, resp, fs: float, min_coherence: float):
+    """Replace H by the run's own estimate where its coherence is good."""
+    from stsi_hil.measure import welch_frf
+
+    y = np.asarray(resp["table_displacement"], dtype=float)[: len(d)]
+    nper = int(min(len(d) // 2, 8 * fs))  # long segments: H varies fast near resonances
+    if nper < 64:
+        return filt
+    est = welch_frf(d, y, fs, nperseg=nper, fmin=0.05, fmax=filt.band[1])
+    good = est.coherence >= min_coherence
+    if np.count_nonzero(good) < 4:
+        return filt
+    H = filt.frf_at(filt.frequency_hz)
+    Hn = np.interp(
+        filt.frequency_hz, est.frequency_hz[good], est.response[good].real
+    ) + 1j * np.interp(filt.frequency_hz, est.frequency_hz[good], est.response[good].imag)
+    inside = (filt.frequency_hz >= est.frequency_hz[good][0]) & (
+        filt.frequency_hz <= est.frequency_hz[good][-1]
+    )
+    H = np.where(inside, Hn, H)
+    src = filt.source if filt.source.endswith("re-identified") else filt.source + ", re-identified"
+    return filt.with_(response=H, source=src)
+
+
+# ------------------------------------------------------------------ runners
+def plant_runner(
+    p: SystemParameters, *, fs: float | None = None, effects=None, seed: int | None = 0
+) -> Runner:
+    """Runner on the offline closed loop (:func:`sim_backend.plant.simulate_closed_loop`)."""
+    from sim_backend.plant import simulate_closed_loop
+
+    fs = float(fs or p.loop_rate or 1000.0)
+    pd = p.with_(loop_rate=fs)
+
+    def run(drive: np.ndarray) -> dict:
+        return simulate_closed_loop(pd, drive, effects=effects, seed=seed)
+
+    return run
+
+
+def device_runner(
+    device, p: SystemParameters, profile, *, run_dir: str | Path, stem: str = "compensate"
+) -> Runner:
+    """Runner on a device through :class:`stsi_hil.controller.Controller`.
+
+    Each call runs the drive (``reference=drive``) to a new run log in ``run_dir`` and
+    returns the running part of it, displacement about where the table stood.
+
+    Raises
+    ------
+    CompensationError
+        If the run does not complete (trip or abort), naming the trips and the run log.
+    """
+    from stsi_hil.controller import Controller
+    from stsi_hil.runlog import read_run
+
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    count = [0]
+
+    def run(drive: np.ndarray) -> dict:
+        path = run_dir / f"{stem}-{count[0]:02d}.h5"
+        count[0] += 1
+        if path.exists():
+            path.unlink()
+        c = Controller(
+            device,
+            p,
+            profile,
+            run_path=path,
+            reference=drive,
+            reference_meta={"kind": "compensation drive"},
+        )
+        res = c.run()
+        if res.state != "COMPLETE":
+            raise CompensationError(
+                f"{path}: drive run {res.state}: {'; '.join(res.trips) or 'no trip'}"
+            )
+        rec = read_run(path)
+        ch = rec.channels
+        running = np.flatnonzero(ch["state"] == 2.0)
+        i0, n = int(running[0]), len(drive)
+        x_offset = float(ch["reference"][i0] - drive[0])
+        sl = slice(i0, i0 + n)
+        u = np.asarray(ch["command"][sl])
+        return {
+            "time": np.arange(n) / rec.fs,
+            "table_displacement": np.asarray(ch["table_displacement"][sl]) - x_offset,
+            "table_acceleration": np.asarray(ch["table_acceleration"][sl]),
+            "command": u,
+            "saturated": np.abs(u) >= p.limits.get("max_opening", 1.0) * (1 - 1e-9),
+            "run_file": str(path),
+        }
+
+    return run
