@@ -5,8 +5,9 @@
    (two frames: CRC check + unpack) timed on its own.
 2. A 30 s real-time run at 1 kHz against the simulated device (host-paced deadline
    scheduler): share of cycles that start within 100 µs of their deadline (target ≥ 99.5 %
-   on a 2-core machine), lateness p99, overruns, worst stall — beside the same figures for a
-   bare ``time.sleep``-paced loop measured in the same run.
+   on a 2-core machine), lateness p99, overruns, worst stall — with the device as its own
+   process on a pty (as hardware: no shared interpreter) and in-process on the virtual bus,
+   beside the same figures for a bare ``time.sleep``-paced loop measured in the same run.
 
 Run: python benchmarks/bench_controller.py [--seconds 30] [--rt-priority N]
 """
@@ -61,15 +62,58 @@ def decode_cost(n: int = 20000) -> float:
     return (time.perf_counter() - t0) / n * 1e6
 
 
+class DeviceProcess:
+    """``stsi sim`` on a pseudo-terminal in its own process, as a real servo controller would
+    be: it shares no interpreter (and no GIL) with the loop."""
+
+    def __init__(self):
+        import re
+        import subprocess
+        import sys
+
+        self.proc = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "stsi_hil.cli",
+                "sim",
+                "--bus",
+                "serial:pty",
+                "--table",
+                "nbut",
+                "--specimen",
+                "nbut-sdof",
+            ],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+        line = self.proc.stdout.readline()
+        m = re.search(r"on (serial:\S+)", line)
+        if not m:
+            self.proc.kill()
+            raise RuntimeError(f"stsi sim did not start: {line!r}")
+        self.url = m.group(1)
+
+    def close(self):
+        self.proc.terminate()
+        self.proc.wait(timeout=10)
+
+
 def controller_run(
-    seconds: float, *, realtime: bool, rt_priority: int | None, folder: Path
+    seconds: float,
+    *,
+    realtime: bool,
+    rt_priority: int | None,
+    folder: Path,
+    url: str = "sim:nbut?specimen=nbut-sdof",
 ) -> dict:
     from drivers.registry import open_device
     from stsi_hil.controller import Controller
     from stsi_hil.profiles import load_system
     from stsi_hil.testprofile import load_test_profile
 
-    prof = folder / f"bench-{'rt' if realtime else 'ls'}.toml"
+    prof = folder / f"bench-{len(list(folder.glob('*.toml')))}.toml"
     prof.write_text(f"""
 [test]
 kind = "random"
@@ -82,7 +126,7 @@ duration = {{ value = {seconds}, unit = "s" }}
 loop_rate = {{ value = 1000, unit = "Hz" }}
 """)
     p = load_system("nbut", "nbut-sdof")
-    with open_device("sim:nbut?specimen=nbut-sdof") as dev:
+    with open_device(url) as dev:
         c = Controller(
             dev,
             p,
@@ -119,27 +163,38 @@ def main() -> int:
         print(
             f"  lockstep throughput incl. simulated device and plant: {ls['cycles'] / ls['wall_s']:.0f} cycles/s"
         )
-        rt = controller_run(
+        base = sleep_paced_loop(args.seconds, 1e-3)
+        rt_in = controller_run(
             args.seconds, realtime=True, rt_priority=args.rt_priority, folder=folder
         )
-        base = sleep_paced_loop(args.seconds, 1e-3)
-    print(f"\nreal time, 1 kHz, {args.seconds:g} s against the simulated device ({rt['state']}):")
-    print(f"  {'':28s}{'controller':>14s}{'bare sleep loop':>18s}")
+        dev = DeviceProcess()
+        try:
+            rt = controller_run(
+                args.seconds,
+                realtime=True,
+                rt_priority=args.rt_priority,
+                folder=folder,
+                url=dev.url,
+            )
+        finally:
+            dev.close()
+    print(f"\nreal time, 1 kHz, {args.seconds:g} s each ({rt['state']}, {rt_in['state']}):")
+    print(f"  {'':24s}{'device process':>16s}{'device in-process':>19s}{'bare sleep loop':>17s}")
+
+    def stall(d):
+        return d["late_max_us"] / 1e3 if "late_max_us" in d else d["worst_stall_ms"]
+
     rows = [
-        (
-            "cycles within 100 µs",
-            f"{100 * rt['within_100us']:.2f} %",
-            f"{100 * base['within_100us']:.2f} %",
-        ),
-        ("lateness p50", f"{rt['late_p50_us']:.0f} µs", f"{base['late_p50_us']:.0f} µs"),
-        ("lateness p99 (jitter)", f"{rt['late_p99_us']:.0f} µs", f"{base['late_p99_us']:.0f} µs"),
-        ("worst stall", f"{rt['late_max_us'] / 1e3:.2f} ms", f"{base['worst_stall_ms']:.2f} ms"),
-        ("overruns (> 1 period)", f"{rt['overruns']}", f"{base['overruns']}"),
+        ("cycles within 100 µs", *(f"{100 * d['within_100us']:.2f} %" for d in (rt, rt_in, base))),
+        ("lateness p50", *(f"{d['late_p50_us']:.0f} µs" for d in (rt, rt_in, base))),
+        ("lateness p99 (jitter)", *(f"{d['late_p99_us']:.0f} µs" for d in (rt, rt_in, base))),
+        ("worst stall", *(f"{stall(d):.2f} ms" for d in (rt, rt_in, base))),
+        ("overruns (> 1 period)", *(f"{d['overruns']}" for d in (rt, rt_in, base))),
     ]
-    for name, a, b in rows:
-        print(f"  {name:28s}{a:>14s}{b:>18s}")
+    for name, a, b, c in rows:
+        print(f"  {name:24s}{a:>16s}{b:>19s}{c:>17s}")
     target = rt["within_100us"] >= 0.995
-    print(f"  target ≥ 99.5 % within 100 µs: {'MET' if target else 'NOT MET'}")
+    print(f"  target ≥ 99.5 % within 100 µs (device process): {'MET' if target else 'NOT MET'}")
     print(f"  OS: {rt.get('scheduler')}; affinity {rt.get('cpu_affinity')}; gc {rt.get('gc')}")
     return 0
 
