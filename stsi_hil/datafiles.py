@@ -145,7 +145,9 @@ class DataConfig:
             )
         s = specimen if specimen is not None else self.specimen
         p = load_system(t, s, list(self.overrides) + list(overrides or ()))
-        changes = {k: v for k, v in self.si.items() if k in ("Gp", "CF", "loop_rate", "computation_delay")}
+        changes = {
+            k: v for k, v in self.si.items() if k in ("Gp", "CF", "loop_rate", "computation_delay")
+        }
         return p.with_(**changes) if changes else p
 
 
@@ -233,7 +235,9 @@ def line_correlation(window: str = "hann", *, nperseg: int = 1024) -> float:
     except ValueError as err:
         raise InputDataError(f"unknown window {window!r}: {err}") from None
     n = np.arange(nperseg)
-    rho = [abs(np.sum(w * np.exp(-2j * np.pi * lag * n / nperseg))) / w.sum() for lag in range(1, 9)]
+    rho = [
+        abs(np.sum(w * np.exp(-2j * np.pi * lag * n / nperseg))) / w.sum() for lag in range(1, 9)
+    ]
     return float(1.0 + 2.0 * np.sum(np.square(rho)))
 
 
@@ -244,7 +248,9 @@ def _parse_unit_dim(src: str, where: str, unit: str):
         raise InputDataError(f"{src}: {where}: unknown unit {unit!r} ({err})") from None
 
 
-def _quantity(src: str, where: str, text: str, dim: tuple, *, default_unit: str | None = None) -> float:
+def _quantity(
+    src: str, where: str, text: str, dim: tuple, *, default_unit: str | None = None
+) -> float:
     m = _QTY.match(text)
     if not m:
         raise InputDataError(f"{src}: {where}: {text!r} is not a number with a unit")
@@ -258,7 +264,9 @@ def _quantity(src: str, where: str, text: str, dim: tuple, *, default_unit: str 
         return value
     u = _parse_unit_dim(src, where, unit)
     if tuple(u.dim) != tuple(dim):
-        raise InputDataError(f"{src}: {where}: unit {unit!r} does not fit (expected {_dim_text(dim)})")
+        raise InputDataError(
+            f"{src}: {where}: unit {unit!r} does not fit (expected {_dim_text(dim)})"
+        )
     return value * u.scale
 
 
@@ -412,7 +420,9 @@ def read_time_history_csv(path: str | Path) -> TimeHistory:
     meta, sets, (hline, cells), rows, rownum = _split_csv(_read_lines(path), src)
     cols = _parse_header(src, hline, cells)
     if cols and cols[0][0] == "frequency":
-        raise InputDataError(f"{src}: this is an FRF table (first column 'frequency'), not a time history")
+        raise InputDataError(
+            f"{src}: this is an FRF table (first column 'frequency'), not a time history"
+        )
     for j, (name, unit) in enumerate(cols, start=1):
         if name.startswith("x_"):
             continue
@@ -422,7 +432,9 @@ def read_time_history_csv(path: str | Path) -> TimeHistory:
                 f"(known: {', '.join(CHANNELS)}; prefix extra channels with 'x_')"
             )
         if unit is None or unit == "":
-            raise InputDataError(f"{src}: line {hline}, column {j} ({name}): no unit (write '{name} [unit]')")
+            raise InputDataError(
+                f"{src}: line {hline}, column {j} ({name}): no unit (write '{name} [unit]')"
+            )
     names = [c[0] for c in cols]
     for req in _REQUIRED:
         if req not in names:
@@ -473,12 +485,16 @@ def read_time_history_csv(path: str | Path) -> TimeHistory:
         fs = fs_meta
         channels["time"] = np.arange(len(rows)) / fs
     else:
-        raise InputDataError(f"{src}: no sample rate: give a 'time [s]' column or a '# fs: ... Hz' line")
+        raise InputDataError(
+            f"{src}: no sample rate: give a 'time [s]' column or a '# fs: ... Hz' line"
+        )
     if "period" in meta:
         per = _quantity(src, "# period", meta["period"], DIMENSIONS["time"], default_unit="s")
         n = per * fs
         if per <= 0 or abs(n - round(n)) > 1e-6 * n:
-            raise InputDataError(f"{src}: # period: {meta['period']} is not a whole number of samples")
+            raise InputDataError(
+                f"{src}: # period: {meta['period']} is not a whole number of samples"
+            )
     return TimeHistory(src, float(fs), channels, _config(path, meta, sets), meta)
 
 
@@ -499,9 +515,16 @@ def write_time_history_csv(
         names.remove("time")
         names.insert(0, "time")
     si = {
-        "time": "s", "reference": "m", "table_displacement": "m", "table_acceleration": "m/s^2",
-        "valve_command": "V", "command": "1", "spool": "1", "load_pressure": "Pa",
-        "specimen_relative": "m", "specimen_acceleration": "m/s^2",
+        "time": "s",
+        "reference": "m",
+        "table_displacement": "m",
+        "table_acceleration": "m/s^2",
+        "valve_command": "V",
+        "command": "1",
+        "spool": "1",
+        "load_pressure": "Pa",
+        "specimen_relative": "m",
+        "specimen_acceleration": "m/s^2",
     }
     scale = []
     header = []
@@ -621,7 +644,9 @@ def read_frf_csv(path: str | Path) -> FRFData:
         try:
             n_avg = int(meta["n_averages"])
         except ValueError:
-            raise InputDataError(f"{src}: # n_averages: {meta['n_averages']!r} is not an integer") from None
+            raise InputDataError(
+                f"{src}: # n_averages: {meta['n_averages']!r} is not an integer"
+            ) from None
         if n_avg < 1:
             raise InputDataError(f"{src}: # n_averages: must be at least 1")
     if "random_error" in names:
@@ -664,8 +689,11 @@ def write_frf_csv(
         m.setdefault("n_averages", str(int(frf.n_averages)))
     hdim = FRF_OUTPUT_DIMENSIONS[output]
     hunit = {
-        (0, 0, 0, 0): "1", (-1, 0, 0, 0): "1/m", (-2, 1, -2, 0): "Pa/m",
-        (0, 0, -2, 0): "1/s^2", (-1, 0, 0, 1): "V/m",
+        (0, 0, 0, 0): "1",
+        (-1, 0, 0, 0): "1/m",
+        (-2, 1, -2, 0): "Pa/m",
+        (0, 0, -2, 0): "1/s^2",
+        (-1, 0, 0, 1): "V/m",
     }[hdim]
     cols = ["frequency [Hz]"]
     data = [frf.frequency_hz]
@@ -728,7 +756,9 @@ def read_uff58(path: str | Path) -> list[FRFData]:
     try:
         sets = pyuff.UFF(src).read_sets()
     except Exception as err:  # pyuff raises bare Exceptions of many kinds
-        raise InputDataError(f"{src}: not a readable UFF file ({type(err).__name__}: {err})") from None
+        raise InputDataError(
+            f"{src}: not a readable UFF file ({type(err).__name__}: {err})"
+        ) from None
     if isinstance(sets, dict):
         sets = [sets]
     recs = [s for s in sets if int(s.get("type", 0)) == 58]
@@ -750,7 +780,9 @@ def read_uff58(path: str | Path) -> list[FRFData]:
         keep = f > 0
         f, H = f[keep], H[keep]
         idf = _id_fields(r)
-        output = idf.get("output") or _UFF_OUTPUT.get(int(r.get("ordinate_spec_data_type", 8)), "table_displacement")
+        output = idf.get("output") or _UFF_OUTPUT.get(
+            int(r.get("ordinate_spec_data_type", 8)), "table_displacement"
+        )
         if output not in FRF_OUTPUT_DIMENSIONS:
             raise InputDataError(f"{where}: unknown output {output!r}")
         coh = None
@@ -768,7 +800,9 @@ def read_uff58(path: str | Path) -> list[FRFData]:
             try:
                 n_avg = int(idf["n_averages"])
             except ValueError:
-                raise InputDataError(f"{where}: n_averages={idf['n_averages']!r} is not an integer") from None
+                raise InputDataError(
+                    f"{where}: n_averages={idf['n_averages']!r} is not an integer"
+                ) from None
         if coh is None or n_avg < 1:
             raise InputDataError(
                 f"{where}: no noise information: add a coherence record (function type 6) "
@@ -807,27 +841,55 @@ def write_uff58(
         id4, id5 = text[:cut], text[cut + 1 : cut + 81]
     dtype = _UFF_TYPE.get(output, 0)
     common = dict(
-        binary=1 if binary else 0, id1="stsi-hil measured FRF", id2=output, id3="reference: table displacement",
-        id4=id4, id5=id5, rsp_node=1, rsp_dir=1, ref_node=1, ref_dir=1, abscissa_spacing=0,
-        abscissa_spec_data_type=18, abscissa_len_unit_exp=0, abscissa_force_unit_exp=0,
-        abscissa_temp_unit_exp=0, abscissa_axis_units_lab="Hz", ordinate_len_unit_exp=0,
-        ordinate_force_unit_exp=0, ordinate_temp_unit_exp=0, orddenom_spec_data_type=8,
-        orddenom_len_unit_exp=1, orddenom_force_unit_exp=0, orddenom_temp_unit_exp=0,
-        z_axis_spec_data_type=0, z_axis_len_unit_exp=0, z_axis_force_unit_exp=0,
-        z_axis_temp_unit_exp=0, z_axis_value=0.0,
+        binary=1 if binary else 0,
+        id1="stsi-hil measured FRF",
+        id2=output,
+        id3="reference: table displacement",
+        id4=id4,
+        id5=id5,
+        rsp_node=1,
+        rsp_dir=1,
+        ref_node=1,
+        ref_dir=1,
+        abscissa_spacing=0,
+        abscissa_spec_data_type=18,
+        abscissa_len_unit_exp=0,
+        abscissa_force_unit_exp=0,
+        abscissa_temp_unit_exp=0,
+        abscissa_axis_units_lab="Hz",
+        ordinate_len_unit_exp=0,
+        ordinate_force_unit_exp=0,
+        ordinate_temp_unit_exp=0,
+        orddenom_spec_data_type=8,
+        orddenom_len_unit_exp=1,
+        orddenom_force_unit_exp=0,
+        orddenom_temp_unit_exp=0,
+        z_axis_spec_data_type=0,
+        z_axis_len_unit_exp=0,
+        z_axis_force_unit_exp=0,
+        z_axis_temp_unit_exp=0,
+        z_axis_value=0.0,
         x=np.asarray(frf.frequency_hz, dtype=float),
     )
     recs = [
         pyuff.prepare_58(
-            func_type=4, ordinate_spec_data_type=dtype, ordinate_axis_units_lab="SI",
-            orddenom_axis_units_lab="m", data=np.asarray(frf.response, dtype=np.complex128), **common
+            func_type=4,
+            ordinate_spec_data_type=dtype,
+            ordinate_axis_units_lab="SI",
+            orddenom_axis_units_lab="m",
+            data=np.asarray(frf.response, dtype=np.complex128),
+            **common,
         )
     ]
     if frf.coherence is not None:
         recs.append(
             pyuff.prepare_58(
-                func_type=6, ordinate_spec_data_type=0, ordinate_axis_units_lab="1",
-                orddenom_axis_units_lab="1", data=np.asarray(frf.coherence, dtype=float), **common
+                func_type=6,
+                ordinate_spec_data_type=0,
+                ordinate_axis_units_lab="1",
+                orddenom_axis_units_lab="1",
+                data=np.asarray(frf.coherence, dtype=float),
+                **common,
             )
         )
     with atomic_path(path) as tmp:
@@ -856,7 +918,9 @@ def read_run_log(path: str | Path) -> TimeHistory:
     if "state" in ch:
         idx = np.nonzero(ch["state"] == float(State.RUNNING))[0]
         if idx.size < 16:
-            raise InputDataError(f"{path}: the run holds {idx.size} running cycles; too few to calibrate")
+            raise InputDataError(
+                f"{path}: the run holds {idx.size} running cycles; too few to calibrate"
+            )
         ch = {k: v[idx[0] : idx[-1] + 1] for k, v in ch.items()}
     out = {k: v for k, v in ch.items() if k in CHANNELS}
     if "valve" in ch:

@@ -45,6 +45,8 @@ __all__ = [
     "frf",
     "frf_batch",
     "loop_polynomials",
+    "loop_polynomials_from",
+    "polymul",
     "open_loop_frf",
     "dynamic_stiffness",
     "g_st",
@@ -77,7 +79,8 @@ def _p(*coeffs) -> np.ndarray:
     return np.stack(arrs, axis=-1)
 
 
-def _mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+def polymul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Product of batched polynomials (lowest power first, shape (P, n))."""
     a, b = np.atleast_2d(a), np.atleast_2d(b)
     P = max(a.shape[0], b.shape[0])
     out = np.zeros((P, a.shape[1] + b.shape[1] - 1))
@@ -148,11 +151,11 @@ class LoopPolynomials:
     @property
     def ol_num(self) -> np.ndarray:
         """Open loop L = x_t/e, numerator (without the delay)."""
-        return _scale(_mul(self.Vn, self.W), self.K0)
+        return _scale(polymul(self.Vn, self.W), self.K0)
 
     @property
     def ol_den(self) -> np.ndarray:
-        return _mul(self.Vd, self.Pq)
+        return polymul(self.Vd, self.Pq)
 
     @property
     def cl_den(self) -> np.ndarray:
@@ -194,8 +197,8 @@ def loop_polynomials(p: SystemParameters | dict) -> LoopPolynomials:
             mtot = float(p.Ms.sum())
             Mt = p.Mt + p.added_mass
             base = _p(p.Kt, p.Ct, Mt + mtot)
-            D = _add(_mul(base, N), -_shift(G, 4))
-            return _finish(
+            D = _add(polymul(base, N), -_shift(G, 4))
+            return loop_polynomials_from(
                 dict(
                     A=p.A,
                     Ka=p.Ka,
@@ -238,14 +241,16 @@ def loop_polynomials(p: SystemParameters | dict) -> LoopPolynomials:
     if "Mst" in q:
         Mst, Kst, Cst = q["Mst"], q["Kst"], q["Cst"]
         N = _p(Kst, Cst, Mst)
-        D = _add(_mul(_p(Kst + Kt, Cst + Ct, Mt), N), -_mul(_p(Kst, Cst), _p(Kst, Cst)))
+        D = _add(polymul(_p(Kst + Kt, Cst + Ct, Mt), N), -polymul(_p(Kst, Cst), _p(Kst, Cst)))
     else:
         N = _p(np.ones_like(Mt))
         D = _p(Kt, Ct, Mt)
-    return _finish(q, N, D)
+    return loop_polynomials_from(q, N, D)
 
 
-def _finish(q: dict, N: np.ndarray, D: np.ndarray) -> LoopPolynomials:
+def loop_polynomials_from(q: dict, N: np.ndarray, D: np.ndarray) -> LoopPolynomials:
+    """The loop polynomials for given specimen polynomials N and dynamic-stiffness numerator
+    D (Z = D/N), with the actuator, foundation and valve from the parameter dict ``q``."""
     g = lambda k, d=0.0: np.atleast_1d(np.asarray(q.get(k, d), dtype=float))  # noqa: E731
     A, Ka, Cl = g("A"), g("Ka"), g("Cl")
     act = _p(Cl, Ka)  # Ka·s + Cl
@@ -254,11 +259,11 @@ def _finish(q: dict, N: np.ndarray, D: np.ndarray) -> LoopPolynomials:
         if not np.all(Mf > 0):
             raise ModelError("a batch must have a foundation mass in every set or in none")
         Zf = _p(g("Kf"), g("Cf"), Mf)
-        W = _scale(_mul(N, Zf), A)
-        Pq = _add(_scale(_shift(_add(_mul(N, Zf), D)), A**2), _mul(_mul(act, D), Zf))
+        W = _scale(polymul(N, Zf), A)
+        Pq = _add(_scale(_shift(_add(polymul(N, Zf), D)), A**2), polymul(polymul(act, D), Zf))
     else:
         W = _scale(N, A)
-        Pq = _add(_scale(_shift(N), A**2), _mul(act, D))
+        Pq = _add(_scale(_shift(N), A**2), polymul(act, D))
     fn = g("valve_fn")
     if np.any(fn > 0):
         if not np.all(fn > 0):

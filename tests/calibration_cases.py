@@ -91,10 +91,15 @@ def truth(table: str, effect: str, value, *, seed: int):
         mm = value[0] * m
         w = 2 * np.pi * value[1]
         if p.n_dof:
-            p = p.with_(Ms=block_diag(p.Ms, [[mm]]), Ks=block_diag(p.Ks, [[mm * w * w]]),
-                        Cs=block_diag(p.Cs, [[2 * 0.02 * mm * w]]))
+            p = p.with_(
+                Ms=block_diag(p.Ms, [[mm]]),
+                Ks=block_diag(p.Ks, [[mm * w * w]]),
+                Cs=block_diag(p.Cs, [[2 * 0.02 * mm * w]]),
+            )
         else:
-            p = p.with_(Ms=np.array([[mm]]), Ks=np.array([[mm * w * w]]), Cs=np.array([[2 * 0.02 * mm * w]]))
+            p = p.with_(
+                Ms=np.array([[mm]]), Ks=np.array([[mm * w * w]]), Cs=np.array([[2 * 0.02 * mm * w]])
+            )
     elif effect == "sensor_filter":
         eff.update(sensor_filter_hz=value)
     elif effect == "leakage":
@@ -106,7 +111,9 @@ def truth(table: str, effect: str, value, *, seed: int):
     return nominal, p, PlantEffects(**eff), err
 
 
-def make_case(table: str, effect: str, magnitude: str, *, seed: int = 1, duration: float = 60.0) -> Case:
+def make_case(
+    table: str, effect: str, magnitude: str, *, seed: int = 1, duration: float = 60.0
+) -> Case:
     """Simulate the measured runs of one case."""
     tprof, sprof, rms, band = TABLES[table]
     value = MAGNITUDES[effect][magnitude]

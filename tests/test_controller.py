@@ -92,8 +92,13 @@ def test_valve_saturation_trips(tmp_path):
     # With P only the valve saturates at ~57 mm of error, beyond the default following-error
     # limit; to isolate the saturation interlock this run sets its limits explicitly.
     p = load_system("nbut", "nbut-sdof")
-    lim = Limits(stroke=0.125, velocity=math.inf, acceleration=math.inf, following_error=math.inf,
-                 saturation_time=0.05)
+    lim = Limits(
+        stroke=0.125,
+        velocity=math.inf,
+        acceleration=math.inf,
+        following_error=math.inf,
+        saturation_time=0.05,
+    )
     res, rec, _ = _run(tmp_path, _profile(tmp_path, _sine(2.9, 60.0)), limits=lim)
     assert res.state == "TRIPPED" and res.trips[0].startswith("valve_saturation"), res.trips
     assert np.max(np.abs(rec.channels["command"])) == pytest.approx(1.0)

@@ -62,7 +62,9 @@ def main() -> None:
     )
     # 2. FRF tables (CSV, both layouts) and UFF58: NBUT with the 6.5 t specimen
     p, out = _run("nbut", "nbut-sdof", 60.0, 0.003, (0.2, 30.0), seed=4)
-    m = welch_frf(out["reference"], out["table_displacement"], 1000.0, nperseg=4000, fmin=0.25, fmax=30.0)
+    m = welch_frf(
+        out["reference"], out["table_displacement"], 1000.0, nperseg=4000, fmin=0.25, fmax=30.0
+    )
     meta = {
         "description": "NBUT + 6.5 t / 7 Hz specimen, Welch H1, 4 s Hann segments, 50 % overlap",
         "table": "nbut",

@@ -11,7 +11,7 @@
    ΔBIC < −10 against the model without it, the F-test p-value below α/m (m candidates
    tried, Bonferroni), and — when the nominal model fails the adequacy test — the effect
    removes at least half of the excess χ² (a partial explanation is not named), and the
-   FRF error drops below 0.9 × its value without the effect. A
+   FRF error does not grow. A
    nonlinear candidate is named only with evidence of nonlinearity: FRFs that change
    with the level, or a distortion index above :data:`DISTORTION_LIMIT`. Otherwise the
    answer is "no missing effect found";
@@ -28,7 +28,15 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from stsi_hil.calibration.effects import LIBRARY, Effect, get_effect
-from stsi_hil.calibration.fit import FREE_SYMBOLS, FitResult, FreeSymbol, Problem, _Blk, parse_free, solve
+from stsi_hil.calibration.fit import (
+    FREE_SYMBOLS,
+    FitResult,
+    FreeSymbol,
+    Problem,
+    _Blk,
+    parse_free,
+    solve,
+)
 from stsi_hil.calibration.residual import (
     ALPHA,
     TestResult,
@@ -49,14 +57,15 @@ DISTORTION_LIMIT = 3.0
 BIC_MARGIN = 10.0
 #: Share of the excess χ² a candidate must explain when the nominal model is inadequate.
 MIN_EXPLAINED = 0.5
-#: A named candidate must bring the FRF error below this fraction of the error without it.
-MAX_ERROR_RATIO = 0.9
+#: A named candidate must not leave the FRF error above this fraction of the error without it.
+MAX_ERROR_RATIO = 1.01
 
 METRIC = (
-    "relative RMS complex error of the table-displacement FRF over all fitted lines, "
-    "sqrt(sum|H_model - H_measured|^2 / sum|H_measured|^2), at the model's best in this "
-    "metric (its free parameters refitted to minimize it); noise_floor is the same sum with "
-    "each line's standard deviation in place of the misfit"
+    "RMS over all fitted lines of the relative complex error of the table-displacement "
+    "FRF, sqrt(mean |H_model/H_measured - 1|^2) (log-magnitude and phase error combined), "
+    "at the model's best in this metric (its free parameters refitted to minimize it); "
+    "noise_floor is the same mean with each line's relative standard deviation in place "
+    "of the misfit"
 )
 
 
@@ -202,7 +211,9 @@ def _entries(problem: Problem, fit: FitResult, *, owner: str) -> dict:
             "unit": FREE_SYMBOLS.get(name, "") if own == "nominal" else units.get(name, ""),
             "std": v * s if math.isfinite(s) else None,
             "rel_std": s if math.isfinite(s) else None,
-            "interval_95": [v * math.exp(-1.96 * s), v * math.exp(1.96 * s)] if math.isfinite(s) else None,
+            "interval_95": [v * math.exp(-1.96 * s), v * math.exp(1.96 * s)]
+            if math.isfinite(s)
+            else None,
             "nominal": nominal,
             "identifiable": fit.identifiable(name),
             "flags": fit.flags.get(name, []),
@@ -225,20 +236,23 @@ def _best(problem: Problem, theta: np.ndarray, domain: str) -> tuple[Problem, np
     """
     if domain == "time" and any(r.time is None for r in problem.runs):
         return problem, theta
-    pm = Problem(problem.runs, problem.free, problem.effects, fixed_effects=problem.fixed_effects,
-                 domain=domain, weighting="metric")
+    pm = Problem(
+        problem.runs,
+        problem.free,
+        problem.effects,
+        fixed_effects=problem.fixed_effects,
+        domain=domain,
+        weighting="metric",
+    )
     fit = solve(pm, theta[None, :], n_local=1, max_nfev=40)
     return pm, fit.theta
 
 
 def _best_errors(problem: Problem, theta: np.ndarray) -> tuple[float, float | None]:
-    """(FRF error, time NRMSE), each at the model's best in that metric."""
+    """(FRF error, time NRMSE) at the model's best in the FRF metric."""
     pf, tf = _best(problem, theta, "frf")
     err, _ = _errors(pf, tf)
-    nt = None
-    if any(r.time is not None for r in problem.runs):
-        pt, tt = _best(problem, theta, "time")
-        nt, _ = _time_errors(pt, tt)
+    nt, _ = _time_errors(pf, tf)
     return err, nt
 
 
@@ -250,7 +264,15 @@ def _time_errors(problem: Problem, theta: np.ndarray):
             continue
         td = run.time
         f = td.f[td.excited]
-        blocks.append(_Blk(i, Block("table_displacement", f, np.zeros(f.size, complex), np.ones(f.size), 1.0, 40.0), slice(0, 0)))
+        blocks.append(
+            _Blk(
+                i,
+                Block(
+                    "table_displacement", f, np.zeros(f.size, complex), np.ones(f.size), 1.0, 40.0
+                ),
+                slice(0, 0),
+            )
+        )
         idx.append(i)
     if not blocks:
         return None, None
@@ -274,8 +296,19 @@ def _nonlinearity_evidence(runs: Sequence[Run]) -> dict:
 
 
 def _try(
-    runs, free, effects, fixed, prefix, base_fit: FitResult, base_test: TestResult, base_err: float,
-    domain, weighting, m: int, alpha, evidence
+    runs,
+    free,
+    effects,
+    fixed,
+    prefix,
+    base_fit: FitResult,
+    base_test: TestResult,
+    base_err: float,
+    domain,
+    weighting,
+    m: int,
+    alpha,
+    evidence,
 ) -> CandidateResult:
     eff = effects[-1]
     t0 = time.perf_counter()
@@ -307,9 +340,11 @@ def _try(
     if not p < alpha / m:
         why.append(f"F-test p = {p:.2g} not below α/m = {alpha / m:.2g}")
     if base_test.significant and (explained is None or explained < MIN_EXPLAINED):
-        why.append(f"explains {0 if explained is None else 100 * explained:.0f} % of the excess χ² (< {100 * MIN_EXPLAINED:.0f} %)")
-    if not err < MAX_ERROR_RATIO * base_err:
-        why.append(f"FRF error {err:.3g} not below {MAX_ERROR_RATIO:g} × {base_err:.3g}")
+        why.append(
+            f"explains {0 if explained is None else 100 * explained:.0f} % of the excess χ² (< {100 * MIN_EXPLAINED:.0f} %)"
+        )
+    if not err <= MAX_ERROR_RATIO * base_err:
+        why.append(f"FRF error {err:.3g} above {MAX_ERROR_RATIO:g} × {base_err:.3g}")
     if eff.nonlinear and not evidence["nonlinearity"]:
         why.append("no evidence of nonlinearity (no amplitude dependence, no distortion)")
     return CandidateResult(
@@ -382,8 +417,10 @@ def calibrate(
     fit0 = solve(p0, starts, n_local=2, max_nfev=80)
     err0, nt0 = _best_errors(p0, fit0.theta)
     test0 = adequacy_test(fit0.chi2_norm, fit0.n_eff, fit0.k, alpha=alpha)
-    say(f"nominal fit: error {err0:.4g} (profile {err_prof:.4g}, floor {floor:.4g}), "
-        f"χ²/dof {test0.statistic:.3g}, p = {test0.p_value:.2g}")
+    say(
+        f"nominal fit: error {err0:.4g} (profile {err_prof:.4g}, floor {floor:.4g}), "
+        f"χ²/dof {test0.statistic:.3g}, p = {test0.p_value:.2g}"
+    )
     evidence = _nonlinearity_evidence(runs)
     named: list[Effect] = []
     rounds: list[list[CandidateResult]] = []
@@ -396,10 +433,26 @@ def calibrate(
         m = sum(1 for e in pool if e.unavailable(runs, [s.name for s in free_syms]) is None)
         results = []
         for e in pool:
-            c = _try(runs, free_syms, named + [e], [], base_fit.theta, base_fit, base_test, base_err,
-                     domain, weighting, max(m, 1), alpha, evidence)
-            say(f"  {c.name}: {c.status}" + (f", error {c.error:.4g}, ΔBIC {c.delta_bic:+.1f}" if c.fit else "")
-                + f" ({c.seconds:.2f} s)")
+            c = _try(
+                runs,
+                free_syms,
+                named + [e],
+                [],
+                base_fit.theta,
+                base_fit,
+                base_test,
+                base_err,
+                domain,
+                weighting,
+                max(m, 1),
+                alpha,
+                evidence,
+            )
+            say(
+                f"  {c.name}: {c.status}"
+                + (f", error {c.error:.4g}, ΔBIC {c.delta_bic:+.1f}" if c.fit else "")
+                + f" ({c.seconds:.2f} s)"
+            )
             results.append(c)
         rounds.append(results)
         ok = [c for c in results if c.status == "eligible"]
@@ -413,7 +466,9 @@ def calibrate(
         best.status = "named"
         best.reason = ""
         if not named:
-            ambiguous = [c.name for c in ok if c is not best and c.fit.bic - best.fit.bic < BIC_MARGIN]
+            ambiguous = [
+                c.name for c in ok if c is not best and c.fit.bic - best.fit.bic < BIC_MARGIN
+            ]
         named.append(get_effect(best.name))
         base_fit, base_pr, base_err = best.fit, best.problem, best.error
         base_test = adequacy_test(best.fit.chi2_norm, best.fit.n_eff, best.fit.k, alpha=alpha)

@@ -141,13 +141,25 @@ class ValveDynamics(Effect):
     def parameters(self, runs):
         lo, hi = _freqs(runs)
         return [
-            EffectParameter("valve_fn", "Hz", 0.5, 1e5, _grid(max(lo, 1.0), 8 * hi, 7), 1e5, meaning="spool natural frequency"),
-            EffectParameter("valve_zeta", "1", 0.05, 3.0, (0.4, 0.8), 0.7, meaning="spool damping ratio"),
+            EffectParameter(
+                "valve_fn",
+                "Hz",
+                0.5,
+                1e5,
+                _grid(max(lo, 1.0), 8 * hi, 7),
+                1e5,
+                meaning="spool natural frequency",
+            ),
+            EffectParameter(
+                "valve_zeta", "1", 0.05, 3.0, (0.4, 0.8), 0.7, meaning="spool damping ratio"
+            ),
         ]
 
     def apply(self, p, values, run):
         # the model's second-order valve replaces its T_d lag: keep T_d as a first stage
-        return p.with_(valve_fn=values["valve_fn"], valve_zeta=values["valve_zeta"]), {"pilot_lag_s": p.Td}
+        return p.with_(valve_fn=values["valve_fn"], valve_zeta=values["valve_zeta"]), {
+            "pilot_lag_s": p.Td
+        }
 
 
 class FlowNonlinearity(Effect):
@@ -162,7 +174,15 @@ class FlowNonlinearity(Effect):
 
     def parameters(self, runs):
         return [
-            EffectParameter("supply_pressure", "Pa", 5e5, 1e10, _grid(3e6, 2e8, 6), 1e10, meaning="supply pressure P_s"),
+            EffectParameter(
+                "supply_pressure",
+                "Pa",
+                5e5,
+                1e10,
+                _grid(3e6, 2e8, 6),
+                1e10,
+                meaning="supply pressure P_s",
+            ),
         ]
 
     @staticmethod
@@ -178,13 +198,19 @@ class FlowNonlinearity(Effect):
         return float(k[0]), float(k[1])
 
     def apply(self, p, values, run):
-        ks, kp = self.gains(run.samples, values["supply_pressure"], p.limits.get("max_opening", 1.0))
+        ks, kp = self.gains(
+            run.samples, values["supply_pressure"], p.limits.get("max_opening", 1.0)
+        )
         ks = max(ks, 1e-3)
         qr = p.rated_flow
         # the flow per opening drops, the opening per volt does not: scale the flow gain
         # and the rated flow together (the spool command u = v·valve_gain·Kv/Q_r is kept)
         return (
-            p.with_(Kv=p.Kv * ks, Cl=max(p.Cl - qr * kp, 0.0), limits={**p.limits, "rated_flow": qr * ks}),
+            p.with_(
+                Kv=p.Kv * ks,
+                Cl=max(p.Cl - qr * kp, 0.0),
+                limits={**p.limits, "rated_flow": qr * ks},
+            ),
             {},
         )
 
@@ -202,7 +228,15 @@ class Friction(Effect):
     def parameters(self, runs):
         w = _moving_mass(runs) * 9.80665
         return [
-            EffectParameter("coulomb_force", "N", 1e-6 * w, 2.0 * w, _grid(1e-3 * w, 0.3 * w, 6), 1e-6 * w, meaning="Coulomb force F_c"),
+            EffectParameter(
+                "coulomb_force",
+                "N",
+                1e-6 * w,
+                2.0 * w,
+                _grid(1e-3 * w, 0.3 * w, 6),
+                1e-6 * w,
+                meaning="Coulomb force F_c",
+            ),
         ]
 
     @staticmethod
@@ -228,9 +262,21 @@ class FoundationCompliance(Effect):
         m = _moving_mass(runs)
         lo, hi = _freqs(runs)
         return [
-            EffectParameter("Mf", "kg", 0.02 * m, 100 * m, (0.3 * m, 3 * m), m, meaning="reaction mass"),
-            EffectParameter("foundation_hz", "Hz", 0.3, 1e5, _grid(max(lo, 1.0), 4 * hi, 20), 1e5, meaning="sqrt(Kf/Mf)/2π"),
-            EffectParameter("foundation_zeta", "1", 0.002, 2.0, (0.05,), 0.05, meaning="Cf/(2·sqrt(Kf·Mf))"),
+            EffectParameter(
+                "Mf", "kg", 0.02 * m, 100 * m, (0.3 * m, 3 * m), m, meaning="reaction mass"
+            ),
+            EffectParameter(
+                "foundation_hz",
+                "Hz",
+                0.3,
+                1e5,
+                _grid(max(lo, 1.0), 4 * hi, 20),
+                1e5,
+                meaning="sqrt(Kf/Mf)/2π",
+            ),
+            EffectParameter(
+                "foundation_zeta", "1", 0.002, 2.0, (0.05,), 0.05, meaning="Cf/(2·sqrt(Kf·Mf))"
+            ),
         ]
 
     def apply(self, p, values, run):
@@ -247,8 +293,24 @@ class SpecimenMode(Effect):
         m = _moving_mass(runs)
         lo, hi = _freqs(runs)
         return [
-            EffectParameter("mode_mass", "kg", 1e-6 * m, 5 * m, (0.03 * m, 0.2 * m), 1e-6 * m, meaning="modal mass"),
-            EffectParameter("mode_hz", "Hz", 0.2, 1000.0, _grid(max(lo, 0.3), hi, 24), hi, meaning="fixed-base frequency"),
+            EffectParameter(
+                "mode_mass",
+                "kg",
+                1e-6 * m,
+                5 * m,
+                (0.03 * m, 0.2 * m),
+                1e-6 * m,
+                meaning="modal mass",
+            ),
+            EffectParameter(
+                "mode_hz",
+                "Hz",
+                0.2,
+                1000.0,
+                _grid(max(lo, 0.3), hi, 24),
+                hi,
+                meaning="fixed-base frequency",
+            ),
             EffectParameter("mode_zeta", "1", 1e-3, 0.7, (0.03,), 0.03, meaning="damping ratio"),
         ]
 
@@ -279,7 +341,17 @@ class SensorFilter(Effect):
 
     def parameters(self, runs):
         lo, hi = _freqs(runs)
-        return [EffectParameter("cutoff_hz", "Hz", 0.5, 1e5, _grid(max(lo, 1.0), 10 * hi, 7), 1e5, meaning="cut-off frequency")]
+        return [
+            EffectParameter(
+                "cutoff_hz",
+                "Hz",
+                0.5,
+                1e5,
+                _grid(max(lo, 1.0), 10 * hi, 7),
+                1e5,
+                meaning="cut-off frequency",
+            )
+        ]
 
     def apply(self, p, values, run):
         return p, {"sensor_filter_hz": values["cutoff_hz"]}
@@ -295,7 +367,18 @@ class Leakage(Effect):
         return None
 
     def parameters(self, runs):
-        return [EffectParameter("Cl_factor", "1", 0.01, 100.0, (0.1, 0.3, 3.0, 10.0, 30.0), 1.0, factor=True, meaning="Cl / nominal Cl")]
+        return [
+            EffectParameter(
+                "Cl_factor",
+                "1",
+                0.01,
+                100.0,
+                (0.1, 0.3, 3.0, 10.0, 30.0),
+                1.0,
+                factor=True,
+                meaning="Cl / nominal Cl",
+            )
+        ]
 
     def apply(self, p, values, run):
         return p.with_(Cl=p.Cl * values["Cl_factor"]), {}
@@ -314,7 +397,17 @@ class TableStiffness(Effect):
         m = _moving_mass(runs)
         lo, hi = _freqs(runs)
         ks = tuple(m * (2 * math.pi * f) ** 2 for f in _grid(max(lo, 0.2), hi, 12))
-        return [EffectParameter("Kt", "N/m", m * (2 * math.pi * 0.002) ** 2, m * (2 * math.pi * 500) ** 2, ks, m * (2 * math.pi * 0.002) ** 2, meaning="stiffness to ground")]
+        return [
+            EffectParameter(
+                "Kt",
+                "N/m",
+                m * (2 * math.pi * 0.002) ** 2,
+                m * (2 * math.pi * 500) ** 2,
+                ks,
+                m * (2 * math.pi * 0.002) ** 2,
+                meaning="stiffness to ground",
+            )
+        ]
 
     def apply(self, p, values, run):
         return p.with_(Kt=p.Kt + values["Kt"]), {}

@@ -51,9 +51,18 @@ _SQRT2 = math.sqrt(2.0)
 DEFAULT_FREE = ("Ka", "Cl", "Gp", "Td", "Ct")
 
 _DIM_UNIT = {
-    "mass": "kg", "damping": "N*s/m", "time": "s", "flow_gain": "m^3/s", "compressibility": "m^3/Pa",
-    "leakage": "m^3/(s*Pa)", "area": "m^2", "valve_gain": "1/V", "dimensionless": "1",
-    "conversion": "V/m", "frequency": "Hz", "stiffness": "N/m",
+    "mass": "kg",
+    "damping": "N*s/m",
+    "time": "s",
+    "flow_gain": "m^3/s",
+    "compressibility": "m^3/Pa",
+    "leakage": "m^3/(s*Pa)",
+    "area": "m^2",
+    "valve_gain": "1/V",
+    "dimensionless": "1",
+    "conversion": "V/m",
+    "frequency": "Hz",
+    "stiffness": "N/m",
 }
 
 #: Symbols that may be freed: name -> SI unit. Specimen symbols act on an SDOF specimen
@@ -69,9 +78,16 @@ FREE_SYMBOLS.update(
 
 # default absolute bounds for symbols whose nominal value is 0 (SI)
 _ZERO_BOUNDS = {
-    "Kt": (1e2, 1e11), "delay": (1e-5, 0.2), "valve_fn": (0.5, 5000.0), "Mf": (1.0, 1e7),
-    "Kf": (1e3, 1e12), "Cf": (1.0, 1e9), "added_mass": (1.0, 1e7), "computation_delay": (1e-5, 0.1),
-    "Ct": (1.0, 1e9), "Cl": (1e-16, 1e-8),
+    "Kt": (1e2, 1e11),
+    "delay": (1e-5, 0.2),
+    "valve_fn": (0.5, 5000.0),
+    "Mf": (1.0, 1e7),
+    "Kf": (1e3, 1e12),
+    "Cf": (1.0, 1e9),
+    "added_mass": (1.0, 1e7),
+    "computation_delay": (1e-5, 0.1),
+    "Ct": (1.0, 1e9),
+    "Cl": (1e-16, 1e-8),
 }
 
 
@@ -98,7 +114,9 @@ class FreeSymbol:
 def _nominal(p: SystemParameters, name: str) -> float:
     if name in ("Mst", "Kst", "Cst"):
         if p.n_dof != 1:
-            raise ProfileError(f"--free {name}: needs an SDOF specimen (use Ms/Ks/Cs to scale an MDOF one)")
+            raise ProfileError(
+                f"--free {name}: needs an SDOF specimen (use Ms/Ks/Cs to scale an MDOF one)"
+            )
         return float({"Mst": p.Ms, "Kst": p.Ks, "Cst": p.Cs}[name][0, 0])
     if name in ("Ms", "Ks", "Cs"):
         if p.n_dof == 0:
@@ -133,7 +151,9 @@ def parse_free(spec: str | Sequence[str] | None, runs: Sequence[Run]) -> list[Fr
         if name == "CF*Gp":
             name = "Gp"
         if name not in FREE_SYMBOLS:
-            raise ProfileError(f"--free: unknown symbol {name!r} (known: {', '.join(FREE_SYMBOLS)})")
+            raise ProfileError(
+                f"--free: unknown symbol {name!r} (known: {', '.join(FREE_SYMBOLS)})"
+            )
         if name in seen:
             raise ProfileError(f"--free: {name} given twice")
         seen.add(name)
@@ -237,7 +257,7 @@ class Problem:
             if domain == "time":
                 den = sum(float(np.sum(np.abs(_time_x(r.time)[1:]) ** 2)) * 2 for r in self.runs)
             else:
-                den = sum(float(np.sum(np.abs(b.block.H) ** 2)) for b in self.fit_blocks)
+                den = sum(b.block.f.size for b in self.fit_blocks)
             self._metric_scale = 1.0 / math.sqrt(den)
 
     # ---------------------------------------------------------------- parameters
@@ -287,7 +307,11 @@ class Problem:
         p = self.runs[run].base
         out = {}
         for j, s in enumerate(self.free):
-            out[s.name] = float(_nominal(p, s.name) * math.exp(theta[j])) if s.factor else float(math.exp(theta[j]))
+            out[s.name] = (
+                float(_nominal(p, s.name) * math.exp(theta[j]))
+                if s.factor
+                else float(math.exp(theta[j]))
+            )
         k = len(self.free)
         for j, (_e, ep) in enumerate(self.effect_params):
             out[ep.name] = float(math.exp(theta[k + j]))
@@ -366,9 +390,10 @@ class Problem:
             # has σ/√2
             if self.weighting == "metric":
                 w = 2.0 if blk.time else 1.0  # one-sided DFT lines count twice
-                d = (Hm * blk.R[None, :] - blk.H[None, :] if blk.time else Hm - blk.H[None, :]) * (
-                    self._metric_scale * math.sqrt(w)
-                )
+                if blk.time:
+                    d = (Hm * blk.R[None, :] - blk.H[None, :]) * (self._metric_scale * math.sqrt(w))
+                else:
+                    d = (Hm / blk.H[None, :] - 1.0) * self._metric_scale
             elif blk.time:
                 d = (Hm * blk.R[None, :] - blk.H[None, :]) * (_SQRT2 / blk.sigma)[None, :]
             elif self.weighting == "log":
@@ -561,9 +586,14 @@ def solve(
     if n == 0:
         r = problem.residual(np.zeros((1, 0)))[0]
         chi, neff = problem.statistics(r)
-        return FitResult(np.zeros(0), [], [], {}, np.zeros(0), np.zeros((0, 0)), {}, float(r @ r), chi, neff)
+        return FitResult(
+            np.zeros(0), [], [], {}, np.zeros(0), np.zeros((0, 0)), {}, float(r @ r), chi, neff
+        )
     costs = np.concatenate(
-        [np.sum(problem.residual(starts[i : i + 64]) ** 2, axis=1) for i in range(0, len(starts), 64)]
+        [
+            np.sum(problem.residual(starts[i : i + 64]) ** 2, axis=1)
+            for i in range(0, len(starts), 64)
+        ]
     )
     order = np.argsort(np.where(np.isfinite(costs), costs, np.inf))
     cache: dict = {}
@@ -584,8 +614,17 @@ def solve(
 
     def local(x0, nfev):
         return least_squares(
-            fun, x0, jac=jac, bounds=(lo, hi), method="trf", x_scale="jac", max_nfev=nfev, tr_solver="lsmr",
-            ftol=1e-10, xtol=1e-10, gtol=1e-10,
+            fun,
+            x0,
+            jac=jac,
+            bounds=(lo, hi),
+            method="trf",
+            x_scale="jac",
+            max_nfev=nfev,
+            tr_solver="lsmr",
+            ftol=1e-10,
+            xtol=1e-10,
+            gtol=1e-10,
         )
 
     total = 0

@@ -45,10 +45,14 @@ class IndicatorTarget:
     rel_uncertainty: float
 
 
-def model_indicator(p: SystemParameters, indicator: str, *, extra: dict | None = None, f_hz=_GRID) -> float | None:
+def model_indicator(
+    p: SystemParameters, indicator: str, *, extra: dict | None = None, f_hz=_GRID
+) -> float | None:
     """One indicator of the model's displacement FRF (None if it does not exist)."""
     extra = extra or {}
-    b = loop_batch([p], sensor_filter_hz=extra.get("sensor_filter_hz"), pilot_lag_s=extra.get("pilot_lag_s"))
+    b = loop_batch(
+        [p], sensor_filter_hz=extra.get("sensor_filter_hz"), pilot_lag_s=extra.get("pilot_lag_s")
+    )
     H = closed_loop(b, f_hz)[0]
     if indicator == "phase_crossover_hz":
         return phase_crossover_hz(f_hz, H)

@@ -33,6 +33,7 @@ import numpy as np
 
 from stsi_hil import model
 from stsi_hil.errors import ModelError
+from stsi_hil.model import loop_polynomials_from, polymul
 from stsi_hil.profiles import SystemParameters
 
 __all__ = ["FIT_OUTPUTS", "LoopBatch", "loop_batch", "closed_loop", "closed_loop_outputs"]
@@ -49,15 +50,6 @@ FIT_OUTPUTS = {
 
 # ------------------------------------------------------------------ polynomial helpers
 # coefficient arrays are lowest power first, shape (P, n)
-
-
-def _mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    a, b = np.atleast_2d(a), np.atleast_2d(b)
-    P = max(a.shape[0], b.shape[0])
-    out = np.zeros((P, a.shape[1] + b.shape[1] - 1))
-    for i in range(a.shape[1]):
-        out[:, i : i + b.shape[1]] += a[:, i : i + 1] * b
-    return out
 
 
 def _stack(polys: Sequence[np.ndarray]) -> np.ndarray:
@@ -141,18 +133,18 @@ class LoopBatch:
         """Numerator and denominator of y/e (output per controller error), (P, n) each."""
         lp = self.lp
         K0 = lp.K0[:, None]
-        Vd = _mul(lp.Vd, self.Lg)
+        Vd = polymul(lp.Vd, self.Lg)
         if output == "spool":
             return lp.Vn * (K0 / self.rated_flow[:, None]), Vd
-        den = _mul(_mul(Vd, lp.Pq), self.Fd)
+        den = polymul(polymul(Vd, lp.Pq), self.Fd)
         if output == "table_displacement":
-            return _mul(_mul(lp.Vn * K0, lp.W), self.Fn), den
+            return polymul(polymul(lp.Vn * K0, lp.W), self.Fn), den
         if output == "table_acceleration":
-            num = _mul(_mul(lp.Vn * K0, lp.W), self.Fn)
+            num = polymul(polymul(lp.Vn * K0, lp.W), self.Fn)
             return np.concatenate([np.zeros((num.shape[0], 2)), num], axis=1), den
         if output == "load_pressure":
             # P_L = Z·x_t/A with Z = D/N and W = A·N·Zf: P_L/e = K0·Vn·D·Zf/(Vd·Pq)
-            return _mul(_mul(_mul(lp.Vn * K0, lp.D), self.Zf), self.Fn), den
+            return polymul(polymul(polymul(lp.Vn * K0, lp.D), self.Zf), self.Fn), den
         raise ModelError(f"no path for output {output!r}")
 
 
@@ -186,24 +178,27 @@ def _parallel_modes(params: Sequence[SystemParameters]) -> model.LoopPolynomials
     Ni = [np.stack([k[:, i], c[:, i], m[:, i]], axis=1) for i in range(n)]
     N = Ni[0]
     for q in Ni[1:]:
-        N = _mul(N, q)
+        N = polymul(N, q)
     base = np.stack(
         [[p.Kt for p in params], [p.Ct for p in params], [p.Mt + p.added_mass for p in params]],
         axis=1,
     )
-    D = _mul(base, N)
+    D = polymul(base, N)
     for i in range(n):
-        term = np.stack([np.zeros(len(params)), np.zeros(len(params)), k[:, i] * m[:, i], c[:, i] * m[:, i]], axis=1)
+        term = np.stack(
+            [np.zeros(len(params)), np.zeros(len(params)), k[:, i] * m[:, i], c[:, i] * m[:, i]],
+            axis=1,
+        )
         for j in range(n):
             if j != i:
-                term = _mul(term, Ni[j])
+                term = polymul(term, Ni[j])
         D = np.concatenate([D, np.zeros((D.shape[0], max(0, term.shape[1] - D.shape[1])))], axis=1)
         D[:, : term.shape[1]] += term
     keys = "A Ka Cl Td delay valve_fn valve_zeta Mf Kf Cf".split()
     q = {kk: np.array([getattr(p, kk) for p in params], dtype=float) for kk in keys}
     q["K0"] = np.array([p.K0 for p in params])
     # the model's own construction of the flow balance and valve from N and D
-    return model._finish(q, N, D)
+    return loop_polynomials_from(q, N, D)
 
 
 def loop_batch(

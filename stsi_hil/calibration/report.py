@@ -25,7 +25,15 @@ from stsi_hil.calibration.runs import Block
 from stsi_hil.io import atomic_write
 from stsi_hil.plots import _pyplot, save
 
-__all__ = ["model_responses", "overview_plot", "bode_plot", "residual_plot", "time_plot", "write_report", "summary_markdown"]
+__all__ = [
+    "model_responses",
+    "overview_plot",
+    "bode_plot",
+    "residual_plot",
+    "time_plot",
+    "write_report",
+    "summary_markdown",
+]
 
 
 def model_responses(cal: Calibration) -> list[dict[str, np.ndarray]]:
@@ -56,9 +64,20 @@ def _label_after(cal: Calibration) -> str:
 def _bode_axes(ax_m, ax_p, cal, resp):
     for k, d in enumerate(resp):
         tag = f" ({k + 1})" if len(resp) > 1 else ""
-        ax_m.plot(d["f"], np.abs(d["measured"]), ".", ms=2.5, color="k", label="measured" + tag if k == 0 or tag else None)
+        ax_m.plot(
+            d["f"],
+            np.abs(d["measured"]),
+            ".",
+            ms=2.5,
+            color="k",
+            label="measured" + tag if k == 0 or tag else None,
+        )
         ax_p.plot(d["f"], _phase(d["measured"]), ".", ms=2.5, color="k")
-        for key, ls, lab in (("profile", ":", "profile as given"), ("before", "--", "calibrated nominal"), ("after", "-", _label_after(cal))):
+        for key, ls, lab in (
+            ("profile", ":", "profile as given"),
+            ("before", "--", "calibrated nominal"),
+            ("after", "-", _label_after(cal)),
+        ):
             ax_m.plot(d["f"], np.abs(d[key]), ls, lw=1.2, label=lab if k == 0 else None)
             ax_p.plot(d["f"], _phase(d[key]), ls, lw=1.2)
     ax_m.set_xscale("log")
@@ -72,8 +91,20 @@ def _bode_axes(ax_m, ax_p, cal, resp):
 def _residual_axes(ax, cal, resp):
     for k, d in enumerate(resp):
         lab = (lambda s: s) if k == 0 else (lambda s: None)  # noqa: E731
-        ax.semilogy(d["f"], np.abs(d["before"] - d["measured"]), "--", lw=1, label=lab("|residual|, calibrated nominal"))
-        ax.semilogy(d["f"], np.abs(d["after"] - d["measured"]), "-", lw=1, label=lab("|residual|, " + _label_after(cal)))
+        ax.semilogy(
+            d["f"],
+            np.abs(d["before"] - d["measured"]),
+            "--",
+            lw=1,
+            label=lab("|residual|, calibrated nominal"),
+        )
+        ax.semilogy(
+            d["f"],
+            np.abs(d["after"] - d["measured"]),
+            "-",
+            lw=1,
+            label=lab("|residual|, " + _label_after(cal)),
+        )
         ax.semilogy(d["f"], d["sigma"], ":", color="0.3", lw=1.2, label=lab("noise floor σ"))
     ax.set_xscale("log")
     ax.set_ylabel("|H_model − H_measured|")
@@ -87,7 +118,15 @@ def _time_axes(ax, cal) -> bool:
             continue
         td = run.time
         f = td.f[td.excited]
-        blk = [_Blk(i, Block("table_displacement", f, np.zeros(f.size, complex), np.ones(f.size), 1.0, 40.0), slice(0, 0))]
+        blk = [
+            _Blk(
+                i,
+                Block(
+                    "table_displacement", f, np.zeros(f.size, complex), np.ones(f.size), 1.0, 40.0
+                ),
+                slice(0, 0),
+            )
+        ]
         Hb = cal.problem_before.responses(cal.fit_before.theta[None, :], blk)[0][0]
         Ha = cal.problem_after.responses(cal.fit_after.theta[None, :], blk)[0][0]
         x = np.fft.irfft(td.X, td.n_fft)[: td.n]
@@ -192,7 +231,13 @@ def summary_markdown(cal: Calibration) -> str:
         lines.append(
             f"| {name} | {e['value']:.5g} | {_fmt(e['std'])} | {_fmt(e['nominal'])} | {e['unit']} | {'; '.join(e['flags'])} |"
         )
-    lines += ["", "## Candidates", "", "| effect | status | FRF error | BIC | ΔBIC | reason |", "| --- | --- | --- | --- | --- | --- |"]
+    lines += [
+        "",
+        "## Candidates",
+        "",
+        "| effect | status | FRF error | BIC | ΔBIC | reason |",
+        "| --- | --- | --- | --- | --- | --- |",
+    ]
     for c in d["candidates"]:
         lines.append(
             f"| {c['name']} | {c['status']} | {_fmt(c['error'])} | {_fmt(c['score'])} | "
@@ -212,7 +257,8 @@ def summary_markdown(cal: Calibration) -> str:
     for r in d["runs"]:
         lines.append(
             f"- {r['source']}: {r['table']} + {r['specimen']}, band {r['band_hz'][0]:.3g}–{r['band_hz'][1]:.3g} Hz, "
-            f"lines {r['lines']}" + (f", rms reference {1e3 * r['level_rms_m']:.3g} mm" if r["level_rms_m"] else "")
+            f"lines {r['lines']}"
+            + (f", rms reference {1e3 * r['level_rms_m']:.3g} mm" if r["level_rms_m"] else "")
         )
     return "\n".join(lines) + "\n"
 
@@ -225,14 +271,30 @@ def write_report(cal: Calibration, directory: str | Path) -> dict[str, str]:
     resp = model_responses(cal)
     with atomic_write(out / "residual.csv", newline="") as fh:
         w = csv.writer(fh)
-        w.writerow(["run", "frequency_hz", "re_measured", "im_measured", "sigma", "abs_residual_before", "abs_residual_after"])
+        w.writerow(
+            [
+                "run",
+                "frequency_hz",
+                "re_measured",
+                "im_measured",
+                "sigma",
+                "abs_residual_before",
+                "abs_residual_after",
+            ]
+        )
         for i, d in enumerate(resp):
             for k in range(d["f"].size):
-                w.writerow([
-                    i + 1, f"{d['f'][k]:.8g}", f"{d['measured'][k].real:.8g}", f"{d['measured'][k].imag:.8g}",
-                    f"{d['sigma'][k]:.4g}", f"{abs(d['before'][k] - d['measured'][k]):.4g}",
-                    f"{abs(d['after'][k] - d['measured'][k]):.4g}",
-                ])
+                w.writerow(
+                    [
+                        i + 1,
+                        f"{d['f'][k]:.8g}",
+                        f"{d['measured'][k].real:.8g}",
+                        f"{d['measured'][k].imag:.8g}",
+                        f"{d['sigma'][k]:.4g}",
+                        f"{abs(d['before'][k] - d['measured'][k]):.4g}",
+                        f"{abs(d['after'][k] - d['measured'][k]):.4g}",
+                    ]
+                )
     files["residual"] = str(out / "residual.csv")
     files["bode"] = str(bode_plot(cal, out / "bode.png"))
     files["residual_plot"] = str(residual_plot(cal, out / "residual.png"))
@@ -243,13 +305,14 @@ def write_report(cal: Calibration, directory: str | Path) -> dict[str, str]:
         fh.write(summary_markdown(cal))
     files["report"] = str(out / "report.md")
     with atomic_write(out / "calibration.json") as fh:
-        json.dump(cal.as_dict(), fh, indent=2, default=_json_default)
+        json.dump(cal.as_dict(), fh, indent=2, default=json_default)
         fh.write("\n")
     files["json"] = str(out / "calibration.json")
     return files
 
 
-def _json_default(o):
+def json_default(o):
+    """JSON encoder fallback for numpy scalars and arrays."""
     if isinstance(o, np.generic):
         return o.item()
     if isinstance(o, np.ndarray):

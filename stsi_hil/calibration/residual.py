@@ -1,13 +1,14 @@
 """Residuals, the noise floor, and the tests that decide what is significant.
 
-**Error metric** (``error_before``/``error_after``): the relative RMS complex error of the
-table-displacement FRF over every fitted line of every run,
+**Error metric** (``error_before``/``error_after``): the RMS over every fitted line of every
+run of the relative complex error of the table-displacement FRF,
 
-    error = sqrt( Σ |H_model − H_measured|² / Σ |H_measured|² ),
+    error = sqrt( mean_k |H_model,k / H_measured,k − 1|² ),
 
-the frequency-domain counterpart of a time-domain NRMSE for a flat reference spectrum.
-**Noise floor**: the same expression with each line's standard deviation σ in place of
-the misfit — the error a perfect model would show on these data.
+which for small errors is the RMS of the log-magnitude error and the phase error (rad)
+combined: every line counts the same, whether the response is large or small there.
+**Noise floor**: the same mean with each line's relative standard deviation σ_k/|H_k| in
+place of the misfit — the error a perfect model would show on these data.
 
 **Adequacy test** (does a significant discrepancy remain?): the whitened residual
 r = (H_model − H_measured)/σ has, for a correct model, mean square c = d/(d − 2) per real
@@ -77,7 +78,9 @@ def adequacy_test(chi2_norm: float, n_eff: float, k: int, *, alpha: float = ALPH
     """χ² test of the normalized whitened residual (see the module docstring)."""
     dof = max(n_eff - k, 1.0)
     p = float(stats.chi2.sf(chi2_norm, dof))
-    return TestResult("chi-square of the whitened residual", chi2_norm / dof, dof, p, p < alpha, alpha)
+    return TestResult(
+        "chi-square of the whitened residual", chi2_norm / dof, dof, p, p < alpha, alpha
+    )
 
 
 def f_test(chi0: float, k0: int, chi1: float, k1: int, n_eff: float) -> tuple[float, float]:
@@ -92,12 +95,13 @@ def f_test(chi0: float, k0: int, chi1: float, k1: int, n_eff: float) -> tuple[fl
 
 def frf_error(blocks_measured: Sequence, H_models: Sequence[np.ndarray]) -> tuple[float, float]:
     """(error, noise floor) of the table-displacement FRF (module docstring)."""
-    num = den = fl = 0.0
+    num = fl = 0.0
+    n = 0
     for b, Hm in zip(blocks_measured, H_models):
-        num += float(np.sum(np.abs(Hm - b.H) ** 2))
-        den += float(np.sum(np.abs(b.H) ** 2))
-        fl += float(np.sum(b.sigma**2))
-    return math.sqrt(num / den), math.sqrt(fl / den)
+        num += float(np.sum(np.abs(Hm / b.H - 1.0) ** 2))
+        fl += float(np.sum((b.sigma / np.abs(b.H)) ** 2))
+        n += b.f.size
+    return math.sqrt(num / n), math.sqrt(fl / n)
 
 
 def simulate(run: Run, H_lines: np.ndarray) -> np.ndarray:
@@ -109,7 +113,9 @@ def simulate(run: Run, H_lines: np.ndarray) -> np.ndarray:
     return np.fft.irfft(Xm, td.n_fft)[: td.n]
 
 
-def time_nrmse(runs: Sequence[Run], H_lines: Sequence[np.ndarray | None]) -> tuple[float | None, float | None]:
+def time_nrmse(
+    runs: Sequence[Run], H_lines: Sequence[np.ndarray | None]
+) -> tuple[float | None, float | None]:
     """Pooled time-domain NRMSE of the simulated table displacement, and its noise floor.
 
     NRMSE = sqrt(Σ (x − x̂)² / Σ (x − x̄)²) over the samples of every time history;
@@ -181,4 +187,6 @@ def _same_config(a: Run, b: Run) -> bool:
     keys = ("Mt", "Ct", "A", "Ka", "Cl", "Kv", "Td", "CF", "Gp", "added_mass", "Kt", "loop_rate")
     if any(getattr(pa, k) != getattr(pb, k) for k in keys):
         return False
-    return pa.Ms.shape == pb.Ms.shape and np.array_equal(pa.Ms, pb.Ms) and np.array_equal(pa.Ks, pb.Ks)
+    return (
+        pa.Ms.shape == pb.Ms.shape and np.array_equal(pa.Ms, pb.Ms) and np.array_equal(pa.Ks, pb.Ks)
+    )

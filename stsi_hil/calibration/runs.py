@@ -281,8 +281,11 @@ def _run_from_time_history(
     if period:
         from stsi_hil.signals import parse_quantity
 
-        per, _ = parse_quantity(period if any(c.isalpha() for c in period) else f"{period} s", "time",
-                                where=f"{th.source}: # period: ")
+        per, _ = parse_quantity(
+            period if any(c.isalpha() for c in period) else f"{period} s",
+            "time",
+            where=f"{th.source}: # period: ",
+        )
         N = int(round(per * fs))
         if n < 3 * N:
             raise InputDataError(
@@ -290,7 +293,9 @@ def _run_from_time_history(
             )
 
         def est(y):
-            return multisine_frf(r, y, fs, period_samples=N, discard_periods=1, fmin=fmin, fmax=fmax)
+            return multisine_frf(
+                r, y, fs, period_samples=N, discard_periods=1, fmin=fmin, fmax=fmax
+            )
 
         kappa = 1.0
         res = fs / N
@@ -435,7 +440,9 @@ def prepare_runs(
         if isinstance(it, TimeHistory):
             p = _system(it, table, specimen, overrides)
             runs.append(
-                _run_from_time_history(it, p, resolution=resolution, fmin=fmin, fmax=fmax, spool=spool)
+                _run_from_time_history(
+                    it, p, resolution=resolution, fmin=fmin, fmax=fmax, spool=spool
+                )
             )
     for _src, group in frf_groups.items():
         p = _system(group[0], table, specimen, overrides)

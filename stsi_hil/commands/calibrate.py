@@ -22,26 +22,54 @@ def register(sub) -> None:
     p.add_argument("--table", help="table profile (wins over the files' '# table:' lines)")
     p.add_argument("--specimen", help="specimen profile (wins over the files' metadata)")
     p.add_argument(
-        "--set", dest="overrides", action="append", default=[], metavar="NAME=VALUE",
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
         help="override a nominal parameter, in the profile's unit (repeatable)",
     )
     p.add_argument(
-        "--free", action="append", default=None, metavar="NAMES",
+        "--free",
+        action="append",
+        default=None,
+        metavar="NAMES",
         help="free symbols, comma separated, optional bounds NAME=LO:HI as factors of the "
         "nominal value (default Ka,Cl,Gp,Td,Ct; Gp stands for the loop gain CF*Gp)",
     )
-    p.add_argument("--candidates", help="effects to try, comma separated (default: the whole library)")
-    p.add_argument("--max-effects", type=int, default=1, help="name at most this many effects (iterating)")
-    p.add_argument("--fit", choices=("frf", "time"), default="frf", help="fit the measured FRF (default) or the time histories")
-    p.add_argument("--weighting", choices=("complex", "log"), default="complex", help="FRF residual: complex (default) or log-magnitude and phase")
+    p.add_argument(
+        "--candidates", help="effects to try, comma separated (default: the whole library)"
+    )
+    p.add_argument(
+        "--max-effects", type=int, default=1, help="name at most this many effects (iterating)"
+    )
+    p.add_argument(
+        "--fit",
+        choices=("frf", "time"),
+        default="frf",
+        help="fit the measured FRF (default) or the time histories",
+    )
+    p.add_argument(
+        "--weighting",
+        choices=("complex", "log"),
+        default="complex",
+        help="FRF residual: complex (default) or log-magnitude and phase",
+    )
     p.add_argument("--resolution", type=float, help="FRF line spacing from time histories (Hz)")
     p.add_argument("--fmin", type=float, help="lowest frequency fitted (Hz)")
     p.add_argument("--fmax", type=float, help="highest frequency fitted (Hz)")
     p.add_argument("--no-spool", action="store_true", help="do not fit a logged spool position")
     p.add_argument("--alpha", type=float, default=1e-3, help="significance level (default 0.001)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
-    p.add_argument("--plot", type=Path, help="write an overview figure (Bode, residual, time overlay)")
-    p.add_argument("--report", type=Path, metavar="DIR", help="write report.md, calibration.json, residual.csv and plots")
+    p.add_argument(
+        "--plot", type=Path, help="write an overview figure (Bode, residual, time overlay)"
+    )
+    p.add_argument(
+        "--report",
+        type=Path,
+        metavar="DIR",
+        help="write report.md, calibration.json, residual.csv and plots",
+    )
     p.set_defaults(func=cmd_calibrate)
 
 
@@ -60,7 +88,7 @@ def _check(args) -> None:
 
 def cmd_calibrate(args) -> int:
     from stsi_hil.calibration import calibrate, prepare_runs
-    from stsi_hil.calibration.report import overview_plot, write_report
+    from stsi_hil.calibration.report import json_default, overview_plot, write_report
     from stsi_hil.datafiles import read_data
 
     _check(args)
@@ -97,7 +125,7 @@ def cmd_calibrate(args) -> int:
     d = cal.as_dict()
     d["files"] = files
     if args.json:
-        json.dump(d, sys.stdout, indent=2, default=float)
+        json.dump(d, sys.stdout, indent=2, default=json_default)
         print()
     else:
         _print(d)
@@ -110,7 +138,10 @@ def _print(d: dict) -> None:
 
     c = Console()
     eff = d["effect"] or "none found"
-    c.print(f"[bold]missing effect:[/bold] {eff}" + (f" (nearly as good: {', '.join(d['ambiguous_with'])})" if d["ambiguous_with"] else ""))
+    c.print(
+        f"[bold]missing effect:[/bold] {eff}"
+        + (f" (nearly as good: {', '.join(d['ambiguous_with'])})" if d["ambiguous_with"] else "")
+    )
     c.print(
         f"FRF error {d['error_profile']:.4g} (profile) → {d['error_before']:.4g} (calibrated) → "
         f"{d['error_after']:.4g} (with effect); noise floor {d['noise_floor']:.4g}"
@@ -130,8 +161,12 @@ def _print(d: dict) -> None:
         t.add_column(col)
     for name, e in {**d["parameters"], **d["effect_parameters"]}.items():
         t.add_row(
-            name, f"{e['value']:.5g}", "—" if e["std"] is None else f"{e['std']:.2g}",
-            "—" if e["nominal"] is None else f"{e['nominal']:.5g}", e["unit"], "; ".join(e["flags"]),
+            name,
+            f"{e['value']:.5g}",
+            "—" if e["std"] is None else f"{e['std']:.2g}",
+            "—" if e["nominal"] is None else f"{e['nominal']:.5g}",
+            e["unit"],
+            "; ".join(e["flags"]),
         )
     c.print(t)
     t = Table(title="candidates")
@@ -139,8 +174,11 @@ def _print(d: dict) -> None:
         t.add_column(col)
     for cand in d["candidates"]:
         t.add_row(
-            cand["name"], cand["status"], "—" if cand["error"] is None else f"{cand['error']:.4g}",
-            "—" if cand["delta_bic"] is None else f"{cand['delta_bic']:+.1f}", cand["reason"],
+            cand["name"],
+            cand["status"],
+            "—" if cand["error"] is None else f"{cand['error']:.4g}",
+            "—" if cand["delta_bic"] is None else f"{cand['delta_bic']:+.1f}",
+            cand["reason"],
         )
     c.print(t)
     for k, v in d.get("files", {}).items():

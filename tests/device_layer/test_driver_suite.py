@@ -201,8 +201,15 @@ def test_watchdog_fires_on_command_loss(sim_device, p_gain):
     fb = run_p_loop(dev, p_gain, [0.002] * 20)[-1]
     assert fb.spool != 0.0
     # the controller goes silent: the device must close the valve by itself
-    assert wait_for(lambda: "WATCHDOG" in _codes(dev, "device"), dev, timeout=5.0)
-    assert dev.state == DeviceState.FAULT and dev.heartbeat.fault_code == FaultCode.WATCHDOG
+    # the FAULT frame and the next heartbeat arrive separately: wait for both
+    assert wait_for(
+        lambda: (
+            "WATCHDOG" in _codes(dev, "device") and dev.heartbeat.fault_code == FaultCode.WATCHDOG
+        ),
+        dev,
+        timeout=5.0,
+    )
+    assert dev.state == DeviceState.FAULT
     assert dev.simulator._u_held == 0.0
     dev.send_command(fb.cycle, 0.5)
     fb = dev.recv_feedback(fb.cycle + 1)
