@@ -52,7 +52,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(args.func(args) or 0)
     except errors as err:
-        print(f"stsi: error: {err}", file=sys.stderr)
+        # one line, whatever a library's message held (h5py messages carry newlines)
+        print(f"stsi: error: {' '.join(str(err).split())}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("stsi: interrupted", file=sys.stderr)

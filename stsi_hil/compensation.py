@@ -726,7 +726,7 @@ def device_runner(
     CompensationError
         If the run does not complete (trip or abort), naming the trips and the run log.
     """
-    from stsi_hil.controller import Controller
+    from stsi_hil.controller import Controller, abort_on_signals
     from stsi_hil.runlog import read_run
 
     run_dir = Path(run_dir)
@@ -736,8 +736,10 @@ def device_runner(
     def run(drive: np.ndarray) -> dict:
         path = run_dir / f"{stem}-{count[0]:02d}.h5"
         count[0] += 1
-        if path.exists():
-            path.unlink()
+        k = 1
+        while path.exists():  # run logs are never overwritten: the next free name
+            path = run_dir / f"{stem}-{count[0] - 1:02d}-{k}.h5"
+            k += 1
         c = Controller(
             device,
             p,
@@ -746,7 +748,8 @@ def device_runner(
             reference=drive,
             reference_meta={"kind": "compensation drive"},
         )
-        res = c.run()
+        with abort_on_signals(c):
+            res = c.run()
         if res.state != "COMPLETE":
             raise CompensationError(
                 f"{path}: drive run {res.state}: {'; '.join(res.trips) or 'no trip'}"

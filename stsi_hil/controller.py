@@ -25,8 +25,10 @@ The device-side watchdog is the safety net.
 
 from __future__ import annotations
 
+import contextlib
 import gc
 import os
+import signal
 import threading
 import time
 from dataclasses import dataclass, field
@@ -46,11 +48,22 @@ from stsi_hil.runlog import RunLogWriter
 from stsi_hil.safety import LimitMonitor, Limits, RestRamp, State, Trip, preflight
 from stsi_hil.testprofile import TestProfile
 
-__all__ = ["Controller", "LoopStatus", "RunResult", "ControllerError", "system_for_device"]
+__all__ = [
+    "Controller",
+    "LoopStatus",
+    "RunResult",
+    "ControllerError",
+    "system_for_device",
+    "abort_on_signals",
+]
 
 
 class ControllerError(StsiError, RuntimeError):
     """The loop cannot start or lost its device."""
+
+
+#: driver fault codes after which the measured position is not to be trusted
+_UNTRUSTED = ("STUCK_SENSOR", "IMPLAUSIBLE_FEEDBACK", "LINK_ERRORS")
 
 
 class _Cancelled(Exception):
@@ -88,6 +101,7 @@ class RunResult:
     bus: dict
     preflight: dict
     events: list
+    errors: list = field(default_factory=list)
 
     def as_dict(self) -> dict:
         return {
@@ -99,6 +113,7 @@ class RunResult:
             "bus": self.bus,
             "preflight": self.preflight,
             "events": self.events,
+            "errors": self.errors,
         }
 
 
@@ -106,13 +121,52 @@ def system_for_device(url: str, table: str | None, specimen: str | None, overrid
     """Table and specimen for a device URL: a ``sim:`` URL names its own."""
     u = parse_url(url)
     if u.scheme == "sim":
+        sim_specimen = u.options.get("specimen")
+        if table and table != u.target:
+            raise ProfileError(
+                f"--table {table!r} differs from the simulated table {u.target!r} of {url!r}"
+            )
+        if specimen and sim_specimen and specimen != sim_specimen:
+            raise ProfileError(
+                f"--specimen {specimen!r} differs from the simulated specimen {sim_specimen!r} of {url!r}"
+            )
         table = table or u.target
-        specimen = specimen or u.options.get("specimen")
+        specimen = specimen or sim_specimen
     if not table:
         raise ProfileError(
             f"--table is required with device {url!r} (only sim: URLs name their table)"
         )
     return load_system(table, specimen, overrides)
+
+
+@contextlib.contextmanager
+def abort_on_signals(controller: Controller):
+    """While running: SIGINT and SIGTERM ask ``controller`` to ramp to rest and disarm; a
+    second signal raises KeyboardInterrupt (the loop then disarms at once). Main thread only;
+    elsewhere it does nothing."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    seen = []
+
+    def handler(signum, frame):
+        seen.append(signum)
+        if len(seen) == 1:
+            controller.request_abort(f"signal {signal.Signals(signum).name}")
+        else:
+            raise KeyboardInterrupt
+
+    previous = {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for sig, h in previous.items():
+            signal.signal(sig, h)
+
+
+def _final_name(state: State) -> str:
+    """How a run ended: an abort that reached rest is ABORTED."""
+    return "ABORTED" if state == State.ABORTING else state.name
 
 
 def _apply_os_realtime(rt_priority: int | None) -> dict:
@@ -219,6 +273,7 @@ class Controller:
         self._abort_reason = "operator abort"
         self._arm = threading.Event()
         self._start = threading.Event()
+        self._last_cycle = 0
         if reference is None:
             exc = profile.reference(self.fs)
             self.reference, self.reference_meta = exc.displacement, exc.meta
@@ -241,6 +296,19 @@ class Controller:
         """Ask the loop to ramp to rest and disarm (any thread, any time)."""
         self._abort_reason = reason
         self._abort.set()
+
+    def _device_trip(self, fb, t: float) -> Trip | None:
+        """A trip when the device has left ARMED (a device fault or e-stop)."""
+        if fb.state == DeviceState.ARMED:
+            return None
+        fault = self.dev.faults[-1].message if self.dev.faults else "none reported"
+        return Trip(
+            "device_state",
+            t,
+            float(fb.state),
+            float(DeviceState.ARMED),
+            detail=f"device left ARMED: {DeviceState(fb.state).name} (fault {fault})",
+        )
 
     def request_arm(self) -> None:
         """Operator: arm the device (the loop thread does it)."""
@@ -283,19 +351,23 @@ class Controller:
                 for k, v in self.reference_meta.items()
             },
         }
+        log = RunLogWriter(self.run_path, attrs=attrs)
         os_rt = {}
         gc_was = gc.isenabled()
+        affinity = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
         if self.realtime:
             os_rt = _apply_os_realtime(self.rt_priority)
-            attrs["os_realtime"] = os_rt
-        log = RunLogWriter(self.run_path, attrs=attrs)
+            log.event(0.0, "os_realtime", "; ".join(f"{k}: {v}" for k, v in os_rt.items()))
         trips: list[Trip] = []
         lateness: list[float] = []
         response: list[float] = []
         work: list[float] = []
         state = State.DISARMED
         st = self.status
+        errors: list[str] = []
         try:
+            if self._abort.is_set():
+                raise _Cancelled
             while not self._arm.wait(0.05):
                 if self._abort.is_set():
                     raise _Cancelled
@@ -323,7 +395,19 @@ class Controller:
                 if self._abort.is_set():
                     raise _Cancelled
                 u = self.pid.update(x_hold, fb.table_displacement)
+                trip = mon.check(
+                    k_arm * self.T,
+                    x_hold,
+                    fb.table_displacement,
+                    fb.table_acceleration,
+                    fb.saturated,
+                ) or self._device_trip(fb, k_arm * self.T)
+                if trip is not None:
+                    trips.append(trip)
+                    log.event(k_arm * self.T, "trip", str(trip))
+                    raise ControllerError(str(trip))
                 self.dev.send_command(fb.cycle, u)
+                self._last_cycle = fb.cycle
                 log.append(
                     (
                         k_arm * self.T,
@@ -343,14 +427,21 @@ class Controller:
             n = self.reference.size
             ramp: RestRamp | None = None
             ramp_k0 = 0
-            r_prev, rd_prev = 0.0, 0.0
+            x_offset = fb.table_displacement  # the profile runs about where the table stands
+            peak = float(np.max(np.abs(x_offset + self.reference)))
+            if peak > self.limits.stroke:
+                raise ControllerError(
+                    f"the table stands at {x_offset * 1e3:.2f} mm: the profile about it would reach "
+                    f"{peak * 1e3:.2f} mm, beyond the {self.limits.stroke * 1e3:.1f} mm stroke"
+                )
+            r_prev, rd_prev = x_offset, 0.0
+            n_faults = len(self.dev.faults)
             state = State.RUNNING
             log.event(k_arm * self.T, "state", "RUNNING")
             k = 0
             done_k = None
             t0 = time.monotonic()
             last_fb = fb
-            x_offset = fb.table_displacement  # the profile runs about where the table stands
             x_last, still = x_offset, 0
             while True:
                 t = (k_arm + k) * self.T  # run-log time; k indexes the profile
@@ -359,14 +450,19 @@ class Controller:
                 if ramp is None and self._abort.is_set() and state == State.RUNNING:
                     state = State.ABORTING
                     ramp, ramp_k0 = (
-                        RestRamp(r_prev, rd_prev, max_acceleration=self.limits.acceleration),
+                        RestRamp(
+                            r_prev,
+                            rd_prev,
+                            max_acceleration=self.limits.acceleration,
+                            stroke=self.limits.stroke,
+                        ),
                         k,
                     )
                     log.event(t, "abort", self._abort_reason)
                 if ramp is not None:
-                    r = ramp((k - ramp_k0) * self.T)
-                    rd = rdd = 0.0
-                    if ramp.at_rest((k - ramp_k0) * self.T) and done_k is None:
+                    tau = (k - ramp_k0 + 1) * self.T
+                    r, rd, rdd = ramp(tau), ramp.velocity(tau), ramp.acceleration(tau)
+                    if ramp.at_rest(tau) and done_k is None:
                         done_k = k
                 elif k < n:
                     r = x_offset + self.reference[k]
@@ -377,25 +473,34 @@ class Controller:
                         done_k = k
                 x = fb.table_displacement
                 u = self.pid.update(r, x, rd, rdd)
-                trip = mon.check(t, r, x, fb.table_acceleration, fb.saturated)
-                if trip is None and fb.state != DeviceState.ARMED:  # fault or e-stop on the device
-                    fault = self.dev.faults[-1].message if self.dev.faults else "none reported"
-                    trip = Trip(
-                        "device_state",
-                        t,
-                        float(fb.state),
-                        float(DeviceState.ARMED),
-                        detail=f"device left ARMED: {DeviceState(fb.state).name} (fault {fault})",
-                    )
+                trip = mon.check(t, r, x, fb.table_acceleration, fb.saturated) or self._device_trip(
+                    fb, t
+                )
+                if len(self.dev.faults) > n_faults:
+                    new = self.dev.faults[n_faults:]
+                    n_faults += len(new)
+                    bad = [f for f in new if f.source == "driver" and f.code in _UNTRUSTED]
+                    if bad and state in (State.RUNNING, State.ABORTING, State.TRIPPED):
+                        # the position itself cannot be trusted: no ramp on it, close the valve
+                        trips.append(Trip("sensor", t, 0.0, 0.0, detail=bad[0].message))
+                        log.event(t, "trip", str(trips[-1]))
+                        state = State.TRIPPED
+                        break
                 if trip is not None and state == State.RUNNING:
                     trips.append(trip)
                     state = State.TRIPPED
                     log.event(t, "trip", str(trip))
                     ramp, ramp_k0 = (
-                        RestRamp(r_prev, rd_prev, max_acceleration=self.limits.acceleration),
+                        RestRamp(
+                            r_prev,
+                            rd_prev,
+                            max_acceleration=self.limits.acceleration,
+                            stroke=self.limits.stroke,
+                        ),
                         k,
                     )
                 self.dev.send_command(fb.cycle, u)
+                self._last_cycle = fb.cycle
                 if not self.dev.lockstep:
                     # device-paced: the command must reach the device before its next tick
                     response.append(time.monotonic() - fb.received)
@@ -458,6 +563,7 @@ class Controller:
         except (DriverError, ControllerError) as err:
             if not trips or str(trips[-1]) != str(err):
                 log.event(self.status.time, "error", str(err))
+                errors.append(str(err))
             if state in (State.RUNNING, State.ARMED):
                 state = State.TRIPPED
         except BaseException as err:
@@ -470,10 +576,14 @@ class Controller:
                 gc.unfreeze()
                 if gc_was:
                     gc.enable()
+                if affinity is not None:
+                    with contextlib.suppress(OSError):
+                        os.sched_setaffinity(0, affinity)
         st.state = state
         return RunResult(
-            state={State.ABORTING: "ABORTED"}.get(state, state.name),
+            state=_final_name(state),
             trips=[str(t) for t in trips],
+            errors=errors,
             samples=log.samples,
             run_file=str(self.run_path),
             loop=self._loop_stats(lateness, response, work, os_rt),
@@ -484,7 +594,7 @@ class Controller:
 
     def _finish(self, log: RunLogWriter, state: State) -> None:
         try:
-            self.dev.send_command(self.status.cycle, 0.0)
+            self.dev.send_command(self._last_cycle, 0.0)
         except DriverError:
             pass
         try:
@@ -495,7 +605,7 @@ class Controller:
                 self.dev.estop()
             except DriverError:
                 pass
-        log.close(final_state=state.name)
+        log.close(final_state=_final_name(state))
 
     def _loop_stats(
         self, lateness: list[float], response: list[float], work: list[float], os_rt: dict

@@ -7,7 +7,18 @@ import os
 import tempfile
 from pathlib import Path
 
-__all__ = ["atomic_write", "atomic_path"]
+from stsi_hil.errors import StsiError
+
+__all__ = ["atomic_write", "atomic_path", "OutputError"]
+
+
+class OutputError(StsiError, OSError):
+    """An output file cannot be written where asked."""
+
+
+# read once: os.umask can only be read by setting it, which must not race other threads
+_UMASK = os.umask(0)
+os.umask(_UMASK)
 
 
 @contextlib.contextmanager
@@ -17,13 +28,16 @@ def atomic_path(path: str | Path):
     Use for writers that want a file name (matplotlib ``savefig``, h5py).
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=path.suffix, dir=path.parent)
+    if path.is_dir():
+        raise OutputError(f"{path}: is a folder, expected a file name to write")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=path.suffix, dir=path.parent)
+    except OSError as err:
+        raise OutputError(f"{path}: cannot write here: {err.strerror or err}") from None
     os.close(fd)
     # mkstemp makes the file private (0600); give it the mode a plain open() would
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(tmp, 0o666 & ~umask)
+    os.chmod(tmp, 0o666 & ~_UMASK)
     try:
         yield Path(tmp)
         os.replace(tmp, path)

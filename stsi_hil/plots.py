@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from stsi_hil.io import atomic_path
+from stsi_hil.io import OutputError, atomic_path
 
 __all__ = ["bode", "xy_plot", "save"]
 
@@ -29,6 +29,10 @@ def save(fig, path: str | Path) -> Path:
     """Save a figure atomically (format from the suffix) and close it."""
     path = Path(path)
     plt = _pyplot()
+    fmt = path.suffix.lstrip(".").lower() or "png"
+    if fmt not in fig.canvas.get_supported_filetypes():
+        plt.close(fig)
+        raise OutputError(f"{path}: cannot draw a plot as {fmt!r} (use .png, .svg or .pdf)")
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=110, format=path.suffix.lstrip(".") or "png")
     plt.close(fig)

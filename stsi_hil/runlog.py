@@ -22,6 +22,7 @@ read them. A finished run sets ``complete = True``.
 
 from __future__ import annotations
 
+import collections
 import json
 import threading
 import time
@@ -62,6 +63,22 @@ class RunLogError(StsiError, OSError):
     """A run log cannot be created or written."""
 
 
+def _event_row(event: dict) -> bytes:
+    """One event as a valid JSON row of at most 256 bytes (a long message is shortened)."""
+    row = json.dumps(event).encode()
+    if len(row) <= 256:
+        return row
+    short = dict(
+        event,
+        message=event["message"][: max(0, len(event["message"]) - (len(row) - 256) - 3)] + "...",
+    )
+    row = json.dumps(short).encode()
+    while len(row) > 256:  # multi-byte characters: trim until it fits
+        short["message"] = short["message"][:-4] + "..."
+        row = json.dumps(short).encode()
+    return row
+
+
 class RunLogWriter:
     """Append control cycles to an HDF5 run log from a background thread.
 
@@ -98,7 +115,9 @@ class RunLogWriter:
             raise RunLogError(f"{self.path}: run log exists already; not overwriting it")
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.channels = tuple(channels)
-        self._pending: list[tuple] = []
+        # deque: append (loop thread) and popleft (writer) are atomic, no row can fall
+        # between a swap and an append
+        self._pending: collections.deque = collections.deque()
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._events: list[dict] = []
@@ -147,7 +166,8 @@ class RunLogWriter:
 
     # -- writer thread
     def _drain(self) -> None:
-        rows, self._pending = self._pending, []
+        q = self._pending
+        rows = [q.popleft() for _ in range(len(q))]
         if rows:
             block = np.asarray(rows, dtype=float).reshape(len(rows), len(self.channels))
             n0, n1 = self._n, self._n + block.shape[0]
@@ -160,7 +180,7 @@ class RunLogWriter:
         if new:
             n0 = self._ev_written
             self._ev_ds.resize((n0 + len(new),))
-            self._ev_ds[n0:] = [json.dumps(e)[:256].encode() for e in new]
+            self._ev_ds[n0:] = [_event_row(e) for e in new]
             self._ev_ds.flush()
             self._ev_written += len(new)
         self._file.flush()
@@ -250,6 +270,10 @@ def read_run(path: str | Path) -> RunRecord:
     import h5py
 
     path = Path(path)
+    if path.is_dir():
+        raise InputDataError(f"{path}: is a folder, not a run log file")
+    if not path.is_file():
+        raise InputDataError(f"{path}: no such run log file")
     try:
         fh = h5py.File(path, "r", libver=("v110", "v110"), swmr=True)
     except (OSError, ValueError) as err:

@@ -27,6 +27,11 @@ from stsi_hil.errors import StsiError
 __all__ = ["State", "Limits", "Trip", "LimitMonitor", "RestRamp", "PreflightError", "preflight"]
 
 
+#: m/s² the stroke check assumes the table can brake with when no acceleration limit is
+#: declared (about 1 g; an assumption, not a table property)
+BRAKE_ACCELERATION = 10.0
+
+
 class State(enum.IntEnum):
     """Run states (the integer goes into the run log's ``state`` channel)."""
 
@@ -117,11 +122,16 @@ class LimitMonitor:
     difference of displacement (one period).
     """
 
-    __slots__ = ("lim", "T", "_x_prev", "_sat_since", "_missing", "margins")
+    __slots__ = ("lim", "T", "_x_prev", "_sat_since", "_missing", "margins", "brake_acceleration")
 
     def __init__(self, limits: Limits, period: float):
         self.lim = limits
         self.T = period
+        # deceleration the stroke check assumes for braking: the acceleration limit, or
+        # BRAKE_ACCELERATION where the table declares none
+        self.brake_acceleration = (
+            limits.acceleration if math.isfinite(limits.acceleration) else BRAKE_ACCELERATION
+        )
         self._x_prev = None
         self._sat_since = None
         self._missing = 0
@@ -148,8 +158,10 @@ class LimitMonitor:
             v = 0.0 if self._x_prev is None else (x - self._x_prev) / self.T
         self._x_prev = x
         m = self.margins
+        # moving outward, the table needs v²/(2a) to stop: trip before the end, not at it
+        brake = v * v / (2 * self.brake_acceleration) if x * v > 0 else 0.0
         for name, val, bound in (
-            ("stroke", abs(x), lim.stroke),
+            ("stroke", abs(x) + brake, lim.stroke),
             ("velocity", abs(v), lim.velocity),
             ("acceleration", abs(a), lim.acceleration),
             ("following_error", abs(r - x), lim.following_error),
@@ -173,23 +185,45 @@ class RestRamp:
     """Reference from (x0, v0) to rest: raised-cosine velocity decay over ``duration``.
 
     r(τ) = x0 + v0/2·(τ + D/π·sin(πτ/D)) for 0 ≤ τ ≤ D, then x0 + v0·D/2. Continuous in
-    position and velocity at τ = 0 and τ = D; peak deceleration π·|v0|/(2D).
+    position and velocity at τ = 0 and τ = D; peak deceleration π·|v0|/(2D), kept within half
+    the acceleration limit. Moving outward, D is shortened so the stop (x0 + v0·D/2) stays
+    within 90 % of the stroke: staying inside the stroke wins over a gentle deceleration.
     """
 
     def __init__(
-        self, x0: float, v0: float, *, max_acceleration: float = math.inf, min_duration: float = 0.2
+        self,
+        x0: float,
+        v0: float,
+        *,
+        max_acceleration: float = math.inf,
+        min_duration: float = 0.2,
+        stroke: float = math.inf,
     ):
         self.x0, self.v0 = float(x0), float(v0)
         need = (
             math.pi * abs(v0) / (2 * max_acceleration) if math.isfinite(max_acceleration) else 0.0
         )
-        self.duration = max(min_duration, 2 * need)  # half the limit, for margin
+        D = max(min_duration, 2 * need)  # half the limit, for margin
+        if math.isfinite(stroke) and self.v0 * self.x0 >= 0 and abs(self.v0) > 0:
+            room = max(0.9 * stroke - abs(self.x0), 0.0)
+            D = min(D, max(2 * room / abs(self.v0), 0.02))
+        self.duration = D
 
     def __call__(self, tau: float) -> float:
         D = self.duration
         if tau >= D:
             return self.x0 + self.v0 * D / 2
         return self.x0 + 0.5 * self.v0 * (tau + D / math.pi * math.sin(math.pi * tau / D))
+
+    def velocity(self, tau: float) -> float:
+        """dr/dτ (m/s): v0·(1 + cos(πτ/D))/2, zero after D."""
+        D = self.duration
+        return 0.0 if tau >= D else 0.5 * self.v0 * (1 + math.cos(math.pi * tau / D))
+
+    def acceleration(self, tau: float) -> float:
+        """d²r/dτ² (m/s²): −v0·π/(2D)·sin(πτ/D), zero after D."""
+        D = self.duration
+        return 0.0 if tau >= D else -0.5 * self.v0 * math.pi / D * math.sin(math.pi * tau / D)
 
     def at_rest(self, tau: float) -> bool:
         return tau >= self.duration
@@ -217,6 +251,12 @@ def preflight(reference: np.ndarray, fs: float, limits: Limits, *, where: str = 
     r = np.asarray(reference, dtype=float)
     if r.size < 3 or not np.all(np.isfinite(r)):
         raise PreflightError(f"{where}: reference is empty or not finite")
+    start_tol = max(1e-4, 0.01 * limits.stroke) if math.isfinite(limits.stroke) else 1e-4
+    if abs(r[0]) > start_tol:
+        raise PreflightError(
+            f"{where}: reference starts at {r[0]:.4g} m, not at rest (0): a jump of that size at the "
+            f"first cycle; ramp it in"
+        )
     v = np.gradient(r, 1.0 / fs)
     a = np.gradient(v, 1.0 / fs)
     out = {}

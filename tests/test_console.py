@@ -108,5 +108,5 @@ def test_console_arms_starts_and_aborts(tmp_path, key):
         term.close()
     rec = read_run(out)
     assert any(e["kind"] == "abort" for e in rec.events) and rec.complete
-    assert rec.attrs["final_state"] == "ABORTING"
+    assert rec.attrs["final_state"] == "ABORTED"
     assert 500 < len(rec) < 10_000  # stopped well before the 10 s profile's end

@@ -177,3 +177,44 @@ method = "multisine"
     d_deg = np.abs(np.degrees(np.angle(m.response[sel] / H[sel])))
     assert d_db.max() < 0.5, d_db.max()
     assert d_deg.max() < 3.0, d_deg.max()
+
+
+def test_abort_before_the_run_never_arms(tmp_path):
+    tp = _profile(tmp_path, _sine(2.0, 2.0))
+    p = load_system("nbut", "nbut-sdof")
+    with open_device(URL) as dev:
+        c = Controller(dev, p, tp, run_path=tmp_path / "run.h5")
+        c.request_abort("changed my mind")
+        res = c.run()
+        assert dev.heartbeat.state.name == "DISARMED"
+    assert res.state == "ABORTED"
+    rec = read_run(tmp_path / "run.h5")
+    assert not any(e["message"] == "ARMED" for e in rec.events)
+    assert len(rec) == 0
+
+
+def test_stuck_displacement_sensor_trips_and_closes_the_valve(tmp_path):
+    tp = _profile(tmp_path, _sine(2.0, 5.0, duration_s=8.0))
+    res, rec, dev_state = _run(tmp_path, tp, url=URL + "&stuck=table_displacement&stuck_at=3000")
+    assert res.state == "TRIPPED" and res.trips[0].startswith("sensor"), res.trips
+    assert len(rec) < 6000  # stopped soon after the sensor froze at cycle 3000
+    assert dev_state == "DISARMED"
+
+
+def test_preflight_refuses_a_reference_that_does_not_start_at_rest(tmp_path):
+    tp = _profile(tmp_path, _sine(2.0, 2.0))
+    p = load_system("nbut", "nbut-sdof")
+    with open_device(URL) as dev:
+        with pytest.raises(PreflightError, match="starts at 0.02 m, not at rest"):
+            Controller(dev, p, tp, run_path=tmp_path / "run.h5", reference=np.full(2000, 0.02))
+
+
+def test_trip_ramp_does_not_step_the_valve_command(tmp_path):
+    tp = _profile(tmp_path, _sine(2.9, 10.0, limits='following_error = { value = 3, unit = "mm" }'))
+    res, rec, _ = _run(tmp_path, tp)
+    assert res.state == "TRIPPED"
+    u, st = rec.channels["command"], rec.channels["state"].astype(int)
+    k_trip = int(np.argmax(st == State.TRIPPED))
+    du = np.abs(np.diff(u))
+    # the switch to the ramp is no bigger a change than the run's own cycle-to-cycle steps
+    assert du[k_trip - 1 : k_trip + 2].max() <= 1.5 * du[k_trip - 200 : k_trip - 1].max()

@@ -93,3 +93,16 @@ def test_sigkill_mid_run_leaves_a_readable_file_missing_at_most_0_1_s(tmp_path):
     print(f"SIGKILL: {appended} appended, {n} on disk, lost {appended - n} cycles")
     assert n >= appended - 100, (n, appended)
     np.testing.assert_array_equal(rec.channels["table_displacement"], np.arange(n, dtype=float))
+
+
+def test_a_long_event_message_stays_readable(tmp_path):
+    path = tmp_path / "run.h5"
+    with RunLogWriter(path) as log:
+        log.append((0.0, 0, 0, 0, 0, 0, 0, 0))
+        log.event(0.0, "error", "x" * 1000)
+    ev = read_run(path).events
+    assert (
+        ev[0]["kind"] == "error"
+        and ev[0]["message"].startswith("xxx")
+        and ev[0]["message"].endswith("...")
+    )

@@ -98,3 +98,29 @@ def test_a_test_profile_can_only_tighten_table_limits():
     assert lim.stroke == pytest.approx(0.125)  # not loosened to 0.5 m
     assert lim.following_error == pytest.approx(0.001)
     assert lim.saturation_time == pytest.approx(0.5)
+
+
+def test_rest_ramp_stops_inside_the_stroke_when_moving_outward():
+    stroke = 0.125
+    ramp = RestRamp(0.10, 1.0, max_acceleration=math.inf, stroke=stroke)
+    assert abs(ramp(10.0)) <= 0.9 * stroke + 1e-12
+    # velocity and acceleration are the derivatives of the position
+    tau, h = 0.3 * ramp.duration, 1e-6
+    assert ramp.velocity(tau) == pytest.approx((ramp(tau + h) - ramp(tau - h)) / (2 * h), rel=1e-6)
+    assert ramp.acceleration(tau) == pytest.approx(
+        (ramp.velocity(tau + h) - ramp.velocity(tau - h)) / (2 * h), rel=1e-5
+    )
+
+
+def test_stroke_check_counts_the_braking_distance():
+    mon = LimitMonitor(Limits(stroke=0.125, acceleration=10.0), 1e-3)
+    # at 0.110 m moving outward at 1 m/s the table needs 0.05 m more to stop: trip now
+    trip = mon.check(t=0.0, r=0.110, x=0.110, a=0.0, saturated=False, v=1.0)
+    assert trip is not None and trip.limit == "stroke"
+    # the same place moving inward is fine
+    assert (
+        LimitMonitor(Limits(stroke=0.125, acceleration=10.0), 1e-3).check(
+            t=0.0, r=0.110, x=0.110, a=0.0, saturated=False, v=-1.0
+        )
+        is None
+    )

@@ -515,7 +515,7 @@ def run_certification(
     from drivers.errors import DriverError
     from drivers.registry import open_device
     from stsi_hil import __version__
-    from stsi_hil.controller import Controller
+    from stsi_hil.controller import Controller, abort_on_signals
     from stsi_hil.runlog import read_run
 
     say = progress or (lambda _msg: None)
@@ -567,7 +567,8 @@ def run_certification(
                     reference_meta=meta,
                     device_url=url,
                 )
-                summary = c.run().as_dict()
+                with abort_on_signals(c):
+                    summary = c.run().as_dict()
             sr.run_file, sr.summary, sr.status = str(run_path), summary, summary["state"]
             if sr.status == "COMPLETE":
                 sr.data = _step_data(read_run(run_path), exc.displacement, tp, fs)

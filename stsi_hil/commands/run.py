@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import signal
 import sys
 from pathlib import Path
 
@@ -47,7 +46,7 @@ def register(sub) -> None:
 
 def cmd_run(args) -> int:
     from drivers.registry import open_device
-    from stsi_hil.controller import Controller, system_for_device
+    from stsi_hil.controller import Controller, abort_on_signals, system_for_device
     from stsi_hil.runlog import default_run_path
     from stsi_hil.testprofile import load_test_profile
 
@@ -78,16 +77,13 @@ def cmd_run(args) -> int:
 
             summary = run_with_console(c)
         else:
-            previous = signal.signal(signal.SIGINT, lambda *_: c.request_abort("Ctrl-C"))
-            try:
+            with abort_on_signals(c):
                 summary = c.run().as_dict()
-            finally:
-                signal.signal(signal.SIGINT, previous)
     if args.json:
         json.dump(summary, sys.stdout, indent=2)
         print()
     else:
-        trips = "; ".join(summary["trips"]) or "none"
+        trips = "; ".join(summary["trips"] + summary.get("errors", [])) or "none"
         print(
             f"{summary['state']}: {summary['samples']} cycles logged to {summary['run_file']}; trips: {trips}"
         )

@@ -13,6 +13,7 @@ socketcan, or a loopback python-can server. SIGINT/SIGTERM stop it cleanly (exit
 
 from __future__ import annotations
 
+import math
 import signal
 import threading
 from urllib.parse import urlencode
@@ -97,6 +98,8 @@ def cmd_sim(args) -> int:
             options[key] = str(value)
     if args.effects != "none":
         options["effects"] = args.effects
+    if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
+        raise DriverUrlError(f"--duration {args.duration}: must be a positive number of seconds")
     for item in args.inject:
         key, sep, value = item.partition("=")
         if not sep or not key:

@@ -61,7 +61,10 @@ def test_controller_and_simulated_device_in_two_processes(sim_process, params, p
     proc, port = sim_process
     n = 300
     ref = 0.004 * np.sin(2 * np.pi * 2.0 * np.arange(n) * 1e-3)
-    with open_device(f"serial:{port}") as dev:
+    # generous timeouts: the other process may get no CPU for a second on a loaded machine
+    with open_device(
+        f"serial:{port}", feedback_timeout=10.0, ack_timeout=10.0, open_timeout=20.0
+    ) as dev:
         assert dev.lockstep and dev.state == DeviceState.DISARMED
         dev.arm()
         fbs = run_p_loop(dev, p_gain, ref)

@@ -130,7 +130,12 @@ def test_frame_fault_injection_is_detected_and_survived(sim_device, p_gain, opti
     kind = option.split("=")[0]
     assert injected.get(kind, 0) > 0
     counter = FRAME_FAULTS[option]
-    assert getattr(dev.stats, counter) >= injected[kind] * (0.5 if counter == "lost" else 1)
+    # the last injected frames may still be in flight: process what arrives before comparing
+    need = injected[kind] * (0.5 if counter == "lost" else 1)
+    assert wait_for(lambda: getattr(dev.stats, counter) >= need, dev, timeout=2.0), (
+        getattr(dev.stats, counter),
+        need,
+    )
     # lockstep retries make the loop whole: every cycle arrives, in order
     assert [f.cycle for f in fbs] == list(range(len(fbs)))
     assert dev.link_fault is None
