@@ -277,6 +277,10 @@ class SimulatedServoController:
             from sim_backend.plant import Plant
 
             plant = Plant(params, control_period=self.period, effects=effects, seed=seed)
+        # one step and back to rest before serving: the kernels' first call may compile or
+        # load from the cache (up to seconds), which must not land inside a watchdog window
+        plant.step(0.0)
+        plant.reset()
         self.plant = plant
         self.supply_nominal = float(getattr(plant, "supply_pressure", 21e6))
         self.stroke = float(params.limits.get("stroke") or 0.0)
