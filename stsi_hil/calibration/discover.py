@@ -5,7 +5,7 @@
 1. the profile as given (no fitting): ``error_profile``;
 2. fit the free nominal symbols: ``error_before``, the adequacy test (is a significant
    discrepancy left?), parameters with uncertainty and identifiability flags;
-3. for each candidate of :data:`stsi_hil.calibration.effects.LIBRARY`: augment, refit the
+3. for each candidate effect (``LIBRARY`` in ``stsi_hil/calibration/effects.py``): augment, refit the
    nominal symbols with the effect's own parameters (from a start grid), score;
 4. name the best candidate **only if** it is significant beyond noise:
    ΔBIC < −10 against the model without it, the F-test p-value below α/m (m candidates
