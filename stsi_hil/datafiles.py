@@ -44,6 +44,7 @@ __all__ = [
     "write_time_history_csv",
     "write_frf_csv",
     "write_uff58",
+    "uff58_records",
     "line_correlation",
 ]
 
@@ -818,15 +819,15 @@ def read_uff58(path: str | Path) -> list[FRFData]:
     return out
 
 
-def write_uff58(
-    path: str | Path,
+def uff58_records(
     frf: MeasuredFRF,
     *,
     output: str = "table_displacement",
     ids: dict[str, str] | None = None,
     binary: bool = False,
-) -> Path:
-    """Write a measured FRF and its coherence as two UFF58 records (atomically)."""
+) -> list[dict]:
+    """A measured FRF and its coherence as UFF58 records (pyuff dictionaries): the FRF as
+    function type 4 (complex128), the coherence as function type 6, explicit unit exponents."""
     import pyuff
 
     words = dict(ids or {})
@@ -857,7 +858,8 @@ def write_uff58(
         abscissa_force_unit_exp=0,
         abscissa_temp_unit_exp=0,
         abscissa_axis_units_lab="Hz",
-        ordinate_len_unit_exp=0,
+        # a length (or length/time²) over the reference length: exponent 1 over 1
+        ordinate_len_unit_exp=1 if dtype else 0,
         ordinate_force_unit_exp=0,
         ordinate_temp_unit_exp=0,
         orddenom_spec_data_type=8,
@@ -892,8 +894,35 @@ def write_uff58(
                 **common,
             )
         )
+    return recs
+
+
+def write_uff58(
+    path: str | Path,
+    frfs,
+    *,
+    output: str = "table_displacement",
+    ids: dict[str, str] | None = None,
+    binary: bool = False,
+) -> Path:
+    """Write measured FRFs and their coherence as UFF58 records to one file (atomically).
+
+    ``frfs`` is one :class:`MeasuredFRF` or a ``{name: MeasuredFRF}`` dict (each record's ID
+    line then carries ``step=name``).
+    """
+    import pyuff
+
+    items = frfs.items() if isinstance(frfs, dict) else [(None, frfs)]
+    recs = []
+    for name, frf in items:
+        words = dict(ids or {})
+        if name is not None:
+            words["step"] = name
+        recs += uff58_records(frf, output=output, ids=words, binary=binary)
+    if not recs:
+        raise InputDataError(f"{path}: no measured FRF to export")
     with atomic_path(path) as tmp:
-        tmp.unlink(missing_ok=True)
+        tmp.unlink(missing_ok=True)  # pyuff appends to an existing file
         pyuff.UFF(str(tmp)).write_sets(recs, mode="add")
     return Path(path)
 
