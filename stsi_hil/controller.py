@@ -501,6 +501,21 @@ class Controller:
                     )
                 self.dev.send_command(fb.cycle, u)
                 self._last_cycle = fb.cycle
+                if (k & 0xFF) == 0 and log.failed is not None and state == State.RUNNING:
+                    # the log cannot be written (disk full …): nothing may run unrecorded
+                    trips.append(
+                        Trip("run_log", t, 0.0, 0.0, detail=f"run log failed: {log.failed}")
+                    )
+                    state = State.TRIPPED
+                    ramp, ramp_k0 = (
+                        RestRamp(
+                            r_prev,
+                            rd_prev,
+                            max_acceleration=self.limits.acceleration,
+                            stroke=self.limits.stroke,
+                        ),
+                        k,
+                    )
                 if not self.dev.lockstep:
                     # device-paced: the command must reach the device before its next tick
                     response.append(time.monotonic() - fb.received)

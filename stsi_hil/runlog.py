@@ -194,6 +194,11 @@ class RunLogWriter:
             self._error = err
 
     @property
+    def failed(self) -> BaseException | None:
+        """The writer thread's error, if writing has failed (the loop checks it)."""
+        return self._error
+
+    @property
     def samples(self) -> int:
         """Cycles written to disk so far."""
         return self._n
