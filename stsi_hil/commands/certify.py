@@ -7,6 +7,7 @@ import sys
 import time
 from pathlib import Path
 
+from stsi_hil.commands import add_device_arguments
 from stsi_hil.errors import ProfileError
 
 
@@ -22,16 +23,10 @@ def register(sub) -> None:
         ),
     )
     p.add_argument("profile", help="certification profile name or .toml path")
-    p.add_argument("--device", help="device URL (default: the profile's [certification] device)")
-    p.add_argument("--table", help="table profile (hardware URLs)")
-    p.add_argument("--specimen", help="specimen profile (hardware URLs)")
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="NAME=VALUE",
-        help="override a table/specimen parameter (as in stsi run)",
+    add_device_arguments(
+        p,
+        device_required=False,
+        device_help="device URL (default: the profile's [certification] device)",
     )
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.add_argument(

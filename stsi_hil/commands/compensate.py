@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
+from stsi_hil.commands import add_device_arguments
 from stsi_hil.errors import InputDataError
 
 
@@ -20,17 +21,7 @@ def register(sub) -> None:
         help="compensate a profile's reference (inverse FRF + drive iteration) on a device",
     )
     p.add_argument("profile", help="test profile name (profiles/tests) or .toml path")
-    p.add_argument("--device", required=True, help="device URL, e.g. sim:nbut?specimen=nbut-sdof")
-    p.add_argument("--table", help="table profile (default: the sim: URL's; required for hardware)")
-    p.add_argument("--specimen", help="specimen profile (default: the sim: URL's)")
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="NAME=VALUE",
-        help="override a parameter of the model used for the inverse (as in stsi model)",
-    )
+    add_device_arguments(p)
     p.add_argument("--iterations", type=int, default=5, help="most drive updates (default 5)")
     p.add_argument("--alpha", type=float, default=0.5, help="iteration gain α (default 0.5)")
     p.add_argument("--gain-limit", type=float, default=4.0, help="largest |L| (default 4)")

@@ -6,29 +6,14 @@ import json
 import sys
 from pathlib import Path
 
+from stsi_hil.commands import add_device_arguments
 from stsi_hil.errors import ProfileError
 
 
 def register(sub) -> None:
     p = sub.add_parser("run", help="run a test profile on a device (operator console)")
     p.add_argument("profile", help="test profile name (profiles/tests) or .toml path")
-    p.add_argument(
-        "--device",
-        required=True,
-        help="device URL, e.g. sim:nbut?specimen=nbut-sdof, can:pcan:PCAN_USBBUS1",
-    )
-    p.add_argument(
-        "--table", help="table profile (default: the sim: URL's table; required for hardware)"
-    )
-    p.add_argument("--specimen", help="specimen profile (default: the sim: URL's specimen)")
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="NAME=VALUE",
-        help="override a table/specimen parameter (as in stsi model)",
-    )
+    add_device_arguments(p)
     p.add_argument("--out", type=Path, help="run log file (default runs/<profile>-<time>.h5)")
     p.add_argument("--yes", action="store_true", help="arm and start without asking")
     p.add_argument("--no-console", action="store_true", help="no live console (unattended)")
