@@ -79,6 +79,9 @@ def test_arm_moves_the_table_and_disarm_closes_the_valve(sim_device):
     dev.arm()
     assert dev.state == DeviceState.ARMED
     fb = dev.recv_feedback()
+    if fb.state != DeviceState.ARMED:  # sampled before the arm took effect: take the next one
+        dev.send_command(fb.cycle, 0.0)
+        fb = dev.recv_feedback(fb.cycle + 1)
     assert fb.state == DeviceState.ARMED
     for _ in range(30):
         dev.send_command(fb.cycle, 0.02)
