@@ -221,6 +221,11 @@ class PlantEffects:
         return cls(**base)
 
 
+def _substeps(control_period: float, internal_rate: float) -> int:
+    """Internal steps per control period: the smallest whole n reaching ``internal_rate``."""
+    return max(1, math.ceil(control_period * internal_rate - 1e-9))
+
+
 class Plant:
     """The table as a real-time loop sees it: one call advances one control period.
 
@@ -262,7 +267,7 @@ class Plant:
         self.params = params
         self.effects = effects if effects is not None else PlantEffects()
         self.control_period = float(control_period)
-        self.n_substeps = max(1, math.ceil(control_period * internal_rate - 1e-9))
+        self.n_substeps = _substeps(control_period, internal_rate)
         self.internal_step = self.control_period / self.n_substeps
         self.seed = seed
         self._build()
@@ -322,17 +327,13 @@ class Plant:
         self._fb = np.array([1.0, 0.0, 0.0])
         self._fa = np.array([1.0, 0.0, 0.0])
         if e.sensor_filter_hz > 0:
-            # scipy.signal costs about 0.7 s to import; only the sensor filter needs it
-            from scipy.signal import butter
-
             fs = 1.0 / h
             if e.sensor_filter_hz >= 0.45 * fs:
                 raise ModelError(
                     f"sensor_filter_hz {e.sensor_filter_hz:g} Hz is too close to the internal "
                     f"Nyquist frequency ({fs / 2:g} Hz)"
                 )
-            b, a = butter(2, e.sensor_filter_hz, fs=fs)
-            self._fb, self._fa = np.asarray(b, float), np.asarray(a, float)
+            self._fb, self._fa = butterworth2(e.sensor_filter_hz, fs)
         self._noise_std = np.array(
             [e.displacement_noise, 0.0, e.acceleration_noise, e.pressure_noise]
         )
@@ -544,6 +545,27 @@ class Plant:
         return self._pack(t, res, command=ucmd)
 
 
+def butterworth2(fc: float, fs: float) -> tuple[np.ndarray, np.ndarray]:
+    """Second-order digital Butterworth low-pass, cut-off ``fc`` (Hz) at rate ``fs`` (Hz).
+
+    The bilinear transform of the analog prototype ω²/(s² + √2·ω·s + ω²) with the cut-off
+    pre-warped, K = tan(π·fc/fs) — what ``scipy.signal.butter(2, fc, fs=fs)`` designs, in
+    closed form (importing scipy.signal costs about 0.7 s of every plant's set-up).
+
+    Returns
+    -------
+    b, a : numpy.ndarray
+        Numerator and denominator (a[0] = 1), highest power of z first.
+    """
+    K = math.tan(math.pi * fc / fs)
+    r2 = math.sqrt(2.0)
+    d = 1.0 + r2 * K + K * K
+    b0 = K * K / d
+    b = np.array([b0, 2.0 * b0, b0])
+    a = np.array([1.0, 2.0 * (K * K - 1.0) / d, (1.0 - r2 * K + K * K) / d])
+    return b, a
+
+
 def simulate_closed_loop(
     params: SystemParameters,
     reference,
@@ -574,8 +596,11 @@ def simulate_closed_loop(
     control_period : float, optional
         Controller period (s); default 1/``params.loop_rate``, or 1 ms if that is 0.
     computation_delay : float, optional
-        Delay from sampling to applying the command (s), a whole number of periods;
-        default ``params.computation_delay`` or, if 0, one period (as the model).
+        Delay from sampling to applying the command (s); default
+        ``params.effective_computation_delay`` (the declared value, 0 meaning 0; one period
+        when none is declared), as the model. Whole periods delay the command in the
+        controller; the part of a period left is a transport delay of the held command
+        (the same thing), so it must be a whole number of internal steps.
 
     Returns
     -------
@@ -590,17 +615,24 @@ def simulate_closed_loop(
     if control_period is None:
         control_period = 1.0 / params.loop_rate if params.loop_rate > 0 else 1e-3
     if computation_delay is None:
-        computation_delay = (
-            params.computation_delay if params.computation_delay > 0 else control_period
-        )
-    nc = computation_delay / control_period
-    if abs(nc - round(nc)) > 1e-9 or nc < 0:
+        cd = params.computation_delay
+        computation_delay = control_period if math.isnan(cd) else cd
+    if not (computation_delay >= 0 and math.isfinite(computation_delay)):
+        raise ModelError(f"computation_delay must be >= 0 s, got {computation_delay!r}")
+    x = computation_delay / control_period
+    nc = math.floor(x + 1e-9)
+    part = max(x - nc, 0.0) * control_period
+    h = control_period / _substeps(control_period, internal_rate)
+    if part < 1e-9 * control_period:
+        part = 0.0
+    elif abs(part / h - round(part / h)) > 1e-6:
         raise ModelError(
-            f"computation_delay {computation_delay:g} s must be a whole number of control "
-            f"periods ({control_period:g} s)"
+            f"computation_delay {computation_delay:g} s: the part beyond whole control periods "
+            f"({part:g} s) must be a whole number of internal steps ({h:g} s); change "
+            "internal_rate"
         )
     plant = Plant(
-        params,
+        params.with_(delay=params.delay + part) if part else params,
         control_period=control_period,
         internal_rate=internal_rate,
         effects=effects,
@@ -608,7 +640,7 @@ def simulate_closed_loop(
     )
     vpfo = params.volts_per_full_opening
     kc = params.CF * params.Gp
-    out = plant._run_closed(ref, kc / vpfo, int(round(nc)))
+    out = plant._run_closed(ref, kc / vpfo, nc)
     out["reference"] = ref
     out["valve_command"] = out["command"] * vpfo
     return out

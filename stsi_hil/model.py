@@ -32,10 +32,11 @@ Two independent constructions:
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import matrix_balance
+from scipy.linalg import expm, matrix_balance
 
 from stsi_hil.frf import FRF, OUTPUTS
 from stsi_physics import mechanics, parameters
@@ -329,10 +330,14 @@ def frf(
     f_hz : array_like
         Frequencies (Hz).
     output : str
-        A key of :data:`stsi_hil.frf.OUTPUTS`.
-    method : {"poly", "ss"}, optional
-        Construction; default ``poly`` for a continuous loop, ``ss`` (required) when
-        ``p.loop_rate > 0`` (digital controller).
+        A key of :data:`stsi_hil.frf.OUTPUTS`. ``spool`` is the fraction of full opening
+        per metre (it needs the table's ``[limits] rated_flow``).
+    method : {"poly", "zoh", "ss"}, optional
+        Construction. ``poly`` (default for a continuous loop): the closed-form
+        polynomials. ``zoh`` (default when ``p.loop_rate > 0``, the digital controller):
+        :func:`plant_matrices` sampled with the zero-order hold and the computation delay
+        (any part of a period) by the matrix exponential. ``ss``: the same loop built and
+        evaluated by python-control — the independent second construction (slow to import).
 
     Returns
     -------
@@ -342,13 +347,17 @@ def frf(
         raise ModelError(f"unknown output {output!r} (choose from {', '.join(OUTPUTS)})")
     f_hz = np.asarray(f_hz, dtype=float)
     if method is None:
-        method = "ss" if p.loop_rate > 0 else "poly"
+        method = "zoh" if p.loop_rate > 0 else "poly"
     if method == "ss":
-        return FRF(f_hz, _ss_frf(p, f_hz, output), output, estimator="model")
+        return FRF(f_hz, _close_loop(p, _control_plant(p, f_hz), output), output, estimator="model")
+    if method == "zoh":
+        if p.loop_rate <= 0:
+            raise ModelError("method 'zoh' is the digital loop: it needs loop_rate > 0")
+        return FRF(f_hz, _close_loop(p, _sampled_plant(p, f_hz), output), output, estimator="model")
     if method != "poly":
-        raise ModelError(f"unknown method {method!r}")
+        raise ModelError(f"unknown method {method!r} (poly, zoh or ss)")
     if p.loop_rate > 0:
-        raise ModelError("the digital loop (loop_rate > 0) is built by method='ss'")
+        raise ModelError("the digital loop (loop_rate > 0) is built by method='zoh' or 'ss'")
     lp = loop_polynomials(p)
     r = _closed_loop_from_polys(lp, f_hz)
     H = r["H"][0]
@@ -362,7 +371,8 @@ def frf(
     elif output == "spool":
         S = r["S"]
         gv = (_evaluate(lp.Vn, S) / _evaluate(lp.Vd, S))[0] * np.exp(-s * p.delay)
-        out = p.valve_gain * gv * p.CF * p.Gp * (1 - H)
+        # valve_gain·gv·v is the opening in Kv's unit; Kv/rated_flow makes it the fraction
+        out = p.valve_gain * gv * p.CF * p.Gp * (1 - H) * (p.Kv / p.rated_flow)
     elif output == "load_pressure":
         out = dynamic_stiffness(p, f_hz) * H / p.A
     else:  # specimen_relative (top DOF)
@@ -373,38 +383,41 @@ def frf(
 
 
 def _specimen_relative(p: SystemParameters, s: np.ndarray) -> np.ndarray:
-    """u_top/x_t = −[(Ms²+Cs+K)⁻¹ M 1]_top · s²."""
-    one = np.ones(p.n_dof)
-    out = np.empty(s.shape, dtype=complex)
-    for i, si in enumerate(s):
-        u = np.linalg.solve(p.Ms * si**2 + p.Cs * si + p.Ks, p.Ms @ one)
-        out[i] = -u[-1] * si**2
-    return out
+    """u_top/x_t = −[(Ms²+Cs+K)⁻¹ M 1]_top · s², all lines in one batched solve."""
+    n = p.n_dof
+    s3 = s[:, None, None]
+    rhs = np.broadcast_to((p.Ms @ np.ones(n))[:, None], (s.size, n, 1))
+    u = np.linalg.solve(p.Ms * s3**2 + p.Cs * s3 + p.Ks, rhs)[:, -1, 0]
+    return -u * s**2
 
 
 # ---------------------------------------------------------------- state-space construction
 
+#: rows of :func:`plant_matrices`' output matrix (and of :func:`state_space`' outputs)
+PLANT_OUTPUTS = ("x_t", "a_t", "u_top", "P_L", "x_v")
+_OUT_INDEX = {
+    "table_displacement": 0,
+    "table_acceleration": 1,
+    "specimen_relative": 2,
+    "load_pressure": 3,
+    "spool": 4,
+}
 
-def _control():
-    """python-control, imported on first use: it costs about 1.3 s to import (it loads
-    scipy.signal and matplotlib) and only the state-space construction needs it."""
-    import control
 
-    return control
-
-
-def state_space(p: SystemParameters):
-    """Open-loop plant from controller output v (V) to measured signals, with python-control.
+def plant_matrices(p: SystemParameters) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Open-loop plant ẋ = A·x + B·v, y = C·x from controller output v (V), numpy only.
 
     States: mechanical displacements and velocities, actuator force F = A·P_L, valve
-    opening (and its rate for the second-order valve). Outputs, in order: table
-    displacement, table acceleration, specimen top relative displacement (0 if none),
-    load pressure, valve opening.
+    opening (and its rate for the second-order valve), diagonally scaled (balanced) so the
+    oil-column row (~1e9 against the mechanical rows) keeps its digits. Outputs
+    (:data:`PLANT_OUTPUTS`, in order): table displacement, table acceleration, specimen top
+    relative displacement (0 if none), load pressure, valve opening x_v (in the unit Kv is
+    given per: the flow is Kv·x_v).
 
     Returns
     -------
-    control.StateSpace
-        Continuous plant (input v). Pure delay is not included (see :func:`frf`).
+    A : (n, n), B : (n,), C : (5, n)
+        Continuous plant; pure delay is not included.
     """
     mech = mechanics.mechanical_matrices(p)
     nm = mech.M.shape[0]
@@ -415,7 +428,7 @@ def state_space(p: SystemParameters):
     iF = 2 * nm
     iv = iF + 1
     Amat = np.zeros((nx, nx))
-    Bmat = np.zeros((nx, 1))
+    Bmat = np.zeros(nx)
     Amat[:nm, nm : 2 * nm] = np.eye(nm)
     Amat[nm : 2 * nm, :nm] = -Minv @ mech.K
     Amat[nm : 2 * nm, nm : 2 * nm] = -Minv @ mech.C
@@ -428,8 +441,8 @@ def state_space(p: SystemParameters):
     Amat[iF, nm : 2 * nm] = rate(0.0, 1.0, 0.0) * mech.b
     # the valve opening x_v = valve_gain·spool(v)
     Amat[iv : iv + nv, iv : iv + nv] = Av
-    Bmat[iv : iv + nv, 0] = Bv * p.valve_gain
-    Cmat = np.zeros((5, nx))
+    Bmat[iv : iv + nv] = Bv * p.valve_gain
+    Cmat = np.zeros((len(PLANT_OUTPUTS), nx))
     Cmat[0, 0] = 1.0
     Cmat[1, :] = Amat[nm, :]  # table acceleration = d(v_t)/dt
     if p.n_dof:
@@ -437,77 +450,130 @@ def state_space(p: SystemParameters):
         Cmat[2, 0] = -1.0
     Cmat[3, iF] = 1.0 / p.A
     Cmat[4, iv] = 1.0
-    Dmat = np.zeros((5, 1))
-    # the oil-column row is scaled ~1e9 against the mechanical rows: balance by a diagonal
-    # similarity so frequency responses keep their digits
+    # balance by a diagonal similarity so frequency responses keep their digits
     _, (T, _) = matrix_balance(Amat, permute=False, separate=True)
-    Ab = Amat * (1.0 / T)[:, None] * T[None, :]
-    Bb = Bmat / T[:, None]
-    Cb = Cmat * T[None, :]
+    return Amat * (1.0 / T)[:, None] * T[None, :], Bmat / T, Cmat * T[None, :]
+
+
+def _control():
+    """python-control, imported on first use: it costs about 1.2 s to import (it loads
+    scipy.signal and matplotlib) and only the independent construction (``method="ss"``,
+    :func:`state_space`) uses it."""
+    import control
+
+    return control
+
+
+def state_space(p: SystemParameters):
+    """:func:`plant_matrices` as a python-control system (input ``v``, outputs
+    :data:`PLANT_OUTPUTS`).
+
+    Returns
+    -------
+    control.StateSpace
+        Continuous plant (input v). Pure delay is not included (see :func:`frf`).
+    """
+    A, B, C = plant_matrices(p)
     return _control().ss(
-        Ab,
-        Bb,
-        Cb,
-        Dmat,
+        A,
+        B[:, None],
+        C,
+        np.zeros((C.shape[0], 1)),
         inputs=["v"],
-        outputs=["x_t", "a_t", "u_top", "P_L", "x_v"],
+        outputs=list(PLANT_OUTPUTS),
         name=f"{p.table_name or 'table'}+{p.specimen_name or 'bare'}",
     )
 
 
-_OUT_INDEX = {
-    "table_displacement": 0,
-    "table_acceleration": 1,
-    "specimen_relative": 2,
-    "load_pressure": 3,
-    "spool": 4,
-}
+def _split_delay(delay: float, T: float) -> tuple[int, float]:
+    """delay = (m + α)·T with m whole and 0 ≤ α < 1 (α snapped to 0 within 1e-9)."""
+    x = delay / T
+    m = math.floor(x + 1e-9)
+    alpha = x - m
+    return m, (0.0 if abs(alpha) < 1e-9 else alpha)
 
 
-def _ss_frf(p: SystemParameters, f_hz: np.ndarray, output: str) -> np.ndarray:
-    """Closed loop built from :func:`state_space`: v = CF·Gp·(r − x_t) around the plant."""
+def _zoh(A: np.ndarray, B: np.ndarray, T: float, alpha: float):
+    """The plant sampled at T with its held input arriving α·T after each sample.
+
+    Over one period the input is v_{k−1} for α·T, then v_k, so
+    x_{k+1} = Φ·x_k + Γ0·v_k + Γ1·v_{k−1} with Φ = e^{AT}, Γ0 = ∫₀^{(1−α)T} e^{Aη}dη·B,
+    Γ1 = e^{A(1−α)T}·∫₀^{αT} e^{Aη}dη·B — each block from one exponential of the augmented
+    matrix [[A, B], [0, 0]] (Van Loan).
+    """
+    n = A.shape[0]
+    M = np.zeros((n + 1, n + 1))
+    M[:n, :n] = A
+    M[:n, n] = B
+    late = expm(M * ((1.0 - alpha) * T))
+    Phi, G0 = late[:n, :n], late[:n, n]
+    G1 = np.zeros(n)
+    if alpha > 0:
+        early = expm(M * (alpha * T))
+        G1 = Phi @ early[:n, n]
+        Phi = Phi @ early[:n, :n]
+    return Phi, G0, G1
+
+
+def _sampled_plant(p: SystemParameters, f_hz: np.ndarray) -> np.ndarray:
+    """Outputs per controller output v_k of the sampled plant, delay included: (5, F).
+
+    The held v_k reaches the valve δ = computation delay + transport delay = (m + α)·T after
+    sample k (the modified z-transform of the zero-order hold); the outputs are read at the
+    sample instants. All lines in one batched solve of (z·I − Φ)·X = [Γ0, Γ1].
+    """
+    A, B, C = plant_matrices(p)
+    T = 1.0 / p.loop_rate
+    m, alpha = _split_delay(p.effective_computation_delay + p.delay, T)
+    Phi, G0, G1 = _zoh(A, B, T, alpha)
+    z = np.exp(2j * np.pi * f_hz * T)
+    n = A.shape[0]
+    Mz = z[:, None, None] * np.eye(n) - Phi  # (F, n, n)
+    X = np.linalg.solve(Mz, np.broadcast_to(np.stack([G0, G1], axis=1), (z.size, n, 2)))
+    Xz = X[..., 0] + X[..., 1] / z[:, None]  # (F, n)
+    return (C @ Xz.T) * z ** (-m)
+
+
+def _control_plant(p: SystemParameters, f_hz: np.ndarray) -> np.ndarray:
+    """Like :func:`_sampled_plant` (or the continuous plant with its delay), built and
+    evaluated by python-control: the independent construction of ``method="ss"``."""
+    ctl = _control()
+    plant = state_space(p)
+    w = 2 * np.pi * f_hz
+    if p.loop_rate <= 0:
+        return plant(1j * w)[:, 0, :] * np.exp(-1j * w * p.delay)
+    T = 1.0 / p.loop_rate
+    m, alpha = _split_delay(p.effective_computation_delay + p.delay, T)
+    late = ctl.c2d(plant, (1.0 - alpha) * T, method="zoh")
+    n = late.nstates
+    Phi, G0, G1 = np.asarray(late.A), np.asarray(late.B), np.zeros((n, 1))
+    if alpha > 0:
+        early = ctl.c2d(plant, alpha * T, method="zoh")
+        G1 = Phi @ np.asarray(early.B)
+        Phi = Phi @ np.asarray(early.A)
+    # the input of the period before as a state: [x; v_{k-1}]
+    sysd = ctl.ss(
+        np.block([[Phi, G1], [np.zeros((1, n)), np.zeros((1, 1))]]),
+        np.vstack([G0, [[1.0]]]),
+        np.hstack([np.asarray(late.C), np.zeros((late.noutputs, 1))]),
+        np.zeros((late.noutputs, 1)),
+        dt=T,
+    )
+    z = np.exp(1j * w * T)
+    return sysd(z)[:, 0, :] * z ** (-m)
+
+
+def _close_loop(p: SystemParameters, G: np.ndarray, output: str) -> np.ndarray:
+    """Closed loop v = CF·Gp·(r − x_t) around the plant outputs G per v (delay included)."""
     if output == "specimen_relative" and p.n_dof == 0:
         raise ModelError("specimen_relative needs a flexible specimen (sdof or mdof)")
-    plant = state_space(p)
     kc = p.CF * p.Gp
-    w = 2 * np.pi * f_hz
-    if p.loop_rate > 0:
-        T = 1.0 / p.loop_rate
-        d_comp = p.computation_delay if p.computation_delay > 0 else T
-        total = d_comp + p.delay
-        nd = total / T
-        if abs(nd - round(nd)) > 1e-9:
-            raise ModelError(
-                f"with a digital loop at {p.loop_rate:g} Hz, computation_delay + delay "
-                f"({total:g} s) must be a whole number of periods"
-            )
-        plant_d = _control().c2d(plant, T, method="zoh")
-        z = np.exp(1j * w * T)
-        G = _eval_ss(plant_d, z)  # (5, F): outputs per v
-        lag = z ** (-round(nd))
-    else:
-        G = _eval_ss(plant, 1j * w)
-        lag = np.exp(-1j * w * p.delay)
-    # v = kc·(r − x_t)·lag applied to the valve; outputs y = G·v_applied
-    L = G[0] * kc * lag
-    e_over_r = 1.0 / (1.0 + L)
-    v_applied = kc * lag * e_over_r
+    e_over_r = 1.0 / (1.0 + kc * G[0])
     if output == "valve_command":
         return kc * e_over_r
-    if output == "spool":
-        return G[4] * v_applied
-    return G[_OUT_INDEX[output]] * v_applied
-
-
-def _eval_ss(sys, z: np.ndarray) -> np.ndarray:
-    """Evaluate a SISO-input state-space system at complex points: (n_out, F)."""
-    A, B, C, D = (np.asarray(x) for x in (sys.A, sys.B, sys.C, sys.D))
-    n = A.shape[0]
-    out = np.empty((C.shape[0], z.size), dtype=complex)
-    eye = np.eye(n)
-    for k, zk in enumerate(z):
-        x = np.linalg.solve(zk * eye - A, B[:, 0])
-        out[:, k] = C @ x + D[:, 0]
+    out = G[_OUT_INDEX[output]] * kc * e_over_r
+    if output == "spool":  # opening in Kv's unit -> fraction of full opening
+        out = out * (p.Kv / p.rated_flow)
     return out
 
 
@@ -522,12 +588,6 @@ def oil_column_formula_hz(p: SystemParameters) -> float:
     return mechanics.oil_column_hz(p.A, p.Ka, p.Mt + p.specimen_mass)
 
 
-def _plant_matrices(p: SystemParameters) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
-    sys = state_space(p)
-    nv = 2 if p.valve_fn > 0 else 1
-    return np.asarray(sys.A), np.asarray(sys.B), np.asarray(sys.C), nv
-
-
 def oil_column_poles_hz(p: SystemParameters) -> float | None:
     """Oil-column frequency from the open-loop poles (valve closed), or None if overdamped.
 
@@ -535,7 +595,8 @@ def oil_column_poles_hz(p: SystemParameters) -> float | None:
     oil-column pair is the complex pair whose natural frequency is nearest the closed-form
     value :func:`oil_column_formula_hz`.
     """
-    A, _, _, nv = _plant_matrices(p)
+    A, _, _ = plant_matrices(p)
+    nv = 2 if p.valve_fn > 0 else 1
     ev = np.linalg.eigvals(A[:-nv, :-nv])
     pairs = ev[ev.imag > 1e-9 * np.abs(ev).max()]
     if pairs.size == 0:
@@ -550,8 +611,8 @@ def closed_loop_poles(p: SystemParameters) -> np.ndarray:
 
     Eigenvalues of A − B·CF·Gp·C_x (unity displacement feedback around the plant).
     """
-    A, B, C, _ = _plant_matrices(p)
-    return np.linalg.eigvals(A - p.CF * p.Gp * np.outer(B[:, 0], C[0]))
+    A, B, C = plant_matrices(p)
+    return np.linalg.eigvals(A - p.CF * p.Gp * np.outer(B, C[0]))
 
 
 def specimen_frequencies_hz(p: SystemParameters) -> np.ndarray:

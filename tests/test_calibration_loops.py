@@ -34,8 +34,6 @@ def test_every_output_matches_the_state_space_model(table, specimen, extra, loop
     b = loop_batch([p])
     for out in OUTPUTS:
         ref = model.frf(p, F, out, method="ss").response
-        if out == "spool":  # the model's opening per m → fraction of full opening per m
-            ref = ref * p.Kv / p.rated_flow
         got = closed_loop(b, F, out)[0]
         scale = np.abs(ref).max()
         assert np.max(np.abs(got - ref)) / scale < 1e-7, out

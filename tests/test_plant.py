@@ -75,6 +75,43 @@ def test_small_amplitude_frf_equals_model(table, specimen, extra):
         assert np.max(np.abs(deg)) < 0.1, (out, np.max(np.abs(deg)))
 
 
+@pytest.mark.parametrize("cd", [0.0, 0.5e-3, 2e-3], ids=["cd=0", "cd=T/2", "cd=2T"])
+def test_computation_delay_means_itself_in_plant_and_model(cd):
+    """A declared computation delay is that delay in both the plant and the model: 0 is
+    the sample instant, T/2 half a period (a part of a period), not one period."""
+    p = load_system("nbut", "nbut-sdof").with_(loop_rate=1000.0, computation_delay=cd)
+    assert p.effective_computation_delay == cd
+    ms = multisine(0.5, 40.0, 2.0, 1e-3, fs=1000.0, periods=12, seed=4)
+    res = simulate_closed_loop(p, ms.signal)
+    R = ms.line_spectrum(res["reference"], skip_periods=8)
+    H = ms.line_spectrum(res["table_displacement"], skip_periods=8) / R
+    ratio = H / model.frf(p, ms.frequencies).response
+    assert np.max(np.abs(20 * np.log10(np.abs(ratio)))) < 0.01
+    assert np.max(np.abs(np.degrees(np.angle(ratio)))) < 0.1
+    # and it is not the undeclared default (one period): 0.5 ms is 7° at 40 Hz
+    one = model.frf(p.with_(computation_delay=float("nan")), ms.frequencies).response
+    assert np.max(np.abs(np.degrees(np.angle(H / one)))) > 1.0
+
+
+def test_sensor_filter_is_scipys_butterworth():
+    """The closed-form second-order Butterworth equals scipy.signal.butter's design over
+    seeded random cut-offs and rates (scipy is the referee, not used by the plant)."""
+    import scipy.signal
+
+    from sim_backend.plant import butterworth2
+
+    rng = np.random.default_rng(12)
+    worst = 0.0
+    for _ in range(500):
+        fs = float(rng.choice([1e3, 1e4, 2e4, 5e4]))
+        fc = float(rng.uniform(1e-4, 0.449)) * fs
+        b, a = butterworth2(fc, fs)
+        B, A = scipy.signal.butter(2, fc, fs=fs)
+        worst = max(worst, np.max(np.abs(b / B - 1)), np.max(np.abs(a[1:] / A[1:] - 1)))
+        assert a[0] == 1.0
+    assert worst < 1e-11, worst
+
+
 def _bare_eerc(**changes):
     return load_system("eerc").with_(**changes)
 

@@ -8,8 +8,9 @@ second, and the digital loop of Eq. 3.12 by a modified z-transform derived here)
 against the project's ``stsi_hil.model.frf`` and ``stsi_hil.calibration.loops``.
 
 Where the project disagrees the test is marked ``xfail(strict=True)`` with the reason:
-issue 12, item 1 — a computation delay of 0 (or any value that is not a whole number of
-periods) does not mean itself in the project yet. Those markers must go when it is fixed.
+issue 12, item 1 — a computation delay of 0 does not mean itself in
+``stsi_hil.calibration.loops`` yet (``model.frf`` reads it as itself, and any part of a
+period). Those markers must go when it is fixed.
 
 Run as a script to print the agreement table (dB, degrees) over the specimens, tables and
 computation delays::
@@ -72,8 +73,7 @@ F = np.geomspace(0.1, 60.0, 400)
 FS = 1000.0
 T = 1.0 / FS
 PROJECT_ZERO_DELAY = (
-    "project reads computation_delay = 0 as one period and refuses delays that are not whole "
-    "periods (issue 12, item 1)"
+    "calibration.loops reads computation_delay = 0 as one period (issue 12, item 1)"
 )
 PRINTED = {
     "eerc": dict(Mt=0.2588, Ct=6.126, Td=0.015, Kv=1894.6, Ka=1.191, Cl=23, A=25.4, CFGp=1.67),
@@ -216,27 +216,18 @@ def test_digital_bare_table_is_sampled_eq_3_12(table, fs, fraction):
 # ------------------------------------------------------------------- against the project
 
 OUTPUTS = ("table_displacement", "spool", "load_pressure", "table_acceleration", "valve_command")
-#: ``model.frf`` documents "spool" as a fraction of full opening per metre (its OUTPUTS) but
-#: returns valve_gain·Gv·v, the opening in the unit Kv is given per; calibration.loops, the
-#: data reader and the plant use the fraction (Kv·x_v/rated_flow). Factor Kv/rated_flow.
-PROJECT_SPOOL = (
-    "model.frf 'spool' is the opening in Kv's unit, not the fraction of full opening its "
-    "OUTPUTS table documents (off by Kv/rated_flow: 289x EERC, 268x NBUT)"
-)
-MODEL_OUTPUTS = tuple(o for o in OUTPUTS if o != "spool")
 
 
 @pytest.mark.parametrize("table, specimen", CONFIGS, ids=CONFIG_IDS)
 def test_continuous_loop_agrees_with_project_model(table, specimen):
     p, loop = _referee(table, specimen)
-    outs = MODEL_OUTPUTS + (("specimen_relative",) if p.n_specimen else ())
+    outs = OUTPUTS + (("specimen_relative",) if p.n_specimen else ())
     H = continuous_frf(state_space(p), loop.gain, F, outs)
     q = _project(table, specimen)
     for o in outs:
         np.testing.assert_allclose(H[o], model.frf(q, F, o).response, rtol=1e-9, err_msg=o)
 
 
-@pytest.mark.xfail(strict=True, reason=PROJECT_SPOOL)
 @pytest.mark.parametrize("loop_rate", [0.0, FS], ids=["continuous", "1 kHz"])
 @pytest.mark.parametrize("table", ["eerc", "nbut"])
 def test_spool_output_agrees_with_project_model(table, loop_rate):
@@ -263,16 +254,18 @@ def _digital_pair(table, specimen, cd, extra=0.0):
 def test_digital_loop_agrees_with_project_model(table, specimen, extra):
     H, q, outs = _digital_pair(table, specimen, T, extra)
     for o in outs:
-        if o != "spool":
-            np.testing.assert_allclose(H[o], model.frf(q, F, o).response, rtol=1e-9, err_msg=o)
+        np.testing.assert_allclose(H[o], model.frf(q, F, o).response, rtol=1e-9, err_msg=o)
 
 
-@pytest.mark.xfail(strict=True, reason=PROJECT_ZERO_DELAY)
 @pytest.mark.parametrize("table, specimen", CONFIGS, ids=CONFIG_IDS)
-@pytest.mark.parametrize("cd", [0.0, T / 2], ids=["cd=0", "cd=T/2"])
-def test_digital_loop_zero_and_half_period_delay_agree_with_project_model(table, specimen, cd):
-    H, q, _ = _digital_pair(table, specimen, cd)
-    np.testing.assert_allclose(H["table_displacement"], model.frf(q, F).response, rtol=1e-9)
+@pytest.mark.parametrize("cd", [0.0, T / 4, T / 2], ids=["cd=0", "cd=T/4", "cd=T/2"])
+@pytest.mark.parametrize("extra", [0.0, 0.3 * T], ids=["", "delay 0.3T"])
+def test_digital_loop_zero_and_part_period_delay_agree_with_project_model(
+    table, specimen, cd, extra
+):
+    H, q, outs = _digital_pair(table, specimen, cd, extra)
+    for o in outs:
+        np.testing.assert_allclose(H[o], model.frf(q, F, o).response, rtol=1e-9, err_msg=o)
 
 
 @pytest.mark.parametrize("table, specimen", CONFIGS, ids=CONFIG_IDS)
