@@ -15,7 +15,6 @@ import argparse
 import importlib
 import sys
 
-from drivers.errors import DriverError
 from stsi_hil import __version__
 from stsi_hil.commands import COMMANDS
 from stsi_hil.errors import ERRORS
@@ -47,12 +46,23 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     return parser
 
 
+def _reported() -> tuple[type[Exception], ...]:
+    """The errors reported as one line: :data:`ERRORS` and, when the device layer was
+    loaded, its ``DriverError``. Importing ``drivers`` costs about 0.1 s (python-can,
+    cantools) that a command which never touches a device must not pay — and a command
+    that never imported it cannot raise its errors."""
+    errors = sys.modules.get("drivers.errors")
+    return ERRORS + ((errors.DriverError,) if errors is not None else ())
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point; returns the exit status."""
     args = build_parser(argv).parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except (*ERRORS, DriverError) as err:
+    except Exception as err:
+        if not isinstance(err, _reported()):
+            raise
         # one line, whatever a library's message held (h5py messages carry newlines)
         print(f"stsi: error: {' '.join(str(err).split())}", file=sys.stderr)
         return 2

@@ -36,7 +36,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import expm, matrix_balance
 
 from stsi_hil.frf import FRF, OUTPUTS
 from stsi_physics import mechanics, parameters
@@ -451,8 +450,40 @@ def plant_matrices(p: SystemParameters) -> tuple[np.ndarray, np.ndarray, np.ndar
     Cmat[3, iF] = 1.0 / p.A
     Cmat[4, iv] = 1.0
     # balance by a diagonal similarity so frequency responses keep their digits
-    _, (T, _) = matrix_balance(Amat, permute=False, separate=True)
+    T = _balancing_scales(Amat)
     return Amat * (1.0 / T)[:, None] * T[None, :], Bmat / T, Cmat * T[None, :]
+
+
+def _balancing_scales(A: np.ndarray) -> np.ndarray:
+    """Scales d (powers of 2) with D⁻¹·A·D, D = diag(d), of about equal row and column norms.
+
+    The Parlett–Reinsch iteration (LAPACK's gebal without permutations) in numpy: the
+    small command-line uses of the model then need no scipy.linalg (0.2 s to import).
+    """
+    A = np.array(A, dtype=float)
+    n = A.shape[0]
+    d = np.ones(n)
+    off = ~np.eye(n, dtype=bool)
+    for _ in range(100):
+        done = True
+        for i in range(n):
+            c = float(np.abs(A[:, i][off[:, i]]).sum())
+            r = float(np.abs(A[i, :][off[i, :]]).sum())
+            if c == 0.0 or r == 0.0:
+                continue
+            s, f = c + r, 1.0
+            while c < r / 2.0:
+                f, c, r = f * 2.0, c * 2.0, r / 2.0
+            while c >= r * 2.0:
+                f, c, r = f / 2.0, c / 2.0, r * 2.0
+            if (c + r) < 0.95 * s:
+                done = False
+                d[i] *= f
+                A[i, :] /= f
+                A[:, i] *= f
+        if done:
+            break
+    return d
 
 
 def _control():
@@ -501,6 +532,9 @@ def _zoh(A: np.ndarray, B: np.ndarray, T: float, alpha: float):
     Γ1 = e^{A(1−α)T}·∫₀^{αT} e^{Aη}dη·B — each block from one exponential of the augmented
     matrix [[A, B], [0, 0]] (Van Loan).
     """
+    # scipy.linalg costs 0.2 s to import; only the digital loop needs it
+    from scipy.linalg import expm
+
     n = A.shape[0]
     M = np.zeros((n + 1, n + 1))
     M[:n, :n] = A
