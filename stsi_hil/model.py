@@ -45,6 +45,9 @@ from stsi_physics.parameters import SystemParameters
 __all__ = [
     "frf",
     "frf_batch",
+    "frf_batch_chunks",
+    "plant_matrices",
+    "PLANT_OUTPUTS",
     "loop_polynomials",
     "loop_polynomials_from",
     "polymul",
@@ -245,13 +248,54 @@ def _closed_loop_from_polys(lp: LoopPolynomials, f_hz: np.ndarray) -> dict[str, 
     return {"H": H, "S": S, "num": num, "den": den}
 
 
+#: sets per chunk of :func:`frf_batch`: the loop polynomials of one chunk stay small
+#: against the output
+_BATCH_CHUNK = 1 << 16
+_BATCH_OUTPUTS = ("table_displacement", "table_acceleration")
+
+
+def _batch_size(params: dict) -> int:
+    sizes = {np.size(v) for v in params.values()} - {1}
+    if len(sizes) > 1:
+        raise ModelError(f"parameter arrays of different lengths {sorted(sizes)}")
+    return sizes.pop() if sizes else 1
+
+
+def _batch_slice(params: dict, sl: slice) -> dict:
+    return {k: (v[sl] if np.size(v) > 1 else v) for k, v in params.items()}
+
+
+def _fill(params: dict, f_hz: np.ndarray, output: str, out: np.ndarray) -> None:
+    """The closed loop of the sets ``params`` written into ``out`` (P, F) by the kernel."""
+    # numba costs 0.3 s to import: loaded by the batch only, not by every model user
+    from stsi_hil import _model_kernel
+
+    lp = loop_polynomials(params)
+    num, den = lp.ol_num, lp.ol_den
+    delay = np.broadcast_to(lp.delay, (out.shape[0],)).astype(float)
+    _model_kernel.closed_loop(
+        np.ascontiguousarray(np.broadcast_to(num, (out.shape[0], num.shape[1]))),
+        np.ascontiguousarray(np.broadcast_to(den, (out.shape[0], den.shape[1]))),
+        np.ascontiguousarray(delay),
+        2 * np.pi * f_hz,
+        output == "table_acceleration",
+        out,
+    )
+
+
 def frf_batch(params: dict, f_hz, output: str = "table_displacement") -> np.ndarray:
-    """Closed-loop FRF for many parameter sets at once (the fast path).
+    """Closed-loop FRF for many parameter sets at once (the fast path, continuous loop).
+
+    One compiled pass over sets and lines (:mod:`stsi_hil._model_kernel`: real Horner
+    recurrences in ω², the delay as one rotation), chunk by chunk over the sets: the only
+    large allocation is the result. For more sets than fit in memory use
+    :func:`frf_batch_chunks`.
 
     Parameters
     ----------
     params : dict of array_like
-        Parameter arrays of shape (P,) in SI; see :func:`loop_polynomials`.
+        Parameter arrays of shape (P,) (or scalars shared by all sets) in SI; see
+        :func:`loop_polynomials`.
     f_hz : array_like
         Frequencies (Hz), shape (F,).
     output : str
@@ -262,15 +306,51 @@ def frf_batch(params: dict, f_hz, output: str = "table_displacement") -> np.ndar
     numpy.ndarray
         Complex array (P, F).
     """
-    lp = loop_polynomials(params)
-    H = _closed_loop_from_polys(lp, f_hz)["H"]
-    if output == "table_acceleration":
-        return H * (2j * np.pi * np.asarray(f_hz))[None, :] ** 2
-    if output != "table_displacement":
+    if output not in _BATCH_OUTPUTS:
         raise ModelError(
             f"frf_batch gives table_displacement or table_acceleration, not {output!r}"
         )
-    return H
+    f = np.ascontiguousarray(np.asarray(f_hz, dtype=float).ravel())
+    n = _batch_size(params)
+    out = np.empty((n, f.size), dtype=complex)
+    for i in range(0, n, _BATCH_CHUNK):
+        sl = slice(i, min(i + _BATCH_CHUNK, n))
+        _fill(_batch_slice(params, sl), f, output, out[sl])
+    return out
+
+
+def frf_batch_chunks(
+    params: dict,
+    f_hz,
+    output: str = "table_displacement",
+    *,
+    max_bytes: int = 64 << 20,
+):
+    """:func:`frf_batch` streamed: yields ``(start, H)`` chunk by chunk within a fixed
+    memory budget, whatever the number of sets.
+
+    ``H`` (complex, (m, F)) holds sets ``start … start + m − 1``. It is a view of one buffer
+    of about ``max_bytes`` that the next chunk overwrites: reduce it or copy it before
+    asking for the next.
+
+    Examples
+    --------
+    >>> peaks = np.empty(n_sets)                                    # doctest: +SKIP
+    >>> for i, H in frf_batch_chunks(params, f):                    # doctest: +SKIP
+    ...     peaks[i : i + len(H)] = np.abs(H).max(axis=1)
+    """
+    if output not in _BATCH_OUTPUTS:
+        raise ModelError(
+            f"frf_batch gives table_displacement or table_acceleration, not {output!r}"
+        )
+    f = np.ascontiguousarray(np.asarray(f_hz, dtype=float).ravel())
+    n = _batch_size(params)
+    m = max(1, min(n, int(max_bytes) // (16 * max(f.size, 1))))
+    buf = np.empty((m, f.size), dtype=complex)
+    for i in range(0, n, m):
+        k = min(m, n - i)
+        _fill(_batch_slice(params, slice(i, i + k)), f, output, buf[:k])
+        yield i, buf[:k]
 
 
 def dynamic_stiffness(p: SystemParameters, f_hz) -> np.ndarray:

@@ -4,6 +4,8 @@ import numpy as np
 import pytest
 
 from stsi_hil import model
+from stsi_physics import parameters
+from stsi_physics.errors import ModelError
 from stsi_physics.profiles import load_system
 
 F = np.geomspace(0.05, 60.0, 400)
@@ -190,6 +192,71 @@ def test_batch_equals_one_at_a_time():
         np.testing.assert_allclose(H[i], model.frf(p, F, method="ss").response, rtol=1e-9)
 
 
+def _random_sets(rng, n, *, valve_fn=0.0, Mf=0.0):
+    """n SDOF configurations around NBUT + 7 Hz, every parameter drawn in ×0.5…2, half of
+    them with a transport delay."""
+    base = load_system("nbut", "nbut-sdof")
+    scaled = dict(Mt=base.Mt, Ct=base.Ct, Ka=base.Ka, Cl=base.Cl, Td=base.Td, Gp=base.Gp, Kt=2e6)
+    sets = []
+    for _ in range(n):
+        ch = {k: v * rng.uniform(0.5, 2) for k, v in scaled.items()}
+        ch.update(
+            delay=float(rng.choice([0.0, rng.uniform(0, 4e-3)])),
+            valve_fn=valve_fn * rng.uniform(0.8, 1.2),
+            Mf=Mf,
+            Kf=Mf * (2 * np.pi * 30) ** 2,
+            Cf=20.0 * Mf,
+            Ms=base.Ms * rng.uniform(0.5, 2),
+            Ks=base.Ks * rng.uniform(0.5, 2),
+            Cs=base.Cs * rng.uniform(0.5, 2),
+        )
+        sets.append(base.with_(**ch))
+    b = parameters.batch(sets)
+    for k, m in (("Mst", "Ms"), ("Kst", "Ks"), ("Cst", "Cs")):
+        b[k] = np.array([getattr(p, m)[0, 0] for p in sets])
+    return sets, b
+
+
+@pytest.mark.parametrize("valve_fn, Mf", [(0.0, 0.0), (60.0, 0.0), (0.0, 4e5), (60.0, 4e5)])
+def test_fused_batch_agrees_with_one_set_paths_and_python_control(valve_fn, Mf):
+    # the compiled batch against the numpy path of model.frf (one set at a time) and
+    # against python-control evaluating the same loop transfer function: 40 seeded random
+    # configurations per option set, 0.05-200 Hz, both outputs, to 1e-12 relative
+    import control
+
+    sets, b = _random_sets(np.random.default_rng(5), 40, valve_fn=valve_fn, Mf=Mf)
+    f = np.geomspace(0.05, 200.0, 300)
+    s = 2j * np.pi * f
+    worst_np = worst_ctl = 0.0
+    for out in ("table_displacement", "table_acceleration"):
+        H = model.frf_batch(b, f, out)
+        assert H.shape == (len(sets), f.size)
+        for i, p in enumerate(sets):
+            ref = model.frf(p, f, out, method="poly").response
+            worst_np = max(worst_np, np.max(np.abs(H[i] / ref - 1)))
+            lp = model.loop_polynomials(p)
+            L = control.tf(lp.ol_num[0][::-1], lp.ol_den[0][::-1])(s) * np.exp(-s * p.delay)
+            Hc = L / (1 + L) * (s**2 if out == "table_acceleration" else 1)
+            worst_ctl = max(worst_ctl, np.max(np.abs(H[i] / Hc - 1)))
+    assert worst_np < 1e-12 and worst_ctl < 1e-12, (worst_np, worst_ctl)
+
+
+def test_batch_chunks_stream_the_same_values_in_a_fixed_buffer():
+    _, b = _random_sets(np.random.default_rng(8), 300)
+    f = np.geomspace(0.1, 50.0, 200)
+    whole = model.frf_batch(b, f)
+    budget = 37 * 200 * 16  # 37 sets per chunk
+    seen, buffers = 0, set()
+    for i, H in model.frf_batch_chunks(b, f, max_bytes=budget):
+        assert i == seen and H.nbytes <= budget
+        np.testing.assert_array_equal(H, whole[i : i + len(H)])
+        buffers.add(H.__array_interface__["data"][0])
+        seen += len(H)
+    assert seen == 300 and len(buffers) == 1  # one buffer, reused
+    with pytest.raises(ModelError, match="table_displacement or table_acceleration"):
+        model.frf_batch(b, f, "spool")
+
+
 def test_digital_loop_tends_to_continuous_at_high_rate():
     p = load_system("nbut", "nbut-sdof")
     f = np.geomspace(0.5, 30, 50)
@@ -212,3 +279,43 @@ def test_foundation_compliance_adds_an_anti_resonance_above_oil_column():
     soft = model.frf(p.with_(Mf=Mf, Kf=Kf, Cf=2.0e4), f).response
     notch_hz = peak_and_notch(f, soft)[2]
     assert notch_hz == pytest.approx(np.sqrt(Kf / Mf) / (2 * np.pi), rel=0.02)
+
+
+@pytest.mark.parametrize("table, specimen", CASES)
+def test_digital_loop_with_any_delay_agrees_with_python_control(table, specimen):
+    # the zero-order hold built here (expm of the augmented matrix, the delay split into
+    # whole and part periods) against python-control's c2d of the same plant: seeded
+    # random rates, computation delays in [0, T] and transport delays in [0, 2T]
+    rng = np.random.default_rng(21)
+    base = load_system(table, specimen)
+    outputs = [o for o in model.OUTPUTS if base.n_dof or o != "specimen_relative"]
+    f = np.geomspace(0.1, 60.0, 120)
+    for _ in range(4):
+        rate = float(rng.choice([500.0, 1000.0, 2048.0, 4000.0]))
+        T = 1 / rate
+        p = base.with_(
+            loop_rate=rate, computation_delay=rng.uniform(0, T), delay=rng.uniform(0, 2 * T)
+        )
+        for out in outputs:
+            a = model.frf(p, f, out).response
+            b = model.frf(p, f, out, method="ss").response
+            assert np.max(np.abs(a / b - 1)) < 1e-9, (out, rate, p.computation_delay, p.delay)
+
+
+def test_declared_zero_computation_delay_is_zero_and_absent_is_one_period(tmp_path):
+    prof = tmp_path / "lab.toml"
+    prof.write_text(
+        '[table]\nextends = "nbut"\n[controller]\n'
+        'loop_rate = { value = 1000, unit = "Hz" }\n'
+        'computation_delay = { value = 0, unit = "ms" }\n'
+    )
+    declared = load_system(prof, "nbut-sdof")
+    assert declared.computation_delay == 0.0 and declared.effective_computation_delay == 0.0
+    absent = load_system("nbut", "nbut-sdof").with_(loop_rate=1000.0)
+    assert np.isnan(absent.computation_delay) and absent.effective_computation_delay == 1e-3
+    assert load_system("nbut").effective_computation_delay == 0.0  # continuous loop
+    f = np.geomspace(1.0, 40.0, 50)
+    H0, H1 = model.frf(declared, f).response, model.frf(absent, f).response
+    # declared 0 plus a transport delay of one period is the undeclared default
+    np.testing.assert_allclose(model.frf(declared.with_(delay=1e-3), f).response, H1, rtol=1e-9)
+    assert np.max(np.abs(np.angle(H0 / H1, deg=True))) > 5.0
