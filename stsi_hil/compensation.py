@@ -42,6 +42,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from scipy import signal
 
 from sim_backend.plant import PlantEffects, simulate_closed_loop
 from stsi_hil import model
@@ -50,7 +51,7 @@ from stsi_hil.errors import StsiError
 from stsi_hil.measure import delay, nrms, welch_frf
 from stsi_hil.runlog import free_run_path, read_run
 from stsi_hil.safety import Limits, State
-from stsi_physics.parameters import SystemParameters
+from stsi_physics.parameters import SystemParameters, same_configuration
 
 __all__ = [
     "CompensationError",
@@ -64,9 +65,17 @@ __all__ = [
     "iterate",
     "IterationResult",
     "plant_runner",
+    "PlantRunner",
     "device_runner",
     "Runner",
+    "QUANTITIES",
+    "band_limited",
+    "target_acceleration",
+    "noise_floor",
 ]
+
+#: what the iteration can replicate and judge (:func:`iterate`'s ``quantity``)
+QUANTITIES = ("displacement", "acceleration", "both")
 
 #: runner(drive) -> response dict (see the module docstring)
 Runner = Callable[[np.ndarray], dict]
@@ -252,6 +261,23 @@ class CompensationFilter:
         L = regularized_inverse(self.frf_at(f), self.lam, self.gain_limit)
         return w_in * L + w_low
 
+    def reproducible_band(self) -> tuple[float, float]:
+        """The band the table can reproduce with this filter: the band, up to its highest
+        line where the inverse is not capped — |H| ≥ 1/``gain_limit`` and |H|² ≥ λ (where
+        |H·L| ≥ 1/2). Above it L cannot make up for the table and replication is not
+        judged."""
+        lo, hi = self.band
+        f = self.frequency_hz
+        inside = (f >= lo) & (f <= hi)
+        mag = np.abs(self.response[inside])
+        ok = (mag * self.gain_limit >= 1.0) & (mag**2 >= self.lam)
+        if not ok.any():
+            raise CompensationError(
+                f"{self.source or 'FRF'}: |H| is below 1/gain limit ({1 / self.gain_limit:.3g}) "
+                f"everywhere in {lo:g}–{hi:g} Hz: nothing can be reproduced; raise the gain limit"
+            )
+        return lo, float(f[inside][ok].max())
+
     def apply(self, signal, fs: float, *, pad: float = 2.0, taper: float = 0.1) -> np.ndarray:
         """Filter a time history by L (FFT domain) and return the drive, same length.
 
@@ -296,6 +322,10 @@ class DriveCheck:
     predicted_with: str
     saturation_s: float = 0.0
     warnings: list = field(default_factory=list)
+    #: the predicted response (the runner's dict) and the (parameters, effects, seed) it
+    #: was simulated with: an offline run of the same plant is this very simulation
+    prediction: dict | None = field(default=None, repr=False)
+    predicted_by: tuple | None = field(default=None, repr=False)
 
     def as_dict(self) -> dict:
         return {
@@ -312,16 +342,21 @@ class DriveCheck:
 _UNITS = {"opening": "of full opening", "stroke": "m", "velocity": "m/s", "acceleration": "m/s^2"}
 
 
-def _predict(p: SystemParameters, drive: np.ndarray, fs: float, effects) -> tuple[dict, str]:
-    """Predicted table displacement, acceleration and valve command of a drive.
+#: sensor-noise seed of the drive check's prediction
+_PREDICTION_SEED = 0
+
+
+def _predict(p: SystemParameters, drive: np.ndarray, fs: float, effects):
+    """Predicted table displacement, acceleration and valve command of a drive, and the
+    (parameters, effects, seed) of the simulation.
 
     The check must see the unclipped demand on the valve: it predicts with saturation on
     (the real valve clips) and reports the command the controller asked for.
     """
     eff = effects if effects is not None else PlantEffects.typical(p)
-    return simulate_closed_loop(
-        p.with_(loop_rate=fs), drive, effects=eff, seed=0
-    ), "nonlinear plant"
+    pd = p.with_(loop_rate=fs)
+    res = simulate_closed_loop(pd, drive, effects=eff, seed=_PREDICTION_SEED)
+    return res, "nonlinear plant", (pd, eff, _PREDICTION_SEED)
 
 
 def check_drive(
@@ -383,7 +418,7 @@ def check_drive(
             f"(peak {abs(d[i]):.4g} m at t = {i / fs:.3f} s)"
         )
         d = np.clip(d, -margin * lim.stroke, margin * lim.stroke)
-    res, how = _predict(p, d, fs, effects)
+    res, how, setup = _predict(p, d, fs, effects)
     sig, bounds = _demands(res, d, fs, lim, p.max_opening)
     peaks, used = {}, {}
     for name, y in sig.items():
@@ -392,7 +427,9 @@ def check_drive(
         used[name] = peaks[name][0] / bounds[name] if math.isfinite(bounds[name]) else 0.0
     sat = res.get("saturated")
     sat = sig["opening"] >= p.max_opening if sat is None else np.asarray(sat, dtype=bool)
-    chk = DriveCheck(peaks, used, how, float(np.count_nonzero(sat) / fs))
+    chk = DriveCheck(
+        peaks, used, how, float(np.count_nonzero(sat) / fs), prediction=res, predicted_by=setup
+    )
     for msg, name, t1, val, bound in _exceedances(sig, peaks, margin, fs, where, how):
         if not clip:
             raise DriveRefused(msg, limit=name, time=t1, value=val, bound=bound)
@@ -450,37 +487,156 @@ def _exceedances(sig: dict, peaks: dict, margin: float, fs: float, where: str, h
 
 
 # ------------------------------------------------------------------ metrics
-def metrics(target, response: dict, fs: float, *, band: tuple[float, float] = (0.1, 30.0)) -> dict:
+def _spectrum(x: np.ndarray, fs: float) -> tuple[np.ndarray, np.ndarray, int]:
+    """rfft of x zero-padded to twice its length (no wrap-around), its lines, the length."""
+    nf = 1 << int(math.ceil(math.log2(2 * x.size)))
+    return np.fft.rfft(x, nf), np.fft.rfftfreq(nf, 1.0 / fs), nf
+
+
+def band_limited(x, fs: float, band: tuple[float, float]) -> np.ndarray:
+    """``x`` with everything outside ``band`` (Hz, inclusive) removed, zero phase (FFT)."""
+    x = np.asarray(x, dtype=float)
+    X, f, nf = _spectrum(x, fs)
+    X[(f < band[0]) | (f > band[1])] = 0.0
+    return np.fft.irfft(X, nf)[: x.size]
+
+
+def target_acceleration(target, fs: float) -> np.ndarray:
+    """The acceleration (m/s²) of a target displacement: its second derivative, exact per
+    line (FFT; the target starts and ends at rest)."""
+    t = np.asarray(target, dtype=float)
+    X, f, nf = _spectrum(t, fs)
+    return np.fft.irfft(X * (2j * np.pi * f) ** 2, nf)[: t.size]
+
+
+def metrics(
+    target,
+    response: dict,
+    fs: float,
+    *,
+    band: tuple[float, float] = (0.0, 30.0),
+    quantity: str = "displacement",
+    weight: float = 0.5,
+) -> dict:
     """Per-iteration figures of merit.
+
+    The NRMS errors are :func:`stsi_hil.measure.nrms` — rms(error)/rms(target), the
+    certification criteria's definition — of the error and the target both limited to
+    ``band``, the band the table can reproduce (:meth:`CompensationFilter.reproducible_band`).
 
     Returns
     -------
     dict
-        ``nrms_displacement``, ``nrms_acceleration`` (rms error / rms target, the target
-        acceleration being the twice-differentiated target displacement), ``peak_error``
-        (m), ``delay_s`` (:func:`stsi_hil.measure.delay` within ±0.5 s, > 0 = response
-        late), ``spectrum_ratio``
-        (rms spectrum of the response over the target's, within ``band``), ``saturation_s``
-        (s of valve saturation).
+        ``error`` (the figure of ``quantity`` the stop rule uses: displacement or
+        acceleration NRMS, or ``weight``·acceleration + (1 − ``weight``)·displacement for
+        ``both``), ``nrms_displacement``, ``nrms_acceleration`` (in ``band``; the target
+        acceleration is the target's second derivative :func:`target_acceleration`, the
+        response's the accelerometer's), ``nrms_displacement_full``,
+        ``nrms_acceleration_full`` (the whole record, every frequency), ``peak_error`` (m),
+        ``delay_s`` (:func:`stsi_hil.measure.delay` within ±0.5 s, > 0 = response late),
+        ``spectrum_ratio`` (rms spectrum of the response over the target's, within
+        ``band``), ``saturation_s`` (s of valve saturation).
     """
+    if quantity not in QUANTITIES:
+        raise CompensationError(f"quantity {quantity!r}: one of {', '.join(QUANTITIES)}")
     t = np.asarray(target, dtype=float)
     y = np.asarray(response["table_displacement"], dtype=float)[: t.size]
     a = np.asarray(response["table_acceleration"], dtype=float)[: t.size]
-    at = np.gradient(np.gradient(t, 1 / fs), 1 / fs)
+    at = target_acceleration(t, fs)
+    tb, atb = band_limited(t, fs, band), band_limited(at, fs, band)
+    ex, ea = band_limited(t - y, fs, band), band_limited(at - a, fs, band)
     f = np.fft.rfftfreq(t.size, 1 / fs)
     m = (f >= band[0]) & (f <= band[1])
     T, Y = np.fft.rfft(t)[m], np.fft.rfft(y)[m]
     sat = response.get("saturated")
     if sat is None:
         sat = np.zeros(t.size, bool)
-    return {
-        "nrms_displacement": nrms(t - y, t),
-        "nrms_acceleration": nrms(at - a, at),
+    out = {
+        "nrms_displacement": nrms(ex, tb),
+        "nrms_acceleration": nrms(ea, atb),
+        "nrms_displacement_full": nrms(t - y, t),
+        "nrms_acceleration_full": nrms(at - a, at),
         "peak_error": float(np.max(np.abs(t - y))),
         "delay_s": delay(t, y, fs, max_lag=0.5),
         "spectrum_ratio": float(np.sqrt(np.sum(np.abs(Y) ** 2) / np.sum(np.abs(T) ** 2))),
         "saturation_s": float(np.count_nonzero(np.asarray(sat)[: t.size]) / fs),
     }
+    out["error"] = {
+        "displacement": out["nrms_displacement"],
+        "acceleration": out["nrms_acceleration"],
+        "both": weight * out["nrms_acceleration"] + (1 - weight) * out["nrms_displacement"],
+    }[quantity]
+    return out
+
+
+def noise_floor(target, response: dict, fs: float, band: tuple[float, float]) -> dict:
+    """What the sensor noise allows: each channel's noise estimated from its spectrum above
+    the table's reach, as the in-band NRMS it alone would leave.
+
+    Above max(2·``band[1]``, 0.1·fs) the table barely moves, so what the displacement
+    transducer and the accelerometer show there is their noise (and quantization); taken
+    as white, its density times the band's width is the variance it adds in ``band``.
+
+    Returns
+    -------
+    dict
+        ``displacement``, ``acceleration`` (noise-only in-band NRMS, fractions),
+        ``crossover_hz`` (where the displacement noise, seen as acceleration, equals the
+        accelerometer's; None when a channel shows no noise) and ``from_hz`` (where the
+        noise was read).
+    """
+    t = np.asarray(target, dtype=float)
+    lo = max(2.0 * band[1], 0.1 * fs)
+    nper = int(min(t.size, 4 * fs))
+    dens = {}
+    for name, ch in (
+        ("displacement", "table_displacement"),
+        ("acceleration", "table_acceleration"),
+    ):
+        f, P = signal.welch(np.asarray(response[ch], dtype=float)[: t.size], fs, nperseg=nper)
+        sel = (f >= lo) & (f <= 0.45 * fs)
+        dens[name] = float(np.median(P[sel])) if sel.any() else 0.0
+    width = band[1] - band[0]
+    ref = {
+        "displacement": float(np.sqrt(np.mean(band_limited(t, fs, band) ** 2))),
+        "acceleration": float(
+            np.sqrt(np.mean(band_limited(target_acceleration(t, fs), fs, band) ** 2))
+        ),
+    }
+    out = {k: math.sqrt(dens[k] * width) / ref[k] if ref[k] > 0 else math.inf for k in dens}
+    tiny = 1e-30
+    out["crossover_hz"] = (
+        (dens["acceleration"] / dens["displacement"]) ** 0.25 / (2 * math.pi)
+        if dens["displacement"] > tiny and dens["acceleration"] > tiny
+        else None
+    )
+    out["from_hz"] = lo
+    return out
+
+
+def _error_for_update(
+    target: np.ndarray, response: dict, fs: float, quantity: str, crossover_hz: float
+) -> np.ndarray:
+    """The displacement error the drive update filters (m).
+
+    ``displacement``: target − measured displacement. ``acceleration``/``both``: the
+    displacement transducer's error below ``crossover_hz``, the accelerometer's (divided by
+    −ω²) above it, blended by the complementary weights 1 − W and W = f⁴/(f⁴ + f_c⁴) (no
+    division at 0 Hz: W/ω² → 0) — each sensor where its noise is the smaller.
+    """
+    y = np.asarray(response["table_displacement"], dtype=float)[: target.size]
+    ex = target - y
+    if quantity == "displacement":
+        return ex
+    a = np.asarray(response["table_acceleration"], dtype=float)[: target.size]
+    ea = target_acceleration(target, fs) - a
+    Ex, f, nf = _spectrum(ex, fs)
+    Ea, _, _ = _spectrum(ea, fs)
+    f4 = f**4
+    W = f4 / (f4 + crossover_hz**4)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        Ea_x = np.where(f > 0, Ea / -((2 * np.pi * f) ** 2), 0.0)
+    return np.fft.irfft((1 - W) * Ex + W * Ea_x, nf)[: target.size]
 
 
 # ------------------------------------------------------------------ iteration
@@ -491,7 +647,8 @@ class IterationResult:
     Attributes
     ----------
     drive : numpy.ndarray
-        The best drive found (lowest displacement NRMS among those run), m.
+        The best drive found (lowest ``error`` — the judged quantity's in-band NRMS —
+        among those run), m.
     history : list of dict
         One entry per run: ``iteration`` (0 = initial drive), the :func:`metrics`, the
         drive's ``peak_drive`` (m) and its ``check``.
@@ -502,6 +659,17 @@ class IterationResult:
         ``target_error``, ``diverging``, ``limits`` or ``iterations``.
     filter : CompensationFilter
         The filter in use at the end (re-identified if asked).
+    quantity : str
+        What was replicated and judged (:data:`QUANTITIES`).
+    band : (float, float)
+        The band (Hz) the NRMS errors were measured in.
+    noise_floor : dict
+        :func:`noise_floor` of the first run.
+    crossover_hz : float or None
+        Displacement/acceleration crossover of the update (None for ``displacement``).
+    simulations : int
+        Plant simulations made (drive checks, and offline runs that were not the check's
+        own prediction).
     """
 
     drive: np.ndarray
@@ -512,6 +680,26 @@ class IterationResult:
     stop_detail: str
     filter: CompensationFilter
     best_iteration: int
+    quantity: str = "displacement"
+    band: tuple = (0.0, 0.0)
+    noise_floor: dict = field(default_factory=dict)
+    crossover_hz: float | None = None
+    simulations: int = 0
+
+
+#: crossover of the acceleration update when the sensors show no noise to place it by
+DEFAULT_CROSSOVER_HZ = 8.0
+
+
+def _crossover(estimate: float | None, band: tuple[float, float]) -> float:
+    """The update's crossover: where the noise floors cross, kept within a tenth to a half
+    of the band's top — the accelerometer must take over inside the band, and below a
+    tenth of it dividing by ω² magnifies the finite record's leakage more than any sensor
+    noise (a noise-free simulation puts the "noise" crossing anywhere)."""
+    top = band[1]
+    if estimate is None:
+        estimate = DEFAULT_CROSSOVER_HZ
+    return float(min(max(estimate, 0.1 * top), 0.5 * top))
 
 
 def iterate(
@@ -533,8 +721,12 @@ def iterate(
     reidentify: bool = False,
     min_coherence: float = 0.9,
     keep_responses: bool = True,
+    quantity: str = "displacement",
+    weight: float = 0.5,
+    band: tuple[float, float] | None = None,
+    crossover_hz: float | None = None,
 ) -> IterationResult:
-    """Drive iteration d_{k+1} = d_k + α·L·(t − y_k) with a stop rule.
+    """Drive iteration d_{k+1} = d_k + α·L·e_k with a stop rule on the judged quantity.
 
     Parameters
     ----------
@@ -543,7 +735,9 @@ def iterate(
     filt : CompensationFilter
         L.
     runner : callable
-        ``runner(drive) -> response`` (:func:`plant_runner`, :func:`device_runner`).
+        ``runner(drive) -> response`` (:func:`plant_runner`, :func:`device_runner`). An
+        offline :class:`PlantRunner` of the very plant the drive check predicts with is not
+        run again: the check's prediction is its response.
     params : SystemParameters
         The table (limits, valve) for the drive checks.
     iterations : int
@@ -553,9 +747,9 @@ def iterate(
     initial : {"inverse", "reference"}
         First drive: L·t (one-shot pre-amplification) or t itself.
     target_error : float
-        Stop when the displacement NRMS error is at or below this.
+        Stop when the judged error (:func:`metrics` ``error``) is at or below this.
     divergence_factor : float
-        Stop as diverging when the NRMS error exceeds this × the best so far (or is not
+        Stop as diverging when the judged error exceeds this × the best so far (or is not
         finite); the best drive is kept.
     limit_use : float
         Stop when the next drive would use more than this fraction of a limit (it is not
@@ -565,11 +759,30 @@ def iterate(
     reidentify : bool
         After each run, re-estimate H from (drive, response) by Welch's H1 and use it on
         the lines whose coherence is ≥ ``min_coherence``.
+    quantity : {"displacement", "acceleration", "both"}
+        What is replicated: the error e_k the update filters (displacement: the
+        displacement transducer's; acceleration and both: displacement below
+        ``crossover_hz``, the accelerometer's above) and the figure the stop rule judges.
+    weight : float
+        ``both``: the acceleration's share of the judged error.
+    band : (float, float), optional
+        Band (Hz) of the NRMS errors; default the filter's
+        :meth:`~CompensationFilter.reproducible_band`.
+    crossover_hz : float, optional
+        Default: where the sensors' noise floors cross (:func:`noise_floor` of the first
+        run; :data:`DEFAULT_CROSSOVER_HZ` when they show none), kept within a tenth to a
+        half of the band's top.
 
     Returns
     -------
     IterationResult
     """
+    if quantity not in QUANTITIES:
+        raise CompensationError(f"quantity {quantity!r}: one of {', '.join(QUANTITIES)}")
+    if not 0 <= weight <= 1:
+        raise CompensationError(f"weight {weight:g}: must be 0 … 1")
+    if crossover_hz is not None and not crossover_hz > 0:
+        raise CompensationError(f"crossover {crossover_hz:g} Hz: must be > 0")
     return _Iteration(
         np.asarray(target, dtype=float),
         filt,
@@ -586,6 +799,10 @@ def iterate(
         reidentify,
         min_coherence,
         keep_responses,
+        quantity,
+        weight,
+        tuple(band) if band is not None else filt.reproducible_band(),
+        crossover_hz,
     ).run()
 
 
@@ -608,6 +825,11 @@ class _Iteration:
     reidentify: bool
     min_coherence: float
     keep_responses: bool
+    quantity: str
+    weight: float
+    band: tuple
+    crossover_hz: float | None
+    simulations: int = 0
 
     def __post_init__(self):
         if not 0 < self.alpha:
@@ -617,11 +839,15 @@ class _Iteration:
         if self.initial not in ("inverse", "reference"):
             raise CompensationError(f"initial {self.initial!r}: 'inverse' or 'reference'")
 
+    def _checked(self, d, **options):
+        self.simulations += 1
+        return check_drive(d, self.params, self.fs, **options, **self.check)
+
     def _initial_drive(self):
         t = self.target
         d = self.filt.apply(t, self.fs) if self.initial == "inverse" else t.copy()
         try:
-            return check_drive(d, self.params, self.fs, where="initial drive", **self.check)
+            return self._checked(d, where="initial drive")
         except DriveRefused as err:
             raise DriveRefused(
                 f"{err} — lower the target or the gain limit",
@@ -631,16 +857,26 @@ class _Iteration:
                 bound=err.bound,
             ) from None
 
+    def _run(self, d: np.ndarray, chk: DriveCheck) -> dict:
+        """The drive's response: the check's own prediction when the runner is that very
+        simulation (simulated once, not twice), else the runner's."""
+        if isinstance(self.runner, PlantRunner) and self.runner.is_prediction(chk):
+            return chk.prediction
+        if isinstance(self.runner, PlantRunner):
+            self.simulations += 1
+        return self.runner(d)
+
     def _stop(self, e: float, k: int, best: tuple):
-        """Why the iteration stops after run ``k`` with NRMS error ``e`` (None: go on)."""
+        """Why the iteration stops after run ``k`` with judged error ``e`` (None: go on)."""
+        what = f"{self.quantity} NRMS error" if self.quantity != "both" else "weighted NRMS error"
         if not math.isfinite(e) or e > self.divergence_factor * best[0]:
             return (
                 "diverging",
-                f"NRMS error {e:.3g} at iteration {k} > {self.divergence_factor:g} × best "
+                f"{what} {e:.3g} at iteration {k} > {self.divergence_factor:g} × best "
                 f"{best[0]:.3g} (iteration {best[1]}); reduce alpha",
             )
         if e <= self.target_error:
-            return "target_error", f"NRMS error {e:.3g} ≤ {self.target_error:g}"
+            return "target_error", f"{what} {e:.3g} ≤ {self.target_error:g}"
         if k >= self.iterations:
             return "iterations", f"{self.iterations} iterations done"
         return None
@@ -649,17 +885,22 @@ class _Iteration:
         t, fs, filt = self.target, self.fs, self.filt
         d, chk = self._initial_drive()
         history, responses, drives = [], [], []
-        best = (math.inf, 0, d)  # NRMS error, iteration, drive
+        best = (math.inf, 0, d)  # judged error, iteration, drive
+        floor, fc = {}, self.crossover_hz
         k = 0
         while True:
-            resp = self.runner(d)
-            met = metrics(t, resp, fs, band=filt.band)
+            resp = self._run(d, chk)
+            met = metrics(t, resp, fs, band=self.band, quantity=self.quantity, weight=self.weight)
+            if k == 0:
+                floor = noise_floor(t, resp, fs, self.band)
+                if fc is None and self.quantity != "displacement":
+                    fc = _crossover(floor["crossover_hz"], self.band)
             peak = float(np.max(np.abs(d)))
             history.append({"iteration": k, **met, "peak_drive": peak, "check": chk.as_dict()})
             drives.append(d)
             if self.keep_responses:
                 responses.append(resp)
-            e = met["nrms_displacement"]
+            e = met["error"]
             if e < best[0]:
                 best = (e, k, d)
             stop = self._stop(e, k, best)
@@ -667,21 +908,31 @@ class _Iteration:
                 break
             if self.reidentify:
                 filt = _reidentify(filt, d, resp, fs, self.min_coherence)
-            y = np.asarray(resp["table_displacement"], dtype=float)[: t.size]
+            err = _error_for_update(t, resp, fs, self.quantity, fc)
             try:
-                d, chk = check_drive(
-                    d + self.alpha * filt.apply(t - y, fs, taper=0.0),
-                    self.params,
-                    fs,
+                d, chk = self._checked(
+                    d + self.alpha * filt.apply(err, fs, taper=0.0),
                     margin=self.limit_use if not self.check["clip"] else 1.0,
                     where=f"drive {k + 1}",
-                    **self.check,
                 )
-            except DriveRefused as err:
-                stop = ("limits", str(err))
+            except DriveRefused as exc:
+                stop = ("limits", str(exc))
                 break
             k += 1
-        return IterationResult(best[2], history, responses, drives, *stop, filt, best[1])
+        return IterationResult(
+            best[2],
+            history,
+            responses,
+            drives,
+            *stop,
+            filt,
+            best[1],
+            quantity=self.quantity,
+            band=self.band,
+            noise_floor=floor,
+            crossover_hz=fc if self.quantity != "displacement" else None,
+            simulations=self.simulations,
+        )
 
 
 def _reidentify(filt: CompensationFilter, d, resp, fs: float, min_coherence: float):
@@ -707,17 +958,41 @@ def _reidentify(filt: CompensationFilter, d, resp, fs: float, min_coherence: flo
 
 
 # ------------------------------------------------------------------ runners
+class PlantRunner:
+    """Runner on the offline closed loop (:func:`sim_backend.plant.simulate_closed_loop`).
+
+    Attributes
+    ----------
+    params : SystemParameters
+        The plant, with the loop rate it runs at.
+    effects : PlantEffects or None
+        Its effects (None: the linear model).
+    seed : int or None
+        Sensor-noise seed.
+    """
+
+    def __init__(self, params: SystemParameters, effects=None, seed: int | None = 0):
+        self.params, self.effects, self.seed = params, effects, seed
+
+    def __call__(self, drive: np.ndarray) -> dict:
+        return simulate_closed_loop(self.params, drive, effects=self.effects, seed=self.seed)
+
+    def is_prediction(self, check: DriveCheck) -> bool:
+        """True when ``check`` predicted its drive with this very simulation (the same
+        parameters, effects and seed): that prediction is then this runner's response."""
+        if check.prediction is None or check.predicted_by is None:
+            return False
+        pd, eff, seed = check.predicted_by
+        mine = self.effects if self.effects is not None else PlantEffects()
+        return seed == self.seed and eff == mine and same_configuration(pd, self.params)
+
+
 def plant_runner(
     p: SystemParameters, *, fs: float | None = None, effects=None, seed: int | None = 0
-) -> Runner:
-    """Runner on the offline closed loop (:func:`sim_backend.plant.simulate_closed_loop`)."""
+) -> PlantRunner:
+    """Runner on the offline closed loop at ``fs`` (default ``p.loop_rate``, else 1 kHz)."""
     fs = float(fs or p.loop_rate or 1000.0)
-    pd = p.with_(loop_rate=fs)
-
-    def run(drive: np.ndarray) -> dict:
-        return simulate_closed_loop(pd, drive, effects=effects, seed=seed)
-
-    return run
+    return PlantRunner(p.with_(loop_rate=fs), effects, seed)
 
 
 def device_runner(

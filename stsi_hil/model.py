@@ -20,14 +20,21 @@ which is Eq. 3.12 for N = 1, D = Mt·s² + Ct·s (first-order valve, Gv = 1/(Td�
 zeros N(s) = 0 put the notch at the fixed-base specimen frequency. ``docs/model.md`` has
 the derivation.
 
-Two independent constructions:
+Constructions:
 
-* :func:`frf` (``method="poly"``): closed-form polynomials, batched over parameter sets
-  (:func:`frf_batch`) and evaluated at all frequencies with one matrix product — the fast path.
-* :func:`state_space` (``method="ss"``): the full coupled mass, damping and stiffness
-  matrices (Eq. 3.5 with the stiffness matrix corrected), oil column, valve and controller
-  interconnected with python-control. The digital loop (``loop_rate > 0``) uses this path:
-  zero-order-hold discretization of the plant and the computation delay as ``z^-d``.
+* :func:`frf` (``method="poly"``, the continuous loop's default): closed-form
+  polynomials, evaluated at all frequencies with one matrix product; :func:`frf_batch`
+  evaluates them for many parameter sets in one compiled pass (:mod:`stsi_hil._model_kernel`)
+  and :func:`frf_batch_chunks` streams any number of sets within a fixed memory budget.
+* :func:`plant_matrices`: the full coupled mass, damping and stiffness matrices (Eq. 3.5
+  with the stiffness matrix corrected), oil column and valve as one numpy state space.
+  The digital loop (``loop_rate > 0``, ``method="zoh"``, its default) samples it with the
+  zero-order hold (one matrix exponential of the augmented matrix) and the computation
+  delay as it is declared — 0 is the sample instant, any part of a period is allowed (the
+  modified z-transform) — and solves all lines at once.
+* ``method="ss"``: the same plant built and evaluated by python-control (``c2d`` for the
+  digital loop), the independent second construction the tests hold the others to; it
+  costs about a second to import, so nothing else loads it.
 """
 
 from __future__ import annotations

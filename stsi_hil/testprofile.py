@@ -32,6 +32,18 @@ window = "hann"
 f_min = { value = 0.5, unit = "Hz" }
 f_max = { value = 40, unit = "Hz" }
 
+[compensation]                 # optional: stsi compensate (docs/compensation.md)
+quantity = "acceleration"      # displacement | acceleration | both: replicated and judged
+weight = 0.5                   # both: the acceleration's share of the judged error
+target_error = { value = 10, unit = "%" }   # stop at this in-band NRMS error
+gain_limit = 100               # largest |L|
+lambda = 1e-6                  # regularization of the inverse
+alpha = 1.0                    # iteration gain
+iterations = 5                 # most drive updates
+f_min = { value = 0, unit = "Hz" }          # band of the inverse
+f_max = { value = 30, unit = "Hz" }
+crossover = { value = 8, unit = "Hz" }      # displacement below, acceleration above
+
 [limits]                       # optional tightenings of the table's limits
 following_error = { value = 10, unit = "mm" }
 saturation_time = { value = 0.5, unit = "s" }
@@ -74,6 +86,7 @@ __all__ = [
     "RAMP_KEYS",
     "SIGNAL_POSITIVE",
     "FRF_KEYS",
+    "COMPENSATION_KEYS",
 ]
 
 _HEAD = declare("""
@@ -149,7 +162,20 @@ _LIMITS = declare("""
     acceleration             acceleration  optional  table acceleration limit
     feedback_timeout_cycles  integer       optional  cycles without feedback before a trip
 """)
-_SECTIONS = ("test", "signal", "controller", "frf", "limits")
+#: [compensation]: what ``stsi compensate`` replicates and how (its flags override them)
+COMPENSATION_KEYS = declare("""
+    quantity      displacement|acceleration|both  optional  what the drive iteration replicates and stops on
+    weight        number         optional  both: the acceleration's share of the judged error (0 … 1)
+    target_error  dimensionless  optional  stop at this in-band NRMS error
+    gain_limit    number         optional  largest |L| of the inverse (≥ 1)
+    lambda        number         optional  regularization λ of the inverse
+    alpha         number         optional  iteration gain
+    iterations    integer        optional  most drive updates
+    f_min         frequency      optional  band start of the inverse
+    f_max         frequency      optional  band end of the inverse
+    crossover     frequency      optional  displacement error below, acceleration error above
+""")
+_SECTIONS = ("test", "signal", "controller", "frf", "compensation", "limits")
 
 
 @dataclass
@@ -165,6 +191,7 @@ class TestProfile:
     controller: dict = field(default_factory=dict)
     frf: dict = field(default_factory=dict)
     limits: dict = field(default_factory=dict)
+    compensation: dict = field(default_factory=dict)
     text: str = ""
     description: str = ""
 
@@ -235,6 +262,15 @@ def load_test_profile(name_or_path: str | Path) -> TestProfile:
         raise ProfileError(
             f"{path}: [frf] overlap must be a number in [0, 1), got {frf['overlap']!r}"
         )
+    comp = read_section(path, "[compensation]", data.get("compensation", {}), COMPENSATION_KEYS)
+    if not 0 <= comp.get("weight", 0.0) <= 1:
+        raise ProfileError(f"{path}: [compensation] weight must be 0 … 1, got {comp['weight']!r}")
+    if comp.get("gain_limit", 1.0) < 1:
+        raise ProfileError(
+            f"{path}: [compensation] gain_limit must be ≥ 1, got {comp['gain_limit']!r}"
+        )
+    if comp.get("alpha", 1.0) <= 0:
+        raise ProfileError(f"{path}: [compensation] alpha must be > 0, got {comp['alpha']!r}")
     return TestProfile(
         name=head.get("name", path.stem),
         path=path,
@@ -243,6 +279,7 @@ def load_test_profile(name_or_path: str | Path) -> TestProfile:
         controller=ctl,
         frf=frf,
         limits=read_section(path, "[limits]", data.get("limits", {}), _LIMITS),
+        compensation=comp,
         text=text,
         description=head.get("description", ""),
     )

@@ -14,11 +14,15 @@ from stsi_hil.compensation import (
     CompensationFilter,
     DriveRefused,
     DriveWarning,
+    band_limited,
     check_drive,
     device_runner,
     iterate,
+    metrics,
+    noise_floor,
     plant_runner,
     regularized_inverse,
+    target_acceleration,
 )
 from stsi_hil.excitation import load_excitation
 from stsi_hil.testprofile import load_test_profile
@@ -211,6 +215,109 @@ def test_device_runner_matches_the_offline_loop(nbut, tmp_path):
     assert np.sqrt(np.mean(err**2)) < 0.02 * np.sqrt(np.mean(drive**2))
 
 
+def _enveloped(A, w, t, L):
+    """A·env·sin(w·t) with env = sin²(π·t/L) (at rest at both ends), and its second
+    derivative written out (product rule)."""
+    k = 2 * np.pi / L
+    env, d1, d2 = (1 - np.cos(k * t)) / 2, k / 2 * np.sin(k * t), k**2 / 2 * np.cos(k * t)
+    s, c = np.sin(w * t), np.cos(w * t)
+    return A * env * s, A * (d2 * s + 2 * d1 * w * c - env * w**2 * s)
+
+
+def test_in_band_nrms_of_two_sines_closed_form():
+    # target: 2 Hz and 40 Hz lines under a sin² envelope; the response has the 40 Hz one
+    # 10 % too large. Within 0–30 Hz both errors vanish; over the whole record the
+    # acceleration error is 10 % of the 40 Hz line's acceleration against the rms of the
+    # target's — every second derivative written out, not computed by the code under test
+    L = 10.0
+    t = np.arange(int(L * FS)) / FS
+    x1, a1 = _enveloped(5e-3, 2 * np.pi * 2, t, L)
+    x2, a2 = _enveloped(2e-5, 2 * np.pi * 40, t, L)
+    x, a_target = x1 + x2, a1 + a2
+    resp = {"table_displacement": x1 + 1.1 * x2, "table_acceleration": a1 + 1.1 * a2}
+    rms = lambda v: np.sqrt(np.mean(v**2))  # noqa: E731
+    np.testing.assert_allclose(target_acceleration(x, FS), a_target, atol=1e-5 * rms(a_target))
+    m = metrics(x, resp, FS, band=(0.0, 30.0), quantity="acceleration")
+    assert m["nrms_displacement"] < 1e-6 and m["nrms_acceleration"] < 1e-6
+    assert m["nrms_acceleration_full"] == pytest.approx(0.1 * rms(a2) / rms(a_target), rel=1e-6)
+    assert m["nrms_displacement_full"] == pytest.approx(0.1 * rms(x2) / rms(x), rel=1e-9)
+    assert m["error"] == m["nrms_acceleration"]
+    both = metrics(x, resp, FS, band=(0.0, 50.0), quantity="both", weight=0.25)
+    assert both["nrms_acceleration"] == pytest.approx(m["nrms_acceleration_full"], rel=1e-6)
+    assert both["error"] == pytest.approx(
+        0.25 * both["nrms_acceleration"] + 0.75 * both["nrms_displacement"]
+    )
+    np.testing.assert_allclose(band_limited(x, FS, (0.0, 30.0)), x1, atol=1e-6 * rms(x1))
+
+
+def test_noise_floor_reads_the_sensors_white_noise():
+    # a quiet target and white noise of known σ on both channels: the floor is
+    # σ·√(2·width/fs) / rms(target in band); the crossover is where σ_x·ω² = σ_a
+    rng = np.random.default_rng(4)
+    t = np.arange(int(20 * FS)) / FS
+    x = 5e-3 * np.sin(2 * np.pi * 1.5 * t) * np.sin(np.pi * t / 20) ** 2
+    sx, sa = 4e-6, 0.02
+    resp = {
+        "table_displacement": x + sx * rng.standard_normal(t.size),
+        "table_acceleration": target_acceleration(x, FS) + sa * rng.standard_normal(t.size),
+    }
+    band = (0.0, 20.0)
+    fl = noise_floor(x, resp, FS, band)
+    ref_x = np.sqrt(np.mean(band_limited(x, FS, band) ** 2))
+    ref_a = np.sqrt(np.mean(band_limited(target_acceleration(x, FS), FS, band) ** 2))
+    assert fl["displacement"] == pytest.approx(sx * np.sqrt(2 * 20 / FS) / ref_x, rel=0.1)
+    assert fl["acceleration"] == pytest.approx(sa * np.sqrt(2 * 20 / FS) / ref_a, rel=0.1)
+    assert fl["crossover_hz"] == pytest.approx(np.sqrt(sa / sx) / (2 * np.pi), rel=0.05)
+
+
+def test_an_offline_drive_is_simulated_once(nbut, quake):
+    # the drive check predicts each drive with the nonlinear plant; an offline runner of
+    # that very plant gets the prediction as its run: one simulation per drive (7 for 5
+    # updates and the uncompensated run, not 13), and the response is what running the
+    # drive gives
+    from sim_backend.plant import PlantEffects, simulate_closed_loop
+
+    eff = PlantEffects.typical(nbut)
+    filt = CompensationFilter.from_model(nbut)
+    runner = plant_runner(nbut, effects=eff)
+    r = iterate(quake, filt, runner, params=nbut, fs=FS, iterations=3, target_error=0.0)
+    assert len(r.history) == 4 and r.simulations == 4
+    for d, resp in zip(r.drives, r.responses):
+        again = simulate_closed_loop(nbut, d, effects=eff, seed=0)
+        np.testing.assert_array_equal(resp["table_displacement"], again["table_displacement"])
+    # a runner that is another plant (here the linear one) is run besides the check
+    lin = iterate(
+        quake, filt, plant_runner(nbut), params=nbut, fs=FS, iterations=3, target_error=0.0
+    )
+    assert lin.simulations == 2 * len(lin.history)
+
+
+def test_acceleration_replication_stops_on_in_band_acceleration(nbut, quake):
+    # the quantity the profile names is what is iterated and judged: with the accelerometer
+    # above the crossover, a 100x gain limit and alpha 1, the nonlinear, noisy table
+    # reaches 10 % in-band acceleration NRMS, and stops there — while the displacement
+    # stays within 1 %
+    from sim_backend.plant import PlantEffects
+
+    eff = PlantEffects.typical(nbut)
+    filt = CompensationFilter.from_model(nbut, gain_limit=100.0, lam=1e-6)
+    kw = dict(params=nbut, fs=FS, iterations=5, alpha=1.0, target_error=0.10)
+    r = iterate(quake, filt, plant_runner(nbut, effects=eff), quantity="acceleration", **kw)
+    acc = [h["nrms_acceleration"] for h in r.history]
+    assert r.quantity == "acceleration" and r.band == filt.reproducible_band()
+    assert 15.0 < r.band[1] < 25.0  # where |H| ≥ 1/100 ends
+    assert r.stop_reason == "target_error" and acc[-1] <= 0.10 < acc[0]
+    assert all(b < a for a, b in zip(acc, acc[1:]))
+    assert r.history[-1]["nrms_displacement"] <= 0.01
+    assert r.history[-1]["error"] == acc[-1]
+    assert 0 < r.noise_floor["acceleration"] < acc[0]
+    assert 0.1 * r.band[1] <= r.crossover_hz <= 0.5 * r.band[1]
+    # iterated on displacement with the same filter, the acceleration lags behind
+    rd = iterate(quake, filt, plant_runner(nbut, effects=eff), quantity="displacement",
+                 **{**kw, "iterations": len(acc) - 1, "target_error": 0.0})  # fmt: skip
+    assert rd.history[-1]["nrms_acceleration"] > acc[-1]
+
+
 SHORT = """
 [test]
 name = "short-quake"
@@ -236,6 +343,7 @@ def test_cli_compensate_end_to_end(cli, tmp_path):
     assert proc.returncode == 0, proc.stderr
     rows = json.loads(proc.stdout)
     assert [r["iteration"] for r in rows] == [0, 1]
+    assert all(r["error"] == r["nrms_displacement"] for r in rows)  # the default quantity
     for key in ("nrms_displacement", "nrms_acceleration", "peak_error", "delay_s", "saturation_s"):
         assert all(np.isfinite(r[key]) for r in rows)
     assert rows[-1]["nrms_displacement"] < 0.05 and rows[-1]["saturation_s"] == 0
@@ -256,8 +364,33 @@ def test_cli_compensate_end_to_end(cli, tmp_path):
         (("--alpha", "-1"), "--alpha"),
         (("--out", str(tmp_path / "drive.txt")), "--out"),
         (("--gain-limit", "0.5"), "--gain-limit"),
+        (("--weight", "2"), "--weight"),
+        (("--crossover", "0"), "--crossover"),
+        (("--quantity", "jerk"), "--quantity"),
     ):
         p = cli("compensate", str(prof), "--device", URL, "--out", str(bad), *args)
         assert_one_line_error(p, needle)
     assert not bad.exists()
     assert_one_line_error(cli("compensate", "no-such-profile", "--device", URL), "no-such-profile")
+
+
+def test_cli_replicates_the_quantity_the_profile_names(cli, tmp_path):
+    # [compensation] names acceleration; a flag overrides the profile, the profile the
+    # built-in defaults
+    prof = tmp_path / "short.toml"
+    prof.write_text(
+        SHORT + '\n[compensation]\nquantity = "acceleration"\ngain_limit = 100\n'
+        "lambda = 1e-6\nalpha = 1.0\ntarget_error = { value = 0, unit = \"%\" }\n"
+    )
+    args = ("compensate", str(prof), "--device", URL, "--iterations", "1")
+    proc = cli(*args, "--json", "--out", str(tmp_path / "a.csv"))
+    assert proc.returncode == 0, proc.stderr
+    rows = json.loads(proc.stdout)
+    assert all(r["error"] == r["nrms_acceleration"] for r in rows)
+    assert rows[-1]["nrms_acceleration"] < rows[-1]["nrms_acceleration_full"]
+    text = cli(*args, "--quantity", "displacement", "--out", str(tmp_path / "b.csv"))
+    assert text.returncode == 0, text.stderr
+    assert "replicating displacement; NRMS errors in 0–" in text.stdout
+    assert "sensor noise floor in the band" in text.stdout
+    meta = (tmp_path / "a.csv").read_text()
+    assert "quantity: acceleration" in meta and "band_hz: 0-" in meta

@@ -53,6 +53,10 @@ BASE = (REPO / "profiles" / "tests" / "nbut-sine-7hz.toml").read_text()
         (lambda t: t.replace('method = "none"', 'method = "guess"'), "method must be"),
         (lambda t: t + "\n[extras]\n", "unknown section [extras]"),
         (lambda t: t.replace("value = 2, unit", "value = nan, unit"), "finite"),
+        (lambda t: t + '\n[compensation]\nquantity = "jerk"\n', "quantity must be one of"),
+        (lambda t: t + "\n[compensation]\nweight = 1.5\n", "[compensation] weight must be"),
+        (lambda t: t + "\n[compensation]\ngain_limit = 0.5\n", "gain_limit must be"),
+        (lambda t: t + "\n[compensation]\nalpha = 0\n", "alpha must be > 0"),
     ],
 )
 def test_bad_test_profiles(tmp_path, edit, needle):
@@ -62,3 +66,11 @@ def test_bad_test_profiles(tmp_path, edit, needle):
         load_test_profile(path)
     msg = str(ei.value)
     assert str(path) in msg and needle in msg and "\n" not in msg
+
+
+def test_compensation_section_is_read_in_si():
+    tp = load_test_profile("nbut-earthquake")
+    c = tp.compensation
+    assert c["quantity"] == "acceleration" and c["target_error"] == pytest.approx(0.10)
+    assert c["gain_limit"] == 100 and c["alpha"] == 1.0 and c["iterations"] == 5
+    assert load_test_profile("nbut-sine-7hz").compensation == {}

@@ -13,7 +13,15 @@ import numpy as np
 
 from drivers.registry import open_device
 from stsi_hil.commands import add_choice, add_command, add_device_arguments, print_json
-from stsi_hil.compensation import CompensationFilter, DriveWarning, device_runner, iterate
+from stsi_hil.compensation import (
+    QUANTITIES,
+    CompensationFilter,
+    DriveWarning,
+    band_limited,
+    device_runner,
+    iterate,
+    target_acceleration,
+)
 from stsi_hil.controller import system_for_device
 from stsi_hil.datafiles.timehistory import write_time_history_csv
 from stsi_hil.errors import InputDataError
@@ -24,19 +32,44 @@ from stsi_hil.runlog import read_run
 from stsi_hil.safety import Limits
 from stsi_hil.testprofile import load_test_profile
 
+#: built-in settings, when neither a flag nor the profile's [compensation] gives one
+DEFAULTS = {
+    "quantity": "displacement",
+    "weight": 0.5,
+    "iterations": 5,
+    "alpha": 0.5,
+    "gain_limit": 4.0,
+    "lambda": 1e-3,
+    "f_min": 0.0,
+    "f_max": 30.0,
+    "target_error": 0.02,
+    "crossover": None,
+}
+
 
 def register(sub) -> None:
     p = add_command(sub, "compensate")
     p.add_argument("profile", help="test profile name (profiles/tests) or .toml path")
     add_device_arguments(p)
-    p.add_argument("--iterations", type=int, default=5, help="most drive updates (default 5)")
-    p.add_argument("--alpha", type=float, default=0.5, help="iteration gain α (default 0.5)")
-    p.add_argument("--gain-limit", type=float, default=4.0, help="largest |L| (default 4)")
     p.add_argument(
-        "--lambda", dest="lam", type=float, default=1e-3, help="regularization λ (default 1e-3)"
+        "--quantity",
+        choices=QUANTITIES,
+        help="what to replicate and stop on (default: the profile's [compensation] "
+        "quantity, else displacement)",
     )
-    p.add_argument("--f-min", type=float, default=0.0, help="band start (Hz, default 0)")
-    p.add_argument("--f-max", type=float, default=30.0, help="band end (Hz, default 30)")
+    p.add_argument("--weight", type=float, help="both: the acceleration's share (0 … 1)")
+    p.add_argument("--iterations", type=int, help="most drive updates (default 5)")
+    p.add_argument("--alpha", type=float, help="iteration gain α (default 0.5)")
+    p.add_argument("--gain-limit", type=float, help="largest |L| (default 4)")
+    p.add_argument("--lambda", dest="lam", type=float, help="regularization λ (default 1e-3)")
+    p.add_argument("--f-min", type=float, help="band start of the inverse (Hz, default 0)")
+    p.add_argument("--f-max", type=float, help="band end of the inverse (Hz, default 30)")
+    p.add_argument(
+        "--crossover",
+        type=float,
+        help="acceleration/both: displacement error below, acceleration above (Hz; default "
+        "where the sensors' noise floors cross)",
+    )
     p.add_argument(
         "--frf-run",
         type=Path,
@@ -45,8 +78,7 @@ def register(sub) -> None:
     p.add_argument(
         "--target-error",
         type=float,
-        default=0.02,
-        help="stop at this displacement NRMS error (default 0.02)",
+        help="stop at this in-band NRMS error of the quantity (default 0.02)",
     )
     add_choice(
         p,
@@ -67,19 +99,45 @@ def register(sub) -> None:
     p.set_defaults(func=cmd_compensate)
 
 
-def _check_args(args) -> None:
-    if args.iterations < 0:
-        raise InputDataError(f"--iterations {args.iterations}: must be ≥ 0")
-    for flag, val, ok, need in (
-        ("--alpha", args.alpha, args.alpha > 0, "must be > 0"),
-        ("--gain-limit", args.gain_limit, args.gain_limit >= 1, "must be ≥ 1"),
-        ("--lambda", args.lam, args.lam >= 0, "must be ≥ 0"),
-        ("--target-error", args.target_error, args.target_error >= 0, "must be ≥ 0"),
-        ("--f-min", args.f_min, args.f_min >= 0, "must be ≥ 0 Hz"),
-        ("--f-max", args.f_max, args.f_max > args.f_min, "must be above --f-min"),
+def settings(args, profile) -> dict:
+    """The iteration's settings: each flag given, else the profile's [compensation] value,
+    else :data:`DEFAULTS`; checked (one line naming the flag or key)."""
+    flags = {
+        "quantity": args.quantity,
+        "weight": args.weight,
+        "iterations": args.iterations,
+        "alpha": args.alpha,
+        "gain_limit": args.gain_limit,
+        "lambda": args.lam,
+        "f_min": args.f_min,
+        "f_max": args.f_max,
+        "target_error": args.target_error,
+        "crossover": args.crossover,
+    }
+    out = {}
+    for k, v in flags.items():
+        out[k] = v if v is not None else profile.compensation.get(k, DEFAULTS[k])
+    where = lambda k: f"--{k.replace('_', '-')}"  # noqa: E731
+    if out["iterations"] < 0:
+        raise InputDataError(f"--iterations {out['iterations']}: must be ≥ 0")
+    for k, ok, need in (
+        ("alpha", out["alpha"] > 0, "must be > 0"),
+        ("weight", 0 <= out["weight"] <= 1, "must be 0 … 1"),
+        ("gain_limit", out["gain_limit"] >= 1, "must be ≥ 1"),
+        ("lambda", out["lambda"] >= 0, "must be ≥ 0"),
+        ("target_error", out["target_error"] >= 0, "must be ≥ 0"),
+        ("f_min", out["f_min"] >= 0, "must be ≥ 0 Hz"),
+        ("f_max", out["f_max"] > out["f_min"], "must be above --f-min"),
+        ("crossover", out["crossover"] is None or out["crossover"] > 0, "must be > 0 Hz"),
     ):
-        if not (math.isfinite(val) and ok):
-            raise InputDataError(f"{flag} {val:g}: {need}")
+        v = out[k]
+        if not ok or (v is not None and not math.isfinite(v)):
+            flag = "--lambda" if k == "lambda" else where(k)
+            raise InputDataError(f"{flag} {v:g}: {need}")
+    return out
+
+
+def _check_args(args) -> None:
     if args.out is not None and args.out.suffix.lower() not in (".csv", ".h5", ".hdf5"):
         raise InputDataError(f"--out {args.out}: the drive file must end in .csv or .h5")
 
@@ -108,21 +166,28 @@ def write_drive(path: Path, drive: np.ndarray, target: np.ndarray, fs: float, me
 def _plots(folder: Path, target, result, fs: float, name: str) -> list[Path]:
     folder.mkdir(parents=True, exist_ok=True)
     t = np.arange(target.size) / fs
+    lo, hi = result.band
     out = []
+    accel = result.quantity != "displacement"  # draw what is replicated, in its band
+    goal = band_limited(target_acceleration(target, fs) if accel else target, fs, result.band)
+    scale, unit = (1.0, "m/s²") if accel else (1e3, "mm")
+    what = "table acceleration" if accel else "table displacement"
     for h, resp in zip(result.history, result.responses):
-        y = np.asarray(resp["table_displacement"])[: target.size]
+        ch = "table_acceleration" if accel else "table_displacement"
+        y = band_limited(np.asarray(resp[ch])[: target.size], fs, result.band)
         k = h["iteration"]
+        e = h["nrms_acceleration" if accel else "nrms_displacement"]
         out.append(
             xy_plot(
                 [
-                    ("target", t, target * 1e3),
-                    (f"response, iteration {k}", t, y * 1e3),
-                    ("error", t, (target - y) * 1e3),
+                    ("target", t, goal * scale),
+                    (f"response, iteration {k}", t, y * scale),
+                    ("error", t, (goal - y) * scale),
                 ],
                 folder / f"iteration-{k:02d}.png",
                 xlabel="time (s)",
-                ylabel="table displacement (mm)",
-                title=f"{name}: iteration {k}, NRMS error {100 * h['nrms_displacement']:.2f} %",
+                ylabel=f"{what}, {lo:g}–{hi:.3g} Hz ({unit})",
+                title=f"{name}: iteration {k}, NRMS error {100 * e:.2f} %",
             )
         )
     it = np.array([h["iteration"] for h in result.history], float)
@@ -134,8 +199,8 @@ def _plots(folder: Path, target, result, fs: float, name: str) -> list[Path]:
             ],
             folder / "nrms.png",
             xlabel="iteration",
-            ylabel="NRMS error (%)",
-            title=f"{name}: convergence",
+            ylabel=f"NRMS error in {lo:g}–{hi:.3g} Hz (%)",
+            title=f"{name}: convergence ({result.quantity} replicated)",
         )
     )
     return out
@@ -144,11 +209,14 @@ def _plots(folder: Path, target, result, fs: float, name: str) -> list[Path]:
 def cmd_compensate(args) -> int:
     _check_args(args)
     tp = load_test_profile(args.profile)
+    cfg = settings(args, tp)
     fs = tp.loop_rate()
     p = system_for_device(args.device, args.table, args.specimen, args.overrides)
     p = p.with_(loop_rate=fs, Gp=tp.gains(p).Gp)
     target = tp.reference(fs).displacement
-    options = dict(band=(args.f_min, args.f_max), gain_limit=args.gain_limit, lam=args.lam)
+    options = dict(
+        band=(cfg["f_min"], cfg["f_max"]), gain_limit=cfg["gain_limit"], lam=cfg["lambda"]
+    )
     if args.frf_run is not None:
         filt = CompensationFilter.from_measured(run_frf(read_run(args.frf_run)), **options)
     else:
@@ -166,16 +234,21 @@ def cmd_compensate(args) -> int:
                 device_runner(dev, p, tp, run_dir=runs),
                 params=p,
                 fs=fs,
-                iterations=args.iterations,
-                alpha=args.alpha,
+                iterations=cfg["iterations"],
+                alpha=cfg["alpha"],
                 initial=args.initial,
-                target_error=args.target_error,
+                target_error=cfg["target_error"],
                 limits=limits,
                 clip=args.clip,
                 reidentify=args.reidentify,
+                quantity=cfg["quantity"],
+                weight=cfg["weight"],
+                crossover_hz=cfg["crossover"],
             )
     for w in caught:
         print(f"stsi: warning: {w.message}", file=sys.stderr)
+    lo, hi = result.band
+    floor = result.noise_floor
     write_drive(
         out,
         result.drive,
@@ -185,9 +258,11 @@ def cmd_compensate(args) -> int:
             "profile": tp.name,
             "device": args.device,
             "frf": filt.source,
-            "gain_limit": args.gain_limit,
-            "lambda": args.lam,
-            "alpha": args.alpha,
+            "quantity": result.quantity,
+            "band_hz": f"{lo:g}-{hi:.4g}",
+            "gain_limit": cfg["gain_limit"],
+            "lambda": cfg["lambda"],
+            "alpha": cfg["alpha"],
             "iteration": result.best_iteration,
             "stop": result.stop_reason,
         },
@@ -195,8 +270,11 @@ def cmd_compensate(args) -> int:
     _plots(plots, target, result, fs, tp.name)
     keys = (
         "iteration",
+        "error",
         "nrms_displacement",
         "nrms_acceleration",
+        "nrms_displacement_full",
+        "nrms_acceleration_full",
         "peak_error",
         "delay_s",
         "saturation_s",
@@ -207,12 +285,27 @@ def cmd_compensate(args) -> int:
     if args.json:
         print_json(rows)
     else:
+        print(
+            f"replicating {result.quantity}; NRMS errors in {lo:g}–{hi:.3g} Hz (where |H| is "
+            f"within the gain limit {cfg['gain_limit']:g})"
+            + (
+                f"; update: displacement below {result.crossover_hz:.3g} Hz, acceleration above"
+                if result.crossover_hz
+                else ""
+            )
+        )
         print("iter  NRMS disp  NRMS acc  peak err (mm)  delay (ms)  saturated (s)")
         for r in rows:
             print(
                 f"{r['iteration']:4d}  {100 * r['nrms_displacement']:8.2f}%  "
                 f"{100 * r['nrms_acceleration']:7.2f}%  {1e3 * r['peak_error']:13.3f}  "
                 f"{1e3 * r['delay_s']:10.1f}  {r['saturation_s']:13.3f}"
+            )
+        if floor:
+            print(
+                f"sensor noise floor in the band: displacement {100 * floor['displacement']:.2f}"
+                f" %, acceleration {100 * floor['acceleration']:.2f} % (read above "
+                f"{floor['from_hz']:g} Hz)"
             )
         print(
             f"stopped: {result.stop_reason} ({result.stop_detail}); drive of iteration "
