@@ -31,5 +31,21 @@ test: setup
 	$(BIN)/ruff format --check .
 	$(BIN)/pytest
 
+# Every benchmark (benchmarks/bench_*.py and validate_compensation.py), then one table of
+# all their figures (target, measured min / median / max, same-run baseline, ratio).
+#   make bench BENCH="bench_model bench_plant"   only these (file stems)
+#   make bench QUICK=1                           seconds each: what CI runs
+#   make bench ARGS="--part batch"               passed to each benchmark
+# A benchmark that crashes is reported and the others still run; the exit status says so.
+BENCH ?= $(sort $(basename $(notdir $(wildcard benchmarks/bench_*.py)))) validate_compensation
+BENCH_JSON ?= out/bench.jsonl
 bench: setup
-	for b in benchmarks/bench_*.py; do $(BIN)/python $$b || exit 1; done
+	@mkdir -p $(dir $(BENCH_JSON)); rm -f $(BENCH_JSON); failed=""; \
+	for b in $(BENCH); do \
+		echo "== $$b"; \
+		STSI_BENCH_JSON=$(BENCH_JSON) MPLBACKEND=Agg $(BIN)/python benchmarks/$$b.py \
+			$(if $(QUICK),--quick) $(ARGS) || failed="$$failed $$b"; \
+	done; \
+	echo; echo "== all benchmarks"; \
+	if [ -s $(BENCH_JSON) ]; then $(BIN)/python benchmarks/_report.py collect $(BENCH_JSON); fi; \
+	if [ -n "$$failed" ]; then echo "benchmarks that did not complete:$$failed"; exit 1; fi

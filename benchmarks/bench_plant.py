@@ -1,22 +1,28 @@
 """Benchmark: the time-domain plant with every nonlinear effect on, one core.
 
-1. Offline: 60 s of earthquake in the closed P loop at a 1 kHz control rate with 10 kHz
-   internal steps. Target: >= 50x faster than real time (< 1.2 s).
-2. One-step API: ``Plant.step(u)`` per control period, its 10 internal steps included.
-   Target: <= 50 us.
+Parts (``--part``, repeatable; default all):
 
-Baseline, measured in the same run: scipy ``solve_ivp`` (RK45) on the same equations —
-the same compiled right-hand side, the same zero-order-hold command, sensor filter,
-noise and quantization — restarted every control period because the command is
-piecewise constant. It is timed on the first ``--ivp-seconds`` of the record and scaled
-to 60 s; the two solutions are compared over that segment.
+* ``offline``: 60 s of earthquake in the closed P loop at a 1 kHz control rate with
+  10 kHz internal steps, as multiples of real time (target ≥ 50x). Baseline in the same
+  run: scipy ``solve_ivp`` (RK45) on the same equations — the same compiled right-hand
+  side, the same zero-order-hold command, sensor filter, noise and quantization —
+  restarted every control period because the command is piecewise constant, timed on the
+  first ``--ivp-seconds`` and scaled to 60 s; the two solutions are compared there.
+* ``step``: ``Plant.step(u)`` per control period, its 10 internal steps included (target
+  ≤ 50 µs); baseline the same periods through the batch ``Plant.run``.
+* ``setup``: a fresh process that builds this plant (sensor filter included) and steps it
+  once, compiled kernels cached: whole-process wall time; baseline ``python -c pass``,
+  and beside it what importing ``scipy.signal`` alone costs (the set-up imported it for
+  the sensor filter before the filter was written in closed form).
+* ``compile``: the same process with an empty numba cache (``NUMBA_CACHE_DIR``): the
+  one-time compile, wall and CPU time (not in ``--quick``).
 
 Plant: NBUT table with the two-storey specimen on a compliant connection, a reaction mass,
 table-to-ground stiffness, second-order servovalve, 1 ms transport delay, spool saturation,
 square-root flow law, a flow limit, Coulomb + viscous friction, position-dependent oil
 stiffness, sensor noise, quantization and a 300 Hz sensor filter.
 
-Run: python benchmarks/bench_plant.py [--ivp-seconds S] [--repeat N]
+Run: python benchmarks/bench_plant.py [--quick] [--part NAME] [--ivp-seconds S] [--repeat N]
 """
 
 from __future__ import annotations
@@ -27,9 +33,26 @@ for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA
     os.environ.setdefault(var, "1")
 
 import argparse  # noqa: E402
+import resource  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+import tempfile  # noqa: E402
 import time  # noqa: E402
 
 import numpy as np  # noqa: E402
+from _report import Row, add_quick, emit  # noqa: E402
+
+BENCH = "bench_plant"
+PARTS = ("offline", "step", "setup", "compile")
+#: a fresh process that builds the benchmark's plant and steps it once
+SETUP_SCRIPT = """
+import sys
+sys.path.insert(0, {here!r})
+from bench_plant import build
+from sim_backend.plant import Plant
+p, eff = build()
+Plant(p, effects=eff, seed=1).step(0.01)
+"""
 
 
 def build():
@@ -118,88 +141,190 @@ def ivp_closed_loop(p, eff, ref, seed, *, rtol=1e-7):
     return out_x, x
 
 
-def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--ivp-seconds", type=float, default=3.0, help="solve_ivp baseline segment (s)")
-    ap.add_argument("--repeat", type=int, default=3)
-    ap.add_argument("--steps", type=int, default=20_000, help="step() calls timed")
-    args = ap.parse_args()
+def _child(cmd: list[str], env: dict | None = None) -> tuple[float, float]:
+    """Wall and CPU time (s) of a child process."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    t0 = time.perf_counter()
+    subprocess.run(cmd, check=True, env=env)
+    wall = time.perf_counter() - t0
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return wall, (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
 
+
+def part_offline(p, eff, ref, seed, repeat, ivp_seconds, quick) -> list[Row]:
     from sim_backend.plant import Plant, simulate_closed_loop
-    from stsi_hil.excitation import load_excitation
 
-    p, eff = build()
-    ref = load_excitation(
-        "kanai-tajimi:seed=1:pga=0.3g:60s", fs=1000.0, peak_displacement=0.05
-    ).displacement
-    ref = ref[:60_000]
-    seed = 5
     t0 = time.perf_counter()
     simulate_closed_loop(p, ref[:100], effects=eff, seed=seed)  # compile or load the cache
     warm = time.perf_counter() - t0
-    times = []
-    for _ in range(args.repeat):
+    sim_s = ref.size / 1000.0
+    speed, res = [], None
+    for _ in range(repeat):
         t0 = time.perf_counter()
         res = simulate_closed_loop(p, ref, effects=eff, seed=seed)
-        times.append(time.perf_counter() - t0)
-    fast = min(times)
-    sim_s = ref.size / 1000.0
-
-    pl = Plant(p, effects=eff, seed=seed)
-    u = 0.2 * np.sin(2 * np.pi * 2.0 * np.arange(args.steps) * 1e-3)
-    for x in u[:1000]:
-        pl.step(x)
-    pl.reset()
-    step_times = []
-    for _ in range(args.repeat):
-        pl.reset()
-        t0 = time.perf_counter()
-        for x in u:
-            pl.step(x)
-        step_times.append((time.perf_counter() - t0) / args.steps)
-    step_us = min(step_times) * 1e6
-
-    nb = int(round(args.ivp_seconds * 1000))
+        speed.append(sim_s / (time.perf_counter() - t0))
+    nb = int(round(ivp_seconds * 1000))
     t0 = time.perf_counter()
     xb, state_b = ivp_closed_loop(p, eff, ref[:nb], seed)
     slow_seg = time.perf_counter() - t0
-    slow_60 = slow_seg * ref.size / nb
     lsb = eff.displacement_resolution
     diff = np.max(np.abs(xb - res["table_displacement"][:nb]))
     seg = Plant(p, effects=eff, seed=seed)
     seg._run_closed(np.ascontiguousarray(ref[:nb]), p.CF * p.Gp / p.volts_per_full_opening, 1)
     nm = len(seg.mechanical_dofs)
-    state_a = seg.state
-    dstate = np.abs(state_a - state_b)
+    dstate = np.abs(seg.state - state_b)
     rel_x = dstate[:nm].max() / max(np.abs(res["table_displacement"][:nb]).max(), 1e-12)
     rel_p = dstate[2 * nm] / max(np.abs(res["load_pressure"][:nb]).max(), 1e-12)
+    print(
+        f"plant: {p.table_name} + {p.specimen_name}, {seg.n_states} states "
+        f"({', '.join(seg.mechanical_dofs)}), internal step {seg.internal_step * 1e6:.0f} us; "
+        f"first call (compile or cache load) {warm:.2f} s"
+    )
+    print(
+        f"solve_ivp over the first {nb / 1000:g} s: max table-displacement difference "
+        f"{diff * 1e6:.2f} um ({diff / lsb:.1f} LSB of the 16-bit sensor); final states differ "
+        f"by {rel_x:.1e} (displacements) and {rel_p:.1e} (pressure) of their peaks"
+    )
+    return [
+        Row(
+            BENCH,
+            f"offline closed loop, {sim_s:.0f} s earthquake, all effects",
+            "x real time",
+            speed,
+            target=50.0,
+            higher_is_better=True,
+            baseline=[nb / 1000.0 / slow_seg],
+            baseline_name=f"solve_ivp RK45, restarted per period (timed on {nb / 1000:g} s)",
+            note="1 kHz loop, 10 kHz internal steps",
+            quick=quick,
+        ),  # fmt: skip
+    ]
 
-    print("time-domain plant, every nonlinear effect on, one core")
-    print(
-        f"  plant: {p.table_name} + {p.specimen_name}, {pl.n_states} states "
-        f"({', '.join(pl.mechanical_dofs)}), internal step {pl.internal_step * 1e6:.0f} us"
-    )
-    print(f"  first call (compile or cache load): {warm:.2f} s")
-    print(
-        f"  offline, {sim_s:.0f} s earthquake closed loop, 1 kHz / 10 kHz: {fast:.3f} s "
-        f"(best of {args.repeat}) = {sim_s / fast:.0f}x real time; target >= 50x (< 1.2 s) -> "
-        f"{'MET' if fast < 1.2 else 'NOT MET'}"
-    )
-    print(
-        f"  one-step API, Plant.step(): {step_us:.1f} us per 1 ms control period "
-        f"(10 internal steps); target <= 50 us -> {'MET' if step_us <= 50 else 'NOT MET'}; "
-        f"{250 / step_us:.0f}x headroom at 4 kHz"
-    )
-    print(
-        f"  scipy solve_ivp (RK45, rtol 1e-7, same equations, restarted per period): "
-        f"{slow_seg:.2f} s for the first {nb / 1000:g} s -> {slow_60:.0f} s for {sim_s:.0f} s"
-    )
-    print(
-        f"  ratio: {slow_60 / fast:.0f}x faster than solve_ivp; "
-        f"max table-displacement difference over the segment {diff * 1e6:.2f} um "
-        f"({diff / lsb:.1f} LSB of the 16-bit sensor); final states differ by "
-        f"{rel_x:.1e} (displacements) and {rel_p:.1e} (pressure) of their peaks"
-    )
+
+def part_step(p, eff, seed, repeat, steps, quick) -> list[Row]:
+    from sim_backend.plant import Plant
+
+    pl = Plant(p, effects=eff, seed=seed)
+    u = 0.2 * np.sin(2 * np.pi * 2.0 * np.arange(steps) * 1e-3)
+    for x in u[:1000]:
+        pl.step(x)
+    step_us, run_us = [], []
+    for _ in range(repeat):
+        pl.reset()
+        t0 = time.perf_counter()
+        for x in u:
+            pl.step(x)
+        step_us.append((time.perf_counter() - t0) / steps * 1e6)
+        pl.reset()
+        t0 = time.perf_counter()
+        pl.run(u)
+        run_us.append((time.perf_counter() - t0) / steps * 1e6)
+    return [
+        Row(
+            BENCH,
+            "Plant.step(), one 1 ms period (10 internal steps)",
+            "µs",
+            step_us,
+            target=50.0,
+            baseline=run_us,
+            baseline_name="the same periods through Plant.run",
+            note=f"{steps} steps",
+            quick=quick,
+        ),  # fmt: skip
+    ]
+
+
+def part_setup(repeat, quick) -> list[Row]:
+    here = os.path.dirname(os.path.abspath(__file__))
+    script = [sys.executable, "-c", SETUP_SCRIPT.format(here=here)]
+    _child(script)  # the compiled kernels cached, bytecode written
+    walls, base, scipy_signal = [], [], []
+    for _ in range(repeat):
+        base.append(_child([sys.executable, "-c", "pass"])[0])
+        walls.append(_child(script)[0])
+        scipy_signal.append(_child([sys.executable, "-c", "import scipy.signal"])[0])
+    return [
+        Row(
+            BENCH,
+            "fresh process: build the all-effects plant, one step",
+            "s",
+            walls,
+            baseline=base,
+            baseline_name="python -c pass",
+            note="numba cache warm",
+            quick=quick,
+        ),  # fmt: skip
+        Row(
+            BENCH,
+            "import scipy.signal (no longer in the plant's set-up)",
+            "s",
+            scipy_signal,
+            baseline=base,
+            baseline_name="python -c pass",
+            quick=quick,
+        ),  # fmt: skip
+    ]
+
+
+def part_compile(repeat, quick) -> list[Row]:
+    here = os.path.dirname(os.path.abspath(__file__))
+    script = [sys.executable, "-c", SETUP_SCRIPT.format(here=here)]
+    _child(script)
+    cold_wall, cold_cpu, warm_wall, warm_cpu = [], [], [], []
+    for _ in range(repeat):
+        with tempfile.TemporaryDirectory() as cache:
+            env = {**os.environ, "NUMBA_CACHE_DIR": cache}
+            w, c = _child(script, env)
+            cold_wall.append(w)
+            cold_cpu.append(c)
+        w, c = _child(script)
+        warm_wall.append(w)
+        warm_cpu.append(c)
+    return [
+        Row(
+            BENCH,
+            "fresh process, empty numba cache: compile + build + step",
+            "s CPU",
+            cold_cpu,
+            baseline=warm_cpu,
+            baseline_name="the same with the cache warm",
+            note=f"wall {min(cold_wall):.1f}-{max(cold_wall):.1f} s",
+            quick=quick,
+        ),  # fmt: skip
+    ]
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    add_quick(ap)
+    ap.add_argument("--part", action="append", choices=PARTS, help="run only these parts")
+    ap.add_argument("--ivp-seconds", type=float, help="solve_ivp baseline segment (default 3 s)")
+    ap.add_argument("--repeat", type=int, help="repeats of each timing (default 3)")
+    ap.add_argument("--steps", type=int, help="step() calls timed (default 20000)")
+    args = ap.parse_args()
+    q = args.quick
+    repeat = args.repeat or 3
+    parts = args.part or [x for x in PARTS if not (q and x == "compile")]
+
+    from stsi_hil.excitation import load_excitation
+
+    p, eff = build()
+    seconds = 10 if q else 60
+    ref = load_excitation(
+        f"kanai-tajimi:seed=1:pga=0.3g:{seconds}s", fs=1000.0, peak_displacement=0.05
+    ).displacement[: seconds * 1000]
+    seed = 5
+    rows: list[Row] = []
+    if "offline" in parts:
+        ivp = args.ivp_seconds or (0.3 if q else 3.0)
+        rows += part_offline(p, eff, ref, seed, repeat, ivp, q)
+    if "step" in parts:
+        rows += part_step(p, eff, seed, repeat, args.steps or (2000 if q else 20_000), q)
+    if "setup" in parts:
+        rows += part_setup(repeat if q else max(repeat, 5), q)
+    if "compile" in parts:
+        rows += part_compile(1 if q else 2, q)
+    emit(rows)
     return 0
 
 

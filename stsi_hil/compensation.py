@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import math
 import warnings
+import zlib
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -342,20 +343,30 @@ class DriveCheck:
 _UNITS = {"opening": "of full opening", "stroke": "m", "velocity": "m/s", "acceleration": "m/s^2"}
 
 
-#: sensor-noise seed of the drive check's prediction
+#: base sensor-noise seed of the drive check's prediction
 _PREDICTION_SEED = 0
+
+
+def _noise_seed(drive: np.ndarray, base: int | None) -> int | None:
+    """Sensor-noise seed of an offline run of ``drive``: new noise for every drive (a
+    table's noise does not repeat from run to run, and noise an iteration met twice it
+    would learn to cancel), the same noise for the same drive (so the drive check's
+    prediction is the run)."""
+    if base is None:
+        return None
+    return zlib.crc32(np.ascontiguousarray(drive, dtype=float).tobytes(), base)
 
 
 def _predict(p: SystemParameters, drive: np.ndarray, fs: float, effects):
     """Predicted table displacement, acceleration and valve command of a drive, and the
-    (parameters, effects, seed) of the simulation.
+    (parameters, effects, base seed) of the simulation.
 
     The check must see the unclipped demand on the valve: it predicts with saturation on
     (the real valve clips) and reports the command the controller asked for.
     """
     eff = effects if effects is not None else PlantEffects.typical(p)
     pd = p.with_(loop_rate=fs)
-    res = simulate_closed_loop(pd, drive, effects=eff, seed=_PREDICTION_SEED)
+    res = simulate_closed_loop(pd, drive, effects=eff, seed=_noise_seed(drive, _PREDICTION_SEED))
     return res, "nonlinear plant", (pd, eff, _PREDICTION_SEED)
 
 
@@ -968,14 +979,18 @@ class PlantRunner:
     effects : PlantEffects or None
         Its effects (None: the linear model).
     seed : int or None
-        Sensor-noise seed.
+        Base sensor-noise seed: each drive gets its own noise, drawn from this seed and
+        the drive (the same drive, the same noise); None = unseeded.
     """
 
     def __init__(self, params: SystemParameters, effects=None, seed: int | None = 0):
         self.params, self.effects, self.seed = params, effects, seed
 
     def __call__(self, drive: np.ndarray) -> dict:
-        return simulate_closed_loop(self.params, drive, effects=self.effects, seed=self.seed)
+        d = np.ascontiguousarray(drive, dtype=float)
+        return simulate_closed_loop(
+            self.params, d, effects=self.effects, seed=_noise_seed(d, self.seed)
+        )
 
     def is_prediction(self, check: DriveCheck) -> bool:
         """True when ``check`` predicted its drive with this very simulation (the same

@@ -283,8 +283,14 @@ def test_an_offline_drive_is_simulated_once(nbut, quake):
     r = iterate(quake, filt, runner, params=nbut, fs=FS, iterations=3, target_error=0.0)
     assert len(r.history) == 4 and r.simulations == 4
     for d, resp in zip(r.drives, r.responses):
-        again = simulate_closed_loop(nbut, d, effects=eff, seed=0)
+        again = runner(d)
         np.testing.assert_array_equal(resp["table_displacement"], again["table_displacement"])
+    # and each drive meets new sensor noise (a table's noise does not repeat: an
+    # iteration that met the same noise twice would learn to cancel it)
+    same = simulate_closed_loop(nbut, r.drives[1], effects=eff, seed=0)
+    other = simulate_closed_loop(nbut, r.drives[1], effects=eff, seed=1)
+    n1 = r.responses[1]["table_acceleration"] - same["table_acceleration"]
+    assert np.std(n1) > 0.5 * np.std(other["table_acceleration"] - same["table_acceleration"])
     # a runner that is another plant (here the linear one) is run besides the check
     lin = iterate(
         quake, filt, plant_runner(nbut), params=nbut, fs=FS, iterations=3, target_error=0.0
@@ -380,7 +386,7 @@ def test_cli_replicates_the_quantity_the_profile_names(cli, tmp_path):
     prof = tmp_path / "short.toml"
     prof.write_text(
         SHORT + '\n[compensation]\nquantity = "acceleration"\ngain_limit = 100\n'
-        "lambda = 1e-6\nalpha = 1.0\ntarget_error = { value = 0, unit = \"%\" }\n"
+        'lambda = 1e-6\nalpha = 1.0\ntarget_error = { value = 0, unit = "%" }\n'
     )
     args = ("compensate", str(prof), "--device", URL, "--iterations", "1")
     proc = cli(*args, "--json", "--out", str(tmp_path / "a.csv"))
