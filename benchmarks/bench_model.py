@@ -34,6 +34,7 @@ for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA
     os.environ.setdefault(var, "1")
 
 import argparse  # noqa: E402
+import resource  # noqa: E402
 import statistics  # noqa: E402
 import subprocess  # noqa: E402
 import sys  # noqa: E402
@@ -90,19 +91,28 @@ def _stsi_command() -> list[str]:
     return [str(exe)] if exe.exists() else [sys.executable, "-m", "stsi_hil.cli"]
 
 
-def _wall(cmd: list[str]) -> float:
+def _wall(cmd: list[str]) -> tuple[float, float]:
+    """Wall and CPU time (s) of a child process (CPU: what it costs on a shared machine,
+    wall: what a user waits)."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
-    return time.perf_counter() - t0
+    wall = time.perf_counter() - t0
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return wall, (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
 
 
 def part_startup(repeat: int, quick: bool) -> list[Row]:
     cmd = _stsi_command() + list(COMMAND)
     _wall(cmd)  # bytecode and the OS file cache, as a user's second call
-    meas, base = [], []
+    meas, base, meas_cpu, base_cpu = [], [], [], []
     for _ in range(repeat):  # interleaved: both see the same load
-        base.append(_wall([sys.executable, "-c", "pass"]))
-        meas.append(_wall(cmd))
+        w, c = _wall([sys.executable, "-c", "pass"])
+        base.append(w)
+        base_cpu.append(c)
+        w, c = _wall(cmd)
+        meas.append(w)
+        meas_cpu.append(c)
     imp = subprocess.run(
         [sys.executable, "-X", "importtime", "-m", "stsi_hil.cli", *COMMAND],
         capture_output=True,
@@ -137,7 +147,17 @@ def part_startup(repeat: int, quick: bool) -> list[Row]:
             baseline_name="python -c pass",
             note=f"{repeat} interleaved runs; loads: {loaded or 'numpy only'}",
             quick=quick,
-        )
+        ),
+        Row(
+            BENCH,
+            "stsi model frf --json, whole process, CPU time",
+            "s CPU",
+            meas_cpu,
+            baseline=base_cpu,
+            baseline_name="python -c pass",
+            note="user + system time of the process",
+            quick=quick,
+        ),
     ]
 
 
@@ -187,7 +207,7 @@ def part_batch(n: int, nf: int, nb: int, repeat: int, quick: bool) -> list[Row]:
             baseline_name=f"python-control one at a time (timed on {nb}, scaled)",
             note=f"ratio target ≥ 20x; agreement {agree_ctl:.0e}",
             quick=quick,
-        ),  # fmt: skip
+        ),
         Row(
             BENCH,
             f"closed-loop FRF, {size}",
@@ -198,7 +218,7 @@ def part_batch(n: int, nf: int, nb: int, repeat: int, quick: bool) -> list[Row]:
             baseline_name="numpy powers + matrix product (previous path)",
             note=f"agreement {agree_np:.0e}",
             quick=quick,
-        ),  # fmt: skip
+        ),
     ]
 
 
@@ -235,7 +255,7 @@ def part_memory(n: int, nf: int, quick: bool) -> list[Row]:
             baseline_name="numpy powers + matrix product",
             note=f"result {size / 2**20:.0f} MiB; tracemalloc peak",
             quick=quick,
-        ),  # fmt: skip
+        ),
     ]
 
 
@@ -251,7 +271,8 @@ def part_stream(n: int, nf: int, quick: bool) -> list[Row]:
     def consume():
         for i, H in model.frf_batch_chunks(batch, f, max_bytes=budget):
             for j in range(0, len(H), 1024):  # the consumer's own temporaries stay small
-                peaks[i + j : i + j + 1024] = np.abs(H[j : j + 1024]).max(axis=1)
+                block = H[j : j + 1024]
+                peaks[i + j : i + j + len(block)] = np.abs(block).max(axis=1)
 
     t0 = time.perf_counter()
     peak, _ = _peak_traced(consume)
@@ -272,7 +293,7 @@ def part_stream(n: int, nf: int, quick: bool) -> list[Row]:
             target=1.2 * (budget >> 20),
             note=f"{budget >> 20} MiB buffer; whole result {whole / 2**30:.1f} GiB; {dt:.1f} s",
             quick=quick,
-        ),  # fmt: skip
+        ),
     ]
 
 
@@ -302,7 +323,7 @@ def part_digital(nf: int, repeat: int, quick: bool) -> list[Row]:
             baseline_name="python-control c2d (method='ss')",
             note=f"agreement {agree:.0e}",
             quick=quick,
-        ),  # fmt: skip
+        ),
     ]
 
 

@@ -158,15 +158,17 @@ def part_offline(p, eff, ref, seed, repeat, ivp_seconds, quick) -> list[Row]:
     simulate_closed_loop(p, ref[:100], effects=eff, seed=seed)  # compile or load the cache
     warm = time.perf_counter() - t0
     sim_s = ref.size / 1000.0
-    speed, res = [], None
+    speed, speed_cpu, res = [], [], None
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         res = simulate_closed_loop(p, ref, effects=eff, seed=seed)
         speed.append(sim_s / (time.perf_counter() - t0))
+        speed_cpu.append(sim_s / (time.process_time() - c0))
     nb = int(round(ivp_seconds * 1000))
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     xb, state_b = ivp_closed_loop(p, eff, ref[:nb], seed)
     slow_seg = time.perf_counter() - t0
+    slow_cpu = time.process_time() - c0
     lsb = eff.displacement_resolution
     diff = np.max(np.abs(xb - res["table_displacement"][:nb]))
     seg = Plant(p, effects=eff, seed=seed)
@@ -197,7 +199,19 @@ def part_offline(p, eff, ref, seed, repeat, ivp_seconds, quick) -> list[Row]:
             baseline_name=f"solve_ivp RK45, restarted per period (timed on {nb / 1000:g} s)",
             note="1 kHz loop, 10 kHz internal steps",
             quick=quick,
-        ),  # fmt: skip
+        ),
+        Row(
+            BENCH,
+            f"the same per CPU second ({sim_s:.0f} s earthquake)",
+            "x real time",
+            speed_cpu,
+            target=50.0,
+            higher_is_better=True,
+            baseline=[nb / 1000.0 / slow_cpu],
+            baseline_name="solve_ivp, per CPU second",
+            note="process CPU time: what the machine's load changes least",
+            quick=quick,
+        ),
     ]
 
 
@@ -230,7 +244,7 @@ def part_step(p, eff, seed, repeat, steps, quick) -> list[Row]:
             baseline_name="the same periods through Plant.run",
             note=f"{steps} steps",
             quick=quick,
-        ),  # fmt: skip
+        ),
     ]
 
 
@@ -238,12 +252,36 @@ def part_setup(repeat, quick) -> list[Row]:
     here = os.path.dirname(os.path.abspath(__file__))
     script = [sys.executable, "-c", SETUP_SCRIPT.format(here=here)]
     _child(script)  # the compiled kernels cached, bytecode written
-    walls, base, scipy_signal = [], [], []
-    for _ in range(repeat):
-        base.append(_child([sys.executable, "-c", "pass"])[0])
-        walls.append(_child(script)[0])
-        scipy_signal.append(_child([sys.executable, "-c", "import scipy.signal"])[0])
+    walls, base, scipy_signal, cpu, base_cpu, scipy_cpu = [], [], [], [], [], []
+    for _ in range(repeat):  # interleaved: all see the same load
+        for wl, cl, cmd in (
+            (base, base_cpu, [sys.executable, "-c", "pass"]),
+            (walls, cpu, script),
+            (scipy_signal, scipy_cpu, [sys.executable, "-c", "import scipy.signal"]),
+        ):
+            w, c = _child(cmd)
+            wl.append(w)
+            cl.append(c)
     return [
+        Row(
+            BENCH,
+            "fresh process: build the all-effects plant, one step, CPU time",
+            "s CPU",
+            cpu,
+            baseline=base_cpu,
+            baseline_name="python -c pass",
+            note="numba cache warm",
+            quick=quick,
+        ),
+        Row(
+            BENCH,
+            "import scipy.signal, CPU time",
+            "s CPU",
+            scipy_cpu,
+            baseline=base_cpu,
+            baseline_name="python -c pass",
+            quick=quick,
+        ),
         Row(
             BENCH,
             "fresh process: build the all-effects plant, one step",
@@ -253,7 +291,7 @@ def part_setup(repeat, quick) -> list[Row]:
             baseline_name="python -c pass",
             note="numba cache warm",
             quick=quick,
-        ),  # fmt: skip
+        ),
         Row(
             BENCH,
             "import scipy.signal (no longer in the plant's set-up)",
@@ -262,7 +300,7 @@ def part_setup(repeat, quick) -> list[Row]:
             baseline=base,
             baseline_name="python -c pass",
             quick=quick,
-        ),  # fmt: skip
+        ),
     ]
 
 
@@ -290,7 +328,7 @@ def part_compile(repeat, quick) -> list[Row]:
             baseline_name="the same with the cache warm",
             note=f"wall {min(cold_wall):.1f}-{max(cold_wall):.1f} s",
             quick=quick,
-        ),  # fmt: skip
+        ),
     ]
 
 

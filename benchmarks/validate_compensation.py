@@ -136,19 +136,36 @@ def acceleration_case(p, target, eff, settings, *, model_p=None, iterations=5, l
         target_error=0.0,
         **{**kw, "iterations": len(res.history) - 1},
     )
+    # the defaults before acceleration replication: displacement, gain limit 4, alpha 0.5
+    before = iterate(
+        target,
+        CompensationFilter.from_model(model_p or p),
+        plant_runner(p, effects=eff),
+        params=p,
+        fs=FS,
+        iterations=len(res.history) - 1,
+        alpha=0.5,
+        target_error=0.0,
+    )
+    defaults = [
+        metrics(target, r, FS, band=res.band, quantity="acceleration") for r in before.responses
+    ]
     return {
         "label": label,
         "result": res,
         "uncompensated": unc,
         "plain": plain,
         "displacement_judged": disp,
+        "defaults": defaults,
     }
 
 
 def _print_history(c) -> None:
     lo, hi = c["band"] if "band" in c else c["result"].band
-    print(f"\n{c['label']}  (stop: {c['stop'] if 'stop' in c else c['result'].stop_reason}; "
-          f"NRMS in {lo:g}–{hi:.3g} Hz)")  # fmt: skip
+    print(
+        f"\n{c['label']}  (stop: {c['stop'] if 'stop' in c else c['result'].stop_reason}; "
+        f"NRMS in {lo:g}–{hi:.3g} Hz)"
+    )
     print("iter  NRMS disp  NRMS acc  (full acc)  peak err mm  delay ms  spec ratio  sat s")
     hist = c["history"] if "history" in c else c["result"].history
     for h in hist:
@@ -307,8 +324,18 @@ def _convergence_figure(path: Path, cases, accel) -> None:
     for c, m in zip(accel, "osd"):
         h = c["result"].history
         it = [x["iteration"] for x in h]
-        ax.semilogy(it, [100 * x["nrms_acceleration"] for x in h], "-" + m, label=c["label"])
+        name = c["label"].split(", ")[1]
+        ax.semilogy(it, [100 * x["nrms_acceleration"] for x in h], "-" + m, label=name)
         ax.semilogy(it, [100 * x["nrms_displacement"] for x in h], ":" + m, color="0.5", lw=0.8)
+    d = accel[0]["defaults"]
+    ax.semilogy(
+        range(len(d)),
+        [100 * x["nrms_acceleration"] for x in d],
+        "--x",
+        color="k",
+        lw=0.9,
+        label="exact model, default settings (displacement, gain 4)",
+    )
     ax.axhline(10, color="0.5", ls="--", lw=0.8)
     ax.axhline(
         100 * accel[0]["result"].noise_floor["acceleration"],
@@ -316,12 +343,16 @@ def _convergence_figure(path: Path, cases, accel) -> None:
         lw=0.8,
         label="acceleration noise floor",
     )
-    ax.set_title("acceleration replicated (dotted: its displacement NRMS)", fontsize=9)
+    lo, hi = accel[0]["result"].band
+    ax.set_title(
+        f"acceleration replicated, NRMS in {lo:g}–{hi:.3g} Hz (dotted: displacement)", fontsize=9
+    )
     ax.set_ylabel("NRMS error in band (%)")
-    for a in axes:
+    ax.set_ylim(0.08, 150)
+    for a, where in zip(axes, ("upper right", "lower left")):
         a.set_xlabel("iteration")
         a.grid(True, which="both", alpha=0.3)
-        a.legend(fontsize=7)
+        a.legend(fontsize=7, loc=where)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -353,6 +384,7 @@ def _clean_accel(c) -> dict:
         "displacement_judged": [
             {k: v for k, v in h.items() if k != "check"} for h in c["displacement_judged"].history
         ],
+        "defaults": c["defaults"],
     }
 
 
@@ -373,15 +405,22 @@ def simulations_rows(p, target, eff, settings, iterations, repeat, quick) -> lis
     filt = CompensationFilter.from_model(
         p, gain_limit=settings["gain_limit"], lam=settings["lambda"]
     )
-    kw = dict(params=p, fs=FS, iterations=iterations, alpha=settings["alpha"], target_error=0.0,
-              quantity="acceleration", keep_responses=False)  # fmt: skip
-    sims, times = {}, {}
-    for name, make in (
-        ("once", lambda: plant_runner(p, effects=eff)),
-        ("twice", lambda: _Unrecognised(plant_runner(p, effects=eff))),
-    ):
-        times[name] = []
-        for _ in range(repeat):
+    kw = dict(
+        params=p,
+        fs=FS,
+        iterations=iterations,
+        alpha=settings["alpha"],
+        target_error=0.0,
+        quantity="acceleration",
+        keep_responses=False,
+    )
+    sims, times = {}, {"once": [], "twice": []}
+    makers = {
+        "once": lambda: plant_runner(p, effects=eff),
+        "twice": lambda: _Unrecognised(plant_runner(p, effects=eff)),
+    }
+    for _ in range(repeat):  # interleaved: both see the same load
+        for name, make in makers.items():
             t0 = time.perf_counter()
             runner = make()
             runner(target)  # the uncompensated run
@@ -391,8 +430,11 @@ def simulations_rows(p, target, eff, settings, iterations, repeat, quick) -> lis
             # not among them
             sims[name] = 1 + r.simulations + (len(r.history) if name == "twice" else 0)
             drives = len(r.history)
-    note = f"uncompensated run + {iterations} updates, 20 s earthquake" if not quick else (
-        f"quick: uncompensated run + {iterations} updates, 8 s earthquake")  # fmt: skip
+    note = (
+        f"uncompensated run + {iterations} updates, 20 s earthquake"
+        if not quick
+        else (f"quick: uncompensated run + {iterations} updates, 8 s earthquake")
+    )
     return [
         Row(
             BENCH,
@@ -404,7 +446,7 @@ def simulations_rows(p, target, eff, settings, iterations, repeat, quick) -> lis
             baseline_name="drive check's simulation not recognised",
             note=note,
             quick=quick,
-        ),  # fmt: skip
+        ),
         Row(
             BENCH,
             "wall time of one compensation",
@@ -414,7 +456,7 @@ def simulations_rows(p, target, eff, settings, iterations, repeat, quick) -> lis
             baseline_name="each drive simulated twice",
             note=note,
             quick=quick,
-        ),  # fmt: skip
+        ),
     ]
 
 
@@ -447,8 +489,15 @@ def main(argv=None) -> int:
         ("NBUT 7 Hz, model Ka +30 %", p.with_(Ka=1.3 * p.Ka)),
         ("NBUT 7 Hz, model Ka -30 %", p.with_(Ka=0.7 * p.Ka)),
     )[: 1 if quick else 3]:
-        c = acceleration_case(p, eq_target, eff, settings, model_p=mp, iterations=iters,
-                              label=f"{label}, acceleration replicated")  # fmt: skip
+        c = acceleration_case(
+            p,
+            eq_target,
+            eff,
+            settings,
+            model_p=mp,
+            iterations=iters,
+            label=f"{label}, acceleration replicated",
+        )
         _print_history(c)
         res = c["result"]
         print(
@@ -459,18 +508,29 @@ def main(argv=None) -> int:
             f"{100 * res.noise_floor['displacement']:.3f} % (displacement); crossover "
             f"{res.crossover_hz:.3g} Hz; judged on displacement instead: acceleration "
             f"{100 * c['displacement_judged'].history[-1]['nrms_acceleration']:.1f} % after "
-            f"{len(res.history) - 1} updates"
+            f"{len(res.history) - 1} updates; the default settings (displacement, gain 4, "
+            "alpha 0.5): "
+            + ", ".join(f"{100 * m['nrms_acceleration']:.1f}" for m in c["defaults"])
+            + " %"
         )
         accel.append(c)
     out["acceleration"] = [_clean_accel(c) for c in accel]
     a0 = accel[0]
     last = a0["result"].history[-1]
     band = a0["result"].band
-    first = next((h["iteration"] for h in a0["result"].history
-                  if h["nrms_acceleration"] <= settings["target_error"]), None)  # fmt: skip
-    how = (f"NBUT + 7 Hz, typical effects, {tp.name}, band {band[0]:g}–{band[1]:.3g} Hz, "
-           f"iteration {last['iteration']}; first ≤ {100 * settings['target_error']:g} %: "
-           f"iteration {first}")  # fmt: skip
+    first = next(
+        (
+            h["iteration"]
+            for h in a0["result"].history
+            if h["nrms_acceleration"] <= settings["target_error"]
+        ),
+        None,
+    )
+    how = (
+        f"NBUT + 7 Hz, typical effects, {tp.name}, band {band[0]:g}–{band[1]:.3g} Hz, "
+        f"iteration {last['iteration']}; first ≤ {100 * settings['target_error']:g} %: "
+        f"iteration {first}"
+    )
     rows += [
         Row(
             BENCH,
@@ -482,7 +542,7 @@ def main(argv=None) -> int:
             baseline_name="uncompensated table",
             note=how,
             quick=quick,
-        ),  # fmt: skip
+        ),
         Row(
             BENCH,
             "displacement NRMS at that iteration",
@@ -493,7 +553,7 @@ def main(argv=None) -> int:
             baseline_name="uncompensated table",
             note=how,
             quick=quick,
-        ),  # fmt: skip
+        ),
         Row(
             BENCH,
             "acceleration NRMS, same drives judged on displacement",
@@ -503,7 +563,17 @@ def main(argv=None) -> int:
             baseline_name="acceleration replicated",
             note=how,
             quick=quick,
-        ),  # fmt: skip
+        ),
+        Row(
+            BENCH,
+            "acceleration NRMS with the default settings",
+            "%",
+            [100 * a0["defaults"][-1]["nrms_acceleration"]],
+            baseline=[100 * last["nrms_acceleration"]],
+            baseline_name="acceleration replicated",
+            note="displacement replicated, gain limit 4, alpha 0.5, same band and runs",
+            quick=quick,
+        ),
         Row(
             BENCH,
             "sensor-noise floor, in-band acceleration NRMS",
@@ -511,15 +581,23 @@ def main(argv=None) -> int:
             [100 * a0["result"].noise_floor["acceleration"]],
             note="accelerometer noise read above 100 Hz",
             quick=quick,
-        ),  # fmt: skip
+        ),
     ]
     for c in accel[1:]:
         h = c["result"].history[-1]
-        rows.append(Row(BENCH, f"in-band acceleration NRMS, {c['label'].split(', ')[1]}", "%",
-                        [100 * h["nrms_acceleration"]], target=10.0,
-                        baseline=[100 * c["uncompensated"]["nrms_acceleration"]],
-                        baseline_name="uncompensated table",
-                        note=f"iteration {h['iteration']}", quick=quick))  # fmt: skip
+        rows.append(
+            Row(
+                BENCH,
+                f"in-band acceleration NRMS, {c['label'].split(', ')[1]}",
+                "%",
+                [100 * h["nrms_acceleration"]],
+                target=10.0,
+                baseline=[100 * c["uncompensated"]["nrms_acceleration"]],
+                baseline_name="uncompensated table",
+                note=f"iteration {h['iteration']}",
+                quick=quick,
+            )
+        )
 
     # 2. simulations per compensation
     rows += simulations_rows(p, eq_target, eff, settings, iters, repeat, quick)

@@ -319,8 +319,13 @@ def test_acceleration_replication_stops_on_in_band_acceleration(nbut, quake):
     assert 0 < r.noise_floor["acceleration"] < acc[0]
     assert 0.1 * r.band[1] <= r.crossover_hz <= 0.5 * r.band[1]
     # iterated on displacement with the same filter, the acceleration lags behind
-    rd = iterate(quake, filt, plant_runner(nbut, effects=eff), quantity="displacement",
-                 **{**kw, "iterations": len(acc) - 1, "target_error": 0.0})  # fmt: skip
+    rd = iterate(
+        quake,
+        filt,
+        plant_runner(nbut, effects=eff),
+        quantity="displacement",
+        **{**kw, "iterations": len(acc) - 1, "target_error": 0.0},
+    )
     assert rd.history[-1]["nrms_acceleration"] > acc[-1]
 
 
