@@ -171,12 +171,13 @@ def part_batch(n: int, nf: int, nb: int, repeat: int, quick: bool) -> list[Row]:
     t0 = time.perf_counter()
     model.frf_batch({k: v[:10] for k, v in batch.items()}, f)  # compile or load the cache
     warm = time.perf_counter() - t0
-    fast, npy, ctl = [], [], []
+    fast, npy, ctl, fast_cpu, ctl_cpu = [], [], [], [], []
     H = Hn = None
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         H = model.frf_batch(batch, f)
         fast.append(time.perf_counter() - t0)
+        fast_cpu.append(time.process_time() - c0)
         t0 = time.perf_counter()
         Hn = _numpy_path(batch, f)
         npy.append(time.perf_counter() - t0)
@@ -185,10 +186,11 @@ def part_batch(n: int, nf: int, nb: int, repeat: int, quick: bool) -> list[Row]:
         num, den = lp.ol_num, lp.cl_den
         s = 2j * np.pi * f
         Hb = np.empty((nb, nf), dtype=complex)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         for i in range(nb):
             Hb[i] = control.tf(num[i][::-1], den[i][::-1])(s)
         ctl.append((time.perf_counter() - t0) / nb * n)
+        ctl_cpu.append((time.process_time() - c0) / nb * n)
     agree_ctl = float(np.max(np.abs(H[:nb] / Hb - 1)))
     agree_np = float(np.max(np.abs(H / Hn - 1)))
     print(
@@ -217,6 +219,17 @@ def part_batch(n: int, nf: int, nb: int, repeat: int, quick: bool) -> list[Row]:
             baseline=npy,
             baseline_name="numpy powers + matrix product (previous path)",
             note=f"agreement {agree_np:.0e}",
+            quick=quick,
+        ),
+        Row(
+            BENCH,
+            f"closed-loop FRF, {size}, CPU time",
+            "s CPU",
+            fast_cpu,
+            target=0.3,
+            baseline=ctl_cpu,
+            baseline_name="python-control one at a time, CPU time",
+            note="process CPU time (one thread): what the machine's load changes least",
             quick=quick,
         ),
     ]
