@@ -6,8 +6,6 @@ import csv
 from pathlib import Path
 
 import numpy as np
-from rich.console import Console
-from rich.table import Table
 
 from stsi_hil import model
 from stsi_hil.commands import add_command, add_table_arguments, print_json, show
@@ -15,7 +13,6 @@ from stsi_hil.errors import ProfileError
 from stsi_hil.indicators import model_indicators
 from stsi_hil.io import atomic_write
 from stsi_hil.plots import bode
-from stsi_hil.studies import STUDIES, run_study
 from stsi_physics.profiles import load_system
 
 
@@ -106,6 +103,11 @@ def cmd_frf(args) -> int:
 
 
 def print_indicators(summary: dict) -> None:
+    # rich only for the table printed to a terminal: importing it is about 0.1 s of the
+    # ~0.2 s CPU 'stsi model frf --json' takes (-X importtime, bench_model startup)
+    from rich.console import Console
+    from rich.table import Table
+
     t = Table(title=f"{summary['table']} + {summary['specimen']}: closed-loop indicators")
     t.add_column("indicator")
     t.add_column("value", justify="right")
@@ -122,6 +124,9 @@ def print_indicators(summary: dict) -> None:
 
 
 def cmd_sweep(args) -> int:
+    # the studies (and what they import) only for 'stsi model sweep', not every model command
+    from stsi_hil.studies import STUDIES, run_study
+
     if args.study == ["list"]:
         for name, st in STUDIES.items():
             print(f"{name:18s} {st.figures:24s} {st.table} + {st.specimen}, varies {st.quantity}")
