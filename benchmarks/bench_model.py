@@ -9,8 +9,10 @@ Parts (``--part``, repeatable; default all):
 * ``batch``: closed-loop FRF for 10,000 parameter sets x 1,000 lines on one core
   (target ≤ 0.3 s and ≥ 20x python-control). Baselines in the same run: python-control
   one set at a time (a transfer function per set, evaluated at the same lines; timed on a
-  subset and scaled per set) and the plain numpy evaluation of the batch (powers of s and
-  a matrix product, the project's previous path). Agreement with both is printed.
+  subset and scaled per set), python-control building each set's loop from its
+  parameters (``model.frf(..., method="ss")``, CPU time on a smaller subset, scaled) and
+  the plain numpy evaluation of the batch (powers of s and a matrix product, the
+  project's previous path). Wall and CPU time; agreement with each is printed.
 * ``memory``: peak traced memory (tracemalloc) of the batch over the size of its result
   (target ≤ 1.2); baseline the numpy evaluation.
 * ``stream``: 1,000,000 sets x 1,000 lines streamed through ``frf_batch_chunks`` with a
@@ -70,6 +72,18 @@ def _batch(n: int, seed: int = 0) -> dict:
         Kst=base.Ks[0, 0] * u(),
         Cst=base.Cs[0, 0] * u(),
     )
+
+
+def _system(batch: dict, i: int):
+    """Set ``i`` of the batch as SystemParameters (the fields :func:`_batch` varies)."""
+    from stsi_physics.profiles import load_system
+
+    base = load_system("nbut", "nbut-sdof")
+    one = {k: float(v[i]) for k, v in batch.items()}
+    spec = {k: np.array([[one.pop(k + "t")]]) for k in ("Ms", "Ks", "Cs")}
+    # the batch varies the forward gain K0 = valve_gain·CF·Gp·Kv: here through Gp
+    gp = one.pop("K0") / (base.valve_gain * base.CF * base.Kv)
+    return base.with_(**one, **spec, Gp=gp)
 
 
 def _numpy_path(params: dict, f: np.ndarray) -> np.ndarray:
@@ -171,8 +185,11 @@ def part_batch(n: int, nf: int, nb: int, repeat: int, quick: bool) -> list[Row]:
     t0 = time.perf_counter()
     model.frf_batch({k: v[:10] for k, v in batch.items()}, f)  # compile or load the cache
     warm = time.perf_counter() - t0
-    fast, npy, ctl, fast_cpu, ctl_cpu = [], [], [], [], []
+    fast, npy, ctl, fast_cpu, ctl_cpu, built = [], [], [], [], [], []
     H = Hn = None
+    nss = max(5, nb // 10)
+    sets = [_system(batch, i) for i in range(nss)]
+    Hs = np.empty((nss, nf), dtype=complex)
     for _ in range(repeat):
         t0, c0 = time.perf_counter(), time.process_time()
         H = model.frf_batch(batch, f)
@@ -191,8 +208,14 @@ def part_batch(n: int, nf: int, nb: int, repeat: int, quick: bool) -> list[Row]:
             Hb[i] = control.tf(num[i][::-1], den[i][::-1])(s)
         ctl.append((time.perf_counter() - t0) / nb * n)
         ctl_cpu.append((time.process_time() - c0) / nb * n)
+        # python-control building each set's loop from its parameters (method="ss")
+        c0 = time.process_time()
+        for i, q in enumerate(sets):
+            Hs[i] = model.frf(q, f, method="ss").response
+        built.append((time.process_time() - c0) / nss * n)
     agree_ctl = float(np.max(np.abs(H[:nb] / Hb - 1)))
     agree_np = float(np.max(np.abs(H / Hn - 1)))
+    agree_ss = float(np.max(np.abs(H[:nss] / Hs - 1)))
     print(
         f"batched FRF {n} x {nf}: first call (compile or cache load) {warm:.2f} s; max "
         f"relative difference {agree_ctl:.1e} from python-control, {agree_np:.1e} from numpy"
@@ -230,6 +253,17 @@ def part_batch(n: int, nf: int, nb: int, repeat: int, quick: bool) -> list[Row]:
             baseline=ctl_cpu,
             baseline_name="python-control one at a time, CPU time",
             note="process CPU time (one thread): what the machine's load changes least",
+            quick=quick,
+        ),
+        Row(
+            BENCH,
+            f"closed-loop FRF, {size}, CPU time",
+            "s CPU",
+            fast_cpu,
+            target=0.3,
+            baseline=built,
+            baseline_name=f"python-control building each loop, method='ss' (timed on {nss})",
+            note=f"agreement {agree_ss:.0e}",
             quick=quick,
         ),
     ]
