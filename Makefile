@@ -1,11 +1,12 @@
 # Two entry points for a fresh clone:
 #   make demo   set up, then run the main job on the simulated default
 #   make test   set up, then lint and run the test suite
+#   make install-check   build the wheel, install it into a fresh venv, run it from elsewhere
 PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 
-.PHONY: setup demo test bench
+.PHONY: setup demo test bench install-check
 
 $(BIN)/stsi: pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -30,6 +31,9 @@ test: setup
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 	$(BIN)/pytest
+
+install-check: setup
+	PY=$(BIN)/python .ci/install-check
 
 bench: setup
 	for b in benchmarks/bench_*.py; do $(BIN)/python $$b || exit 1; done

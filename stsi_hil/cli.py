@@ -17,7 +17,7 @@ import sys
 
 from drivers.errors import DriverError
 from stsi_hil import __version__
-from stsi_hil.commands import COMMANDS
+from stsi_hil.commands import COMMANDS, PROFILES_HELP
 from stsi_hil.errors import ERRORS
 
 
@@ -35,9 +35,18 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
         description="Servo-hydraulic shake-table controller and table-structure model.",
     )
     parser.add_argument("--version", action="version", version=f"stsi-hil {__version__}")
+    parser.add_argument(
+        "--profiles", action="append", default=[], metavar="DIR", help=PROFILES_HELP
+    )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_OneLineParser)
     sub.required = True
-    words = [a for a in (sys.argv[1:] if argv is None else argv) if not a.startswith("-")]
+    given = sys.argv[1:] if argv is None else argv
+    # the first word that is neither an option nor the DIR of a top-level --profiles DIR
+    words = [
+        a
+        for i, a in enumerate(given)
+        if not a.startswith("-") and not (i > 0 and given[i - 1] == "--profiles")
+    ]
     chosen = words[0] if words and words[0] in COMMANDS else None
     for name, (module, help_text) in COMMANDS.items():
         if name == chosen:
@@ -51,6 +60,12 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point; returns the exit status."""
     args = build_parser(argv).parse_args(argv)
     try:
+        dirs = [*args.profiles, *getattr(args, "command_profiles", [])]
+        if dirs:
+            # stsi_physics.schema pulls in numpy (0.2 s); --help and one-line errors need not
+            from stsi_physics.schema import add_profile_dirs
+
+            add_profile_dirs(dirs)
         return int(args.func(args) or 0)
     except (*ERRORS, DriverError) as err:
         # one line, whatever a library's message held (h5py messages carry newlines)

@@ -28,9 +28,11 @@ key (``path: [parameters] Ka: unit 'kip/in' is a stiffness, expected a compressi
 from __future__ import annotations
 
 import math
+import os
 import tomllib
 from collections.abc import Collection, Iterable
 from dataclasses import dataclass
+from importlib import resources
 from pathlib import Path
 
 import numpy as np
@@ -43,7 +45,12 @@ __all__ = [
     "Section",
     "declare",
     "Quantity",
+    "PROFILE_PATH_ENV",
+    "PROFILE_FOLDERS",
     "profile_dir",
+    "add_profile_dirs",
+    "profile_path",
+    "known_profiles",
     "resolve",
     "read_toml",
     "check_sections",
@@ -91,17 +98,95 @@ class Quantity:
         return self.si / parse_unit(self.unit).scale
 
 
+#: Environment variable naming a lab's own profile folders (``os.pathsep``-separated),
+#: searched before the shipped ones.
+PROFILE_PATH_ENV = "STSI_PROFILE_PATH"
+#: The kinds of profile, by the sub-folder of a profile folder that holds them.
+PROFILE_FOLDERS = {
+    "tables": "table",
+    "specimens": "specimen",
+    "tests": "test",
+    "certification": "certification",
+    "records": "record",
+}
+# folders added on the command line (``stsi --profiles DIR``), searched first
+_ADDED: list[Path] = []
+
+
 def profile_dir() -> Path:
-    """The shipped ``profiles/`` folder (next to the packages in a checkout)."""
-    here = Path(__file__).resolve().parent
-    for cand in (here.parent / "profiles", here / "profiles"):
-        if cand.is_dir():
-            return cand
-    return here.parent / "profiles"
+    """The shipped profile folder: the package data ``stsi_profiles`` (the repository's
+    top-level ``profiles/``, installed under that name; an editable install maps it to the
+    checkout's folder)."""
+    try:
+        root = resources.files("stsi_profiles")
+    except ModuleNotFoundError:  # a checkout on sys.path without an install
+        return Path(__file__).resolve().parents[1] / "profiles"
+    if not isinstance(root, Path):  # pragma: no cover - only a zipped install gets here
+        raise ProfileError(f"the shipped profiles are not a folder ({root}); install unzipped")
+    return root
+
+
+def add_profile_dirs(dirs: Iterable[str | Path]) -> None:
+    """Search these folders first (in order), before :data:`PROFILE_PATH_ENV` and the
+    shipped profiles: what ``stsi --profiles DIR`` does.
+
+    Raises
+    ------
+    ProfileError
+        A folder that does not exist.
+    """
+    for d in dirs:
+        p = Path(d).expanduser()
+        if not p.is_dir():
+            raise ProfileError(f"--profiles {d}: no such folder")
+        if p not in _ADDED:
+            _ADDED.append(p)
+
+
+def profile_path() -> list[tuple[Path, str]]:
+    """The folders searched for a profile by name, first match wins, each with where it
+    came from: ``--profiles`` folders, then :data:`PROFILE_PATH_ENV`'s, then ``shipped``.
+
+    Raises
+    ------
+    ProfileError
+        A folder of :data:`PROFILE_PATH_ENV` that does not exist.
+    """
+    out = [(p, "--profiles") for p in _ADDED]
+    for part in os.environ.get(PROFILE_PATH_ENV, "").split(os.pathsep):
+        if not part.strip():
+            continue
+        p = Path(part.strip()).expanduser()
+        if not p.is_dir():
+            raise ProfileError(f"{PROFILE_PATH_ENV}: {part}: no such folder")
+        out.append((p, PROFILE_PATH_ENV))
+    out.append((profile_dir(), "shipped"))
+    seen: set[Path] = set()
+    unique = []
+    for p, origin in out:
+        key = p.resolve()
+        if key not in seen:
+            seen.add(key)
+            unique.append((p, origin))
+    return unique
+
+
+def known_profiles(folder: str, pattern: str = "*.toml") -> list[tuple[str, Path, str]]:
+    """Every profile of one kind on the search path: ``(name, file, origin)``, sorted by
+    name and, for one name, in search order (the first is the one a name finds)."""
+    found = []
+    for rank, (root, origin) in enumerate(profile_path()):
+        sub = root / folder
+        if sub.is_dir():
+            for q in sub.glob(pattern):
+                if q.is_file() and not q.name.startswith((".", "_")):
+                    found.append((q.stem, rank, q, origin))
+    return [(n, q, o) for n, _, q, o in sorted(found, key=lambda t: (t[0], t[1], t[2].name))]
 
 
 def resolve(name_or_path: str | Path, folder: str, what: str) -> Path:
-    """The file of a profile given by shipped name (``profiles/FOLDER/NAME.toml``) or path.
+    """The file of a profile given by name (``FOLDER/NAME.toml`` in the first folder of
+    :func:`profile_path` that has it) or by path.
 
     Raises
     ------
@@ -113,14 +198,16 @@ def resolve(name_or_path: str | Path, folder: str, what: str) -> Path:
         if not p.is_file():
             raise ProfileError(f"{p}: no such {what} profile file")
         return p
-    cand = profile_dir() / folder / f"{name_or_path}.toml"
-    if not cand.is_file():
-        known = sorted(q.stem for q in (profile_dir() / folder).glob("*.toml"))
-        raise ProfileError(
-            f"unknown {what} profile {str(name_or_path)!r} (known: {', '.join(known)};"
-            " or give a path to a .toml file)"
-        )
-    return cand
+    for root, _ in profile_path():
+        cand = root / folder / f"{name_or_path}.toml"
+        if cand.is_file():
+            return cand
+    known = sorted({n for n, _, _ in known_profiles(folder)})
+    raise ProfileError(
+        f"unknown {what} profile {str(name_or_path)!r} (known: {', '.join(known)};"
+        " or give a path to a .toml file, or add a folder with --profiles DIR or "
+        f"{PROFILE_PATH_ENV})"
+    )
 
 
 def read_toml(path: Path) -> tuple[dict, str]:

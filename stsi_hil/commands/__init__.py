@@ -8,6 +8,7 @@ the command that is run.
 
 from __future__ import annotations
 
+import argparse
 import json
 import sys
 from pathlib import Path
@@ -30,12 +31,35 @@ COMMANDS = {
         "rtcheck",
         "measure this host's wake-up latency (what a real-time loop can get here)",
     ),
+    "profiles": ("profiles", "list the profile folders searched and the profiles they hold"),
 }
+
+#: the option that adds a lab's profile folder, on ``stsi`` and on every command
+PROFILES_HELP = (
+    "also look for profiles by name in DIR (tables/, specimens/, tests/, certification/, "
+    "records/), before STSI_PROFILE_PATH and the shipped ones; repeatable"
+)
 
 
 def add_command(sub, name: str, description: str | None = None):
-    """The parser of command ``name``, with its one-line help from :data:`COMMANDS`."""
-    return sub.add_parser(name, help=COMMANDS[name][1], description=description)
+    """The parser of command ``name``, with its one-line help from :data:`COMMANDS` and
+    ``--profiles DIR`` (:func:`add_profiles_option`)."""
+    p = sub.add_parser(name, help=COMMANDS[name][1], description=description)
+    add_profiles_option(p)
+    return p
+
+
+def add_profiles_option(parser) -> None:
+    """``--profiles DIR`` (repeatable) on a command's parser; :func:`stsi_hil.cli.main`
+    adds the folders to the profile search path before the command runs."""
+    parser.add_argument(
+        "--profiles",
+        dest="command_profiles",
+        action="append",
+        default=argparse.SUPPRESS,
+        metavar="DIR",
+        help=PROFILES_HELP,
+    )
 
 
 def add_choice(parser, flag: str, choices: tuple[str, ...], help_text: str) -> None:

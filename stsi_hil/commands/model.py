@@ -10,7 +10,13 @@ from rich.console import Console
 from rich.table import Table
 
 from stsi_hil import model
-from stsi_hil.commands import add_command, add_table_arguments, print_json, show
+from stsi_hil.commands import (
+    add_command,
+    add_profiles_option,
+    add_table_arguments,
+    print_json,
+    show,
+)
 from stsi_hil.errors import ProfileError
 from stsi_hil.indicators import model_indicators
 from stsi_hil.io import atomic_write
@@ -26,6 +32,7 @@ def register(sub) -> None:
 
     f = msub.add_parser("frf", help="closed-loop FRF reference -> output, with indicators")
     add_table_arguments(f)
+    add_profiles_option(f)
     f.add_argument(
         "--output",
         default="table_displacement",
@@ -50,6 +57,7 @@ def register(sub) -> None:
     s.add_argument("--out", type=Path, default=Path("out/sweeps"), help="output folder")
     s.add_argument("--points", type=int, default=60, help="values in each ratio sweep")
     s.add_argument("--json", action="store_true", help="print the files written as JSON")
+    add_profiles_option(s)
     s.set_defaults(func=cmd_sweep)
 
 
