@@ -191,7 +191,7 @@ def _earthquake(v: dict, fs: float):
         rec = records.kanai_tajimi(**{k: v[k] for k in pos + kw if k in v})
         pga = None
     elif isinstance(rec, str):
-        rec = _record(rec, units=v.get("units"), dt=v.get("dt"))
+        rec = _record(rec, units=v.get("units"), dt=v.get("dt"), column=v.get("column"))
     if pga is not None:
         if rec.quantity != "acceleration":
             raise InputDataError(
@@ -208,7 +208,10 @@ def _earthquake(v: dict, fs: float):
         record_dt=rec.dt,
         quantity=rec.quantity,
         highpass_hz=highpass,
+        record_format=rec.meta.get("format", ""),
     )
+    if rec.meta.get("overrides"):
+        meta["record_overrides"] = dict(rec.meta["overrides"])
     if rec.quantity == "acceleration":
         meta["pga"] = rec.pga
     return x * v.get("scale", 1.0), meta
@@ -239,7 +242,8 @@ def build(kind: str, values: dict, fs: float) -> tuple[np.ndarray, dict]:
         the first period); ``ramp`` duration, displacement, hold; ``earthquake`` record (a
         file, a shipped record name, a ``kanai-tajimi:…`` spec, or a
         :class:`~stsi_hil.records.Record`; without it the Kanai–Tajimi generator's
-        parameters), pga, peak_displacement, scale, highpass_hz, units, dt.
+        parameters), pga, peak_displacement, scale, highpass_hz, units, dt, column (a
+        record file's declared units, sample interval and value column or channel).
 
     Returns
     -------
@@ -346,11 +350,13 @@ def _is_synthetic(text: str) -> bool:
     return canonical(text.split(":")[0].strip()) == "earthquake"
 
 
-def _record(text: str, *, units: str | None = None, dt: float | None = None) -> records.Record:
+def _record(
+    text: str, *, units: str | None = None, dt: float | None = None, column=None
+) -> records.Record:
     """The record a text names: a file, a ``kanai-tajimi:…`` spec, or a shipped record."""
     path = Path(text)
     if path.is_file():
-        return records.read_record(path, units=units, dt=dt)
+        return records.read_record(path, units=units, dt=dt, column=column)
     if _is_synthetic(text):
         parts = [s.strip() for s in text.split(":")[1:]]
         pos_names, kw_names, usage = SPEC_KINDS["kanai-tajimi"]
@@ -364,8 +370,14 @@ def _record(text: str, *, units: str | None = None, dt: float | None = None) -> 
             raise InputDataError(f"{where}{err}") from None
     shipped = records.find_record(text)
     if shipped is not None:
-        return records.read_record(shipped, units=units, dt=dt)
+        return records.read_record(shipped, units=units, dt=dt, column=column)
     raise InputDataError(f"{text}: no such record file")
+
+
+# suffixes of record files (so a missing one is "no such record file", not a bad spec)
+_RECORD_SUFFIXES = (".at2", ".vt2", ".dt2", ".csv", ".txt", ".dat", ".acc", ".asc", ".smc")
+_RECORD_SUFFIXES += (".v1", ".v2", ".v1c", ".v2c", ".ns", ".ew", ".ud", ".ns1", ".ew1", ".ud1")
+_RECORD_SUFFIXES += (".ns2", ".ew2", ".ud2")
 
 
 def _names_a_record(text: str) -> bool:
@@ -374,7 +386,7 @@ def _names_a_record(text: str) -> bool:
         path.is_file()
         or _is_synthetic(text)
         or records.find_record(text) is not None
-        or path.suffix.lower() in (".at2", ".vt2", ".dt2", ".csv", ".txt", ".dat")
+        or path.suffix.lower() in _RECORD_SUFFIXES
         or "/" in text
     )
 
@@ -385,6 +397,7 @@ def load_excitation(
     fs: float,
     units: str | None = None,
     dt: float | None = None,
+    column: int | str | None = None,
     pga: float | None = None,
     peak_displacement: float | None = None,
     highpass_hz: float = 0.1,
@@ -397,7 +410,11 @@ def load_excitation(
     fs : float
         Sample rate of the reference (Hz), the control rate.
     units, dt : optional
-        Declared units / sample interval for text records without them.
+        Declared units / sample interval of a record file, any layout; they win over
+        what the file states (``--record-units``, ``--record-dt``).
+    column : int or str, optional
+        Value column of a text record (1-based or its title) or channel of a COSMOS file
+        (``--record-column``).
     pga, peak_displacement : float, optional
         Scale a record to this PGA (m/s²) or peak table displacement (m).
     highpass_hz : float
@@ -412,7 +429,8 @@ def load_excitation(
         if peak_displacement is not None:
             ex.displacement *= peak_displacement / np.max(np.abs(ex.displacement))
         return ex
-    values = {"record": _record(text, units=units, dt=dt), "highpass_hz": highpass_hz}
+    record = _record(text, units=units, dt=dt, column=column)
+    values = {"record": record, "highpass_hz": highpass_hz}
     x, meta = build(
         "earthquake", {**values, "pga": pga, "peak_displacement": peak_displacement}, fs
     )

@@ -88,7 +88,8 @@ def test_at2_round_trip(tmp_path):
         (NGA_WEST2.replace("NPTS=      7, DT=   .0050 SEC", "seven points"), "line 4"),
         (NGA_WEST2.replace("UNITS OF G", "UNITS OF FURLONGS"), "line 3: cannot tell the units"),
         (NGA_WEST2.replace(".1000000E+00", ".10000x0E+00"), "line 5: not a number"),
-        ("PEER NGA\nonly two lines\n", "needs 4 header lines"),
+        # the header is found by content now: no NPTS/DT line at all is what is wrong
+        ("PEER NGA\nonly two lines\n", "no 'NPTS= n, DT= dt' line in the first 80 lines"),
     ],
 )
 def test_malformed_at2_names_file_and_line(tmp_path, text, needle):
@@ -140,7 +141,11 @@ def test_text_formats_and_declared_units(tmp_path):
         ("time (s),acc (g)\n0,0\n0.01,abc\n", "line 3: not numbers"),
         ("time (s),acc (kg)\n0,0\n0.01,1\n", "expected an acceleration"),
         ("time (s),acc (g)\n0,0\n", "at least two samples"),
-        ("time (s),acc (g)\n0,0,1\n0.01,1,1\n0.02,1,1\n", "expected 1 or 2 columns"),
+        # more columns are fine (--record-column picks one), but not more than the header names
+        (
+            "time (s),acc (g)\n0,0,1\n0.01,1,1\n0.02,1,1\n",
+            "line 2: 3 columns, the header (line 1) names 2",
+        ),
         ("time (s),acc (g)\n0,0\n0.01,nan\n", "line 3: values must be finite"),
     ],
 )

@@ -89,10 +89,20 @@ def register(sub) -> None:
     p.add_argument(
         "--record-units",
         default=None,
-        help="units of a text record without them, e.g. 'g' or 's,g'",
+        help="units of the record, any layout; wins over the file's: e.g. 'g', 's,g' "
+        "(time, values) or 's,g,g' (one per column)",
     )
     p.add_argument(
-        "--record-dt", default=None, help="sample interval of a one-column text record, e.g. 0.005s"
+        "--record-dt",
+        default=None,
+        help="sample interval of the record, any layout; wins over the file's, e.g. 0.005s",
+    )
+    p.add_argument(
+        "--record-column",
+        default=None,
+        metavar="N_OR_NAME",
+        help="value column of a text record (1-based, counting the time column, or its "
+        "title, e.g. FN) or channel of a COSMOS file",
     )
     p.add_argument(
         "--highpass",
@@ -203,6 +213,7 @@ def cmd_simulate(args) -> int:
         fs=rate,
         units=args.record_units,
         dt=_optional_quantity(args.record_dt, "time", "--record-dt"),
+        column=args.record_column,
         pga=_optional_quantity(args.pga, "acceleration", "--pga"),
         peak_displacement=_optional_quantity(
             args.peak_displacement, "length", "--peak-displacement"
@@ -306,6 +317,13 @@ def summarize(
     )
     if "pga" in meta:
         out["record_pga_m_s2"] = float(meta["pga"]) * scale
+    if meta.get("source") and meta.get("source") != "synthetic":
+        out["record"] = {
+            "source": meta["source"],
+            "format": meta.get("record_format", ""),
+            "dt_s": meta.get("record_dt"),
+            "overrides": meta.get("record_overrides", {}),
+        }
     if "specimen_relative_fixed_base" in res:
         on_table = _peak(res["specimen_relative"])
         ground = _peak(res["specimen_relative_fixed_base"])
