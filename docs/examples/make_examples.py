@@ -80,7 +80,14 @@ def main() -> None:
     write_uff58(
         HERE / "frf.uff",
         m,
-        ids={"table": "nbut", "specimen": "nbut-sdof", "loop_rate": "1000Hz", "window": "hann"},
+        ids={
+            "table": "nbut",
+            "specimen": "nbut-sdof",
+            "loop_rate": "1000Hz",
+            "Gp": f"{p.Gp:g}",
+            "CF": "1V/in",
+            "window": "hann",
+        },
     )
     # 3. HDF5 run log: NBUT bare, a random-phase multisine (1 s period, 1-30 Hz) for 6 s at
     #    1 kHz, written by the project's run-log writer

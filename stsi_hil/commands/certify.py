@@ -10,8 +10,9 @@ from stsi_hil.certification.export import write_frf_csv
 from stsi_hil.certification.report import write_report
 from stsi_hil.certification.sequence import load_certification, run_certification
 from stsi_hil.commands import add_command, add_device_arguments, add_folder, print_json
-from stsi_hil.datafiles.uff58 import write_uff58
+from stsi_hil.datafiles.uff58 import run_ids, write_uff58
 from stsi_hil.errors import ProfileError
+from stsi_hil.runlog import read_run
 
 
 def register(sub) -> None:
@@ -70,8 +71,10 @@ def cmd_certify(args) -> int:
     if args.report is not None:
         paths = write_report(result, args.report)
         frfs = {s.name: s.data.frf for s in result.steps if s.data and s.data.frf is not None}
-        if frfs:
-            write_uff58(args.report / "frf.uff", frfs)
+        if frfs:  # each step's configuration in its ID lines: the file describes itself
+            runs_read = {s.name: read_run(s.run_file) for s in result.steps if s.name in frfs}
+            ids = {name: run_ids(rec) for name, rec in runs_read.items()}
+            write_uff58(args.report / "frf.uff", frfs, step_ids=ids)
             for name, F in frfs.items():
                 write_frf_csv(args.report / f"frf-{name}.csv", name, F)
         summary["report"] = {k: str(v) for k, v in paths.items()}
