@@ -42,11 +42,12 @@ from sim_backend import _kernels as _k
 from stsi_physics import parameters
 from stsi_physics.constants import STANDARD_GRAVITY
 from stsi_physics.errors import ModelError
-from stsi_physics.mechanics import mechanical_matrices
+from stsi_physics.mechanics import mechanical_matrices, orifice_flow
 from stsi_physics.parameters import SystemParameters
 
 __all__ = [
     "DEFAULT_SUPPLY_PRESSURE",
+    "PRESSURE_LIMITED_FRACTION",
     "Measurement",
     "PlantEffects",
     "Plant",
@@ -57,6 +58,11 @@ __all__ = [
 #: Supply pressure used by the flow law when the table profile declares none (Pa). The
 #: thesis gives none; 21 MPa (3000 psi) is the common industrial supply of such tables.
 DEFAULT_SUPPLY_PRESSURE = 21.0e6
+#: With the flow law on, a sample counts as pressure-limited when the load pressure
+#: against the flow exceeds this fraction of the supply: the metering edges then pass
+#: under √(1/3) = 58 % of the opening's no-load flow, past the valve's maximum-power point
+#: (the usual servovalve sizing limit, P_L = 2/3·P_s).
+PRESSURE_LIMITED_FRACTION = 2.0 / 3.0
 
 
 class Measurement(NamedTuple):
@@ -72,7 +78,9 @@ class Measurement(NamedTuple):
     load_pressure: float  #: Pa, P_L = F/A
     spool: float  #: fraction of full opening (limited at the end stops when saturation is on)
     specimen_relative: float  #: m, top specimen DOF minus table (0 without a flexible specimen)
-    saturated: bool  #: command or spool reached ±max_opening during the period
+    #: the valve could not pass more flow at the end of the period: command or spool at
+    #: ±max_opening during it, or pressure- or flow-limited flow (:meth:`Plant.limited_flow`)
+    saturated: bool
 
 
 @dataclass(frozen=True)
@@ -297,6 +305,7 @@ class Plant:
             if e.supply_pressure is not None
             else p.limits.get("supply_pressure") or DEFAULT_SUPPLY_PRESSURE
         )
+        self._p_limited = PRESSURE_LIMITED_FRACTION * self.supply_pressure
         fp = self._float_parameters()
         h = self.internal_step
         nd = int(round(p.delay / h)) if p.delay > 0 else 0
@@ -438,10 +447,23 @@ class Plant:
         _k.measure(self._out, self._noise(), self._qstep, self._meas)
         return self._measurement(self._meas)
 
-    @staticmethod
-    def _measurement(m: np.ndarray) -> Measurement:
-        v = m.tolist()
-        return Measurement(v[0], v[1], v[2], v[3], v[4], v[5], v[6] > 0.5)
+    def _measurement(self, m: np.ndarray) -> Measurement:
+        v = m.tolist()  # Python floats in one call
+        return Measurement(v[0], v[1], v[2], v[3], v[4], v[5], self._saturated(v))
+
+    def _saturated(self, v: list) -> bool:
+        """One period's saturation: the opening at its limit (the kernels' flag) or
+        pressure- or flow-limited flow (:meth:`limited_flow`, here on floats)."""
+        if v[6] > 0.5:
+            return True
+        e, s, P = self.effects, v[4], v[3]
+        if e.flow_law and s != 0 and math.copysign(1.0, s) * P > self._p_limited:
+            return True
+        if e.flow_limit > 0:
+            rated = self.params.rated_flow
+            Q = float(orifice_flow(s, P, rated, self.supply_pressure)) if e.flow_law else rated * s
+            return abs(Q) >= e.flow_limit * (1 - 1e-9)
+        return False
 
     # ------------------------------------------------------------------ stepping
     def step(self, u: float) -> Measurement:
@@ -468,14 +490,14 @@ class Plant:
             self._meas,
         )
         self._k += 1
-        m = self._meas.tolist()  # Python floats in one call
-        return Measurement(m[0], m[1], m[2], m[3], m[4], m[5], m[6] > 0.5)
+        return self._measurement(self._meas)
 
     def run(self, u_sequence) -> dict[str, np.ndarray]:
         """Apply a sequence of commands, one per control period (the offline batch).
 
         Row k of every array is what :meth:`step` would return for ``u_sequence[k]``
-        (the signals at the end of period k); ``time`` is that instant. The plant's state
+        (the signals at the end of period k); ``time`` is that instant; the causes of
+        ``saturated`` come with it (:meth:`_pack`). The plant's state
         and time advance as with repeated :meth:`step` calls.
 
         Returns
@@ -509,12 +531,42 @@ class Plant:
             return np.zeros((n, 4))
         return self._rng.standard_normal((n, 4)) * self._noise_std
 
-    @staticmethod
-    def _pack(t, res, **extra) -> dict[str, np.ndarray]:
+    def limited_flow(self, spool, pressure) -> tuple[np.ndarray, np.ndarray]:
+        """Which samples of a run had pressure-limited and flow-limited valve flow.
+
+        Pressure-limited (flow law on): the load pressure against the flow,
+        sgn(s)·P_L, above :data:`PRESSURE_LIMITED_FRACTION` of the supply. Flow-limited
+        (``flow_limit`` on): |Q| at the cap.
+        """
+        s = np.asarray(spool, dtype=float)
+        P = np.asarray(pressure, dtype=float)
+        e = self.effects
+        pressure_limited = np.zeros(s.shape, dtype=bool)
+        if e.flow_law:
+            pressure_limited = (s != 0) & (
+                np.sign(s) * P > PRESSURE_LIMITED_FRACTION * self.supply_pressure
+            )
+        flow_limited = np.zeros(s.shape, dtype=bool)
+        if e.flow_limit > 0:
+            rated = self.params.rated_flow
+            Q = orifice_flow(s, P, rated, self.supply_pressure) if e.flow_law else rated * s
+            flow_limited = np.abs(Q) >= e.flow_limit * (1 - 1e-9)
+        return pressure_limited, flow_limited
+
+    def _pack(self, t, res, **extra) -> dict[str, np.ndarray]:
+        """The batch results: every :class:`Measurement` field, ``saturated`` counting
+        every limited sample, and the causes: ``opening_saturated`` (command or spool at
+        ±max_opening), ``pressure_limited``, ``flow_limited`` (:meth:`limited_flow`)."""
         out = {"time": t, **extra}
         for i, name in enumerate(Measurement._fields):
             out[name] = res[:, i] > 0.5 if name == "saturated" else res[:, i].copy()
         out["foundation_displacement"] = res[:, _k.O_XF].copy()
+        opening = out["saturated"]
+        pressure, flow = self.limited_flow(out["spool"], out["load_pressure"])
+        out["opening_saturated"] = opening
+        out["pressure_limited"] = pressure
+        out["flow_limited"] = flow
+        out["saturated"] = opening | pressure | flow
         return out
 
     def _run_closed(self, ref: np.ndarray, kc_u: float, ncomp: int) -> dict[str, np.ndarray]:
@@ -582,7 +634,8 @@ def simulate_closed_loop(
     dict of numpy.ndarray
         Per sample k (t = k·T): ``time``, ``reference`` (m), ``valve_command`` (V, computed
         at k), ``command`` (fraction, computed at k), the :class:`Measurement` fields at k,
-        ``foundation_displacement``.
+        ``foundation_displacement``; ``saturated`` and its causes ``opening_saturated``,
+        ``pressure_limited``, ``flow_limited`` (:meth:`Plant.limited_flow`).
     """
     ref = np.ascontiguousarray(np.asarray(reference, dtype=float).ravel())
     if ref.size == 0 or not np.all(np.isfinite(ref)):

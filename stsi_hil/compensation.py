@@ -390,7 +390,9 @@ def check_drive(
         i = int(np.argmax(y))
         peaks[name] = (float(y[i]), i / fs, bounds[name])
         used[name] = peaks[name][0] / bounds[name] if math.isfinite(bounds[name]) else 0.0
-    sat = res.get("saturated")
+    # the opening limit this check guards (the plant's "saturated" also counts
+    # pressure- and flow-limited samples)
+    sat = res.get("opening_saturated", res.get("saturated"))
     sat = sig["opening"] >= p.max_opening if sat is None else np.asarray(sat, dtype=bool)
     chk = DriveCheck(peaks, used, how, float(np.count_nonzero(sat) / fs))
     for msg, name, t1, val, bound in _exceedances(sig, peaks, margin, fs, where, how):

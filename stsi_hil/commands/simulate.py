@@ -4,8 +4,12 @@ The thesis' digital P loop (v = CF·Gp·(r − x_t), applied one period later) d
 plant of :mod:`sim_backend.plant` with a reference from ``--input``: a record file, the
 name of a shipped record, ``kanai-tajimi:...`` or a signal spec (``sweep:0.5-40Hz:60s:2mm``).
 It writes the time histories (HDF5 or CSV by extension) and prints a summary: peak table
-and specimen response (also of the same specimen on rigid ground), tracking error and
-valve saturation time.
+and specimen response (also of the same specimen on rigid ground), tracking error, valve
+saturation time (opening at its limit, pressure- or flow-limited flow), the supply
+pressure used (and whether it is the default), and the table limits the run exceeds
+(:mod:`stsi_hil.guards`: load pressure beyond supply, flow beyond rated, stroke beyond
+limit). Exit status: 0 within the limits, 1 (:data:`~stsi_hil.guards.EXIT_LIMITS`) a
+limit exceeded (the files are still written: they show how), 2 bad input.
 """
 
 from __future__ import annotations
@@ -18,6 +22,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 from rich.console import Console
+from rich.markup import escape
 from rich.table import Table
 
 from sim_backend.plant import PlantEffects, fixed_base_response, simulate_closed_loop
@@ -25,6 +30,7 @@ from stsi_hil import __version__
 from stsi_hil.commands import add_choice, add_command, add_table_arguments, show
 from stsi_hil.errors import InputDataError, ProfileError
 from stsi_hil.excitation import load_excitation
+from stsi_hil.guards import EXIT_LIMITS, check_run, supply_pressure
 from stsi_hil.io import atomic_path, atomic_write
 from stsi_hil.plots import pyplot, save
 from stsi_hil.signals import parse_quantity
@@ -46,7 +52,7 @@ COLUMNS = {
             spool                         1      spool opening, fraction of full opening
             valve_command                 V      controller output v = CF*Gp*e
             command                       1      valve command u, fraction of full opening
-            saturated                     1      1 while the command or spool is at the opening limit
+            saturated                     1      1 while the opening is at its limit or the flow is pressure- or flow-limited
             specimen_relative             m      top specimen DOF relative to the table
             specimen_relative_fixed_base  m      the same specimen on rigid ground, same reference
             foundation_displacement       m      reaction-mass displacement
@@ -246,7 +252,7 @@ def cmd_simulate(args) -> int:
         plot_run(args.plot, res, summary)
     summary["files"] = {k: str(v) for k, v in (("out", args.out), ("plot", args.plot)) if v}
     show(summary, args.json, _print_summary)
-    return 0
+    return EXIT_LIMITS if summary["flags"] else 0
 
 
 def _highpass(text: str) -> float:
@@ -305,13 +311,27 @@ def summarize(
         "valve_saturation": {
             "time_s": float(np.count_nonzero(sat) * T),
             "fraction": float(np.count_nonzero(sat) / max(len(sat), 1)),
+            **{
+                f"{cause}_fraction": float(np.count_nonzero(res[cause]) / max(len(sat), 1))
+                for cause in ("opening_saturated", "pressure_limited", "flow_limited")
+                if cause in res
+            },
         },
         "limits": {},
     }
+    ps, ps_source = supply_pressure(p, effects)
+    out["supply_pressure"] = {"pa": ps, "source": ps_source}
+    flags = check_run(p, res, effects)
+    out["flags"] = [f.as_dict() for f in flags]
     stroke = p.limits.get("stroke")
     if stroke:
         out["limits"]["stroke_m"] = float(stroke)
         out["limits"]["stroke_exceeded"] = bool(peaks["table_displacement_m"] > stroke)
+    out["limits"]["supply_pressure_pa"] = ps
+    out["limits"]["load_pressure_exceeded"] = any(f.limit == "load_pressure" for f in flags)
+    if p.limits.get("rated_flow"):
+        out["limits"]["rated_flow_m3_s"] = float(p.limits["rated_flow"]) * p.max_opening
+        out["limits"]["flow_exceeded"] = any(f.limit == "flow" for f in flags)
     out["limits"]["no_load_velocity_m_s"] = (
         p.rated_flow * float(p.limits.get("max_opening", 1.0)) / p.A
     )
@@ -360,6 +380,21 @@ def _print_summary(s: dict) -> None:
             f"{s['valve_saturation']['time_s']:.4g} s ({s['valve_saturation']['fraction'] * 100:.3g} %)",
         ),
     ]
+    vs = s["valve_saturation"]
+    if vs.get("pressure_limited_fraction") or vs.get("flow_limited_fraction"):
+        rows.append(
+            (
+                "  of it: opening / pressure- / flow-limited",
+                " / ".join(
+                    f"{vs.get(k, 0.0) * 100:.3g} %"
+                    for k in (
+                        "opening_saturated_fraction",
+                        "pressure_limited_fraction",
+                        "flow_limited_fraction",
+                    )
+                ),
+            )
+        )
     if "specimen_response" in s:
         sr = s["specimen_response"]
         rows += [
@@ -376,9 +411,14 @@ def _print_summary(s: dict) -> None:
     for r in rows:
         t.add_row(*r)
     c.print(t)
-    if s["limits"].get("stroke_exceeded"):
+    sp = s["supply_pressure"]
+    c.print(f"supply pressure: {sp['pa'] / 1e6:.4g} MPa ({sp['source']})", markup=False)
+    for f in s["flags"]:
+        c.print(f"[bold red]LIMIT[/bold red] {escape(f['message'])}", highlight=False)
+    if s["flags"]:
         c.print(
-            f"warning: peak table displacement exceeds the stroke ±{s['limits']['stroke_m'] * 1e3:.4g} mm"
+            f"the run exceeds {len(s['flags'])} table limit{'s' if len(s['flags']) > 1 else ''}"
+            f": not possible on this table as simulated (exit status {EXIT_LIMITS})"
         )
     c.print(
         "effects: "
