@@ -88,8 +88,20 @@ class Study:
         return p
 
 
+# a specimen mass below this share of the table's stands for "no specimen" in a study
+_BARE_SHARE = 1e-4
+
+
 def _kip(v: float) -> str:
-    return f"Mst = {v / KIP_S2_IN:.3g} kip·s²/in"
+    return f"Mst = {v / KIP_S2_IN:.3g} kip·s²/in ({v / 1000:.3g} t)"
+
+
+def _tonne(v: float) -> str:
+    return f"Mst = {v / 1000:.3g} t"
+
+
+def _percent(v: float) -> str:
+    return f"ζ = {v * 100:.3g} %"
 
 
 _E, _N = ("eerc-foundation", "eerc-sdof"), ("nbut", "nbut-sdof")
@@ -113,7 +125,7 @@ STUDIES: dict[str, Study] = {
             (0.20, 0.05, 0.01),
             (0.01, 0.20),
             "Figs 4.6-4.7",
-            lambda v: f"zeta = {v:.0%}",
+            _percent,
             "structural damping ratio",
         ),
         Study(
@@ -164,7 +176,7 @@ STUDIES: dict[str, Study] = {
             (1e-3, 3000.0, 6515.0, 15000.0),
             (500.0, 20000.0),
             "Figs 5.22-5.23",
-            lambda v: f"Mst = {v / 1000:.3g} t",
+            _tonne,
             "structural mass (kg)",
         ),
         Study(
@@ -174,7 +186,7 @@ STUDIES: dict[str, Study] = {
             (1e-3, 3000.0, 6515.0, 15000.0),
             (500.0, 20000.0),
             "Figs 5.24-5.25",
-            lambda v: f"Mst = {v / 1000:.3g} t",
+            _tonne,
             "structural mass (kg)",
             1.0,
         ),
@@ -185,7 +197,7 @@ STUDIES: dict[str, Study] = {
             (0.01, 0.05, 0.20),
             (0.01, 0.20),
             "Figs 5.26-5.27",
-            lambda v: f"zeta = {v:.0%}",
+            _percent,
             "structural damping ratio",
         ),
         Study(
@@ -195,7 +207,7 @@ STUDIES: dict[str, Study] = {
             (0.01, 0.05, 0.20),
             (0.01, 0.20),
             "Figs 5.28-5.29",
-            lambda v: f"zeta = {v:.0%}",
+            _percent,
             "structural damping ratio",
             1.0,
         ),
@@ -213,6 +225,24 @@ STUDIES: dict[str, Study] = {
 }
 
 FREQ_HZ = np.geomspace(0.1, 40.0, 1500)
+
+
+def curve_label(study: Study, base: SystemParameters, v: float) -> str:
+    """A study curve's legend entry with its unit; a vanishing specimen mass is the bare
+    table, and the profile's own value says so."""
+    if study.quantity == "mass" and v < _BARE_SHARE * base.Mt:
+        return "bare table (no specimen)"
+    label = study.label(v)
+    nominal = {"mass": float(base.Ms[0, 0]), "gain": base.Gp}.get(study.quantity)
+    if study.quantity == "damping":
+        m, k, c = _sdof(base)
+        nominal = c / (2 * np.sqrt(k * m))
+    elif study.quantity == "frequency":
+        m, k, _ = _sdof(base)
+        nominal = np.sqrt(k / m) / (2 * np.pi)
+    if nominal is not None and abs(v - nominal) <= 1e-3 * abs(nominal):
+        label += " (profile)"
+    return label
 
 
 def _rigid_equivalent(p: SystemParameters) -> SystemParameters:
@@ -242,14 +272,19 @@ def run_study(study: Study, outdir: str | Path, *, n_sweep: int = 60) -> dict[st
     outdir = Path(outdir)
     base = study.base()
     f = FREQ_HZ
-    curves = []
-    for v in study.curves:
+    rigid = f"table with a rigid {base.specimen_mass / 1000:.3g} t (the profile's specimen)"
+    curves = [(rigid, f, model.frf(_rigid_equivalent(base), f).response)]
+    for v in sorted(study.curves):  # the legend in the order of the value
         p = vary(base, study.quantity, v)
-        curves.append((study.label(v), f, model.frf(p, f).response))
-    rigid = _rigid_equivalent(base)
-    curves.append(("table with the same rigid mass", f, model.frf(rigid, f).response))
-    title = f"{study.name}: {base.table_name} + {base.specimen_name} ({study.figures})"
-    bode_path = bode(curves, outdir / f"{study.name}-bode.png", title=title)
+        curves.append((curve_label(study, base, v), f, model.frf(p, f).response))
+    title = (
+        f"{study.name}: {base.table_name} + {base.specimen_name}, x_t/r (m/m), varying the "
+        f"{study.axis.split(' (')[0]} ({study.figures})"
+    )
+    styles = [(0, (1, 1.5))] + ["-", "--", "-.", (0, (5, 1)), (0, (3, 1, 1, 1)), ":"]
+    bode_path = bode(
+        curves, outdir / f"{study.name}-bode.png", title=title, styles=styles, quantity="x_t/r"
+    )
 
     lo, hi = study.sweep
     values = np.geomspace(lo, hi, n_sweep) if hi / lo > 5 else np.linspace(lo, hi, n_sweep)
@@ -271,13 +306,14 @@ def run_study(study: Study, outdir: str | Path, *, n_sweep: int = 60) -> dict[st
         for r in rows:
             w.writerow({k: ("" if x is None else x) for k, x in r.items()})
     x = values / base.Mt if study.quantity == "mass" else values
-    xlabel = "structural mass / table mass" if study.quantity == "mass" else study.axis
+    xlabel = "structural mass / table mass (1)" if study.quantity == "mass" else study.axis
     nanify = lambda key: np.array([np.nan if r[key] is None else r[key] for r in rows])  # noqa: E731
     ratio_path = xy_plot(
         [("peak ratio", x, nanify("peak_ratio")), ("notch ratio", x, nanify("notch_ratio"))],
         outdir / f"{study.name}-ratio.png",
         xlabel=xlabel,
-        ylabel="|H| / |H of the same rigid mass|",
-        title=f"{study.name}: peak and notch ratios ({study.figures})",
+        ylabel="|x_t/r| / |x_t/r with the mass rigid| (1)",
+        title=f"{study.name}: peak and notch of x_t/r against the table with the mass rigid "
+        f"({study.figures})",
     )
     return {"bode": bode_path, "ratio": ratio_path, "csv": outdir / f"{study.name}.csv"}

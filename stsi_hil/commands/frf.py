@@ -10,12 +10,12 @@ import numpy as np
 
 from stsi_hil import model
 from stsi_hil.commands import add_command, print_json
-from stsi_hil.commands.model import print_indicators
+from stsi_hil.commands.model import print_indicators, system_title
 from stsi_hil.errors import InputDataError, ProfileError
 from stsi_hil.indicators import indicators
 from stsi_hil.io import atomic_write
 from stsi_hil.measure import run_frf
-from stsi_hil.plots import bode
+from stsi_hil.plots import bode, bode_compare, quantity_label
 from stsi_hil.runlog import read_run
 from stsi_physics.profiles import load_system
 
@@ -88,19 +88,40 @@ def cmd_frf(args) -> int:
             for row in zip(m.frequency_hz, m.magnitude, m.phase_deg, m.coherence, m.random_error):
                 w.writerow([f"{v:.10g}" for v in row])
     if args.plot:
-        curves = [
-            (f"measured ({m.estimator}, {m.n_averages} averages)", m.frequency_hz, m.response)
-        ]
-        if p is not None:
-            curves.append(
-                ("model (digital loop)", m.frequency_hz, model.frf(p, m.frequency_hz).response)
+        marks = {
+            k: v
+            for k, v in (
+                ("−3 dB bandwidth", ind.bandwidth_3db_hz),
+                ("−180° crossover", ind.phase_crossover_hz),
+                ("notch", ind.notch_hz),
             )
-        bode(
-            curves,
-            args.plot,
-            title=f"{args.run.name}: {rec.attrs.get('table')} + {rec.attrs.get('specimen')}",
-            coherence=(m.frequency_hz, m.coherence),
-        )
+            if v
+        }
+        quantity = quantity_label(m.output)
+        if p is not None:
+            bode_compare(
+                m,
+                model.frf(p, m.frequency_hz).response,
+                args.plot,
+                title=f"{system_title(p)}: {quantity}, measured vs model ({args.run.name})",
+                marks=marks,
+                model_label="model (digital loop)",
+            )
+        else:
+            bode(
+                [
+                    (
+                        f"measured ({m.estimator}, {m.n_averages} averages)",
+                        m.frequency_hz,
+                        m.response,
+                    )
+                ],
+                args.plot,
+                title=f"{rec.attrs.get('table')}: {quantity}, measured ({args.run.name})",
+                coherence=(m.frequency_hz, m.coherence),
+                marks=marks,
+                quantity=quantity.split(" (")[0],
+            )
         summary["plot"] = str(args.plot)
     if args.json:
         print_json(summary)

@@ -20,7 +20,7 @@ from stsi_hil.commands import (
 from stsi_hil.errors import ProfileError
 from stsi_hil.indicators import model_indicators
 from stsi_hil.io import atomic_write
-from stsi_hil.plots import bode
+from stsi_hil.plots import bode, quantity_label
 from stsi_hil.studies import STUDIES, run_study
 from stsi_physics.profiles import load_system
 
@@ -89,17 +89,21 @@ def cmd_frf(args) -> int:
         marks = {
             k: v
             for k, v in (
-                ("bandwidth", ind.bandwidth_3db_hz),
-                ("-180°", ind.phase_crossover_hz),
+                ("−3 dB bandwidth", ind.bandwidth_3db_hz),
+                ("−180° crossover", ind.phase_crossover_hz),
+                ("oil column", ind.oil_column_hz),
+                ("peak", ind.peak_hz),
                 ("notch", ind.notch_hz),
             )
             if v
         }
+        quantity = quantity_label(args.output)
         bode(
-            [(args.output, f, H.response)],
+            [(quantity, f, H.response)],
             args.plot,
-            title=f"{p.table_name} + {p.specimen_name}: {model.OUTPUTS[args.output]}",
+            title=f"{system_title(p)}: model {quantity}",
             marks=marks if args.output == "table_displacement" else None,
+            quantity=quantity.split(" (")[0],
         )
     summary = {
         "table": p.table_name,
@@ -111,6 +115,13 @@ def cmd_frf(args) -> int:
     }
     show(summary, args.json, print_indicators)
     return 0
+
+
+def system_title(p) -> str:
+    """``NBUT + nbut-sdof`` or ``nbut bare table``: what a figure shows, in words."""
+    if p.specimen_name in (None, "", "bare", "none"):
+        return f"{p.table_name}, bare table"
+    return f"{p.table_name} + {p.specimen_name}"
 
 
 def print_indicators(summary: dict) -> None:
