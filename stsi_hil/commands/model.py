@@ -8,11 +8,17 @@ from pathlib import Path
 import numpy as np
 
 from stsi_hil import model
-from stsi_hil.commands import add_command, add_table_arguments, print_json, show
+from stsi_hil.commands import (
+    add_command,
+    add_profiles_option,
+    add_table_arguments,
+    print_json,
+    show,
+)
 from stsi_hil.errors import ProfileError
 from stsi_hil.indicators import model_indicators
 from stsi_hil.io import atomic_write
-from stsi_hil.plots import bode
+from stsi_hil.plots import bode, quantity_label
 from stsi_physics.profiles import load_system
 
 
@@ -23,6 +29,7 @@ def register(sub) -> None:
 
     f = msub.add_parser("frf", help="closed-loop FRF reference -> output, with indicators")
     add_table_arguments(f)
+    add_profiles_option(f)
     f.add_argument(
         "--output",
         default="table_displacement",
@@ -47,6 +54,7 @@ def register(sub) -> None:
     s.add_argument("--out", type=Path, default=Path("out/sweeps"), help="output folder")
     s.add_argument("--points", type=int, default=60, help="values in each ratio sweep")
     s.add_argument("--json", action="store_true", help="print the files written as JSON")
+    add_profiles_option(s)
     s.set_defaults(func=cmd_sweep)
 
 
@@ -78,17 +86,21 @@ def cmd_frf(args) -> int:
         marks = {
             k: v
             for k, v in (
-                ("bandwidth", ind.bandwidth_3db_hz),
-                ("-180°", ind.phase_crossover_hz),
+                ("−3 dB bandwidth", ind.bandwidth_3db_hz),
+                ("−180° crossover", ind.phase_crossover_hz),
+                ("oil column", ind.oil_column_hz),
+                ("peak", ind.peak_hz),
                 ("notch", ind.notch_hz),
             )
             if v
         }
+        quantity = quantity_label(args.output)
         bode(
-            [(args.output, f, H.response)],
+            [(quantity, f, H.response)],
             args.plot,
-            title=f"{p.table_name} + {p.specimen_name}: {model.OUTPUTS[args.output]}",
+            title=f"{system_title(p)}: model {quantity}",
             marks=marks if args.output == "table_displacement" else None,
+            quantity=quantity.split(" (")[0],
         )
     summary = {
         "table": p.table_name,
@@ -100,6 +112,13 @@ def cmd_frf(args) -> int:
     }
     show(summary, args.json, print_indicators)
     return 0
+
+
+def system_title(p) -> str:
+    """``NBUT + nbut-sdof`` or ``nbut bare table``: what a figure shows, in words."""
+    if p.specimen_name in (None, "", "bare", "none"):
+        return f"{p.table_name}, bare table"
+    return f"{p.table_name} + {p.specimen_name}"
 
 
 def print_indicators(summary: dict) -> None:
