@@ -105,6 +105,10 @@ def cmd_sim(args) -> int:
     bus = parse_url(args.bus)
     if bus.scheme not in ("can", "serial"):
         raise DriverUrlError(f"--bus {args.bus!r}: expected a can: or serial: URL")
+    if "node" in bus.options:
+        # the bus URL's node picks the identifiers of both sides: the link's receive
+        # filter (open_link) and what the simulated device sends and answers
+        options["node"] = bus.options["node"]
     u = DeviceUrl(f"sim:{args.table}?{urlencode(options)}", "sim", args.table, options)
     opts = dict(options)
     opts["transport"] = bus.scheme
@@ -122,10 +126,11 @@ def cmd_sim(args) -> int:
         timer.start()
     link = sim.link
     where = f"serial:{link.pty_path}" if getattr(link, "pty_path", None) else args.bus
-    p = sim.params
+    p, ids = sim.params, sim.ids
     print(
         f"stsi sim: serving {p.table_name} + {p.specimen_name or 'bare'} on {where} "
-        f"({sim.clock} clock, {sim.rate:g} Hz)",
+        f"({sim.clock} clock, {sim.rate:g} Hz), own-protocol node {ids.node} "
+        f"(identifiers 0x{min(ids.by_id):03X}-0x{max(ids.by_id):03X})",
         flush=True,
     )
     try:

@@ -17,8 +17,11 @@ from drivers import DeviceState, open_device
 from sim_backend.plant import simulate_closed_loop
 
 
-@pytest.fixture
-def sim_process():
+@pytest.fixture(params=[1, 2], ids=["node1", "node2"])
+def sim_process(request):
+    """``stsi sim`` on a pty, own-protocol node 1 (the default) or 2 (``?node=2``): the
+    process, the pty's path and the node."""
+    node = request.param
     proc = subprocess.Popen(
         [
             sys.executable,
@@ -26,7 +29,7 @@ def sim_process():
             "stsi_hil.cli",
             "sim",
             "--bus",
-            "serial:pty",
+            "serial:pty" + ("" if node == 1 else f"?node={node}"),
             "--table",
             "nbut",
             "--specimen",
@@ -46,7 +49,8 @@ def sim_process():
         line = first[0] if first else ""
         match = re.search(r" on serial:(\S+) \(lockstep clock, 1000 Hz\)", line)
         assert match, (line, proc.poll())
-        yield proc, match.group(1)
+        assert f"own-protocol node {node} " in line, line
+        yield proc, match.group(1), node
     finally:
         if proc.poll() is None:
             proc.send_signal(signal.SIGTERM)
@@ -58,12 +62,14 @@ def sim_process():
 
 
 def test_controller_and_simulated_device_in_two_processes(sim_process, params, p_gain):
-    proc, port = sim_process
+    # node 2: the bus URL's node reaches the simulated device, which sends and answers
+    # node 2's identifiers (a node-1 device would never answer this controller)
+    proc, port, node = sim_process
     n = 300
     ref = 0.004 * np.sin(2 * np.pi * 2.0 * np.arange(n) * 1e-3)
     # generous timeouts: the other process may get no CPU for a second on a loaded machine
     with open_device(
-        f"serial:{port}", feedback_timeout=10.0, ack_timeout=10.0, open_timeout=20.0
+        f"serial:{port}?node={node}", feedback_timeout=10.0, ack_timeout=10.0, open_timeout=20.0
     ) as dev:
         assert dev.lockstep and dev.state == DeviceState.DISARMED
         dev.arm()
