@@ -68,17 +68,25 @@ from drivers.device import Device, DeviceState, FaultReport, Feedback
 from drivers.errors import (
     DriverConnectionError,
     DriverError,
-    DriverFaultError,
     DriverStateError,
     DriverTimeoutError,
     DriverUrlError,
-    DriverValueError,
 )
-from drivers.monitor import FeedbackMonitor
+from drivers.registry import (
+    as_float,
+    as_int,
+    bus_options,
+    device_options,
+    split_can_target,
+)
 from drivers.stats import DeviceStats
 
 __all__ = [
     "OBJECTS",
+    "PDO_LAYOUT",
+    "SYNC_OVERFLOW",
+    "pdo_layout",
+    "needed_objects",
     "STATUS_STATES",
     "CONTROL_WORDS",
     "CanopenDevice",
@@ -132,9 +140,73 @@ STATUS_STATES = {
 CONTROL_WORDS = {"DISABLED": 0x0001, "HOLD": 0x0003, "ACTIVE": 0x0007, "RESET": 0x0009}
 #: the SYNC counter runs 1..SYNC_OVERFLOW (0x1019)
 SYNC_OVERFLOW = 240
+#: the PDOs the driver configures (docs/canopen.md, "PDO mapping"): name -> (canopen map
+#: number, COB-ID = base + node-ID, mapped objects in order); ``sync_echo`` only where the
+#: EDS has it, TPDO2 (the table's transducers) on the first node only
+PDO_LAYOUT: dict[str, tuple[int, int, tuple[str, ...]]] = {
+    "RPDO1": (1, 0x200, ("spool_setpoint",)),
+    "TPDO1": (1, 0x180, ("status_word", "spool_actual", "pressure", "sync_echo")),
+    "TPDO2": (2, 0x280, ("displacement", "acceleration", "sync_echo")),
+}
 _NMT_STOPPED = 4
 _NMT_OPERATIONAL = 5
 _PDO_NAMES = {1: "TPDO1", 2: "TPDO2"}
+
+
+def pdo_layout(
+    node_id: int, *, primary: bool, echo: bool = True
+) -> dict[str, tuple[list[str], int]]:
+    """The PDOs the driver configures on node ``node_id``: name -> (object keys of
+    :data:`OBJECTS`, COB-ID). ``primary``: the node with the table's transducers (TPDO2);
+    ``echo``: the node has the SYNC echo object."""
+    out = {}
+    for name, (_, base, keys) in PDO_LAYOUT.items():
+        if name == "TPDO2" and not primary:
+            continue
+        out[name] = ([k for k in keys if echo or k != "sync_echo"], base + node_id)
+    return out
+
+
+def needed_objects(primary: bool) -> list[str]:
+    """The keys of :data:`OBJECTS` a node's EDS must have (the first node's also name the
+    table's transducers)."""
+    keys = [
+        "device_type",
+        "vendor",
+        "product",
+        "sync_cob_id",
+        "cycle_period",
+        "sync_window",
+        "heartbeat_time",
+        "sync_overflow",
+        "control_word",
+        "status_word",
+        "device_mode",
+        "control_mode",
+        "spool_setpoint",
+        "spool_actual",
+        "spool_reference",
+        "spool_hold",
+        "pressure",
+        "pressure_scale",
+    ]
+    if primary:
+        keys += ["displacement", "acceleration", "displacement_scale", "acceleration_scale"]
+    return keys
+
+
+def _nodes_and_weights(url: str, nodes, split) -> tuple[list[int], list[float]]:
+    """Valve node-IDs (distinct, 1-127) and their setpoint weights normalized to mean 1."""
+    nodes = [int(n) for n in nodes]
+    if not nodes or any(not 1 <= n <= 127 for n in nodes) or len(set(nodes)) != len(nodes):
+        raise DriverUrlError(f"{url}: node-IDs must be distinct whole numbers 1 to 127")
+    weights = [1.0] * len(nodes) if split is None else [float(w) for w in split]
+    if len(weights) != len(nodes) or not all(w > 0 and math.isfinite(w) for w in weights):
+        raise DriverUrlError(
+            f"{url}: split needs one positive weight per node ({len(nodes)} nodes)"
+        )
+    mean = sum(weights) / len(weights)
+    return nodes, [w / mean for w in weights]
 
 
 def dsm_state(status_word: int) -> str:
@@ -217,14 +289,10 @@ class CanopenDevice(Device):
     bus_options : dict, optional
         Passed to ``can.Bus``.
     url : str, optional
-    open_timeout, feedback_timeout, ack_timeout, heartbeat_timeout : float
-        s, as for every backend.
-    retry_interval : float
-        Accepted for symmetry with the other backends (SYNCs are never repeated: a SYNC
-        is a tick).
-    max_bad_run : int
-        Lost or stale PDOs in a row that latch a link fault (0 = off).
-    monitor : FeedbackMonitor, True or None
+    **options
+        The timeouts, ``max_bad_run`` (lost or stale PDOs in a row that latch a link
+        fault) and ``monitor`` of :class:`~drivers.device.Device`; ``retry_interval`` is
+        accepted for symmetry (SYNCs are never repeated: a SYNC is a tick).
     """
 
     def __init__(
@@ -241,41 +309,16 @@ class CanopenDevice(Device):
         heartbeat_ms: int = 100,
         bus_options: dict | None = None,
         url: str | None = None,
-        open_timeout: float = 2.0,
-        feedback_timeout: float = 1.0,
-        ack_timeout: float = 1.0,
-        retry_interval: float = 0.01,
-        heartbeat_timeout: float = 1.0,
-        max_bad_run: int = 5,
-        monitor: FeedbackMonitor | bool | None = True,
+        **options,
     ):
         url = url or f"canopen:{interface}:{channel}"
-        super().__init__(url)
-        nodes = [int(n) for n in nodes]
-        if not nodes or any(not 1 <= n <= 127 for n in nodes) or len(set(nodes)) != len(nodes):
-            raise DriverUrlError(f"{url}: node-IDs must be distinct whole numbers 1 to 127")
+        super().__init__(url, **options)
         if clock not in ("realtime", "lockstep"):
             raise DriverUrlError(f"{url}: clock must be realtime or lockstep, got {clock!r}")
         if not (rate > 0 and math.isfinite(rate)) or not 1 <= round(1e6 / rate) <= 0xFFFFFFFF:
             raise DriverUrlError(f"{url}: rate must be a positive number of Hz")
-        weights = [1.0] * len(nodes) if split is None else [float(w) for w in split]
-        if len(weights) != len(nodes) or not all(w > 0 and math.isfinite(w) for w in weights):
-            raise DriverUrlError(
-                f"{url}: split needs one positive weight per node ({len(nodes)} nodes)"
-            )
-        mean = sum(weights) / len(weights)
-        for name, v in (
-            ("open_timeout", open_timeout),
-            ("feedback_timeout", feedback_timeout),
-            ("ack_timeout", ack_timeout),
-            ("heartbeat_timeout", heartbeat_timeout),
-            ("retry_interval", retry_interval),
-        ):
-            if not (v > 0 and math.isfinite(v)):
-                raise DriverValueError(f"{url}: {name} must be a positive number of seconds")
         self.interface, self.channel = interface, channel
-        self.node_ids = nodes
-        self.weights = [w / mean for w in weights]
+        self.node_ids, self.weights = _nodes_and_weights(url, nodes, split)
         self.eds = Path(eds)
         self.clock = clock
         self.period_us = round(1e6 / rate)
@@ -283,23 +326,21 @@ class CanopenDevice(Device):
         self.control_mode = int(control_mode)
         self.heartbeat_ms = int(heartbeat_ms)
         self.bus_options = dict(bus_options or {})
-        self.open_timeout = float(open_timeout)
-        self.feedback_timeout = float(feedback_timeout)
-        self.ack_timeout = float(ack_timeout)
-        self.heartbeat_timeout = max(float(heartbeat_timeout), 3e-3 * self.heartbeat_ms)
-        self.max_bad_run = int(max_bad_run)
-        if monitor is True:
-            monitor = FeedbackMonitor()
-        self.monitor: FeedbackMonitor | None = monitor or None
+        # three producer periods at least: one late heartbeat is no loss
+        self.heartbeat_timeout = max(self.heartbeat_timeout, 3e-3 * self.heartbeat_ms)
         self._stats = CanopenStats()
         self.network: canopen.Network | None = None
         self._nodes: list[_Node] = []
         self._rx: queue.SimpleQueue = queue.SimpleQueue()
         self._events: collections.deque = collections.deque()
-        self._faults: collections.deque[FaultReport] = collections.deque(maxlen=256)
-        self._link_fault: FaultReport | None = None
         self._state: DeviceState | None = None
         self._sync_lock = threading.Lock()
+        self._sync_thread: threading.Thread | None = None
+        self._sync_stop = threading.Event()
+        self._reset_cycle()
+
+    def _reset_cycle(self) -> None:
+        """The cycle bookkeeping of a new connection."""
         self._sync_count = -1  # cycle of the last SYNC sent
         self._sync_times: dict[int, float] = {}
         self._partial: dict[int, dict] = {}
@@ -309,16 +350,10 @@ class CanopenDevice(Device):
         self._command_sent: dict[int, float] = {}
         self._newest_complete = -1
         self._bad_run = 0
-        self._sync_thread: threading.Thread | None = None
-        self._sync_stop = threading.Event()
-        self._owner = threading.get_ident()
+        self._faults_seen = 0  # faults reported before the last timeout message
 
     # ------------------------------------------------------------------ lifecycle
-    def open(self) -> CanopenDevice:
-        if self._closed:
-            raise DriverStateError(f"{self.url}: device is closed; open a new one")
-        if self._opened:
-            return self
+    def _connect(self) -> None:
         if not self.eds.is_file():
             raise DriverUrlError(f"{self.url}: EDS file {str(self.eds)!r} does not exist")
         net = canopen.Network()
@@ -330,49 +365,38 @@ class CanopenDevice(Device):
                 f"{self.channel!r}: {err}"
             ) from err
         self.network = net
-        self._opened = True
-        self._owner = threading.get_ident()
-        try:
-            for i, node_id in enumerate(self.node_ids):
-                self._nodes.append(self._configure(node_id, self.weights[i], primary=i == 0))
-            for n in self._nodes:
-                self._start(n)
-            if self.clock == "realtime":
-                self._sync_thread = threading.Thread(
-                    target=self._sync_producer, name=f"SYNC {self.url}", daemon=True
-                )
-                self._sync_thread.start()
-            else:
-                self._sync()
-            self._first_feedback()
-        except BaseException:
-            self.close()
-            raise
-        return self
 
-    def close(self) -> None:
-        if self._closed:
-            return
-        self._closed = True
-        try:
-            self._sync_stop.set()
-            if self._sync_thread is not None:
-                self._sync_thread.join(timeout=2.0)
-            net = self.network
-            if net is not None:
-                for n in self._nodes:
-                    # the valve to its fail-safe spool position, PDOs off
-                    try:
-                        self._write_control(n, "DISABLED", check=False)
-                    except DriverError:
-                        pass
-                    try:
-                        n.remote.nmt.send_command(0x80)  # enter PRE-OPERATIONAL
-                    except Exception:  # the bus may be gone: closing is best effort
-                        pass
-                net.disconnect()
-        finally:
-            self._close_owned()
+    def _greet(self) -> None:
+        """Configure every node (read back), start them, run the first SYNC."""
+        for i, node_id in enumerate(self.node_ids):
+            self._nodes.append(self._configure(node_id, self.weights[i], primary=i == 0))
+        for n in self._nodes:
+            self._start(n)
+        if self.clock == "realtime":
+            self._sync_thread = threading.Thread(
+                target=self._sync_producer, name=f"SYNC {self.url}", daemon=True
+            )
+            self._sync_thread.start()
+        else:
+            self._sync()
+        self._first_feedback()
+
+    def _disconnect(self) -> None:
+        """Stop the SYNC; each valve to its fail-safe spool position (DISABLED) and NMT
+        pre-operational (PDOs off); leave the bus."""
+        self._sync_stop.set()
+        if self._sync_thread is not None:
+            self._sync_thread.join(timeout=2.0)
+        for n in self._nodes:
+            try:
+                self._write_control(n, "DISABLED", check=False)
+            except DriverError:
+                pass
+            try:
+                n.remote.nmt.send_command(0x80)  # enter PRE-OPERATIONAL
+            except Exception:  # the bus may be gone: closing is best effort
+                pass
+        self.network.disconnect()
 
     def _fail(self, node: int, what: str, err: Exception | None = None) -> _ConfigError:
         tail = ""
@@ -427,43 +451,50 @@ class CanopenDevice(Device):
             )
 
     def _configure(self, node_id: int, weight: float, *, primary: bool) -> _Node:
-        net = self.network
+        """Check, configure and read back one node (docs/canopen.md); its :class:`_Node`."""
         try:
-            remote = net.add_node(node_id, str(self.eds))
+            remote = self.network.add_node(node_id, str(self.eds))
         except Exception as err:  # configparser / canopen parse errors
             raise DriverUrlError(f"{self.url}: EDS {self.eds}: cannot read it: {err}") from err
-        needed = [
-            "device_type",
-            "vendor",
-            "product",
-            "sync_cob_id",
-            "cycle_period",
-            "sync_window",
-            "heartbeat_time",
-            "sync_overflow",
-            "control_word",
-            "status_word",
-            "device_mode",
-            "control_mode",
-            "spool_setpoint",
-            "spool_actual",
-            "spool_reference",
-            "spool_hold",
-            "pressure",
-            "pressure_scale",
-        ]
-        if primary:
-            needed += ["displacement", "acceleration", "displacement_scale", "acceleration_scale"]
-        for key in needed:
+        self._check_eds(remote, node_id, primary)
+        remote.sdo.RESPONSE_TIMEOUT = min(canopen.sdo.SdoClient.RESPONSE_TIMEOUT, self.open_timeout)
+        remote.nmt.send_command(0x80)  # PRE-OPERATIONAL: configuration, no PDOs
+        self._check_identity(remote, node_id)
+        # communication
+        self._write(remote, node_id, "sync_cob_id", 0x80)
+        self._write(remote, node_id, "cycle_period", self.period_us)
+        self._write(remote, node_id, "sync_window", max(1, self.period_us * 8 // 10))
+        self._write(remote, node_id, "sync_overflow", SYNC_OVERFLOW)
+        self._write(remote, node_id, "heartbeat_time", self.heartbeat_ms)
+        # the CiA 408 device: setpoint from the bus, spool control, safe hold setpoint
+        self._write(remote, node_id, "device_mode", 1)
+        self._write(remote, node_id, "control_mode", self.control_mode)
+        self._write(remote, node_id, "spool_hold", 0)
+        if "deviation_monitor" in _present(remote, ["deviation_monitor"]):
+            self._write(remote, node_id, "deviation_monitor", 1)
+        self._configure_pdos(remote, node_id, primary)
+        node = _Node(node_id=node_id, remote=remote, weight=weight, primary=primary, decoders={})
+        self._read_scaling(node)
+        for name in ("TPDO1", "TPDO2") if primary else ("TPDO1",):
+            m = remote.tpdo[PDO_LAYOUT[name][0]]
+            node.decoders[m.cob_id] = (PDO_LAYOUT[name][0], *_decoder(m))
+        rpdo = remote.rpdo[1]
+        node.rpdo_cob = rpdo.cob_id
+        node.rpdo_struct = _decoder(rpdo)[0]
+        return node
+
+    def _check_eds(self, remote, node_id: int, primary: bool) -> None:
+        """Every object and PDO object the driver uses must be in the EDS."""
+        for key in needed_objects(primary):
             self._od_var(remote, node_id, key)
         for number in (0x1400, 0x1600, 0x1800, 0x1A00) + ((0x1801, 0x1A01) if primary else ()):
             if number not in remote.object_dictionary:
                 raise self._fail(
                     node_id, f"the EDS {self.eds.name} lacks PDO object 0x{number:04X}"
                 )
-        remote.sdo.RESPONSE_TIMEOUT = min(canopen.sdo.SdoClient.RESPONSE_TIMEOUT, self.open_timeout)
-        remote.nmt.send_command(0x80)  # PRE-OPERATIONAL: configuration, no PDOs
-        # identity against the EDS
+
+    def _check_identity(self, remote, node_id: int) -> None:
+        """0x1000 must say CiA 408; 0x1018 vendor and product must be the EDS's."""
         dtype = self._read(remote, node_id, "device_type")
         if dtype & 0xFFFF != 408:
             raise self._fail(
@@ -481,60 +512,36 @@ class CanopenDevice(Device):
                     f"{_fmt_obj(index, sub)} ({meaning}) is 0x{got:08X}, the EDS "
                     f"{self.eds.name} says 0x{want:08X}: another device",
                 )
-        # communication
-        self._write(remote, node_id, "sync_cob_id", 0x80)
-        self._write(remote, node_id, "cycle_period", self.period_us)
-        self._write(remote, node_id, "sync_window", max(1, self.period_us * 8 // 10))
-        self._write(remote, node_id, "sync_overflow", SYNC_OVERFLOW)
-        self._write(remote, node_id, "heartbeat_time", self.heartbeat_ms)
-        # the CiA 408 device: setpoint from the bus, spool control, safe hold setpoint
-        self._write(remote, node_id, "device_mode", 1)
-        self._write(remote, node_id, "control_mode", self.control_mode)
-        self._write(remote, node_id, "spool_hold", 0)
-        if "deviation_monitor" in _present(remote, ["deviation_monitor"]):
-            self._write(remote, node_id, "deviation_monitor", 1)
-        echo = bool(_present(remote, ["sync_echo"]))
-        # PDO mapping: written through canopen's maps, read back and compared
-        tpdo1 = ["status_word", "spool_actual", "pressure"] + (["sync_echo"] if echo else [])
-        tpdo2 = ["displacement", "acceleration"] + (["sync_echo"] if echo else [])
-        self._map(remote, node_id, remote.rpdo[1], ["spool_setpoint"], 0x200 + node_id)
-        self._map(remote, node_id, remote.tpdo[1], tpdo1, 0x180 + node_id)
+
+    def _configure_pdos(self, remote, node_id: int, primary: bool) -> None:
+        """The PDO maps of :func:`pdo_layout`, written through canopen's maps, read back
+        and compared."""
+        layout = pdo_layout(node_id, primary=primary, echo=bool(_present(remote, ["sync_echo"])))
+        maps = {"RPDO1": remote.rpdo[1], "TPDO1": remote.tpdo[1]}
         if primary:
-            self._map(remote, node_id, remote.tpdo[2], tpdo2, 0x280 + node_id)
+            maps["TPDO2"] = remote.tpdo[2]
         elif 2 in remote.tpdo.map:
             self._map(remote, node_id, remote.tpdo[2], [], 0x280 + node_id, enabled=False)
+        for name, pdo_map in maps.items():
+            self._map(remote, node_id, pdo_map, *layout[name])
         remote.tpdo.read()
         remote.rpdo.read()
-        self._check_map(node_id, remote.rpdo[1], ["spool_setpoint"], 0x200 + node_id)
-        self._check_map(node_id, remote.tpdo[1], tpdo1, 0x180 + node_id)
-        if primary:
-            self._check_map(node_id, remote.tpdo[2], tpdo2, 0x280 + node_id)
-        # scaling from the node's object dictionary
+        for name, pdo_map in maps.items():
+            self._check_map(node_id, pdo_map, *layout[name])
+
+    def _read_scaling(self, node: _Node) -> None:
+        """The spool's 100 % and the transducers' scales, from the node."""
+        remote, node_id = node.remote, node.node_id
         full = self._read(remote, node_id, "spool_reference")
         if not full > 0:
             raise self._fail(node_id, f"0x6311:01 (spool reference value) is {full}: not > 0")
-        scales = {"pressure": self._scale(remote, node_id, "pressure_scale")}
-        if primary:
-            scales["displacement"] = self._scale(remote, node_id, "displacement_scale")
-            scales["acceleration"] = self._scale(remote, node_id, "acceleration_scale")
-        node = _Node(
-            node_id=node_id,
-            remote=remote,
-            weight=weight,
-            primary=primary,
-            decoders={},
-            spool_full=float(full),
-            scales=scales,
-        )
-        for number in (1, 2) if primary else (1,):
-            m = remote.tpdo[number]
-            node.decoders[m.cob_id] = (number, *_decoder(m))
-        rpdo = remote.rpdo[1]
-        node.rpdo_cob = rpdo.cob_id
-        node.rpdo_struct = _decoder(rpdo)[0]
-        if self.monitor is not None and primary and self.monitor.resolution is None:
-            self.monitor.resolution = scales["displacement"]
-        return node
+        node.spool_full = float(full)
+        node.scales = {"pressure": self._scale(remote, node_id, "pressure_scale")}
+        if node.primary:
+            node.scales["displacement"] = self._scale(remote, node_id, "displacement_scale")
+            node.scales["acceleration"] = self._scale(remote, node_id, "acceleration_scale")
+            if self.monitor is not None and self.monitor.resolution is None:
+                self.monitor.resolution = node.scales["displacement"]
 
     def _scale(self, remote, node_id: int, key: str) -> float:
         v = float(self._read(remote, node_id, key))
@@ -679,18 +686,19 @@ class CanopenDevice(Device):
 
     def _latch_link_fault(self) -> None:
         st = self._stats
-        self._link_fault = FaultReport(
-            "driver",
-            "LINK_ERRORS",
-            self._sync_count,
-            st.bad_run,
-            (
-                f"link fault: {st.bad_run} bad PDOs in a row (lost {st.lost}, late {st.late}, "
-                f"stale {st.stale} in total)"
-            ),
-            time.monotonic(),
+        self._link_fault = self._report(
+            FaultReport(
+                "driver",
+                "LINK_ERRORS",
+                self._sync_count,
+                st.bad_run,
+                (
+                    f"link fault: {st.bad_run} bad PDOs in a row (lost {st.lost}, late {st.late}, "
+                    f"stale {st.stale} in total)"
+                ),
+                time.monotonic(),
+            )
         )
-        self._faults.append(self._link_fault)
         self._hold_all()
 
     def _hold_all(self) -> None:
@@ -723,7 +731,7 @@ class CanopenDevice(Device):
         parts = self._partial.get(cycle)
         if cycle <= self._delivered or (parts is not None and (n.node_id, number) in parts):
             st.stale += 1
-            self._faults.append(
+            self._report(
                 FaultReport(
                     "driver",
                     "STALE_FEEDBACK",
@@ -814,13 +822,7 @@ class CanopenDevice(Device):
         if len(ready) == ready.maxlen:
             st.feedback_skipped += 1
         ready.append(fb)
-        if self.monitor is not None:
-            for code, message in self.monitor.check(fb, self._period):
-                if code == "STUCK_SENSOR":
-                    st.stuck += 1
-                else:
-                    st.implausible += 1
-                self._faults.append(FaultReport("driver", code, cycle, 0, message, t))
+        self._check_plausibility(fb, self._period)
 
     def _events_and_heartbeats(self) -> None:
         events = self._events
@@ -833,7 +835,7 @@ class CanopenDevice(Device):
             if not n.heartbeat_lost and now - n.heartbeat_at > self.heartbeat_timeout:
                 n.heartbeat_lost = True
                 self._state = DeviceState.FAULT
-                self._faults.append(
+                self._report(
                     FaultReport(
                         "device",
                         "HEARTBEAT_LOST",
@@ -854,7 +856,7 @@ class CanopenDevice(Device):
         n.supply_low = entry.code & 0xFF00 == 0x9000  # external error: the hydraulic supply
         self._state = DeviceState.FAULT
         desc = entry.get_desc() or "unclassified"
-        self._faults.append(
+        self._report(
             FaultReport(
                 "device",
                 f"EMCY_{entry.code:04X}",
@@ -889,7 +891,7 @@ class CanopenDevice(Device):
         deadline = time.monotonic() + timeout
         while True:
             if self._link_fault is not None:
-                raise DriverFaultError(f"{self.url}: {self._link_fault.message}; call reset()")
+                self._raise_if_link_fault()
             fb = self._take(cycle)
             if fb is not None:
                 return fb
@@ -899,9 +901,21 @@ class CanopenDevice(Device):
                 missing = self._missing(cycle)
                 raise DriverTimeoutError(
                     f"{self.url}: no {what} within {timeout:g} s ({missing}; device "
-                    f"{self._state.name if self._state is not None else 'silent'})"
+                    f"{self._state.name if self._state is not None else 'silent'}"
+                    f"{self._new_device_fault()})"
                 )
             self._drain(min(left, 0.05))
+
+    def _new_device_fault(self) -> str:
+        """``; <message>`` of the newest device fault not named in a timeout yet (the cause
+        of a silence: an EMCY 0x8100 after the SYNC stopped reaching a node), else ``""``."""
+        with self._fault_lock:
+            kept = list(self._faults)
+            new = min(self._faults_reported - self._faults_seen, len(kept))
+            self._faults_seen = self._faults_reported
+        recent = kept[len(kept) - new :]
+        device = [f for f in recent if f.source == "device"]
+        return f"; {device[-1].message}" if device else ""
 
     def _missing(self, cycle: int | None) -> str:
         c = self._sync_count if cycle is None else cycle
@@ -933,12 +947,6 @@ class CanopenDevice(Device):
         return None
 
     # ------------------------------------------------------------------ the cycle
-    def _check_open(self) -> None:
-        if self._closed:
-            raise DriverStateError(f"{self.url}: device is closed")
-        if not self._opened:
-            raise DriverStateError(f"{self.url}: device is not open (use open() or a with-block)")
-
     def _send_setpoint(self, n: _Node, u: float) -> None:
         raw = round(u * n.weight * n.spool_full)
         raw = max(-32768, min(32767, raw))
@@ -946,20 +954,7 @@ class CanopenDevice(Device):
         self._stats.tx_frames += 1
 
     def send_command(self, cycle: int, u: float) -> None:
-        self._check_open()
-        if self._link_fault is not None:
-            raise DriverFaultError(f"{self.url}: {self._link_fault.message}; call reset()")
-        try:
-            u = float(u)
-        except (TypeError, ValueError) as err:
-            raise DriverValueError(
-                f"{self.url}: valve command for cycle {cycle} is not a number: {u!r}"
-            ) from err
-        if not math.isfinite(u):
-            raise DriverValueError(f"{self.url}: valve command for cycle {cycle} is {u!r}")
-        if abs(u) > 1.0:
-            u = math.copysign(1.0, u)
-            self._stats.commands_clamped += 1
+        u = self._command_value(cycle, u)
         for n in self._nodes:
             self._send_setpoint(n, u)
         self._last_command = (int(cycle), u)
@@ -1038,8 +1033,7 @@ class CanopenDevice(Device):
 
     def arm(self, *, timeout: float | None = None) -> None:
         self._check_open()
-        if self._link_fault is not None:
-            raise DriverFaultError(f"{self.url}: {self._link_fault.message}; call reset()")
+        self._raise_if_link_fault()
         self.poll()
         bad = [n for n in self._nodes if n.faulted or n.heartbeat_lost]
         if bad:
@@ -1114,7 +1108,7 @@ class CanopenDevice(Device):
         while time.monotonic() < deadline:
             if all(n.nmt_state == _NMT_STOPPED for n in self._nodes):
                 self._state = DeviceState.ESTOP
-                self._faults.append(
+                self._report(
                     FaultReport(
                         "device", "ESTOP", self._sync_count, 0, "NMT stop", time.monotonic()
                     )
@@ -1142,14 +1136,6 @@ class CanopenDevice(Device):
         return bool(self._nodes) and all(
             now - n.heartbeat_at <= self.heartbeat_timeout for n in self._nodes
         )
-
-    @property
-    def faults(self) -> tuple[FaultReport, ...]:
-        return tuple(self._faults)
-
-    @property
-    def link_fault(self) -> FaultReport | None:
-        return self._link_fault
 
     @property
     def stats(self) -> CanopenStats:
@@ -1244,8 +1230,6 @@ def _abort_text(err: SdoAbortedError) -> str:
 def canopen_options(u, opts: dict) -> dict:
     """Pop the ``canopen:`` options from ``opts`` (a URL's query) into keywords of
     :class:`CanopenDevice` (the nodes and EDS included)."""
-    from drivers.registry import as_float, as_int, device_options
-
     if "node" not in opts:
         raise u.error("option node is required (the valve node-ID, e.g. node=32 or node=32,33)")
     try:
@@ -1274,17 +1258,14 @@ def canopen_options(u, opts: dict) -> dict:
 
 def open_canopen(u, overrides: dict) -> CanopenDevice:
     """The ``canopen:`` backend: configure the valve node(s) and return the open device."""
-    from drivers.registry import _auto, split_can_target
-
     interface, channel = split_can_target(u)
     opts = dict(u.options)
     kw = canopen_options(u, opts)
     if "eds" not in kw:
         raise u.error("option eds is required (the valves' EDS file)")
-    bus_options = {k: _auto(v) for k, v in opts.items()}
     kw.update(overrides)
     try:
-        dev = CanopenDevice(interface, channel, bus_options=bus_options, url=u.url, **kw)
+        dev = CanopenDevice(interface, channel, bus_options=bus_options(opts), url=u.url, **kw)
     except DriverUrlError as err:
         raise u.error(str(err).split(": ", 1)[-1]) from None
     return dev.open()

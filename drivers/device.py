@@ -29,96 +29,31 @@ call.
 from __future__ import annotations
 
 import abc
-import enum
+import collections
+import math
+import threading
 import warnings
-from dataclasses import dataclass
 
-__all__ = ["DeviceState", "Feedback", "FaultReport", "Device"]
+from drivers.errors import DriverFaultError, DriverStateError, DriverValueError
+from drivers.monitor import FeedbackMonitor
+from drivers.reports import DeviceState, FaultReport, Feedback
 
+__all__ = ["DeviceState", "Feedback", "FaultReport", "Device", "check_seconds"]
 
-class DeviceState(enum.IntEnum):
-    """The device state the loop acts on (the own protocol's HEARTBEAT.state; CiA 408
-    device states are mapped onto it, docs/canopen.md)."""
-
-    BOOT = 0
-    DISARMED = 1
-    ARMED = 2
-    FAULT = 3
-    ESTOP = 4
+#: faults a device keeps (:attr:`Device.faults`); :meth:`Device.take_faults` counts past it
+FAULT_HISTORY = 256
 
 
-@dataclass(frozen=True, slots=True)
-class Feedback:
-    """The device's measurement of one cycle (SI).
+def check_seconds(url: str, **values: float) -> None:
+    """Every value must be a positive, finite number of seconds (else one line naming it).
 
-    Attributes
-    ----------
-    cycle : int
-        Device cycle k (unwrapped from the wire's low bits).
-    timestamp : float
-        Device time of the sample, k·period (s).
-    table_displacement : float
-        m.
-    table_acceleration : float
-        m/s², absolute.
-    load_pressure : float
-        Pa.
-    spool : float
-        Measured spool position, fraction of full opening.
-    state : DeviceState
-        Device state at the sample.
-    saturated, command_refused, command_held, supply_low : bool
-        Status bits (docs/protocol.md, FEEDBACK_HYDRAULIC; docs/canopen.md).
-    received : float
-        Host monotonic time when the last frame of the cycle arrived (s).
+    Raises
+    ------
+    DriverValueError
     """
-
-    cycle: int
-    timestamp: float
-    table_displacement: float
-    table_acceleration: float
-    load_pressure: float
-    spool: float
-    state: DeviceState
-    saturated: bool
-    command_refused: bool
-    command_held: bool
-    supply_low: bool
-    received: float
-
-
-@dataclass(frozen=True, slots=True)
-class FaultReport:
-    """One fault, reported by the device (``source="device"``) or found by the driver.
-
-    Attributes
-    ----------
-    source : str
-        ``"device"`` (a FAULT frame, a heartbeat's fault code, a CANopen EMCY) or
-        ``"driver"``.
-    code : str
-        Device codes: the own protocol's :class:`~drivers.protocol.FaultCode` names, or
-        ``EMCY_xxxx`` (CANopen error code), ``HEARTBEAT_LOST``, ``SYNC_LOST``. Driver
-        codes: ``LINK_ERRORS`` (a run of bad frames), ``IMPLAUSIBLE_FEEDBACK``
-        (displacement and acceleration disagree: a spike), ``STUCK_SENSOR`` (displacement
-        frozen while the valve is open), ``STALE_FEEDBACK`` (a PDO whose sample counter
-        did not advance).
-    cycle : int
-        Cycle at which it was raised.
-    detail : int
-        Code-specific number.
-    message : str
-        One line for a person.
-    received : float
-        Host monotonic time (s).
-    """
-
-    source: str
-    code: str
-    cycle: int
-    detail: int
-    message: str
-    received: float
+    for name, v in values.items():
+        if not (v > 0 and math.isfinite(v)):
+            raise DriverValueError(f"{url}: {name} must be a positive number of seconds")
 
 
 class Device(abc.ABC):
@@ -128,22 +63,80 @@ class Device(abc.ABC):
     requests (:meth:`arm`, :meth:`disarm`, :meth:`reset`, :meth:`estop`), the cycle
     (:meth:`send_command`, :meth:`recv_feedback`, :meth:`poll`) and the status
     (:attr:`state`, :attr:`period`, :attr:`lockstep`, :attr:`online`, :attr:`faults`,
-    :attr:`link_fault`, :attr:`stats`).
+    :meth:`take_faults`, :attr:`link_fault`, :attr:`stats`).
 
-    Parameters
+    The base class does what every backend does the same way: the open/close lifecycle
+    around three hooks (:meth:`_connect`, :meth:`_greet`, :meth:`_disconnect`), the fault
+    log, the link-fault latch, the command value check and the plausibility monitor.
+
+    Parameters (every backend takes them; ``device_options`` reads them from a URL)
     ----------
     url : str
         The device URL (for messages and ``repr``).
+    open_timeout : float
+        s to wait for the device's first answer when opening.
+    feedback_timeout : float
+        Default s :meth:`recv_feedback` waits.
+    ack_timeout : float
+        Default s a request (arm, disarm, reset, ping) waits for its answer.
+    retry_interval : float
+        s after which an unanswered request, or (lockstep) a command whose feedback does
+        not come, is sent again (where the protocol repeats anything).
+    heartbeat_timeout : float
+        s without a heartbeat after which :attr:`online` is False.
+    max_bad_run : int
+        Consecutive bad frames (lost, repeated, late, corrupted, stale) that latch a link
+        fault; 0 disables.
+    monitor : FeedbackMonitor, True or None
+        Plausibility checks: True (default) for a :class:`~drivers.monitor.FeedbackMonitor`
+        with its defaults, None or False to switch them off.
     """
 
-    def __init__(self, url: str):
+    def __init__(
+        self,
+        url: str,
+        *,
+        open_timeout: float = 2.0,
+        feedback_timeout: float = 1.0,
+        ack_timeout: float = 1.0,
+        retry_interval: float = 0.01,
+        heartbeat_timeout: float = 1.0,
+        max_bad_run: int = 5,
+        monitor: FeedbackMonitor | bool | None = True,
+    ):
         self.url = url
+        check_seconds(
+            url,
+            open_timeout=open_timeout,
+            feedback_timeout=feedback_timeout,
+            ack_timeout=ack_timeout,
+            retry_interval=retry_interval,
+            heartbeat_timeout=heartbeat_timeout,
+        )
+        if int(max_bad_run) != max_bad_run or max_bad_run < 0:
+            raise DriverValueError(f"{url}: max_bad_run must be a whole number >= 0")
+        self.open_timeout = float(open_timeout)
+        self.feedback_timeout = float(feedback_timeout)
+        self.ack_timeout = float(ack_timeout)
+        self.retry_interval = float(retry_interval)
+        self.heartbeat_timeout = float(heartbeat_timeout)
+        self.max_bad_run = int(max_bad_run)
+        #: the plausibility monitor, or None
+        self.monitor: FeedbackMonitor | None = (
+            FeedbackMonitor() if monitor is True else monitor or None
+        )
         self._opened = False
         self._closed = False
         #: resources closed with the device (an in-process simulator, its bus)
         self._owned: list = []
         #: the in-process simulated device of a simulator URL (None for real devices)
         self.simulator = None
+        self._fault_lock = threading.Lock()
+        self._faults: collections.deque[FaultReport] = collections.deque(maxlen=FAULT_HISTORY)
+        self._faults_reported = 0  # since open, the ones the history dropped included
+        self._faults_taken = 0
+        self._link_fault: FaultReport | None = None
+        self._owner = threading.get_ident()
 
     def __repr__(self) -> str:
         status = "closed" if self._closed else "open" if self._opened else "new"
@@ -159,19 +152,60 @@ class Device(abc.ABC):
         self._owned.clear()
 
     # ------------------------------------------------------------------ lifecycle
-    @abc.abstractmethod
     def open(self) -> Device:
         """Open the transport and wait for the device to answer.
 
         Raises
         ------
         DriverConnectionError
-            If the transport cannot be opened or no device answers.
+            If the transport cannot be opened or no device answers (the device is closed
+            again, with everything it owns).
         """
+        if self._closed:
+            raise DriverStateError(f"{self.url}: device is closed; open a new one")
+        if self._opened:
+            return self
+        self._connect()
+        self._opened = True
+        self._owner = threading.get_ident()
+        try:
+            self._greet()
+        except BaseException:
+            self.close()
+            raise
+        return self
+
+    def close(self) -> None:
+        """Put the device in its safe state (best effort) and release the transport and
+        everything the device owns; idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            if self._opened:
+                self._disconnect()
+        finally:
+            self._close_owned()
 
     @abc.abstractmethod
-    def close(self) -> None:
-        """Disarm (best effort, when armed) and release the transport; idempotent."""
+    def _connect(self) -> None:
+        """Open the transport (backend); nothing is open yet if it raises."""
+
+    @abc.abstractmethod
+    def _greet(self) -> None:
+        """First contact once the transport is open (backend): wait for the device's
+        answer, configure it. If it raises, :meth:`close` runs."""
+
+    @abc.abstractmethod
+    def _disconnect(self) -> None:
+        """Best-effort safe state of the device, then release the transport (backend);
+        called once, only after :meth:`_connect` succeeded."""
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise DriverStateError(f"{self.url}: device is closed")
+        if not self._opened:
+            raise DriverStateError(f"{self.url}: device is not open (use open() or a with-block)")
 
     @property
     def closed(self) -> bool:
@@ -225,6 +259,14 @@ class Device(abc.ABC):
     def send_command(self, cycle: int, u: float) -> None:
         """Send the valve command (normalized opening, ±1) that answers feedback ``cycle``.
 
+        Parameters
+        ----------
+        cycle : int
+            The cycle of the feedback this command was computed from.
+        u : float
+            Normalized valve opening (±1 = full opening); values beyond ±1 are saturated
+            (counted in ``stats.commands_clamped``).
+
         Raises
         ------
         DriverValueError
@@ -232,6 +274,26 @@ class Device(abc.ABC):
         DriverFaultError
             If a link fault is latched.
         """
+
+    def _command_value(self, cycle: int, u, limit: float = 1.0) -> float:
+        """``u`` as a float saturated to ±``limit`` (counted); the checks of
+        :meth:`send_command` (open, no link fault, a finite number)."""
+        if self._closed or not self._opened:
+            self._check_open()
+        if self._link_fault is not None:
+            self._raise_if_link_fault()
+        try:
+            u = float(u)
+        except (TypeError, ValueError) as err:
+            raise DriverValueError(
+                f"{self.url}: valve command for cycle {cycle} is not a number: {u!r}"
+            ) from err
+        if not math.isfinite(u):
+            raise DriverValueError(f"{self.url}: valve command for cycle {cycle} is {u!r}")
+        if u > limit or u < -limit:
+            self.stats.commands_clamped += 1
+            return math.copysign(limit, u)
+        return u
 
     @abc.abstractmethod
     def recv_feedback(self, cycle: int | None = None, *, timeout: float | None = None) -> Feedback:
@@ -273,14 +335,73 @@ class Device(abc.ABC):
         """True if the device's heartbeat is current."""
 
     @property
-    @abc.abstractmethod
     def faults(self) -> tuple[FaultReport, ...]:
-        """Every fault reported since open (device and driver), oldest first."""
+        """Faults reported since open (device and driver), oldest first: the last
+        :data:`FAULT_HISTORY`."""
+        with self._fault_lock:
+            return tuple(self._faults)
+
+    def take_faults(self) -> tuple[FaultReport, ...]:
+        """The faults reported since the previous call (device and driver), oldest first;
+        each is handed out once.
+
+        What a run engine logs as events: call it every cycle and once more after
+        disarming, so that a cause that arrives after the loop stopped (an EMCY after a
+        feedback timeout) still reaches the run's record. If more than
+        :data:`FAULT_HISTORY` came between two calls, the oldest of them are gone; the
+        first fault returned then says how many were lost (``detail``, code
+        ``FAULTS_DROPPED``).
+        """
+        with self._fault_lock:
+            new = self._faults_reported - self._faults_taken
+            self._faults_taken = self._faults_reported
+            if new <= 0:
+                return ()
+            kept = tuple(self._faults)[-new:] if new <= len(self._faults) else tuple(self._faults)
+        lost = new - len(kept)
+        if lost > 0:
+            head = kept[0]
+            gap = FaultReport(
+                "driver",
+                "FAULTS_DROPPED",
+                head.cycle,
+                lost,
+                f"{lost} fault reports were dropped before this one (more than "
+                f"{FAULT_HISTORY} since the last look)",
+                head.received,
+            )
+            return (gap, *kept)
+        return kept
+
+    def _report(self, fault: FaultReport) -> FaultReport:
+        """Record a fault (any thread)."""
+        with self._fault_lock:
+            self._faults.append(fault)
+            self._faults_reported += 1
+        return fault
 
     @property
-    @abc.abstractmethod
     def link_fault(self) -> FaultReport | None:
         """The latched link fault, if any (cleared by :meth:`reset`)."""
+        return self._link_fault
+
+    def _raise_if_link_fault(self) -> None:
+        f = self._link_fault
+        if f is not None:
+            raise DriverFaultError(f"{self.url}: {f.message}; call reset()")
+
+    def _check_plausibility(self, fb: Feedback, period: float) -> None:
+        """Run the plausibility monitor on a new feedback: its findings become driver
+        faults and ``stats.stuck`` / ``stats.implausible``."""
+        if self.monitor is None:
+            return
+        st = self.stats
+        for code, message in self.monitor.check(fb, period):
+            if code == "STUCK_SENSOR":
+                st.stuck += 1
+            else:
+                st.implausible += 1
+            self._report(FaultReport("driver", code, fb.cycle, 0, message, fb.received))
 
     @property
     @abc.abstractmethod

@@ -6,7 +6,7 @@ from __future__ import annotations
 import collections
 import math
 
-from drivers.device import DeviceState, Feedback
+from drivers.reports import DeviceState, Feedback
 
 __all__ = ["FeedbackMonitor"]
 

@@ -658,6 +658,28 @@ class FrameAccounting:
     def foreign(self) -> None:
         self.stats.foreign += 1
 
+    def accept(self, frame, ids, *, judge: bool = True) -> bool:
+        """Account for one received frame (a :class:`~drivers.link.RawFrame`): True if it
+        is to be processed, a good frame of ``ids`` that is not a repeat.
+
+        A transport error or a wrong CRC or length counts as corrupted, an identifier
+        outside ``ids`` as foreign; ``judge=False`` counts the frame without judging its
+        counter (a receiver's own backlog)."""
+        if not frame.ok:
+            self.corrupted()
+            return False
+        cid = frame.can_id
+        if cid not in ids:
+            self.foreign()
+            return False
+        if not check_frame(cid, frame.data):
+            self.corrupted()
+            return False
+        if not judge:
+            self.stats.rx_frames += 1
+            return True
+        return self.counter(cid, frame.data[6] >> 4) != Verdict.REPEATED
+
     def counter(self, can_id: int, counter: int) -> Verdict:
         """Record a frame with a good CRC and judge its rolling counter."""
         st = self.stats

@@ -57,6 +57,10 @@ __all__ = [
     "as_float",
     "as_int",
     "as_bool",
+    "protocol_ids",
+    "split_can_target",
+    "can_options",
+    "bus_options",
 ]
 
 #: the device layer's own schemes -> (module, factory name); the factory takes
@@ -251,6 +255,22 @@ def split_can_target(u: DeviceUrl) -> tuple[str, str]:
     return interface, channel
 
 
+def bus_options(opts: dict) -> dict:
+    """What is left of a CAN URL's options, for ``can.Bus`` (numbers and true/false
+    converted)."""
+    return {k: _auto(v) for k, v in opts.items()}
+
+
+def can_options(u: DeviceUrl, opts: dict) -> dict:
+    """Pop ``send_timeout`` from a ``can:`` URL's options; every other one goes to
+    ``can.Bus``: the keywords of :class:`~drivers.can_driver.CanLink` after its
+    interface and channel."""
+    send_timeout = None
+    if "send_timeout" in opts:
+        send_timeout = as_float(u, "send_timeout", opts.pop("send_timeout"), minimum=0)
+    return {"send_timeout": send_timeout, **bus_options(opts)}
+
+
 def serial_options(u: DeviceUrl, opts: dict) -> tuple[int, dict]:
     """Pop the serial options: (baud rate, pyserial keywords)."""
     from drivers.serial_driver import DEFAULT_BAUDRATE
@@ -284,13 +304,10 @@ def _open_can(u: DeviceUrl, overrides: dict):
     interface, channel = split_can_target(u)
     opts = dict(u.options)
     kw = device_options(u, opts)
-    send_timeout = None
-    if "send_timeout" in opts:
-        send_timeout = as_float(u, "send_timeout", opts.pop("send_timeout"), minimum=0)
-    bus_options = {k: _auto(v) for k, v in opts.items()}
+    link = can_options(u, opts)
     kw.update(overrides)
     return CanDevice(
-        interface, channel, bus_options=bus_options, send_timeout=send_timeout, url=u.url, **kw
+        interface, channel, send_timeout=link.pop("send_timeout"), bus_options=link, url=u.url, **kw
     ).open()
 
 
@@ -355,19 +372,7 @@ def open_link(url: str):
         from drivers.can_driver import CanLink
 
         interface, channel = split_can_target(u)
-        send_timeout = None
-        if "send_timeout" in opts:
-            send_timeout = as_float(u, "send_timeout", opts.pop("send_timeout"), minimum=0)
-        bus_options = {k: _auto(v) for k, v in opts.items()}
-        link = CanLink(
-            interface,
-            channel,
-            receive=receive,
-            send_timeout=send_timeout,
-            name=url,
-            **bus_options,
-        )
-        return link, extra
+        return CanLink(interface, channel, receive=receive, name=url, **can_options(u, opts)), extra
     if u.scheme == "serial":
         from drivers.serial_driver import SerialLink
 

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import abc
 import bisect
-import collections
 import math
 import os
 import threading
@@ -24,13 +23,10 @@ from drivers.device import Device, DeviceState, FaultReport, Feedback
 from drivers.errors import (
     DriverConnectionError,
     DriverError,
-    DriverFaultError,
     DriverStateError,
     DriverTimeoutError,
-    DriverValueError,
 )
 from drivers.link import FrameLink, RawFrame
-from drivers.monitor import FeedbackMonitor
 from drivers.protocol import (
     COMMAND,
     CONTROL,
@@ -43,8 +39,6 @@ from drivers.protocol import (
     FrameAccounting,
     ProtocolIds,
     Request,
-    Verdict,
-    check_frame,
     unwrap,
 )
 from drivers.stats import DeviceStats
@@ -106,50 +100,12 @@ class StsiDevice(Device):
         The device URL (for messages and ``repr``).
     ids : ProtocolIds, optional
         The device's identifiers (default node 1, the DBC's).
-    open_timeout : float
-        s to wait for the device's first answer when opening.
-    feedback_timeout : float
-        Default s :meth:`recv_feedback` waits.
-    ack_timeout : float
-        Default s a request (arm, disarm, reset, ping) waits for its acknowledgement.
-    retry_interval : float
-        s after which an unanswered request, or (lockstep) a command whose feedback does
-        not come, is sent again.
-    heartbeat_timeout : float
-        s without a heartbeat after which :attr:`online` is False.
-    max_bad_run : int
-        Consecutive bad frames (lost, repeated, late, corrupted) that latch a link fault;
-        0 disables.
-    monitor : FeedbackMonitor, True or None
-        Plausibility checks: True (default) for a :class:`FeedbackMonitor` with its
-        defaults, None or False to switch them off.
+    **options
+        The timeouts, ``max_bad_run`` and ``monitor`` of :class:`~drivers.device.Device`.
     """
 
-    def __init__(
-        self,
-        url: str,
-        *,
-        open_timeout: float = 2.0,
-        feedback_timeout: float = 1.0,
-        ack_timeout: float = 1.0,
-        retry_interval: float = 0.01,
-        heartbeat_timeout: float = 1.0,
-        max_bad_run: int = 5,
-        monitor: FeedbackMonitor | bool | None = True,
-        ids: ProtocolIds | None = None,
-    ):
-        super().__init__(url)
-        for name, v in (
-            ("open_timeout", open_timeout),
-            ("feedback_timeout", feedback_timeout),
-            ("ack_timeout", ack_timeout),
-            ("retry_interval", retry_interval),
-            ("heartbeat_timeout", heartbeat_timeout),
-        ):
-            if not (v > 0 and math.isfinite(v)):
-                raise DriverValueError(f"{url}: {name} must be a positive number of seconds")
-        if int(max_bad_run) != max_bad_run or max_bad_run < 0:
-            raise DriverValueError(f"{url}: max_bad_run must be a whole number >= 0")
+    def __init__(self, url: str, *, ids: ProtocolIds | None = None, **options):
+        super().__init__(url, **options)
         self.ids = ids or ProtocolIds()
         self._layouts = self.ids.by_id
         self._device_ids = self.ids.device
@@ -159,27 +115,16 @@ class StsiDevice(Device):
         self._fault_id = self.ids["FAULT"]
         self._command_id = self.ids["COMMAND"]
         self._control_id = self.ids["CONTROL"]
-        self.open_timeout = float(open_timeout)
-        self.feedback_timeout = float(feedback_timeout)
-        self.ack_timeout = float(ack_timeout)
-        self.retry_interval = float(retry_interval)
-        self.heartbeat_timeout = float(heartbeat_timeout)
-        if monitor is True:
-            monitor = FeedbackMonitor()
-        self.monitor: FeedbackMonitor | None = monitor or None
         if self.monitor is not None and self.monitor.resolution is None:
             self.monitor.resolution = _DISPLACEMENT_RESOLUTION
-        self._acct = FrameAccounting(max_bad_run=int(max_bad_run))
+        self._acct = FrameAccounting(max_bad_run=self.max_bad_run)
         self._acct.stats = DeviceStats()
         self._tx_lock = threading.Lock()
         self._tx_counter: dict[int, int] = {}
-        self._owner = threading.get_ident()
         self._reset_session()
 
     def _reset_session(self) -> None:
         self._heartbeat: Heartbeat | None = None
-        self._faults: collections.deque[FaultReport] = collections.deque(maxlen=256)
-        self._link_fault: FaultReport | None = None
         self._device_fault_seen: FaultCode = FaultCode.NONE
         self._period = 0.0
         self._lockstep = False
@@ -220,55 +165,26 @@ class StsiDevice(Device):
         raise NotImplementedError
 
     # ------------------------------------------------------------------ lifecycle
-    def open(self) -> StsiDevice:
-        """Open the transport and wait for the device to answer a ping.
-
-        Raises
-        ------
-        DriverConnectionError
-            If the transport cannot be opened or no device answers within
-            ``open_timeout``.
-        """
-        if self._closed:
-            raise DriverStateError(f"{self.url}: device is closed; open a new one")
-        if self._opened:
-            return self
+    def _connect(self) -> None:
         self._open_transport()
-        self._opened = True
-        self._owner = threading.get_ident()
+
+    def _greet(self) -> None:
+        """The device must answer a ping within ``open_timeout``."""
         try:
             self._request(Request.PING, timeout=self.open_timeout)
         except DriverTimeoutError as err:
-            self.close()
             raise DriverConnectionError(
                 f"{self.url}: no device answered within {_fmt_s(self.open_timeout)}"
             ) from err
-        except BaseException:
-            self.close()
-            raise
-        return self
 
-    def close(self) -> None:
-        """Disarm (best effort, when armed) and release the transport; idempotent."""
-        if self._closed:
-            return
-        self._closed = True
-        try:
-            if self._opened:
-                if self._state == DeviceState.ARMED:
-                    try:
-                        self._send_control(Request.DISARM, self._next_seq())
-                    except DriverError:
-                        pass
-                self._close_transport()
-        finally:
-            self._close_owned()
-
-    def _check_open(self) -> None:
-        if self._closed:
-            raise DriverStateError(f"{self.url}: device is closed")
-        if not self._opened:
-            raise DriverStateError(f"{self.url}: device is not open (use open() or a with-block)")
+    def _disconnect(self) -> None:
+        """Disarm (best effort, when armed) and release the transport."""
+        if self._state == DeviceState.ARMED:
+            try:
+                self._send_control(Request.DISARM, self._next_seq())
+            except DriverError:
+                pass
+        self._close_transport()
 
     # ------------------------------------------------------------------ status
     @property
@@ -303,16 +219,6 @@ class StsiDevice(Device):
         """True if the device runs a lockstep clock."""
         return self._lockstep
 
-    @property
-    def faults(self) -> tuple[FaultReport, ...]:
-        """Every fault reported since open (device and driver), oldest first (last 256)."""
-        return tuple(self._faults)
-
-    @property
-    def link_fault(self) -> FaultReport | None:
-        """The latched link fault, if any (cleared by :meth:`reset`)."""
-        return self._link_fault
-
     def poll(self, timeout: float = 0.0) -> int:
         """Process frames that have arrived (waiting up to ``timeout`` s for the first);
         returns how many."""
@@ -333,17 +239,6 @@ class StsiDevice(Device):
 
     # ------------------------------------------------------------------ requests
     def arm(self, *, timeout: float | None = None) -> None:
-        """Ask the device to follow valve commands.
-
-        Raises
-        ------
-        DriverFaultError
-            If a link fault is latched (call :meth:`reset`).
-        DriverStateError
-            If the device refuses (fault or e-stop latched, interlock active).
-        DriverTimeoutError
-            If the device does not answer.
-        """
         self._raise_if_link_fault()
         hb = self._request(Request.ARM, timeout=timeout, expect=DeviceState.ARMED)
         if not self._lockstep:
@@ -454,38 +349,7 @@ class StsiDevice(Device):
 
     # ------------------------------------------------------------------ the loop
     def send_command(self, cycle: int, u: float) -> None:
-        """Send the valve command that answers feedback ``cycle``.
-
-        Parameters
-        ----------
-        cycle : int
-            The cycle of the feedback this command was computed from.
-        u : float
-            Normalized valve opening (±1 = full opening); values beyond ±1 are saturated
-            (counted in ``stats.commands_clamped``).
-
-        Raises
-        ------
-        DriverValueError
-            If ``u`` is not a finite number.
-        DriverFaultError
-            If a link fault is latched.
-        """
-        if self._closed or not self._opened:
-            self._check_open()
-        if self._link_fault is not None:
-            self._raise_if_link_fault()
-        try:
-            u = float(u)
-        except (TypeError, ValueError) as err:
-            raise DriverValueError(
-                f"{self.url}: valve command for cycle {cycle} is not a number: {u!r}"
-            ) from err
-        if not math.isfinite(u):
-            raise DriverValueError(f"{self.url}: valve command for cycle {cycle} is {u!r}")
-        if u > _VALVE_LIMIT or u < -_VALVE_LIMIT:
-            u = math.copysign(_VALVE_LIMIT, u)
-            self.stats.commands_clamped += 1
+        u = self._command_value(cycle, u, _VALVE_LIMIT)
         self._last_command = (int(cycle), u)
         self._command_time = time.monotonic()
         self._send(self._command_id, COMMAND, (cycle & 0xFFFF, u))
@@ -636,11 +500,6 @@ class StsiDevice(Device):
         if not ok:
             st.tx_dropped += 1
 
-    def _raise_if_link_fault(self) -> None:
-        f = self._link_fault
-        if f is not None:
-            raise DriverFaultError(f"{self.url}: {f.message}; call reset()")
-
     def _latch_link_fault(self) -> None:
         st = self.stats
         report = FaultReport(
@@ -654,8 +513,7 @@ class StsiDevice(Device):
             ),
             received=time.monotonic(),
         )
-        self._link_fault = report
-        self._faults.append(report)
+        self._link_fault = self._report(report)
         # a loop that cannot trust its feedback must not keep the valve open
         try:
             self._send_control(Request.DISARM, self._next_seq())
@@ -664,31 +522,17 @@ class StsiDevice(Device):
 
     def _handle(self, frame: RawFrame) -> None:
         acct = self._acct
-        if not frame.ok:
-            acct.corrupted()
-        else:
-            cid = frame.can_id
-            if cid not in self._device_ids:
-                acct.foreign()
-                return
-            data = frame.data
-            if not check_frame(cid, data):
-                acct.corrupted()
-            else:
-                if self._draining:
-                    acct.stats.rx_frames += 1  # a backlog: its gaps are not the link's
-                    verdict = Verdict.OK
-                else:
-                    verdict = acct.counter(cid, data[6] >> 4)
-                if verdict != Verdict.REPEATED:
-                    if cid == self._motion_id:
-                        self._on_feedback(0, FEEDBACK_MOTION.unpack(data), frame.timestamp)
-                    elif cid == self._hydraulic_id:
-                        self._on_feedback(1, FEEDBACK_HYDRAULIC.unpack(data), frame.timestamp)
-                    elif cid == self._heartbeat_id:
-                        self._on_heartbeat(HEARTBEAT.unpack(data), frame.timestamp)
-                    elif cid == self._fault_id:
-                        self._on_fault(FAULT.unpack(data), frame.timestamp)
+        # a backlog (draining): its gaps are not the link's, the counters are not judged
+        if acct.accept(frame, self._device_ids, judge=not self._draining):
+            cid, data, t = frame.can_id, frame.data, frame.timestamp
+            if cid == self._motion_id:
+                self._on_feedback(0, FEEDBACK_MOTION.unpack(data), t)
+            elif cid == self._hydraulic_id:
+                self._on_feedback(1, FEEDBACK_HYDRAULIC.unpack(data), t)
+            elif cid == self._heartbeat_id:
+                self._on_heartbeat(HEARTBEAT.unpack(data), t)
+            elif cid == self._fault_id:
+                self._on_fault(FAULT.unpack(data), t)
         if acct.fault and self._link_fault is None and not self._draining:
             self._latch_link_fault()
 
@@ -759,13 +603,7 @@ class StsiDevice(Device):
         if len(ready) > 256:
             st.feedback_skipped += len(ready) - 256
             del ready[:-256]
-        if self.monitor is not None:
-            for code, message in self.monitor.check(fb, self._period):
-                if code == "STUCK_SENSOR":
-                    st.stuck += 1
-                else:
-                    st.implausible += 1
-                self._faults.append(FaultReport("driver", code, cycle, 0, message, t))
+        self._check_plausibility(fb, self._period)
 
     def _on_heartbeat(self, values: tuple, t: float) -> None:
         state, lockstep, result, fault, ack_seq, cycle16, period = values
@@ -785,9 +623,7 @@ class StsiDevice(Device):
         if fc != FaultCode.NONE and fc != self._device_fault_seen:
             # the FAULT frame may have been lost: the heartbeat still tells
             self._device_fault_seen = fc
-            self._faults.append(
-                FaultReport("device", fc.name, cycle, 0, f"device reports {fc.name}", t)
-            )
+            self._report(FaultReport("device", fc.name, cycle, 0, f"device reports {fc.name}", t))
         elif fc == FaultCode.NONE:
             self._device_fault_seen = FaultCode.NONE
 
@@ -812,7 +648,7 @@ class StsiDevice(Device):
             state_name = self._state.name
         except ValueError:
             state_name = str(state)
-        self._faults.append(
+        self._report(
             FaultReport(
                 "device",
                 name,

@@ -29,6 +29,7 @@ from pathlib import Path
 import canopen
 from canopen.sdo import SdoAbortedError
 
+from sim_backend.hydraulics import Hydraulics
 from stsi_physics.errors import ModelError
 
 __all__ = ["EDS_PATH", "ValveFaults", "SimulatedValveNodes", "EMCY_CODES"]
@@ -206,14 +207,14 @@ class _Valve:
         rising_reset = bool(word & 0x8) and not (self.control_word & 0x8)
         self.control_word = word
         if self.dsm.startswith("FAULT"):
-            if rising_reset and not self.sim.supply_is_low():
+            if rising_reset and not self.sim.hydraulics.supply_low:
                 self.dsm = "DISABLED" if self.dsm == "FAULT_DISABLED" else "HOLD"
                 self.deviation_since = None
                 self.node.emcy.reset()
             return
         mhd = word & 0x7
         if mhd == 0b111:
-            if self.sim.supply_is_low():
+            if self.sim.hydraulics.supply_low:
                 return  # interlock: stays where it is
             if self.dsm != "ACTIVE":
                 self.u_held = 0.0
@@ -318,24 +319,16 @@ class SimulatedValveNodes:
         self.rate = 1.0 / self.period
         self.faults = faults or ValveFaults()
         self.sync_timeout = float(sync_timeout)
-        self.supply_low = float(supply_low)
-        if plant is None:
-            from sim_backend.plant import Plant  # the numba kernels: loaded when a plant is
-
-            plant = Plant(params, control_period=self.period, effects=effects, seed=seed)
-        plant.step(0.0)  # compile / load the kernels before serving
-        plant.reset()
-        self.plant = plant
-        self.supply_nominal = float(getattr(plant, "supply_pressure", 21e6))
-        self.supply_pressure = self.supply_nominal
-        self.stroke = float(params.limits.get("stroke") or 0.0)
+        self.hydraulics = Hydraulics(
+            params, self.period, self.faults, supply_low, effects=effects, seed=seed, plant=plant
+        )
+        self.plant = self.hydraulics.plant
         self.cycle = -1
         self.ticks = 0
         self.syncs_ignored = 0
         self.error: BaseException | None = None
         self._lock = threading.Lock()
         self._last_sync = time.monotonic()
-        self._supply_loss_cycle: int | None = None
         self._closed = False
         self._stop = threading.Event()
         self.network = canopen.Network()
@@ -370,9 +363,6 @@ class SimulatedValveNodes:
             if v.node_id == node_id:
                 return v
         raise KeyError(node_id)
-
-    def supply_is_low(self) -> bool:
-        return self.supply_pressure < self.supply_low * self.supply_nominal
 
     # ------------------------------------------------------------------ lifecycle
     def close(self) -> None:
@@ -433,7 +423,7 @@ class SimulatedValveNodes:
             v.refresh_pdos()
         if self.cycle >= 0:
             u = sum(v.u_held for v in self.valves) / len(self.valves)
-            m = self.plant.step(u * self._supply_factor())
+            m = self.plant.step(u * self.hydraulics.flow_factor(self.cycle))
             self.ticks += 1
         else:
             m = self.plant.measure()
@@ -447,17 +437,6 @@ class SimulatedValveNodes:
     def _target(self) -> _Valve:
         node = self.faults.node
         return self.valves[0] if node is None else self.valve(node)
-
-    def _supply_factor(self) -> float:
-        f = self.faults
-        if f.supply_loss_at is None or self.cycle < f.supply_loss_at:
-            return 1.0
-        if self._supply_loss_cycle is None:
-            self._supply_loss_cycle = self.cycle
-        dt = (self.cycle - self._supply_loss_cycle) * self.period
-        self.supply_pressure = self.supply_nominal * math.exp(-dt / f.supply_decay)
-        # the valve's flow scales with the square root of the pressure drop it sees
-        return math.sqrt(max(self.supply_pressure, 0.0) / self.supply_nominal)
 
     def _measure(self, m, *, counter: int, send: bool) -> None:
         x, a, p, s = m.table_displacement, m.table_acceleration, m.load_pressure, m.spool
@@ -493,9 +472,9 @@ class SimulatedValveNodes:
                     v.fault("spool_deviation", hold=True)
             else:
                 v.deviation_since = None
-            if self.stroke and abs(x) > self.stroke:
+            if self.hydraulics.beyond_stroke(x):
                 v.fault("stroke_limit", hold=True)
-        if self.supply_is_low() and v.dsm in ("ACTIVE", "HOLD", "DISABLED"):
+        if self.hydraulics.supply_low and v.dsm in ("ACTIVE", "HOLD", "DISABLED"):
             v.fault("supply_low", hold=False)
 
     def _send_tpdos(self, v: _Valve) -> None:

@@ -57,15 +57,20 @@ from drivers.protocol import (
     FrameAccounting,
     ProtocolIds,
     Request,
-    Verdict,
-    check_frame,
     unwrap,
 )
 from drivers.stats import LinkStats
+from sim_backend.hydraulics import Hydraulics
 from stsi_physics.errors import ModelError
 from stsi_physics.parameters import SystemParameters
 
-__all__ = ["CLOCKS", "CHANNELS", "FaultInjection", "DeviceCounters", "SimulatedServoController"]
+__all__ = [
+    "CLOCKS",
+    "CHANNELS",
+    "FaultInjection",
+    "DeviceCounters",
+    "SimulatedServoController",
+]
 
 CLOCKS = ("lockstep", "realtime")
 #: sensor channels that can be made stuck or spiking, with their default spike size (SI)
@@ -276,19 +281,11 @@ class SimulatedServoController:
         self.watchdog_periods = int(watchdog_periods)
         self.lockstep_timeout = float(lockstep_timeout)
         self.heartbeat_interval = float(heartbeat_interval)
-        self.supply_low = float(supply_low)
         self.faults = faults or FaultInjection()
-        if plant is None:
-            from sim_backend.plant import Plant
-
-            plant = Plant(params, control_period=self.period, effects=effects, seed=seed)
-        # one step and back to rest before serving: the kernels' first call may compile or
-        # load from the cache (up to seconds), which must not land inside a watchdog window
-        plant.step(0.0)
-        plant.reset()
-        self.plant = plant
-        self.supply_nominal = float(getattr(plant, "supply_pressure", 21e6))
-        self.stroke = float(params.limits.get("stroke") or 0.0)
+        self.hydraulics = Hydraulics(
+            params, self.period, self.faults, supply_low, effects=effects, seed=seed, plant=plant
+        )
+        self.plant = self.hydraulics.plant
         self._acct = FrameAccounting(max_bad_run=max_bad_run)
         self._acct.stats = DeviceCounters()
         self._rng = random.Random(self.faults.seed)
@@ -299,7 +296,10 @@ class SimulatedServoController:
         self._thread: threading.Thread | None = None
         self._closed = False
         self.error: BaseException | None = None
-        # device state
+        self._power_up()
+
+    def _power_up(self) -> None:
+        """The device state after power-up: DISARMED at cycle 0, the plant's first sample."""
         self.state = DeviceState.DISARMED
         self.fault_code = FaultCode.NONE
         self.cycle = 0
@@ -309,10 +309,8 @@ class SimulatedServoController:
         self._last_valid = time.monotonic()
         self._ack_seq = 0
         self._ack_result = AckResult.OK
-        self.supply_pressure = self.supply_nominal
-        self._supply_loss_time: float | None = None
         self._stuck_value: float | None = None
-        m = plant.measure()
+        m = self.plant.measure()
         self._sample = (
             m.table_displacement,
             m.table_acceleration,
@@ -426,16 +424,8 @@ class SimulatedServoController:
             if cmd is not None and cmd != 0.0:
                 refused = True
                 st.commands_refused += 1
-        inj = self.faults
-        factor = 1.0
-        if inj.supply_loss_at is not None and self.cycle >= inj.supply_loss_at:
-            if self._supply_loss_time is None:
-                self._supply_loss_time = self.cycle * self.period
-            dt = self.cycle * self.period - self._supply_loss_time
-            self.supply_pressure = self.supply_nominal * math.exp(-dt / inj.supply_decay)
-            # the valve's flow scales with the square root of the pressure drop it sees
-            factor = math.sqrt(max(self.supply_pressure, 0.0) / self.supply_nominal)
-        m = self.plant.step(self._u_held * factor)
+        hyd = self.hydraulics
+        m = self.plant.step(self._u_held * hyd.flow_factor(self.cycle))
         self.cycle += 1
         st.ticks += 1
         x, a, p, s = m.table_displacement, m.table_acceleration, m.load_pressure, m.spool
@@ -446,19 +436,14 @@ class SimulatedServoController:
         if self.state == DeviceState.ARMED:
             if held and self._missed >= self.watchdog_periods:
                 self._fault(FaultCode.WATCHDOG, detail=min(self._missed, 0xFFFF))
-            elif self.stroke and abs(x) > self.stroke:
+            elif hyd.beyond_stroke(x):
                 self._fault(FaultCode.STROKE_LIMIT, detail=min(int(abs(x) * 1e3), 0xFFFF))
-        if self._supply_is_low() and self.state in (DeviceState.ARMED, DeviceState.DISARMED):
-            self._fault(
-                FaultCode.SUPPLY_PRESSURE, detail=min(int(self.supply_pressure / 1e5), 0xFFFF)
-            )
+        if hyd.supply_low and self.state in (DeviceState.ARMED, DeviceState.DISARMED):
+            self._fault(FaultCode.SUPPLY_PRESSURE, detail=min(int(hyd.pressure / 1e5), 0xFFFF))
         x, a, p, s = self._sensors(x, a, p, s)
         self._sample = (x, a, p, s, bool(m.saturated))
         self._flags = (refused, held)
         self._send_feedback()
-
-    def _supply_is_low(self) -> bool:
-        return self.supply_pressure < self.supply_low * self.supply_nominal
 
     def _sensors(self, x: float, a: float, p: float, s: float) -> tuple[float, ...]:
         inj = self.faults
@@ -492,21 +477,11 @@ class SimulatedServoController:
             self._count("command_drop")
             return
         acct = self._acct
-        if not frame.ok:
-            acct.corrupted()
-        elif frame.can_id not in self._controller_ids:
-            acct.foreign()
-            return
-        elif not check_frame(frame.can_id, frame.data):
-            acct.corrupted()
-        else:
-            cid, data = frame.can_id, frame.data
-            verdict = acct.counter(cid, data[6] >> 4)
-            if verdict != Verdict.REPEATED:
-                if cid == self._command_id:
-                    self._on_command(*COMMAND.unpack(data))
-                elif cid == self._control_id:
-                    self._on_control(*CONTROL.unpack(data))
+        if acct.accept(frame, self._controller_ids):
+            if frame.can_id == self._command_id:
+                self._on_command(*COMMAND.unpack(frame.data))
+            elif frame.can_id == self._control_id:
+                self._on_control(*CONTROL.unpack(frame.data))
         if acct.fault:
             acct.clear_fault()
             if self.state == DeviceState.ARMED:
@@ -536,7 +511,7 @@ class SimulatedServoController:
         result = AckResult.OK
         if request == Request.ARM:
             if state == DeviceState.DISARMED:
-                if self._supply_is_low():
+                if self.hydraulics.supply_low:
                     result = AckResult.REFUSED_INTERLOCK
                 else:
                     self.state = DeviceState.ARMED
@@ -556,7 +531,7 @@ class SimulatedServoController:
                 self._fault(FaultCode.ESTOP)
         elif request == Request.RESET:
             if state in (DeviceState.FAULT, DeviceState.ESTOP):
-                if self._supply_is_low():
+                if self.hydraulics.supply_low:
                     result = AckResult.REFUSED_INTERLOCK
                 else:
                     self.state = DeviceState.DISARMED
@@ -604,7 +579,7 @@ class SimulatedServoController:
                 int(sat),
                 int(refused),
                 int(held),
-                int(self._supply_is_low()),
+                int(self.hydraulics.supply_low),
             ),
         )
 
