@@ -86,7 +86,10 @@ __all__ = [
     "PDO_LAYOUT",
     "SYNC_OVERFLOW",
     "pdo_layout",
+    "pdo_struct",
+    "od_variable",
     "needed_objects",
+    "nodes_and_weights",
     "STATUS_STATES",
     "CONTROL_WORDS",
     "CanopenDevice",
@@ -195,7 +198,7 @@ def needed_objects(primary: bool) -> list[str]:
     return keys
 
 
-def _nodes_and_weights(url: str, nodes, split) -> tuple[list[int], list[float]]:
+def nodes_and_weights(url: str, nodes, split) -> tuple[list[int], list[float]]:
     """Valve node-IDs (distinct, 1-127) and their setpoint weights normalized to mean 1."""
     nodes = [int(n) for n in nodes]
     if not nodes or any(not 1 <= n <= 127 for n in nodes) or len(set(nodes)) != len(nodes):
@@ -318,7 +321,7 @@ class CanopenDevice(Device):
         if not (rate > 0 and math.isfinite(rate)) or not 1 <= round(1e6 / rate) <= 0xFFFFFFFF:
             raise DriverUrlError(f"{url}: rate must be a positive number of Hz")
         self.interface, self.channel = interface, channel
-        self.node_ids, self.weights = _nodes_and_weights(url, nodes, split)
+        self.node_ids, self.weights = nodes_and_weights(url, nodes, split)
         self.eds = Path(eds)
         self.clock = clock
         self.period_us = round(1e6 / rate)
@@ -409,19 +412,15 @@ class CanopenDevice(Device):
         return _ConfigError(f"{self.url}: node {node}: {what}{tail}")
 
     def _od_var(self, remote, node_id: int, key: str):
-        index, sub, meaning = OBJECTS[key]
-        od = remote.object_dictionary
         try:
-            obj = od[index]
-            if not isinstance(obj, canopen.objectdictionary.ODVariable):
-                obj = obj[sub]
+            return od_variable(remote.object_dictionary, key)
         except KeyError:
+            index, sub, meaning = OBJECTS[key]
             raise self._fail(
                 node_id,
                 f"the EDS {self.eds.name} lacks object {_fmt_obj(index, sub)} ({meaning}), "
                 "which the driver needs",
             ) from None
-        return obj
 
     def _read(self, remote, node_id: int, key: str):
         index, sub, meaning = OBJECTS[key]
@@ -1187,6 +1186,25 @@ _STRUCT_CODES = {
     canopen.objectdictionary.REAL32: "f",
 }
 _KEY_OF = {(i, s): k for k, (i, s, _) in OBJECTS.items()}
+
+
+def od_variable(od, key: str):
+    """The entry of ``OBJECTS[key]`` in an object dictionary (``canopen.import_od``).
+
+    Raises
+    ------
+    KeyError
+        If the dictionary lacks it.
+    """
+    index, sub, _ = OBJECTS[key]
+    obj = od[index]
+    return obj if isinstance(obj, canopen.objectdictionary.ODVariable) else obj[sub]
+
+
+def pdo_struct(od, keys) -> struct.Struct:
+    """The little-endian layout of a PDO mapping ``keys`` (of :data:`OBJECTS`, in order),
+    with the data types the object dictionary ``od`` gives them."""
+    return struct.Struct("<" + "".join(_STRUCT_CODES[od_variable(od, k).data_type] for k in keys))
 
 
 def _decoder(pdo_map) -> tuple[struct.Struct, tuple[str, ...]]:

@@ -55,6 +55,7 @@ __all__ = [
     "MAX_NODE",
     "ProtocolIds",
     "crc8",
+    "CRC8_TABLE",
     "frame_crc",
     "seal",
     "check_frame",
@@ -125,14 +126,15 @@ def _crc8_table(poly: int) -> tuple[int, ...]:
     return tuple(table)
 
 
-_CRC8_TABLE = _crc8_table(0x2F)
+#: CRC-8/AUTOSAR lookup table (polynomial 0x2F), for vectorized checks of whole captures
+CRC8_TABLE = _crc8_table(0x2F)
 
 
 def crc8(data: bytes | bytearray | Iterable[int], *, init: int = 0xFF) -> int:
     """CRC-8/AUTOSAR of ``data`` (poly 0x2F, init 0xFF, final XOR 0xFF; check value of
     ``b"123456789"`` is 0xDF)."""
     crc = init
-    table = _CRC8_TABLE
+    table = CRC8_TABLE
     for b in data:
         crc = table[crc ^ b]
     return crc ^ 0xFF
@@ -140,7 +142,7 @@ def crc8(data: bytes | bytearray | Iterable[int], *, init: int = 0xFF) -> int:
 
 def frame_crc(can_id: int, data: bytes | bytearray) -> int:
     """The frame CRC: CRC-8/AUTOSAR over ``can_id`` (2 bytes, big-endian) + ``data[0:7]``."""
-    table = _CRC8_TABLE
+    table = CRC8_TABLE
     crc = table[0xFF ^ ((can_id >> 8) & 0xFF)]
     crc = table[crc ^ (can_id & 0xFF)]
     for i in range(7):

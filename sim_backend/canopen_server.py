@@ -96,7 +96,8 @@ def open_sim_canopen(u: DeviceUrl, overrides: dict):
     if opts:
         raise u.error(f"unknown option(s) {', '.join(sorted(opts))}")
     kw.update(overrides)
-    channel = f"stsi-sim-canopen-{uuid.uuid4().hex[:12]}"
+    # no trailing digits: python-can's BLF and ASC writers read those as the channel number
+    channel = f"stsi-sim-canopen-{uuid.uuid4().hex[:12]}-bus"
     sim = valves_from_options(u, sim_opts, "virtual", channel, kw["nodes"])
     if "rate" not in kw:
         kw["rate"] = sim.rate

@@ -144,7 +144,9 @@ def open_sim(u: DeviceUrl, overrides: dict):
     ids = dev_kw.get("ids") or ProtocolIds()
     if node is not None:
         opts["node"] = node  # the simulator takes the same identifiers
-    channel = f"stsi-sim-{uuid.uuid4().hex[:12]}"
+    # no trailing digits: python-can's BLF and ASC writers read those as the channel
+    # number (a 16-bit field), so a logger on this channel could fail
+    channel = f"stsi-sim-{uuid.uuid4().hex[:12]}-bus"
     chosen: dict = {}
 
     def link_factory(transport: str):

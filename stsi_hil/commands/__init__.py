@@ -20,6 +20,7 @@ COMMANDS = {
     "sim": ("sim", "run the simulated servo controller on a CAN channel or serial port"),
     "run": ("run", "run a test profile on a device (operator console)"),
     "frf": ("frf", "measured FRF, coherence and indicators of a run log"),
+    "import": ("importcap", "turn a bus capture of a run (ASC, BLF, candump log) into a run log"),
     "calibrate": ("calibrate", "fit the model to measured data and look for the effect it lacks"),
     "compensate": (
         "compensate",
