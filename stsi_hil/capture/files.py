@@ -114,11 +114,10 @@ def read_capture(path: str | Path) -> Capture:
             f"{path}: unknown capture format {path.suffix or '(no suffix)'!r} "
             f"(python-can's readers: {', '.join(FORMATS)})"
         )
-    ids: list[int] = []
-    dlc: list[int] = []
-    times: list[float] = []
-    raw = bytearray()
-    n = 0
+    chunks: list[tuple] = []
+    msgs: list = []
+    done = 0  # frames converted
+    first: float | None = None
     try:
         with can.LogReader(path) as reader:
             if isinstance(reader, can.BLFReader) and reader.file_size > path.stat().st_size:
@@ -127,58 +126,85 @@ def read_capture(path: str | Path) -> Capture:
                     f"the file has {path.stat().st_size}"
                 )
             for msg in reader:
-                data = bytes(msg.data)
-                if not msg.is_error_frame and not msg.is_remote_frame and msg.dlc != len(data):
-                    raise CaptureError(
-                        f"{_where(path, n, times, msg)}: damaged {fmt} file: DLC {msg.dlc} but "
-                        f"{len(data)} data bytes"
-                    )
-                if msg.is_error_frame:
-                    ids.append(ERROR_FRAME)
-                elif msg.is_remote_frame:
-                    ids.append(REMOTE_FRAME)
-                else:
-                    ids.append(msg.arbitration_id | (EXTENDED_FLAG if msg.is_extended_id else 0))
-                dlc.append(len(data))
-                raw += data[:8].ljust(8, b"\0")
-                times.append(float(msg.timestamp))
-                n += 1
+                msgs.append(msg)
+                if len(msgs) == _CHUNK:  # arrays as it goes: few message objects alive
+                    first = msgs[0].timestamp if first is None else first
+                    chunks.append(_arrays(path, fmt, msgs, done, first))
+                    done += len(msgs)
+                    msgs = []
     except CaptureError:
         raise
     except Exception as err:  # the readers raise ValueError, struct.error, zlib.error, ...
-        last = f" (the last good one at t = {times[-1] - times[0]:.6f} s)" if times else ""
+        n = done + len(msgs)
+        last = msgs[-1] if msgs else None
+        when = ""
+        if last is not None or first is not None:
+            t_last = last.timestamp if last is not None else chunks[-1][4][-1]
+            t0 = first if first is not None else msgs[0].timestamp
+            when = f" (the last good one at t = {t_last - t0:.6f} s)"
         raise CaptureError(
-            f"{path}: damaged {fmt} file at frame {n}{last}: {type(err).__name__}: {err}"
+            f"{path}: damaged {fmt} file at frame {n}{when}: {type(err).__name__}: {err}"
         ) from None
-    _check_text_end(path, fmt, n, times)
-    t = np.array(times, dtype=float)
-    order = np.argsort(t, kind="stable")
-    return Capture(
-        path,
-        fmt,
-        np.array(ids, dtype=np.int64)[order],
-        np.array(dlc, dtype=np.int16)[order],
-        np.frombuffer(bytes(raw), dtype=np.uint8).reshape(n, 8)[order],
-        t[order],
-        order,
+    if msgs:
+        first = msgs[0].timestamp if first is None else first
+        chunks.append(_arrays(path, fmt, msgs, done, first))
+    ids, lens, data, t = (
+        (np.concatenate([c[k] for c in chunks]) for k in (0, 1, 2, 4))
+        if chunks
+        else (np.zeros(0, np.int64), np.zeros(0, np.int16), np.zeros((0, 8), np.uint8), np.zeros(0))
     )
+    order = np.argsort(t, kind="stable")
+    cap = Capture(path, fmt, ids[order], lens[order], data[order], t[order], order)
+    _check_text_end(path, fmt, len(cap), cap.time)
+    return cap
 
 
-def _where(path: Path, n: int, times: list[float], msg) -> str:
-    t = float(msg.timestamp) - (times[0] if times else float(msg.timestamp))
-    return f"{path}: frame {n} (t = {t:.6f} s, id 0x{msg.arbitration_id:03X})"
+#: messages converted to arrays at a time
+_CHUNK = 1 << 16
 
 
-def _check_text_end(path: Path, fmt: str, n: int, times: list[float]) -> None:
+def _arrays(path: Path, fmt: str, msgs: list, offset: int, t0: float) -> tuple:
+    """Messages as arrays ``(ids, lengths, data, dlc, times)``; a frame whose DLC is not
+    its number of data bytes (a cut line) is a damaged file."""
+    n = len(msgs)
+    datas = [m.data for m in msgs]
+    lens = np.fromiter(map(len, datas), dtype=np.int64, count=n)
+    dlc = np.fromiter((m.dlc for m in msgs), dtype=np.int64, count=n)
+    error = np.fromiter((m.is_error_frame for m in msgs), dtype=bool, count=n)
+    remote = np.fromiter((m.is_remote_frame for m in msgs), dtype=bool, count=n)
+    t = np.fromiter((m.timestamp for m in msgs), dtype=float, count=n)
+    bad = np.nonzero((dlc != lens) & ~error & ~remote)[0]
+    if bad.size:
+        i = int(bad[0])
+        raise CaptureError(
+            f"{path}: frame {offset + i} (t = {t[i] - t0:.6f} s, id "
+            f"0x{msgs[i].arbitration_id:03X}): damaged {fmt} file: DLC {dlc[i]} but {lens[i]} "
+            "data bytes"
+        )
+    ids = np.fromiter((m.arbitration_id for m in msgs), dtype=np.int64, count=n)
+    ext = np.fromiter((m.is_extended_id for m in msgs), dtype=bool, count=n)
+    ids = np.where(ext, ids | EXTENDED_FLAG, ids)
+    ids[remote] = REMOTE_FRAME
+    ids[error] = ERROR_FRAME
+    # payloads zero-padded to 8 bytes (longer CAN FD ones cut: no protocol frame is)
+    flat = np.frombuffer(b"".join(datas), dtype=np.uint8)
+    start = np.cumsum(lens) - lens
+    row = np.repeat(np.arange(n), lens)
+    col = np.arange(flat.size) - np.repeat(start, lens)
+    keep = col < 8
+    data = np.zeros((n, 8), dtype=np.uint8)
+    data[row[keep], col[keep]] = flat[keep]
+    return ids, lens.astype(np.int16), data, dlc, t
+
+
+def _check_text_end(path: Path, fmt: str, n: int, times: np.ndarray) -> None:
     """A text capture ends with a whole line; an ASC file with its ``End TriggerBlock``."""
     if path.suffix.lower() == ".blf" or path.stat().st_size == 0:
         return
     with open(path, "rb") as fh:
         fh.seek(max(0, path.stat().st_size - 256))
         tail = fh.read()
-    after = (
-        f"after frame {n - 1} at t = {times[-1] - times[0]:.6f} s" if times else "before any frame"
-    )
+    after = f"after frame {n - 1} at t = {times[-1] - times[0]:.6f} s" if n else "before any frame"
     if not tail.endswith(b"\n"):
         raise CaptureError(f"{path}: truncated {fmt} file: its last line is cut ({after})")
     lines = [ln.strip() for ln in tail.splitlines() if ln.strip()]

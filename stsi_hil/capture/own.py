@@ -168,9 +168,9 @@ def _own_stretch(cap: Capture, fr: dict, dec: dict, cycles: dict, run: int | Non
         u = dec["COMMAND"]["valve_command"][sel]
         sel = sel[loop_commands(cmd_cycle[sel], u, retransmissions=repeats)]
         h = newest_of_cycle(
-            cycles["FEEDBACK_HYDRAULIC"],
+            dec["FEEDBACK_HYDRAULIC"]["cycle"],
             fr["FEEDBACK_HYDRAULIC"],
-            cmd_cycle[sel],
+            cmd_cycle[sel] & 0xFF,
             cmd_idx[sel],
             len(cap),
         )
@@ -188,8 +188,9 @@ def _own_rows(cap: Capture, ids: ProtocolIds, fr: dict, dec: dict, cycles: dict,
     """The rows: each loop command with the newest feedback of its cycle before it."""
     c, at = cycles["COMMAND"][rows], fr["COMMAND"][rows]
     n_all = len(cap)
-    m = newest_of_cycle(cycles["FEEDBACK_MOTION"], fr["FEEDBACK_MOTION"], c, at, n_all)
-    h = newest_of_cycle(cycles["FEEDBACK_HYDRAULIC"], fr["FEEDBACK_HYDRAULIC"], c, at, n_all)
+    mot, hyd = dec["FEEDBACK_MOTION"], dec["FEEDBACK_HYDRAULIC"]
+    m = newest_of_cycle(mot["cycle"], fr["FEEDBACK_MOTION"], c & 0xFF, at, n_all)
+    h = newest_of_cycle(hyd["cycle"], fr["FEEDBACK_HYDRAULIC"], c & 0xFF, at, n_all)
     missing = np.nonzero((m < 0) | (h < 0))[0]
     if missing.size:
         i = int(missing[0])
@@ -197,9 +198,9 @@ def _own_rows(cap: Capture, ids: ProtocolIds, fr: dict, dec: dict, cycles: dict,
             f"{cap.where(int(at[i]))}: the command answers cycle {int(c[i])}, whose feedback "
             "the capture does not hold"
         )
-    hb, mot, hyd = dec["HEARTBEAT"], dec["FEEDBACK_MOTION"], dec["FEEDBACK_HYDRAULIC"]
+    hb = dec["HEARTBEAT"]
     sig = COMMAND.signals["valve_command"]
-    return BusRun(
+    bus = BusRun(
         protocol="stsi",
         description=f"own protocol node {ids.node}",
         period=float(np.median(hb["period"])) if hb["period"].size else 0.0,
@@ -216,27 +217,50 @@ def _own_rows(cap: Capture, ids: ProtocolIds, fr: dict, dec: dict, cycles: dict,
         device_state=hyd["state"][h],
         frame=at,
     )
+    if bus.lockstep is False:  # a lockstep driver takes its numbers from the device
+        _numbering(bus, cycles["FEEDBACK_HYDRAULIC"][h])
+    return bus
+
+
+def _numbering(bus: BusRun, device_cycle: np.ndarray) -> None:
+    """Real time: an event where the controller's cycle numbers leave the device's own
+    count (from its heartbeats, every 100 ms) by half the 8-bit window or more: the device
+    discards those commands as out of sequence (the driver projects the cycle from the
+    elapsed time, and a device that stalled with the host breaks that projection)."""
+    off = np.nonzero(np.abs(bus.cycle - device_cycle) >= 128)[0]
+    if off.size:
+        k = int(off[0])
+        bus.events.append(
+            (
+                k,
+                "warning",
+                f"the controller numbers the device's cycle {int(device_cycle[k])} as "
+                f"{int(bus.cycle[k])} ({int(bus.cycle[k] - device_cycle[k]):+d}): the device "
+                "takes such commands for another cycle and holds its previous one",
+            )
+        )
 
 
 def _own_cycles(fr: dict, dec: dict) -> dict[str, np.ndarray]:
-    """The full cycle of every command, heartbeat, fault and feedback frame, numbered as
-    the controller numbered them: the 16-bit cycles unwrapped in frame order, each
-    feedback's 8-bit one taken nearest the newest command before it (the first command,
-    before there is one): the feedback a command answers carries its number."""
-    names16 = ("COMMAND", "HEARTBEAT", "FAULT")
+    """Full cycle numbers: the commands' as the controller numbered them (their 16-bit
+    cycles unwrapped), the heartbeats', fault reports' and feedback frames' as the device
+    counts (16-bit cycles unwrapped; each feedback's 8-bit one nearest the newest of
+    them). A command answers the newest feedback whose low 8 bits it carries, whatever
+    the high bits: the controller reconstructs those itself (docs/protocol.md, "Cycle")."""
+    out = {"COMMAND": unwrap_counters(dec["COMMAND"]["cycle"], 16)}
+    names16 = ("HEARTBEAT", "FAULT")
     idx16 = np.concatenate([fr[n] for n in names16])
-    c16 = np.concatenate([dec[n]["cycle"] for n in names16])
     order = np.argsort(idx16, kind="stable")
     full = np.empty(idx16.size, dtype=np.int64)
-    full[order] = unwrap_counters(c16[order], 16)
-    out, k = {}, 0
-    for n in names16:
-        out[n] = full[k : k + fr[n].size]
-        k += fr[n].size
+    full[order] = unwrap_counters(np.concatenate([dec[n]["cycle"] for n in names16])[order], 16)
+    out["HEARTBEAT"], out["FAULT"] = full[: fr["HEARTBEAT"].size], full[fr["HEARTBEAT"].size :]
     for n in ("FEEDBACK_MOTION", "FEEDBACK_HYDRAULIC"):
-        pos = np.maximum(latest_before(fr["COMMAND"], fr[n]), 0)
-        ref = out["COMMAND"][pos] if fr["COMMAND"].size else np.zeros(fr[n].size, np.int64)
-        out[n] = ref + (dec[n]["cycle"] - ref + 128) % 256 - 128
+        c8 = dec[n]["cycle"]
+        if not full.size:
+            out[n] = c8.astype(np.int64)
+            continue
+        ref = full[order][np.maximum(latest_before(idx16[order], fr[n]), 0)]
+        out[n] = ref + (c8 - ref + 128) % 256 - 128
     return out
 
 

@@ -59,49 +59,61 @@ def _pid(params: SystemParameters, gains, period: float) -> PID:
     )
 
 
-def _replay(pid: PID, bus: BusRun, j: int, ref, rd, rdd) -> tuple[int, bool]:
+def _replay(pid: PID, rows: dict, j: int, profile: tuple) -> tuple[int, bool]:
     """Run the controller's law over the rows from ``j`` with the profile starting there:
     how many rows the wire's commands follow it (to one increment), and whether the
-    last of them is where the device left ARMED (the controller trips there)."""
-    x, raw, state = bus.table_displacement, bus.command_raw, bus.device_state
-    step = bus.command_step
-    lo, hi = bus.raw_range
-    x0 = float(x[j])
-    n = ref.size
-    armed = int(DeviceState.ARMED)
-    for k in range(j, x.size):
+    last of them is where the device left ARMED (the controller trips there).
+
+    ``rows``: the run's rows as lists (``x``, ``raw``, ``armed``, ``step``, ``lo``,
+    ``hi``); ``profile``: the reference, its velocity and acceleration as lists."""
+    x, raw, armed = rows["x"], rows["raw"], rows["armed"]
+    step, lo, hi = rows["step"], rows["lo"], rows["hi"]
+    ref, rd, rdd = profile
+    x0 = x[j]
+    n, last = len(ref), ref[-1]
+    update = pid.update
+    for k in range(j, len(x)):
         i = k - j
         if i < n:
-            u = pid.update(x0 + ref[i], float(x[k]), rd[i], rdd[i])
+            u = update(x0 + ref[i], x[k], rd[i], rdd[i])
         else:
-            u = pid.update(x0 + ref[-1], float(x[k]), 0.0, 0.0)
+            u = update(x0 + last, x[k], 0.0, 0.0)
         # the driver saturates u to ±1, the wire to its range
-        want = round(max(-1.0, min(1.0, u)) / step)
-        if abs(min(max(want, lo), hi) - int(raw[k])) > 1:
+        want = round((1.0 if u > 1.0 else -1.0 if u < -1.0 else u) / step)
+        want = lo if want < lo else hi if want > hi else want
+        if abs(want - raw[k]) > 1:
             return k - j, False
-        if state[k] != armed:
+        if not armed[k]:
             return k - j + 1, True
-    return x.size - j, False
+    return len(x) - j, False
 
 
-def _find_start(bus: BusRun, pid: PID, ref, rd, rdd, where: str) -> tuple[int, int, bool]:
+def _find_start(bus: BusRun, pid: PID, profile: tuple, where: str) -> tuple[int, int, bool]:
     """The first row of the profile: row 0 for a run armed and started at once; after a
     hold (the operator console) the first row from which the commands follow the profile
     to the end, or to a device fault; else the longest such stretch."""
-    x, raw = bus.table_displacement, bus.command_raw
-    x_hold = float(x[0])
+    rows = {
+        "x": bus.table_displacement.tolist(),
+        "raw": bus.command_raw.tolist(),
+        "armed": (bus.device_state == int(DeviceState.ARMED)).tolist(),
+        "step": bus.command_step,
+        "lo": bus.raw_range[0],
+        "hi": bus.raw_range[1],
+    }
+    profile = tuple(np.asarray(a).tolist() for a in profile)
+    x, raw, n = rows["x"], rows["raw"], len(rows["x"])
     best = (0, 0, False)
-    for j in range(x.size):
-        got, tripped = _replay(copy.copy(pid), bus, j, ref, rd, rdd)
-        if got == x.size - j or tripped:
+    for j in range(n):
+        got, tripped = _replay(copy.copy(pid), rows, j, profile)
+        if got == n - j or tripped:
             return j, got, tripped
         if got > best[1]:
             best = (j, got, tripped)
         # the hypothesis "still holding at row j": the law with the reference held
-        u = pid.update(x_hold, float(x[j]))
-        if abs(round(u / bus.command_step) - int(raw[j])) > 1:
+        u = pid.update(x[0], x[j])
+        if abs(round(u / bus.command_step) - raw[j]) > 1:
             break  # row j answers neither a hold nor the profile from j: no later start
-    if best[1] >= min(_MIN_MATCH, x.size - best[0]):
+    if best[1] >= min(_MIN_MATCH, n - best[0]):
         return best
     raise CaptureError(
         f"{where}: the commands do not follow this test profile with these gains from any "
@@ -150,7 +162,7 @@ def rebuild(
         rdd = np.gradient(rd, T)
         pid = _pid(params, gains, T)
         pid.reset(float(x[0]))
-        start, followed, tripped = _find_start(bus, pid, r, rd, rdd, where)
+        start, followed, tripped = _find_start(bus, pid, (r, rd, rdd), where)
         reference = np.empty(n)
         reference[:start] = x[0]  # held position armed until the start
         k = np.arange(followed)
