@@ -37,9 +37,11 @@ from stsi_hil.testprofile import load_test_profile
 from stsi_physics.profiles import load_system
 
 TABLE, SPECIMEN = "nbut", "nbut-sdof"
+#: the simulated devices' watchdogs wide: on a machine shared with other work the loop
+#: may stall for seconds, and the import, not the loop, is measured here
 URLS = {
-    "own protocol": f"sim:{TABLE}?specimen={SPECIMEN}",
-    "CANopen": f"sim-canopen:{TABLE}?specimen={SPECIMEN}",
+    "own protocol": f"sim:{TABLE}?specimen={SPECIMEN}&lockstep_timeout=60",
+    "CANopen": f"sim-canopen:{TABLE}?specimen={SPECIMEN}&sync_timeout=60",
 }
 FORMATS = ("blf", "asc", "log")
 #: the wire's command increment of each protocol (the simulated valve's 100 % = 16384)

@@ -91,7 +91,7 @@ def record(
                 result = c.run(gated=True)
                 starter.join()
         finally:
-            _drain(bus)
+            drain(bus)
             notifier.stop()  # stops (closes) the writers too
             bus.shutdown()
     return Recorded(result, folder / "run.h5", captures, profile, url)
@@ -104,7 +104,7 @@ def _operator(c: Controller, hold: float) -> None:
     c.request_start()
 
 
-def _drain(bus, timeout: float = 10.0) -> None:
+def drain(bus, timeout: float = 10.0) -> None:
     """Wait until the logger's bus has handed every frame on (its queue is empty)."""
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline and not bus.queue.empty():

@@ -9,13 +9,19 @@ cantools with the project's DBC for the signal decoding."""
 from __future__ import annotations
 
 import json
+import uuid
 
+import can
 import cantools
 import numpy as np
 import pytest
-from capturetools import RANDOM, SPECIMEN, TABLE, record
+from capturetools import RANDOM, SPECIMEN, TABLE, drain, record
 
-from drivers.protocol import DBC_PATH, LAYOUTS
+from drivers import open_device
+from drivers.can_driver import CanLink
+from drivers.protocol import DBC_PATH, LAYOUTS, ProtocolIds
+from sim_backend.canopen_node import EDS_PATH, SimulatedValveNodes
+from sim_backend.device import SimulatedServoController
 from stsi_hil.capture import CaptureError, bus_setup, import_capture, read_capture
 from stsi_hil.capture.frames import signal_values
 from stsi_hil.measure import run_frf
@@ -26,8 +32,10 @@ from stsi_physics.profiles import load_system
 
 from clisupport import run_cli
 
-OWN = f"sim:{TABLE}?specimen={SPECIMEN}"
-CANOPEN = f"sim-canopen:{TABLE}?specimen={SPECIMEN}"
+# the lockstep watchdogs wide: a machine busy with other tests may stall the loop for
+# seconds (the import, not the loop's timing, is under test)
+OWN = f"sim:{TABLE}?specimen={SPECIMEN}&lockstep_timeout=60"
+CANOPEN = f"sim-canopen:{TABLE}?specimen={SPECIMEN}&sync_timeout=60"
 FORMATS = ("asc", "blf", "log")
 #: the wire's command increment: own protocol 1e-6, the simulated valve 1/16384
 STEP = {"own": 1e-6, "canopen": 1 / 16384}
@@ -396,3 +404,63 @@ def test_an_existing_run_log_is_never_overwritten(recorded, tmp_path):
 def test_the_wrong_profile_is_refused_on_the_command_line(recorded, tmp_path):
     proc, out = _cli_import(recorded["own"].captures["log"], tmp_path, "--test", "nbut-sine-7hz")
     _refused(proc, out, "run.log: frame", "id 0x682")
+
+
+def test_one_capture_of_a_shared_bus_imports_either_protocol(tmp_path):
+    # an own-protocol device (node 2) and a CANopen valve (node 32) on one bus, each in a
+    # P loop of its own; the capture holds both, and each imports to what its driver
+    # delivered (referee: the drivers' own Feedback objects); no test profile: the P
+    # loop's reference is recovered from the commands
+    ch = f"mixed-{uuid.uuid4().hex[:8]}-bus"
+    p = load_system(TABLE, SPECIMEN)
+    gain = p.CF * p.Gp / p.volts_per_full_opening
+    ids = ProtocolIds(2)
+    own = SimulatedServoController(
+        CanLink("virtual", ch, receive=ids.controller), p, ids=ids
+    ).start()
+    valves = SimulatedValveNodes("virtual", ch, p, nodes=[32])
+    logger_bus = can.Bus(interface="virtual", channel=ch)
+    path = tmp_path / "bus.blf"
+    notifier = can.Notifier(logger_bus, [can.Logger(str(path))])
+    co_url = f"canopen:virtual:{ch}?node=32&eds={EDS_PATH}&clock=lockstep"
+    loops = {"own": [], "canopen": []}
+    try:
+        with (
+            open_device(f"can:virtual:{ch}?node=2") as a,
+            open_device(co_url) as b,
+        ):
+            a.arm()
+            b.arm()
+            fa, fb = a.recv_feedback(), b.recv_feedback()
+            for k in range(400):
+                r = 0.003 * np.sin(k * 0.02)
+                ua = gain * (r - fa.table_displacement)
+                ub = gain * (r - fb.table_displacement)
+                loops["own"].append((fa, ua, r))
+                loops["canopen"].append((fb, ub, r))
+                a.send_command(fa.cycle, ua)
+                b.send_command(fb.cycle, ub)
+                fa, fb = a.recv_feedback(fa.cycle + 1), b.recv_feedback(fb.cycle + 1)
+    finally:
+        drain(logger_bus)
+        notifier.stop()
+        logger_bus.shutdown()
+        valves.close()
+        own.close()
+    cap = read_capture(path)
+    for name, url, step in (
+        ("own", f"can:virtual:{ch}?node=2", STEP["own"]),
+        ("canopen", co_url, STEP["canopen"]),
+    ):
+        out = tmp_path / f"{name}.h5"
+        summary = import_capture(cap, out, p, None, bus_setup(url, cap))
+        imp = read_run(out)
+        fbs = loops[name]
+        assert len(imp) == len(fbs), (name, summary)
+        x = np.array([f.table_displacement for f, _, _ in fbs])
+        np.testing.assert_array_equal(imp.channels["table_displacement"], x)
+        u = np.clip([v for _, v, _ in fbs], -1, 1)
+        assert np.max(np.abs(imp.channels["command"] - u)) <= 0.5 * step * (1 + 1e-9), name
+        r = np.array([v for _, _, v in fbs])
+        tol = 0.5 * step / gain * (1 + 1e-6)
+        assert np.max(np.abs(imp.channels["reference"] - r)) <= tol, name

@@ -32,17 +32,11 @@ from stsi_hil.capture.setup import BusSetup
 
 __all__ = ["canopen_run"]
 
-
-_NMT_STOPPED = 4
-
-
+_NMT_STOPPED = 4  # the NMT state byte of a node's heartbeat: STOPPED
+#: struct codes of the mapped data types -> numpy's
 _NUMPY_OF = {"b": "i1", "h": "i2", "i": "i4", "B": "u1", "H": "u2", "I": "u4", "f": "f4"}
-
-
 #: expedited SDO: download request (client) and upload response (server) command bytes
 _SDO_DOWNLOAD = (0x2F, 0x2B, 0x27, 0x23, 0x22)
-
-
 _SDO_UPLOAD_ANSWER = (0x4F, 0x4B, 0x47, 0x43, 0x42)
 
 

@@ -15,7 +15,6 @@ from stsi_hil.errors import InputDataError
 
 __all__ = ["FORMATS", "ERROR_FRAME", "REMOTE_FRAME", "CaptureError", "Capture", "read_capture"]
 
-
 #: capture files python-can reads: suffix -> format
 FORMATS = {
     ".asc": "Vector ASC",
@@ -24,11 +23,8 @@ FORMATS = {
     ".trc": "PCAN trace",
     ".csv": "python-can CSV",
 }
-
-
+#: identifiers the capture gives error frames and remote frames (never a protocol frame)
 ERROR_FRAME = -1
-
-
 REMOTE_FRAME = -2
 
 

@@ -18,7 +18,6 @@ from stsi_physics.parameters import SystemParameters
 
 __all__ = ["Rebuilt", "rebuild"]
 
-
 #: rows a replayed start must follow the profile for before it is taken (or the run's end)
 _MIN_MATCH = 1000
 

@@ -55,8 +55,6 @@ class BusSetup:
 
 
 _OWN_SCHEMES = ("can", "serial", "sim")
-
-
 _CANOPEN_SCHEMES = ("canopen", "sim-canopen")
 
 
