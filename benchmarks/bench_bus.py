@@ -215,7 +215,7 @@ def lockstep(n: int, *, plant=None, transport: str = "can", keep_frames: bool = 
         from drivers.protocol import COMMAND
 
         frames += [
-            (COMMAND.frame_id, COMMAND.pack((c & 0xFFFF, u), i & 15))
+            (COMMAND.frame_id, COMMAND.pack((c & 0xFFFF, u, 0), i & 15))
             for i, (c, u) in enumerate(sent)
         ]
     return n / total, rtt, frames

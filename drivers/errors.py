@@ -9,7 +9,8 @@ status 2)::
      │                                                     cannot open / no device answers
      ├── DriverTimeoutError(DriverError, TimeoutError)     an answer did not come in time
      ├── DriverStateError(DriverError, RuntimeError)       wrong state: closed, refused
-     │    └── DriverFaultError(DriverStateError)           a fault is latched (device or link)
+     │    ├── DriverFaultError(DriverStateError)           a fault is latched (device or link)
+     │    └── DriverOwnedError(DriverStateError)           another controller owns the device
      ├── DriverValueError(DriverError, ValueError)         a command value is not finite
      └── ProtocolError(DriverError, ValueError)            a frame cannot be encoded/decoded
 
@@ -25,6 +26,7 @@ __all__ = [
     "DriverTimeoutError",
     "DriverStateError",
     "DriverFaultError",
+    "DriverOwnedError",
     "DriverValueError",
     "ProtocolError",
 ]
@@ -52,6 +54,11 @@ class DriverStateError(DriverError, RuntimeError):
 
 class DriverFaultError(DriverStateError):
     """A fault is latched (reported by the device, or detected on the link)."""
+
+
+class DriverOwnedError(DriverStateError):
+    """Another controller owns the device (it armed it first): this one may not arm,
+    disarm or command it."""
 
 
 class DriverValueError(DriverError, ValueError):

@@ -48,6 +48,10 @@ __all__ = [
     "FEEDBACK_MOTION",
     "FEEDBACK_HYDRAULIC",
     "HEARTBEAT",
+    "OWNER",
+    "SESSION_MASK",
+    "control_owner",
+    "command_session",
     "CONTROLLER_IDS",
     "DEVICE_IDS",
     "ID_WINDOW",
@@ -111,6 +115,7 @@ class AckResult(enum.IntEnum):
     REFUSED_STATE = 1
     REFUSED_INTERLOCK = 2
     UNKNOWN_REQUEST = 3
+    REFUSED_OWNED = 4  #: another controller owns the device (docs/protocol.md, "Ownership")
 
 
 # ---------------------------------------------------------------------------- CRC-8
@@ -161,6 +166,16 @@ def seal(can_id: int, word: int, counter: int) -> bytes:
     data = bytearray(word.to_bytes(8, "little"))
     data[7] = frame_crc(can_id, data)
     return bytes(data)
+
+
+def control_owner(data: bytes | bytearray) -> int:
+    """The owner id of a CONTROL frame (bits 16-31), without decoding the rest."""
+    return data[2] | data[3] << 8
+
+
+def command_session(data: bytes | bytearray) -> int:
+    """The session tag of a COMMAND frame (bits 40-51), without decoding the rest."""
+    return data[5] | (data[6] & 0x0F) << 8
 
 
 def check_frame(can_id: int, data: bytes | bytearray) -> bool:
@@ -372,6 +387,9 @@ COMMAND = LAYOUTS["COMMAND"]
 FEEDBACK_MOTION = LAYOUTS["FEEDBACK_MOTION"]
 FEEDBACK_HYDRAULIC = LAYOUTS["FEEDBACK_HYDRAULIC"]
 HEARTBEAT = LAYOUTS["HEARTBEAT"]
+OWNER = LAYOUTS["OWNER"]
+#: the COMMAND's session tag: the low bits of the accepted ARM's nonce
+SESSION_MASK = COMMAND.signals["session"].mask
 #: identifiers sent by each side (node 1, the DBC's)
 CONTROLLER_IDS = frozenset(m.frame_id for m in LAYOUTS.values() if m.sender == "CONTROLLER")
 DEVICE_IDS = frozenset(m.frame_id for m in LAYOUTS.values() if m.sender == "DEVICE")
@@ -384,7 +402,7 @@ DEVICE_IDS = frozenset(m.frame_id for m in LAYOUTS.values() if m.sender == "DEVI
 #: (NMT 0x000, SYNC 0x080, EMCY 0x081-0x0FF, TIME 0x100, PDOs 0x180-0x57F, SDO 0x580-0x67F,
 #: heartbeat 0x700-0x77F, LSS 0x7E4/0x7E5) falls inside it (docs/protocol.md, "Identifiers").
 ID_WINDOW = (0x680, 0x6DF)
-#: identifiers per node: the six messages and two spare
+#: identifiers per node: the seven messages and one spare
 NODE_STRIDE = 8
 MAX_NODE = (ID_WINDOW[1] - ID_WINDOW[0] + 1) // NODE_STRIDE
 

@@ -12,6 +12,10 @@ Ports: anything pyserial opens (``/dev/ttyUSB0``, ``COM3``, ``socket://127.0.0.1
 publishes the slave's path (:attr:`SerialLink.pty_path`) for the other side to open —
 a null-modem cable in software, used by ``stsi sim --bus serial:pty``.
 
+A port is opened with an exclusive lock (pyserial's ``exclusive=True``: POSIX ``flock``):
+a second program that opens it is told the port is in use, instead of two readers
+splitting one device's frames between them (docs/protocol.md, "Ownership").
+
 Writes never block: on a port with a file descriptor (POSIX) the link writes without
 blocking and keeps at most the unwritten rest of one frame; further frames are dropped
 (counted) until the port drains, so a peer that stops reading cannot stall the loop.
@@ -20,6 +24,7 @@ blocking and keeps at most the unwritten rest of one frame; further frames are d
 from __future__ import annotations
 
 import collections
+import errno
 import os
 import select
 import time
@@ -59,7 +64,8 @@ class SerialLink(FrameLink):
         Use this already open file descriptor instead of opening ``port`` (the link
         owns and closes it).
     **serial_options
-        Passed to ``serial.serial_for_url`` (``parity``, ``stopbits``, ...).
+        Passed to ``serial.serial_for_url`` (``parity``, ``stopbits``, ...);
+        ``exclusive`` defaults to True.
     """
 
     def __init__(
@@ -96,6 +102,7 @@ class SerialLink(FrameLink):
             else:
                 import serial
 
+                serial_options.setdefault("exclusive", True)
                 try:
                     self._serial = serial.serial_for_url(
                         port,
@@ -105,6 +112,11 @@ class SerialLink(FrameLink):
                         **serial_options,
                     )
                 except (serial.SerialException, ValueError, OSError) as err:
+                    if getattr(err, "errno", None) in (errno.EAGAIN, errno.EWOULDBLOCK):
+                        raise DriverConnectionError(
+                            f"{self.name}: port {port} is in use: another program (another "
+                            "controller?) has it open and locked; stop it first"
+                        ) from err
                     raise DriverConnectionError(f"{self.name}: cannot open: {err}") from err
                 try:
                     self._fd = self._serial.fileno()

@@ -7,6 +7,12 @@ for any :class:`~drivers.link.FrameLink`.
 The identifiers are node-based (:class:`~drivers.protocol.ProtocolIds`): node ``n`` uses
 the DBC's identifiers plus ``8·(n − 1)``, all inside a window the CANopen predefined
 connection set leaves free, so the device can share a bus with CANopen nodes.
+
+One owner per device (docs/protocol.md, "Ownership"): every request carries this
+controller's owner id, an ARM also a fresh nonce; the device answers with an OWNER frame
+naming the owner it accepted, and tags nothing but that session's commands as its own. A
+second controller's ARM is refused (:class:`~drivers.errors.DriverOwnedError`, naming the
+owner and since when).
 """
 
 from __future__ import annotations
@@ -18,11 +24,13 @@ import os
 import threading
 import time
 from dataclasses import dataclass
+from datetime import UTC, datetime
 
 from drivers.device import Device, DeviceState, FaultReport, Feedback
 from drivers.errors import (
     DriverConnectionError,
     DriverError,
+    DriverOwnedError,
     DriverStateError,
     DriverTimeoutError,
 )
@@ -34,6 +42,8 @@ from drivers.protocol import (
     FEEDBACK_HYDRAULIC,
     FEEDBACK_MOTION,
     HEARTBEAT,
+    OWNER,
+    SESSION_MASK,
     AckResult,
     FaultCode,
     FrameAccounting,
@@ -43,7 +53,7 @@ from drivers.protocol import (
 )
 from drivers.stats import DeviceStats
 
-__all__ = ["Heartbeat", "StsiDevice", "LinkDevice"]
+__all__ = ["Heartbeat", "Ownership", "StsiDevice", "LinkDevice", "new_owner_id"]
 
 _VALVE_LIMIT = COMMAND.signals["valve_command"].maximum
 _DISPLACEMENT_RESOLUTION = FEEDBACK_MOTION.signals["table_displacement"].scale
@@ -86,6 +96,50 @@ class Heartbeat:
     received: float
 
 
+@dataclass(frozen=True, slots=True)
+class Ownership:
+    """The last OWNER frame of the device: who armed it.
+
+    Attributes
+    ----------
+    owner : int
+        Owner id of the controller whose ARM the device accepted (0 = not owned).
+    nonce : int
+        Nonce of that ARM.
+    owned_for : int
+        s since that ARM (saturates at 4095).
+    foreign : int
+        Commands of other controllers the device discarded since (saturates at 255).
+    received : float
+        Host monotonic time of reception (s).
+    wall : float
+        Host wall-clock time of reception (s since the epoch), for "since when".
+    """
+
+    owner: int
+    nonce: int
+    owned_for: int
+    foreign: int
+    received: float
+    wall: float
+
+    def since(self) -> str:
+        """When the owner armed, as UTC wall-clock time (to the owned_for's second)."""
+        t = datetime.fromtimestamp(self.wall - self.owned_for, UTC)
+        more = "more than " if self.owned_for >= 4095 else ""
+        return f"{t:%Y-%m-%d %H:%M:%S} UTC ({more}{self.owned_for} s ago)"
+
+
+def new_owner_id() -> int:
+    """A random owner id, 1 to 65535: one per driver instance, so that two controllers
+    (two processes, or two devices in one) never share one by chance of configuration."""
+    return int.from_bytes(os.urandom(2), "little") or 1
+
+
+def _nonce() -> int:
+    return int.from_bytes(os.urandom(2), "little") or 1
+
+
 def _fmt_s(seconds: float) -> str:
     return f"{seconds:g} s"
 
@@ -100,12 +154,22 @@ class StsiDevice(Device):
         The device URL (for messages and ``repr``).
     ids : ProtocolIds, optional
         The device's identifiers (default node 1, the DBC's).
+    owner : int, optional
+        This controller's owner id, 1 to 65535 (default :func:`new_owner_id`).
     **options
         The timeouts, ``max_bad_run`` and ``monitor`` of :class:`~drivers.device.Device`.
     """
 
-    def __init__(self, url: str, *, ids: ProtocolIds | None = None, **options):
+    def __init__(
+        self, url: str, *, ids: ProtocolIds | None = None, owner: int | None = None, **options
+    ):
         super().__init__(url, **options)
+        if owner is None:
+            owner = new_owner_id()
+        if isinstance(owner, bool) or not isinstance(owner, int) or not 1 <= owner <= 0xFFFF:
+            raise DriverStateError(f"{url}: owner id {owner!r}: must be a whole number 1-65535")
+        #: this controller's owner id (in every request; the device names its owner by it)
+        self.owner_id = owner
         self.ids = ids or ProtocolIds()
         self._layouts = self.ids.by_id
         self._device_ids = self.ids.device
@@ -115,6 +179,7 @@ class StsiDevice(Device):
         self._fault_id = self.ids["FAULT"]
         self._command_id = self.ids["COMMAND"]
         self._control_id = self.ids["CONTROL"]
+        self._owner_frame_id = self.ids["OWNER"]
         if self.monitor is not None and self.monitor.resolution is None:
             self.monitor.resolution = _DISPLACEMENT_RESOLUTION
         self._acct = FrameAccounting(max_bad_run=self.max_bad_run)
@@ -142,6 +207,11 @@ class StsiDevice(Device):
         self._draining = False
         self._last_look = time.monotonic()
         self._newest = -(1 << 62)
+        self._nonce = 0  # of this controller's ARM (0 before one)
+        self._session = 0
+        self._ownership: Ownership | None = None
+        self._owns = False  # the device accepted our ARM and has not ended it since
+        self._foreign_seen = 0
 
     # ------------------------------------------------------------------ backend hooks
     @abc.abstractmethod
@@ -178,8 +248,8 @@ class StsiDevice(Device):
             ) from err
 
     def _disconnect(self) -> None:
-        """Disarm (best effort, when armed) and release the transport."""
-        if self._state == DeviceState.ARMED:
+        """Disarm (best effort, when armed by us) and release the transport."""
+        if self._state == DeviceState.ARMED and self._owns:
             try:
                 self._send_control(Request.DISARM, self._next_seq())
             except DriverError:
@@ -191,6 +261,17 @@ class StsiDevice(Device):
     def stats(self) -> DeviceStats:
         """Frame and loop counters since open (or :meth:`reset`)."""
         return self._acct.stats  # type: ignore[return-value]
+
+    @property
+    def ownership(self) -> Ownership | None:
+        """The last OWNER frame (None before the first)."""
+        return self._ownership
+
+    @property
+    def owns(self) -> bool:
+        """True while the device is armed by this controller (its ARM accepted, not ended
+        since by a DISARM, an e-stop, a fault or another owner)."""
+        return self._owns
 
     @property
     def heartbeat(self) -> Heartbeat | None:
@@ -239,8 +320,20 @@ class StsiDevice(Device):
 
     # ------------------------------------------------------------------ requests
     def arm(self, *, timeout: float | None = None) -> None:
+        """Arm the device as its owner.
+
+        Raises
+        ------
+        DriverOwnedError
+            Another controller owns the device (the message names it and since when).
+        """
         self._raise_if_link_fault()
+        if not self._owns:
+            self._nonce = _nonce()
+            self._session = self._nonce & SESSION_MASK
         hb = self._request(Request.ARM, timeout=timeout, expect=DeviceState.ARMED)
+        self._owns = True
+        self._foreign_seen = 0
         if not self._lockstep:
             # samples up to the arming tick still say DISARMED: the loop starts after them
             self._delivered = max(self._delivered, hb.cycle)
@@ -249,8 +342,12 @@ class StsiDevice(Device):
             self.monitor.reset()
 
     def disarm(self, *, timeout: float | None = None) -> None:
-        """Ask the device to close the valve and ignore commands."""
+        """Ask the device to close the valve and ignore commands. A device another
+        controller owns is left alone (this one holds nothing to disarm)."""
+        if self._owned_by_other():
+            return
         self._request(Request.DISARM, timeout=timeout, expect=DeviceState.DISARMED)
+        self._owns = False
 
     def reset(self, *, timeout: float | None = None) -> None:
         """Clear a latched device fault or e-stop (device goes DISARMED) and the driver's
@@ -276,6 +373,7 @@ class StsiDevice(Device):
         seq = self._next_seq()
         self._send_control(Request.ESTOP, seq)
         self._send_control(Request.ESTOP, seq)
+        self._owns = False
         deadline = time.monotonic() + timeout
         owner = threading.get_ident() == self._owner
         while True:
@@ -304,7 +402,37 @@ class StsiDevice(Device):
         return self._seq
 
     def _send_control(self, request: Request, seq: int) -> None:
-        self._send(self._control_id, CONTROL, (int(request), seq))
+        nonce = self._nonce if request == Request.ARM else 0
+        self._send(self._control_id, CONTROL, (int(request), seq, self.owner_id, nonce))
+
+    def _owned_by_other(self) -> bool:
+        own = self._ownership
+        return (
+            not self._owns
+            and own is not None
+            and own.owner not in (0, self.owner_id)
+            and self._state == DeviceState.ARMED
+        )
+
+    def _owned_message(self, what: str) -> str:
+        own = self._ownership
+        if own is None or own.owner in (0, self.owner_id):
+            who = "another controller"
+        else:
+            who = f"controller 0x{own.owner:04X} since {own.since()}"
+        return (
+            f"{self.url}: device node {self.ids.node} is owned by {who}; it refused {what} "
+            f"from this controller (0x{self.owner_id:04X}): stop the other controller or "
+            "wait until it disarms"
+        )
+
+    def _is_ours(self, since: float) -> bool | None:
+        """Whether the device took our ARM, by the OWNER frame received since ``since``:
+        True (owner and nonce ours), False (another owner), None (no word yet)."""
+        own = self._ownership
+        if own is None or own.received < since or own.owner == 0:
+            return None
+        return own.owner == self.owner_id and own.nonce == self._nonce
 
     def _request(
         self,
@@ -324,6 +452,8 @@ class StsiDevice(Device):
         while True:
             hb = self._heartbeat
             if hb is not None and hb.ack_sequence == seq and hb.received >= sent:
+                if hb.ack_result == AckResult.REFUSED_OWNED:
+                    raise DriverOwnedError(self._owned_message(request.name))
                 if hb.ack_result != AckResult.OK:
                     why = (
                         f" (fault {hb.fault_code.name})" if hb.fault_code != FaultCode.NONE else ""
@@ -332,10 +462,16 @@ class StsiDevice(Device):
                         f"{self.url}: device refused {request.name}: {hb.ack_result.name} "
                         f"in state {hb.state.name}{why}"
                     )
-                if expect is None or hb.state == expect:
+                # an ARM is ours only if the device names us its owner: another
+                # controller's request may have had the same sequence number
+                if request == Request.ARM and not self._is_ours(sent):
+                    pass
+                elif expect is None or hb.state == expect:
                     return hb
             now = time.monotonic()
             if now >= deadline:
+                if request == Request.ARM and self._is_ours(sent) is False:
+                    raise DriverOwnedError(self._owned_message(request.name))
                 raise DriverTimeoutError(
                     f"{self.url}: no answer to {request.name} within {_fmt_s(timeout)}"
                 )
@@ -349,10 +485,20 @@ class StsiDevice(Device):
 
     # ------------------------------------------------------------------ the loop
     def send_command(self, cycle: int, u: float) -> None:
+        """Send the valve command answering feedback ``cycle``, tagged with this
+        controller's session.
+
+        Raises
+        ------
+        DriverOwnedError
+            Another controller owns the device: nothing is sent.
+        """
         u = self._command_value(cycle, u, _VALVE_LIMIT)
+        if self._owned_by_other():
+            raise DriverOwnedError(self._owned_message("commands"))
         self._last_command = (int(cycle), u)
         self._command_time = time.monotonic()
-        self._send(self._command_id, COMMAND, (cycle & 0xFFFF, u))
+        self._send(self._command_id, COMMAND, (cycle & 0xFFFF, u, self._session))
 
     def recv_feedback(self, cycle: int | None = None, *, timeout: float | None = None) -> Feedback:
         """The feedback of ``cycle``, or the newest one.
@@ -403,7 +549,7 @@ class StsiDevice(Device):
                 raise DriverTimeoutError(self._timeout_message(cycle, timeout))
             if now >= retry_at and last is not None:
                 self.stats.retransmissions += 1
-                self._send(self._command_id, COMMAND, (last[0] & 0xFFFF, last[1]))
+                self._send(self._command_id, COMMAND, (last[0] & 0xFFFF, last[1], self._session))
                 retry_at = now + self.retry_interval
             frame = self._recv_frame(min(deadline, retry_at) - now)
             if frame is not None:
@@ -533,6 +679,8 @@ class StsiDevice(Device):
                 self._on_heartbeat(HEARTBEAT.unpack(data), t)
             elif cid == self._fault_id:
                 self._on_fault(FAULT.unpack(data), t)
+            elif cid == self._owner_frame_id:
+                self._on_owner(OWNER.unpack(data), t)
         if acct.fault and self._link_fault is None and not self._draining:
             self._latch_link_fault()
 
@@ -620,12 +768,37 @@ class StsiDevice(Device):
             return
         self._heartbeat = Heartbeat(st, fc, cycle, period, bool(lockstep), ack_seq, ar, t)
         self._state = st
+        if st != DeviceState.ARMED:
+            self._owns = False  # disarm, e-stop, a fault: the ownership ended with it
         if fc != FaultCode.NONE and fc != self._device_fault_seen:
             # the FAULT frame may have been lost: the heartbeat still tells
             self._device_fault_seen = fc
             self._report(FaultReport("device", fc.name, cycle, 0, f"device reports {fc.name}", t))
         elif fc == FaultCode.NONE:
             self._device_fault_seen = FaultCode.NONE
+
+    def _on_owner(self, values: tuple, t: float) -> None:
+        owner, nonce, owned_for, foreign = values
+        self._ownership = own = Ownership(owner, nonce, owned_for, foreign, t, time.time())
+        if not self._owns:
+            return
+        if owner != self.owner_id or nonce != self._nonce:
+            self._owns = False  # ended (a fault, an e-stop) and perhaps taken since
+        elif foreign > self._foreign_seen:
+            n, self._foreign_seen = foreign - self._foreign_seen, foreign
+            more = "+" if foreign >= 255 else ""
+            self._report(
+                FaultReport(
+                    "device",
+                    "FOREIGN_COMMANDS",
+                    self._ref_cycle,
+                    foreign,
+                    f"device node {self.ids.node} discarded {n} command(s) of another "
+                    f"controller ({foreign}{more} since this one (0x{self.owner_id:04X}) "
+                    f"armed {own.owned_for} s ago): another controller is on the bus",
+                    t,
+                )
+            )
 
     def _on_fault(self, values: tuple, t: float) -> None:
         code, cycle16, detail, state = values

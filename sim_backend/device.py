@@ -30,6 +30,9 @@ Safety (docs/protocol.md, "State machine")
   reset are refused while it lasts.
 * Table beyond the stroke (``[limits] stroke``) -> FAULT STROKE_LIMIT.
 * A run of ``max_bad_run`` bad received frames while armed -> FAULT LINK.
+* One owner (docs/protocol.md, "Ownership"): the ARM it accepts names the owner; while
+  armed an ARM, DISARM or RESET of another owner is refused (REFUSED_OWNED) and a command
+  of another session discarded and counted; DISARM, ESTOP and every fault end it.
 
 Fault injection is declared with :class:`FaultInjection`.
 """
@@ -51,12 +54,17 @@ from drivers.protocol import (
     FEEDBACK_HYDRAULIC,
     FEEDBACK_MOTION,
     HEARTBEAT,
+    OWNER,
+    SESSION_MASK,
     AckResult,
     DeviceState,
     FaultCode,
     FrameAccounting,
     ProtocolIds,
     Request,
+    check_frame,
+    command_session,
+    control_owner,
     unwrap,
 )
 from drivers.stats import LinkStats
@@ -185,6 +193,10 @@ class DeviceCounters(LinkStats):
         Non-zero commands while not armed.
     repeats_answered : int
         Lockstep: repeated commands answered with the same feedback again.
+    commands_foreign : int
+        Commands of another session (not the owner's) discarded while armed.
+    requests_refused_owned : int
+        ARM, DISARM or RESET requests of another owner refused while armed.
     overruns : int
         Real-time ticks the device itself was late for (not held against the controller).
     injected : dict
@@ -198,6 +210,8 @@ class DeviceCounters(LinkStats):
     commands_missed: int = 0
     commands_refused: int = 0
     repeats_answered: int = 0
+    commands_foreign: int = 0
+    requests_refused_owned: int = 0
     overruns: int = 0
     injected: dict = field(default_factory=dict)
 
@@ -319,6 +333,15 @@ class SimulatedServoController:
             bool(m.saturated),
         )
         self._flags = (False, False)  # refused, held
+        self._release()
+
+    def _release(self) -> None:
+        """No owner (DISARM, ESTOP, a fault, power-up)."""
+        self.owner = 0  #: owner id of the accepted ARM (0 = none)
+        self._nonce = 0
+        self._session = -1  # no command matches while not owned
+        self._owned_at = time.monotonic()
+        self._foreign = 0
 
     def __repr__(self) -> str:
         return (
@@ -465,6 +488,7 @@ class SimulatedServoController:
         """Latch a fault: valve to zero, FAULT (or ESTOP) state, a FAULT frame."""
         self._u_held = 0.0
         self._command = None
+        self._release()
         self.state = DeviceState.ESTOP if code == FaultCode.ESTOP else DeviceState.FAULT
         self.fault_code = code
         self._emit(FAULT, (int(code), self.cycle & 0xFFFF, int(detail), int(self.state)))
@@ -477,11 +501,27 @@ class SimulatedServoController:
             self._count("command_drop")
             return
         acct = self._acct
-        if acct.accept(frame, self._controller_ids):
-            if frame.can_id == self._command_id:
-                self._on_command(*COMMAND.unpack(frame.data))
-            elif frame.can_id == self._control_id:
-                self._on_control(*CONTROL.unpack(frame.data))
+        cid, data = frame.can_id, frame.data
+        # the rolling counters are judged for the owner's frames only: another
+        # controller's frames interleave with counters of their own
+        judge = True
+        if cid == self._control_id:
+            judge = self.owner != 0 and frame.ok and control_owner(data) == self.owner
+        elif (
+            cid == self._command_id
+            and self.owner
+            and frame.ok
+            and check_frame(cid, data)
+            and command_session(data) != self._session
+        ):
+            acct.accept(frame, self._controller_ids, judge=False)
+            self._on_foreign_command()
+            return
+        if acct.accept(frame, self._controller_ids, judge=judge):
+            if cid == self._command_id:
+                self._on_command(*COMMAND.unpack(data)[:2])
+            elif cid == self._control_id:
+                self._on_control(*CONTROL.unpack(data))
         if acct.fault:
             acct.clear_fault()
             if self.state == DeviceState.ARMED:
@@ -506,11 +546,25 @@ class SimulatedServoController:
         else:
             st.commands_future += 1
 
-    def _on_control(self, request: int, seq: int) -> None:
+    def _on_foreign_command(self) -> None:
+        """A command of another session while armed: discarded (never a tick), counted;
+        the first of a session is reported at once, the rest with the heartbeats."""
+        self.stats.commands_foreign += 1
+        self._foreign += 1
+        if self._foreign == 1:
+            self._send_owner()
+
+    def _on_control(self, request: int, seq: int, owner: int = 0, nonce: int = 0) -> None:
         state = self.state
         result = AckResult.OK
-        if request == Request.ARM:
-            if state == DeviceState.DISARMED:
+        other = state == DeviceState.ARMED and owner != self.owner
+        if other and request in (Request.ARM, Request.DISARM, Request.RESET):
+            result = AckResult.REFUSED_OWNED
+            self.stats.requests_refused_owned += 1
+        elif request == Request.ARM:
+            if not (owner and nonce):
+                result = AckResult.UNKNOWN_REQUEST  # an ARM must name its owner and nonce
+            elif state == DeviceState.DISARMED:
                 if self.hydraulics.supply_low:
                     result = AckResult.REFUSED_INTERLOCK
                 else:
@@ -518,12 +572,17 @@ class SimulatedServoController:
                     self._u_held = 0.0
                     self._missed = 0
                     self._last_valid = time.monotonic()
-            elif state != DeviceState.ARMED:
+                    self._own(owner, nonce)
+            elif state == DeviceState.ARMED:
+                if nonce != self._nonce:  # the owner armed again: a new session
+                    self._own(owner, nonce)
+            else:
                 result = AckResult.REFUSED_STATE
         elif request == Request.DISARM:
             if state == DeviceState.ARMED:
                 self.state = DeviceState.DISARMED
                 self._u_held = 0.0
+                self._release()
             elif state != DeviceState.DISARMED:
                 result = AckResult.REFUSED_STATE
         elif request == Request.ESTOP:
@@ -549,8 +608,21 @@ class SimulatedServoController:
             self._send_feedback()
         self._send_heartbeat()
 
+    def _own(self, owner: int, nonce: int) -> None:
+        self.owner, self._nonce = owner, nonce
+        self._session = nonce & SESSION_MASK
+        self._owned_at = time.monotonic()
+        self._foreign = 0
+        # the owner's counters start here (another controller's may have come before)
+        self._acct.resync()
+
     # ------------------------------------------------------------------ frames out
+    def _send_owner(self) -> None:
+        owned_for = int(time.monotonic() - self._owned_at) if self.owner else 0
+        self._emit(OWNER, (self.owner, self._nonce, min(owned_for, 4095), min(self._foreign, 255)))
+
     def _send_heartbeat(self) -> None:
+        self._send_owner()  # first: the answer to an ARM is judged by it
         self._emit(
             HEARTBEAT,
             (

@@ -87,7 +87,7 @@ def test_crc_detects_every_single_bit_error(name, raw, counter, bit):
 
 def test_crc_detects_every_single_bit_error_exhaustively_on_one_frame():
     layout = P.COMMAND
-    data = layout.pack((1234, 0.25), 7)
+    data = layout.pack((1234, 0.25, 0), 7)
     for bit in range(75):
         assert not P.check_frame(*_flip(layout.frame_id, data, bit))
 
@@ -213,7 +213,7 @@ def test_round_trip_of_any_in_range_value_within_half_a_step(name, data):
 
 def test_counter_and_crc_positions_in_a_worked_example():
     # the worked example of docs/protocol.md: COMMAND, cycle 1000, u = +0.25, counter 3
-    data = P.COMMAND.pack((1000, 0.25), 3)
+    data = P.COMMAND.pack((1000, 0.25, 0), 3)
     assert data.hex(" ") == "e8 03 90 d0 03 00 30 " + f"{data[7]:02x}"
     assert P.frame_counter(data) == 3
     assert data[7] == Crc8Autosar.calc(bytes.fromhex("0682 e8 03 90 d0 03 00 30"))
@@ -221,7 +221,7 @@ def test_counter_and_crc_positions_in_a_worked_example():
 
 def test_encoding_a_non_number_is_a_protocol_error():
     with pytest.raises(ProtocolError, match="COMMAND"):
-        P.COMMAND.pack((1, math.nan), 0)
+        P.COMMAND.pack((1, math.nan, 0), 0)
     with pytest.raises(ProtocolError, match="unknown signal"):
         P.COMMAND.encode({"valve": 0.1}, counter=0)
 

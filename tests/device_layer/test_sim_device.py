@@ -100,7 +100,7 @@ def test_device_faults_on_a_run_of_corrupted_commands():
     try:
         with open_device(f"can:virtual:{channel}") as dev, CanLink("virtual", channel) as noise:
             dev.arm()
-            bad = bytearray(COMMAND.pack((0, 0.5), 0))
+            bad = bytearray(COMMAND.pack((0, 0.5, 0), 0))
             bad[7] ^= 0xFF
             for _ in range(3):
                 noise.send(COMMAND.frame_id, bytes(bad))
