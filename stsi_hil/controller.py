@@ -37,7 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from drivers.device import Device
-from drivers.errors import DriverError, DriverTimeoutError
+from drivers.errors import DriverError, DriverOwnedError, DriverTimeoutError
 from drivers.protocol import DeviceState
 from drivers.registry import parse_url
 from stsi_hil import __version__
@@ -277,6 +277,8 @@ class Controller:
         self.status.total_cycles = self.reference.size
         # refuse before anything is armed
         self.preflight = preflight(self.reference, self.fs, self.limits, where=str(profile.path))
+        #: the refusal, when the device was armed by another controller (nothing ran)
+        self.arm_refused: DriverOwnedError | None = None
         self.pid = PID(
             profile.gains(params),
             period=self.T,
@@ -368,7 +370,11 @@ class Controller:
                 if self._abort.is_set():
                     raise _Cancelled
                 self.dev.poll()
-            self.dev.arm()
+            try:
+                self.dev.arm()
+            except DriverOwnedError as err:
+                self.arm_refused = err  # another controller owns the device
+                raise
             state = st.state = State.ARMED
             log.event(0.0, "state", "ARMED")
             fb = self.dev.recv_feedback()

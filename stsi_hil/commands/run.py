@@ -61,6 +61,10 @@ def cmd_run(args) -> int:
         else:
             with abort_on_signals(c):
                 summary = c.run().as_dict()
+    if c.arm_refused is not None:
+        # another controller owns the device: nothing ran; one line, no empty run log
+        out.unlink(missing_ok=True)
+        raise c.arm_refused
     if args.json:
         print_json(summary)
     else:

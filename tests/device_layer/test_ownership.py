@@ -244,3 +244,21 @@ def test_a_second_program_on_the_serial_port_is_told_it_is_in_use(tmp_path):
         except subprocess.TimeoutExpired:
             sim.kill()
             sim.wait()
+
+
+def test_stsi_run_on_a_device_another_controller_owns_is_one_line(tmp_path, capsys):
+    from stsi_hil import cli
+
+    with open_device(SIM) as owner:
+        owner.arm()
+        out = tmp_path / "second.h5"
+        argv = ["run", "nbut-sine-7hz", "--device", f"can:virtual:{owner.link.channel}"]
+        rc = cli.main(argv + ["--table", "nbut", "--yes", "--no-console", "--out", str(out)])
+        lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+        assert rc == 2 and len(lines) == 1, lines
+        assert f"is owned by controller 0x{owner.owner_id:04X} since " in lines[0], lines
+        assert not out.exists()
+        owner.poll()
+        assert owner.owns and owner.simulator.state == DeviceState.ARMED
+        assert owner.simulator.stats.commands_foreign == 0
+        owner.disarm()
