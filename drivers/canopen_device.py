@@ -68,6 +68,7 @@ from drivers.device import Device, DeviceState, FaultReport, Feedback
 from drivers.errors import (
     DriverConnectionError,
     DriverError,
+    DriverOwnedError,
     DriverStateError,
     DriverTimeoutError,
     DriverUrlError,
@@ -237,6 +238,9 @@ class CanopenStats(DeviceStats):
 
     syncs: int = 0
     emcy: int = 0
+    #: frames only a master sends (NMT, SYNC, our nodes' RPDO and SDO requests) that came
+    #: from another sender: a second master on the bus
+    other_master: int = 0
 
 
 class _ConfigError(DriverConnectionError):
@@ -263,6 +267,25 @@ class _Node:
     heartbeat_lost: bool = False
     faulted: bool = False
     supply_low: bool = False
+
+
+#: identifiers only a CANopen master sends (CiA 301 predefined connection set)
+_NMT_COB, _SYNC_COB, _SDO_REQUEST = 0x000, 0x080, 0x600
+#: s an opening driver listens for another master before it sends anything
+_LISTEN = 0.02
+
+
+def _master_frame(can_id: int, nodes) -> str:
+    if can_id == _NMT_COB:
+        return "NMT"
+    if can_id == _SYNC_COB:
+        return "SYNC"
+    for n in nodes:
+        if can_id == n.rpdo_cob:
+            return f"node {n.node_id}'s RPDO"
+        if can_id == _SDO_REQUEST + n.node_id:
+            return f"node {n.node_id}'s SDO request"
+    return "frame"
 
 
 def _fmt_obj(index: int, sub: int) -> str:
@@ -368,9 +391,51 @@ class CanopenDevice(Device):
                 f"{self.channel!r}: {err}"
             ) from err
         self.network = net
+        # python-can never hands a bus its own frames back: every NMT command or SYNC that
+        # arrives was sent by another master (CiA 408 has no ownership to refuse it with)
+        self._masters: dict[int, list] = {}  # can id -> [count, first seen, last seen]
+        self._masters_lock = threading.Lock()
+        for cob in (_NMT_COB, _SYNC_COB):
+            net.subscribe(cob, self._on_master_frame)
+
+    def _on_master_frame(self, can_id: int, data, timestamp: float) -> None:
+        # canopen's notifier thread: count (one writer), the loop thread reports
+        now = time.monotonic()
+        with self._masters_lock:
+            seen = self._masters.get(can_id)
+            if seen is None:
+                self._masters[can_id] = [1, now, now]
+                self._events.append(("master", can_id, None))
+            else:
+                seen[0] += 1
+                seen[2] = now
+        self._stats.other_master += 1
+
+    def _other_master(self) -> str | None:
+        """What shows another master on the bus, or None."""
+        with self._masters_lock:
+            masters = sorted((cid, list(v)) for cid, v in self._masters.items())
+        if not masters:
+            return None
+        now = time.monotonic()
+        seen = ", ".join(
+            f"{_master_frame(cid, self._nodes)} 0x{cid:03X} x{v[0]} (last {now - v[2]:.2g} s ago)"
+            for cid, v in masters
+        )
+        nodes = ", ".join(str(n) for n in self.node_ids)
+        return (
+            f"{self.url}: another CANopen master is on the bus ({seen}, from another sender); "
+            f"CiA 408 has no ownership: both masters would command node {nodes}; stop the "
+            "other controller first (docs/canopen.md, 'One master')"
+        )
 
     def _greet(self) -> None:
-        """Configure every node (read back), start them, run the first SYNC."""
+        """Listen for another master, configure every node (read back), start them, run
+        the first SYNC."""
+        time.sleep(max(_LISTEN, 3 * self._period))  # a running master SYNCs every period
+        other = self._other_master()
+        if other is not None:
+            raise DriverConnectionError(other)
         for i, node_id in enumerate(self.node_ids):
             self._nodes.append(self._configure(node_id, self.weights[i], primary=i == 0))
         for n in self._nodes:
@@ -605,6 +670,8 @@ class CanopenDevice(Device):
         remote.emcy.add_callback(lambda entry, node=n: self._events.append(("emcy", node, entry)))
         for cob in n.decoders:
             net.subscribe(cob, self._on_pdo)
+        for cob in (n.rpdo_cob, _SDO_REQUEST + n.node_id):  # only a master sends these
+            net.subscribe(cob, self._on_master_frame)
         remote.nmt.send_command(0x01)  # START: OPERATIONAL
         deadline = time.monotonic() + self.open_timeout
         while n.nmt_state != _NMT_OPERATIONAL:
@@ -829,6 +896,8 @@ class CanopenDevice(Device):
             kind, n, entry = events.popleft()
             if kind == "emcy":
                 self._on_emcy(n, entry)
+            elif kind == "master":
+                self._on_second_master(n)
         now = time.monotonic()
         for n in self._nodes:
             if not n.heartbeat_lost and now - n.heartbeat_at > self.heartbeat_timeout:
@@ -846,6 +915,24 @@ class CanopenDevice(Device):
                     )
                 )
                 self._hold_all()
+
+    def _on_second_master(self, can_id: int) -> None:
+        """The first frame of a kind from another master: reported; while armed a link
+        fault (the valves hold: whose setpoints they follow is unknown)."""
+        message = self._other_master() or f"{self.url}: another CANopen master"
+        report = self._report(
+            FaultReport(
+                "driver",
+                "SECOND_MASTER",
+                self._sync_count,
+                can_id,
+                message.split(": ", 1)[1],
+                time.monotonic(),
+            )
+        )
+        if self._state == DeviceState.ARMED and self._link_fault is None:
+            self._link_fault = report
+            self._hold_all()
 
     def _on_emcy(self, n: _Node, entry) -> None:
         self._stats.emcy += 1
@@ -1034,6 +1121,9 @@ class CanopenDevice(Device):
         self._check_open()
         self._raise_if_link_fault()
         self.poll()
+        other = self._other_master()
+        if other is not None:
+            raise DriverOwnedError(other)
         bad = [n for n in self._nodes if n.faulted or n.heartbeat_lost]
         if bad:
             why = self._faults[-1].message if self._faults else "fault"

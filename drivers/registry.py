@@ -27,7 +27,9 @@ Options every own-protocol backend takes (the :class:`~drivers.stsi_device.StsiD
 keywords): ``open_timeout``, ``feedback_timeout``, ``ack_timeout``, ``retry_interval``,
 ``heartbeat_timeout`` (s), ``max_bad_run`` (frames), ``spike_threshold`` (m/s²),
 ``spike_sigma``, ``stuck_cycles``, ``moving_spool`` and ``monitor`` (0 switches the
-plausibility checks off), ``node`` (own-protocol node number, 1 to 12: its identifiers).
+plausibility checks off), ``node`` (own-protocol node number, 1 to 12: its identifiers),
+``owner`` (this controller's owner id, 1 to 65535, default random: docs/protocol.md,
+"Ownership").
 ``can:`` also takes ``send_timeout`` (s); every other option goes to ``can.Bus`` (numbers and
 ``true``/``false`` converted). ``serial:`` takes ``baud`` and pyserial's ``parity``,
 ``stopbits``, ``bytesize``, ``rtscts``, ``xonxoff``. ``canopen:`` options are listed in
@@ -54,6 +56,7 @@ __all__ = [
     "open_device",
     "open_link",
     "device_options",
+    "owner_option",
     "as_float",
     "as_int",
     "as_bool",
@@ -248,6 +251,17 @@ def protocol_ids(u: DeviceUrl, opts: dict):
         raise u.error(f"option node={node}: {err}") from None
 
 
+def owner_option(u: DeviceUrl, opts: dict) -> dict:
+    """Pop ``owner`` (the own protocol's owner id) from ``opts``: ``{"owner": id}`` or
+    ``{}`` (a random one)."""
+    if "owner" not in opts:
+        return {}
+    owner = as_int(u, "owner", opts.pop("owner"), minimum=1)
+    if owner > 0xFFFF:
+        raise u.error(f"option owner={owner}: must be 1 to 65535")
+    return {"owner": owner}
+
+
 def split_can_target(u: DeviceUrl) -> tuple[str, str]:
     interface, sep, channel = u.target.partition(":")
     if not sep or not interface or not channel:
@@ -304,6 +318,7 @@ def _open_can(u: DeviceUrl, overrides: dict):
     interface, channel = split_can_target(u)
     opts = dict(u.options)
     kw = device_options(u, opts)
+    kw.update(owner_option(u, opts))
     link = can_options(u, opts)
     kw.update(overrides)
     return CanDevice(
@@ -316,8 +331,10 @@ def _open_serial(u: DeviceUrl, overrides: dict):
 
     opts = dict(u.options)
     kw = device_options(u, opts)
+    kw.update(owner_option(u, opts))
     baud, ser = serial_options(u, opts)
-    _reject_unknown(u, opts, ", ".join(_SERIAL_KEYS + _DEVICE_FLOATS + ("max_bad_run", "node")))
+    known = _SERIAL_KEYS + _DEVICE_FLOATS + ("max_bad_run", "node", "owner")
+    _reject_unknown(u, opts, ", ".join(known))
     kw.update(overrides)
     return SerialDevice(u.target, baudrate=baud, serial_options=ser, url=u.url, **kw).open()
 

@@ -15,6 +15,7 @@ process behind ``stsi sim``.
 ``effects``               ``none`` (default) or ``typical`` (:meth:`PlantEffects.typical`)
 ``seed``                  seed of sensor noise and injected faults
 ``node``                  own-protocol node number, 1 to 12 (its identifiers; default 1)
+``owner``                 the controller's owner id, 1 to 65535 (default random)
 fault injection           every :class:`~sim_backend.device.FaultInjection` field:
                           ``drop``, ``duplicate``, ``corrupt``, ``delay``, ``delay_frames``,
                           ``command_drop``, ``stuck``, ``stuck_at``, ``spike``,
@@ -30,7 +31,14 @@ import uuid
 from drivers.can_driver import CanDevice, CanLink
 from drivers.errors import DriverUrlError
 from drivers.protocol import ProtocolIds
-from drivers.registry import DeviceUrl, as_float, as_int, device_options, protocol_ids
+from drivers.registry import (
+    DeviceUrl,
+    as_float,
+    as_int,
+    device_options,
+    owner_option,
+    protocol_ids,
+)
 from drivers.serial_driver import SerialDevice, SerialLink
 from sim_backend.device import CHANNELS, CLOCKS, FaultInjection, SimulatedServoController
 from sim_backend.plant import PlantEffects
@@ -140,6 +148,7 @@ def open_sim(u: DeviceUrl, overrides: dict):
     opts = dict(u.options)
     node = opts.get("node")
     dev_kw = device_options(u, opts)
+    dev_kw.update(owner_option(u, opts))
     dev_kw.update(overrides)
     ids = dev_kw.get("ids") or ProtocolIds()
     if node is not None:

@@ -19,7 +19,8 @@ from capturetools import RANDOM, SPECIMEN, TABLE, drain, record
 
 from drivers import open_device
 from drivers.can_driver import CanLink
-from drivers.protocol import DBC_PATH, LAYOUTS, ProtocolIds
+from drivers.errors import DriverOwnedError
+from drivers.protocol import COMMAND, DBC_PATH, LAYOUTS, SESSION_MASK, ProtocolIds
 from sim_backend.canopen_node import EDS_PATH, SimulatedValveNodes
 from sim_backend.device import SimulatedServoController
 from stsi_hil.capture import CaptureError, bus_setup, import_capture, read_capture
@@ -464,3 +465,50 @@ def test_one_capture_of_a_shared_bus_imports_either_protocol(tmp_path):
         r = np.array([v for _, _, v in fbs])
         tol = 0.5 * step / gain * (1 + 1e-6)
         assert np.max(np.abs(imp.channels["reference"] - r)) <= tol, name
+
+
+def test_a_capture_of_two_controllers_imports_the_owners_run(tmp_path):
+    # two drivers on one device: the second's ARM is refused, then a rogue on its behalf
+    # sends commands of its own session (and counters) during the first's run; the
+    # capture imports to what the owner's driver delivered (referee: its Feedback objects)
+    p = load_system(TABLE, SPECIMEN)
+    gain = p.CF * p.Gp / p.volts_per_full_opening
+    path = tmp_path / "two.blf"
+    loop = []
+    with open_device(OWN) as owner:
+        ch = owner.link.channel
+        logger_bus = can.Bus(interface="virtual", channel=ch)
+        notifier = can.Notifier(logger_bus, [can.Logger(str(path))])
+        try:
+            with (
+                open_device(f"can:virtual:{ch}") as other,
+                CanLink("virtual", ch) as rogue,
+            ):
+                owner.arm()
+                with pytest.raises(DriverOwnedError):
+                    other.arm()
+                session = (owner.ownership.nonce + 7) & SESSION_MASK
+                fb = owner.recv_feedback()
+                for k in range(300):
+                    u = gain * (0.002 - fb.table_displacement)
+                    loop.append((fb, u))
+                    owner.send_command(fb.cycle, u)
+                    if k % 3 == 0:
+                        data = COMMAND.pack((fb.cycle + 1, 1.0, session), (k // 3) & 15)
+                        rogue.send(COMMAND.frame_id, data)
+                    fb = owner.recv_feedback(fb.cycle + 1)
+                owner.disarm()
+            assert owner.simulator.stats.commands_foreign == 100
+        finally:
+            drain(logger_bus)
+            notifier.stop()
+            logger_bus.shutdown()
+    cap = read_capture(path)
+    out = tmp_path / "two.h5"
+    import_capture(cap, out, p, None, bus_setup(OWN, cap))
+    imp = read_run(out)
+    assert len(imp) == len(loop)
+    x = np.array([f.table_displacement for f, _ in loop])
+    np.testing.assert_array_equal(imp.channels["table_displacement"], x)
+    u = np.array([v for _, v in loop])
+    assert np.max(np.abs(imp.channels["command"] - u)) <= 0.5 * STEP["own"] * (1 + 1e-9)

@@ -1,6 +1,11 @@
 """The own protocol's run in a capture (docs/protocol.md): the node's frames checked
 (length, CRC-8, rolling counters), the cycles unwrapped, a row per loop command with the
-feedback it answered."""
+feedback it answered.
+
+Ownership (docs/protocol.md, "Ownership"): a capture of a bus with two controllers holds
+both; a run starts only at an ARM the device accepted (an OWNER frame names its owner and
+nonce), takes that session's commands only, and each controller's counters are checked
+on their own."""
 
 from __future__ import annotations
 
@@ -12,6 +17,7 @@ from drivers.protocol import (
     CONTROL,
     CRC8_TABLE,
     MAX_NODE,
+    SESSION_MASK,
     FaultCode,
     ProtocolIds,
     Request,
@@ -94,9 +100,27 @@ def _check_counters(cap: Capture, ids: ProtocolIds, frames: dict[str, np.ndarray
         restarts = control[((cap.data[control, 6] >> 4) == 0) & (req == int(Request.PING))]
     else:
         restarts = control
-    for name, idx in frames.items():
-        if idx.size < 2:
-            continue
+    for name, every in frames.items():
+        for idx in _by_sender(cap, name, every):
+            _check_sequence(cap, ids, name, idx, restarts)
+
+
+def _by_sender(cap: Capture, name: str, idx: np.ndarray) -> list[np.ndarray]:
+    """The frames of ``idx`` by sender: a controller's CONTROL frames by owner id, its
+    COMMAND frames by session (each controller counts its own frames)."""
+    if name == "CONTROL":
+        key = cap.data[idx, 2].astype(np.int64) | cap.data[idx, 3].astype(np.int64) << 8
+    elif name == "COMMAND":
+        key = cap.data[idx, 5].astype(np.int64) | (cap.data[idx, 6] & 0x0F).astype(np.int64) << 8
+    else:
+        return [idx]
+    return [idx[key == k] for k in np.unique(key)]
+
+
+def _check_sequence(
+    cap: Capture, ids: ProtocolIds, name: str, idx: np.ndarray, restarts: np.ndarray
+) -> None:
+    if idx.size >= 2:
         c = (cap.data[idx, 6] >> 4).astype(np.int64)
         d = (c[1:] - c[:-1]) % 16
         bad = d != 1
@@ -163,8 +187,14 @@ def _own_stretch(cap: Capture, fr: dict, dec: dict, cycles: dict, run: int | Non
     lockstep = dec["HEARTBEAT"]["lockstep"]
     repeats = bool(lockstep[-1]) if lockstep.size else True
 
+    arm, stop, sessions = _accepted_arms(fr, dec)
+    session_of = dict(zip(arm.tolist(), sessions, strict=True))
+
     def rows_of(start: int, end: int):
         sel = np.nonzero((cmd_idx > start) & (cmd_idx < end))[0]
+        session = session_of.get(start)
+        if session is not None:  # that ARM's controller's commands, no other's
+            sel = sel[dec["COMMAND"]["session"][sel] == session]
         u = dec["COMMAND"]["valve_command"][sel]
         sel = sel[loop_commands(cmd_cycle[sel], u, retransmissions=repeats)]
         h = newest_of_cycle(
@@ -178,10 +208,34 @@ def _own_stretch(cap: Capture, fr: dict, dec: dict, cycles: dict, run: int | Non
         armed = np.nonzero((h >= 0) & (state == int(DeviceState.ARMED)))[0]
         return sel[armed[0] :] if armed.size else None
 
-    req = dec["CONTROL"]["request"]
-    arm = fr["CONTROL"][req == int(Request.ARM)]
-    stop = fr["CONTROL"][(req == int(Request.DISARM)) | (req == int(Request.ESTOP))]
     return pick_stretch(cap, armed_stretches(len(cap), arm, stop), rows_of, run)
+
+
+def _accepted_arms(fr: dict, dec: dict) -> tuple[np.ndarray, np.ndarray, list[int | None]]:
+    """The ARMs the device accepted (an OWNER frame after one names its owner and nonce),
+    the stops that count (an e-stop from anyone, a DISARM from the owner) and each arm's
+    session. A capture without OWNER frames (a device from before ownership): every ARM
+    and stop, sessions unknown."""
+    ctl, own = dec["CONTROL"], dec["OWNER"]
+    req, at = ctl["request"], fr["CONTROL"]
+    is_arm = req == int(Request.ARM)
+    is_stop = (req == int(Request.DISARM)) | (req == int(Request.ESTOP))
+    if not fr["OWNER"].size:
+        return at[is_arm], at[is_stop], [None] * int(is_arm.sum())
+    own_at = fr["OWNER"]
+    arms, sessions, owners = [], [], []
+    for k in np.nonzero(is_arm)[0]:
+        later = own_at > at[k]
+        if np.any(later & (own["owner"] == ctl["owner"][k]) & (own["nonce"] == ctl["nonce"][k])):
+            arms.append(int(at[k]))
+            sessions.append(int(ctl["nonce"][k]) & SESSION_MASK)
+            owners.append(int(ctl["owner"][k]))
+    stops = []
+    for k in np.nonzero(is_stop)[0]:
+        before = [o for a, o in zip(arms, owners, strict=True) if a < at[k]]
+        if req[k] == int(Request.ESTOP) or (before and ctl["owner"][k] == before[-1]):
+            stops.append(int(at[k]))
+    return np.asarray(arms, dtype=np.int64), np.asarray(stops, dtype=np.int64), sessions
 
 
 def _own_rows(cap: Capture, ids: ProtocolIds, fr: dict, dec: dict, cycles: dict, rows) -> BusRun:

@@ -23,7 +23,7 @@ import pytest
 
 from drivers import DeviceState, open_device
 from drivers.can_driver import CanLink
-from drivers.errors import DriverOwnedError
+from drivers.errors import DriverError, DriverOwnedError
 from drivers.protocol import COMMAND, SESSION_MASK, FaultCode
 
 from clisupport import assert_one_line_error, run_cli
@@ -262,3 +262,13 @@ def test_stsi_run_on_a_device_another_controller_owns_is_one_line(tmp_path, caps
         assert owner.owns and owner.simulator.state == DeviceState.ARMED
         assert owner.simulator.stats.commands_foreign == 0
         owner.disarm()
+
+
+def test_owner_ids_from_the_url_name_the_controllers():
+    with open_device(SIM + "&owner=4660") as a:
+        with open_device(f"can:virtual:{a.link.channel}?owner=43981&ack_timeout=2") as b:
+            a.arm()
+            with pytest.raises(DriverOwnedError, match=r"controller 0x1234 since .*\(0xABCD\)"):
+                b.arm()
+    with pytest.raises(DriverError, match="option owner='0': must be >= 1"):
+        open_device("sim:nbut?owner=0")
