@@ -106,6 +106,8 @@ OBJECTS: dict[str, tuple[int, int, str]] = {
     "device_type": (0x1000, 0, "device type"),
     "vendor": (0x1018, 1, "identity: vendor-ID"),
     "product": (0x1018, 2, "identity: product code"),
+    "revision": (0x1018, 3, "identity: revision number"),
+    "serial": (0x1018, 4, "identity: serial number"),
     "sync_cob_id": (0x1005, 0, "COB-ID SYNC"),
     "cycle_period": (0x1006, 0, "communication cycle period"),
     "sync_window": (0x1007, 0, "synchronous window length"),
@@ -267,6 +269,8 @@ class _Node:
     heartbeat_lost: bool = False
     faulted: bool = False
     supply_low: bool = False
+    #: what 0x1000 and 0x1018 read when configured (hexadecimal text)
+    identity: dict | None = None
 
 
 #: identifiers only a CANopen master sends (CiA 301 predefined connection set)
@@ -523,7 +527,7 @@ class CanopenDevice(Device):
         self._check_eds(remote, node_id, primary)
         remote.sdo.RESPONSE_TIMEOUT = min(canopen.sdo.SdoClient.RESPONSE_TIMEOUT, self.open_timeout)
         remote.nmt.send_command(0x80)  # PRE-OPERATIONAL: configuration, no PDOs
-        self._check_identity(remote, node_id)
+        identity = self._check_identity(remote, node_id)
         # communication
         self._write(remote, node_id, "sync_cob_id", 0x80)
         self._write(remote, node_id, "cycle_period", self.period_us)
@@ -537,7 +541,14 @@ class CanopenDevice(Device):
         if "deviation_monitor" in _present(remote, ["deviation_monitor"]):
             self._write(remote, node_id, "deviation_monitor", 1)
         self._configure_pdos(remote, node_id, primary)
-        node = _Node(node_id=node_id, remote=remote, weight=weight, primary=primary, decoders={})
+        node = _Node(
+            node_id=node_id,
+            remote=remote,
+            weight=weight,
+            primary=primary,
+            decoders={},
+            identity=identity,
+        )
         self._read_scaling(node)
         for name in ("TPDO1", "TPDO2") if primary else ("TPDO1",):
             m = remote.tpdo[PDO_LAYOUT[name][0]]
@@ -557,8 +568,10 @@ class CanopenDevice(Device):
                     node_id, f"the EDS {self.eds.name} lacks PDO object 0x{number:04X}"
                 )
 
-    def _check_identity(self, remote, node_id: int) -> None:
-        """0x1000 must say CiA 408; 0x1018 vendor and product must be the EDS's."""
+    def _check_identity(self, remote, node_id: int) -> dict:
+        """0x1000 must say CiA 408; 0x1018 vendor and product must be the EDS's. Returns
+        what the node reported (0x1000, 0x1018 vendor, product and, where the EDS has them,
+        revision and serial number), hexadecimal text."""
         dtype = self._read(remote, node_id, "device_type")
         if dtype & 0xFFFF != 408:
             raise self._fail(
@@ -576,6 +589,11 @@ class CanopenDevice(Device):
                     f"{_fmt_obj(index, sub)} ({meaning}) is 0x{got:08X}, the EDS "
                     f"{self.eds.name} says 0x{want:08X}: another device",
                 )
+        identity = {"node": node_id, "device_type": f"0x{dtype:08X}"}
+        for key in ("vendor", "product", "revision", "serial"):
+            if key in ("vendor", "product") or key in _present(remote, [key]):
+                identity[key] = f"0x{self._read(remote, node_id, key):08X}"
+        return identity
 
     def _configure_pdos(self, remote, node_id: int, primary: bool) -> None:
         """The PDO maps of :func:`pdo_layout`, written through canopen's maps, read back
@@ -1233,6 +1251,17 @@ class CanopenDevice(Device):
     @property
     def nodes(self) -> tuple[int, ...]:
         return tuple(self.node_ids)
+
+    @property
+    def identity(self) -> dict:
+        """CiA 301 identity of every valve node as read when configured: 0x1000 device type
+        and 0x1018 vendor-ID, product code and, where the EDS has them, revision and serial
+        number."""
+        return {
+            "protocol": "CANopen CiA 301 / CiA 408",
+            "eds": self.eds.name,
+            "nodes": [dict(n.identity or {}) for n in self._nodes],
+        }
 
     def node_status(self, node_id: int) -> str:
         """The CiA 408 state of a node as of its last TPDO (for consoles and tests)."""
