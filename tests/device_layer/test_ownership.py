@@ -29,7 +29,9 @@ from drivers.protocol import COMMAND, SESSION_MASK, FaultCode
 from clisupport import assert_one_line_error, run_cli
 
 SIM = "sim:nbut?specimen=nbut-sdof&lockstep_timeout=30"
-TRIALS = 24
+#: real time: a generous watchdog (this checks ownership, not the machine's scheduling)
+SIM_REALTIME = "sim:nbut?specimen=nbut-sdof&clock=realtime&watchdog=3000"
+TRIALS = {"lockstep": 24, "realtime": 6}
 #: the winner's set-point and how far the table may be from it at the end (m)
 TARGET, TOLERANCE = 0.002, 3e-4
 OWNED = re.compile(
@@ -50,11 +52,12 @@ def _p_loop(dev, gain: float, n: int, peak: list, fb=None) -> object:
     return fb
 
 
-def _trial(seed: int, p_gain: float) -> list[str]:
+def _trial(seed: int, p_gain: float, clock: str = "lockstep") -> list[str]:
     """One race of two drivers to arm; returns what went wrong (empty: nothing)."""
     rng = random.Random(seed)
     problems: list[str] = []
-    with open_device(SIM) as first:
+    realtime = clock == "realtime"
+    with open_device(SIM_REALTIME if realtime else SIM) as first:
         sim = first.simulator
         channel = first.link.channel
         with (
@@ -120,7 +123,9 @@ def _trial(seed: int, p_gain: float) -> list[str]:
             fb = _p_loop(winner, p_gain, 50, peak, fb)  # the rogue's last frames are in
             if fb.state != DeviceState.ARMED or sim.fault_code != FaultCode.NONE:
                 problems.append(f"seed {seed}: winner's run ended {fb.state.name}")
-            if abs(fb.table_displacement - TARGET) > TOLERANCE or peak[0] > 2 * TARGET:
+            # real time: late commands are held, the transient varies; the level does not
+            tolerance = 3 * TOLERANCE if realtime else TOLERANCE
+            if abs(fb.table_displacement - TARGET) > tolerance or peak[0] > 2 * TARGET:
                 problems.append(
                     f"seed {seed}: table at {fb.table_displacement * 1e3:.3f} mm "
                     f"(peak {peak[0] * 1e3:.3f} mm)"
@@ -143,11 +148,12 @@ def _trial(seed: int, p_gain: float) -> list[str]:
     return problems
 
 
-def test_two_controllers_race_to_arm_one_device(p_gain):
+@pytest.mark.parametrize("clock", list(TRIALS))
+def test_two_controllers_race_to_arm_one_device(p_gain, clock):
     problems = []
-    for seed in range(TRIALS):
-        problems += _trial(seed, p_gain)
-    print(f"ownership race: {TRIALS} trials, {len(problems)} failures")
+    for seed in range(TRIALS[clock]):
+        problems += _trial(seed, p_gain, clock)
+    print(f"ownership race, {clock}: {TRIALS[clock]} trials, {len(problems)} failures")
     assert not problems, problems
 
 
