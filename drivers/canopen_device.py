@@ -271,6 +271,12 @@ class _Node:
     supply_low: bool = False
     #: what 0x1000 and 0x1018 read when configured (hexadecimal text)
     identity: dict | None = None
+    #: this driver asked for ACTIVE (and has not confirmed HOLD/DISABLED since)
+    enabled: bool = False
+    #: SYNC count when this driver last confirmed the node out of ACTIVE
+    disabled_at: int = -1
+    #: the node went ACTIVE without this driver (reported once)
+    foreign_active: bool = False
 
 
 #: identifiers only a CANopen master sends (CiA 301 predefined connection set)
@@ -833,6 +839,14 @@ class CanopenDevice(Device):
         parts[(n.node_id, number)] = values
         if number == 1:
             n.status_word = values["status_word"]
+            if (
+                not n.enabled
+                and not n.foreign_active
+                and cycle > n.disabled_at
+                and dsm_state(n.status_word) == "ACTIVE"
+            ):
+                n.foreign_active = True
+                self._on_foreign_active(n)
         if len(parts) == self._expected:
             del self._partial[cycle]
             self._complete(cycle, parts, t)
@@ -951,6 +965,24 @@ class CanopenDevice(Device):
         if self._state == DeviceState.ARMED and self._link_fault is None:
             self._link_fault = report
             self._hold_all()
+
+    def _on_foreign_active(self, n: _Node) -> None:
+        """A node ACTIVE that this driver did not enable: another master wrote its
+        control word (seen even where its frames are not: a gateway, a second segment)."""
+        report = self._report(
+            FaultReport(
+                "driver",
+                "SECOND_MASTER",
+                self._sync_count,
+                n.status_word,
+                f"node {n.node_id} is ACTIVE (status word 0x{n.status_word:04X}) though this "
+                "controller did not enable it: another master wrote its control word",
+                time.monotonic(),
+            )
+        )
+        if self._link_fault is None:
+            self._link_fault = report
+        self._hold_all()
 
     def _on_emcy(self, n: _Node, entry) -> None:
         self._stats.emcy += 1
@@ -1090,6 +1122,8 @@ class CanopenDevice(Device):
     # ------------------------------------------------------------------ requests
     def _write_control(self, n: _Node, name: str, *, check: bool = True) -> None:
         index, sub, meaning = OBJECTS["control_word"]
+        if name == "ACTIVE":
+            n.enabled = True  # before the write: a TPDO may say ACTIVE before it returns
         try:
             n.remote.sdo.download(index, sub, struct.pack("<H", CONTROL_WORDS[name]))
         except (SdoAbortedError, SdoCommunicationError) as err:
@@ -1105,6 +1139,9 @@ class CanopenDevice(Device):
             status = self._status(n)
             if dsm_state(status) == want[name]:
                 n.status_word = status
+                if name != "ACTIVE":
+                    # TPDOs of later SYNCs must not say ACTIVE unless we enable it again
+                    n.enabled, n.disabled_at = False, self._sync_count
                 return
             if time.monotonic() > deadline:
                 raise DriverStateError(
@@ -1140,6 +1177,11 @@ class CanopenDevice(Device):
         self._raise_if_link_fault()
         self.poll()
         other = self._other_master()
+        if other is None and any(n.foreign_active for n in self._nodes):
+            other = f"{self.url}: " + next(
+                (f.message for f in reversed(self.faults) if f.code == "SECOND_MASTER"),
+                "a node went ACTIVE without this controller: another master",
+            )
         if other is not None:
             raise DriverOwnedError(other)
         bad = [n for n in self._nodes if n.faulted or n.heartbeat_lost]

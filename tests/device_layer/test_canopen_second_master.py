@@ -13,6 +13,7 @@ import can
 import pytest
 
 from drivers import DriverConnectionError, open_device
+from drivers.canopen_device import CONTROL_WORDS
 from drivers.errors import DriverFaultError, DriverOwnedError
 from sim_backend.canopen_node import EDS_PATH
 
@@ -79,3 +80,26 @@ def test_a_master_appearing_while_armed_trips_the_first_and_refuses_arming():
         dev.reset()
         with pytest.raises(DriverOwnedError, match="node 32's RPDO 0x220"):
             dev.arm()
+
+
+def test_a_node_going_active_without_us_is_a_second_master():
+    # another master enables the valve by SDO after our disarm: its SDO request is seen,
+    # and so is the node's status word saying ACTIVE, which this driver did not ask for
+    with open_device(URL) as dev, can.Bus(interface="virtual", channel=dev.channel) as bus:
+        dev.arm()
+        dev.disarm()
+        active = CONTROL_WORDS["ACTIVE"].to_bytes(2, "little")
+        sdo = bytes((0x2B, 0x40, 0x60, 0x00)) + active + bytes(2)  # 0x6040:00 := ACTIVE
+        bus.send(can.Message(arbitration_id=0x600 + 32, data=sdo, is_extended_id=False))
+        fb = dev.recv_feedback()
+        with pytest.raises(DriverFaultError, match="did not enable it: another master"):
+            for _ in range(100):
+                dev.send_command(fb.cycle, 0.0)
+                fb = dev.recv_feedback(fb.cycle + 1)
+        time.sleep(0.05)
+        dev.poll()
+        messages = [f.message for f in dev.take_faults() if f.code == "SECOND_MASTER"]
+        assert any("node 32's SDO request 0x620" in m for m in messages), messages
+        assert any(
+            "node 32 is ACTIVE (status word 0x" in m and "did not enable it" in m for m in messages
+        ), messages
