@@ -72,11 +72,14 @@ class FaultReport:
         ``"driver"``.
     code : str
         Device codes: the own protocol's :class:`~drivers.protocol.FaultCode` names, or
-        ``EMCY_xxxx`` (CANopen error code), ``HEARTBEAT_LOST``, ``SYNC_LOST``. Driver
+        ``EMCY_xxxx`` (CANopen error code), ``HEARTBEAT_LOST``, ``SYNC_LOST``,
+        ``FOREIGN_COMMANDS`` (the own-protocol device discarded commands of another
+        controller: docs/protocol.md, "Ownership"). Driver
         codes: ``LINK_ERRORS`` (a run of bad frames), ``IMPLAUSIBLE_FEEDBACK``
         (displacement and acceleration disagree: a spike), ``STUCK_SENSOR`` (displacement
         frozen while the valve is open), ``STALE_FEEDBACK`` (a PDO whose sample counter
-        did not advance), ``FAULTS_DROPPED`` (reports lost between two
+        did not advance), ``SECOND_MASTER`` (another CANopen master on the bus:
+        docs/canopen.md, "One master"), ``FAULTS_DROPPED`` (reports lost between two
         :meth:`~drivers.device.Device.take_faults`).
     cycle : int
         Cycle at which it was raised.
