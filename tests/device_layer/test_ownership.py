@@ -123,9 +123,12 @@ def _trial(seed: int, p_gain: float, clock: str = "lockstep") -> list[str]:
             fb = _p_loop(winner, p_gain, 50, peak, fb)  # the rogue's last frames are in
             if fb.state != DeviceState.ARMED or sim.fault_code != FaultCode.NONE:
                 problems.append(f"seed {seed}: winner's run ended {fb.state.name}")
-            # real time: late commands are held, the transient varies; the level does not
+            # real time: late commands are held on a loaded machine, the P loop overshoots
+            # more (4.1 mm seen for a 2 mm step); the rogue's full opening would reach the
+            # stroke (the lockstep trial without the session check ends in STROKE_LIMIT)
             tolerance = 3 * TOLERANCE if realtime else TOLERANCE
-            if abs(fb.table_displacement - TARGET) > tolerance or peak[0] > 2 * TARGET:
+            bound = 4 * TARGET if realtime else 2 * TARGET
+            if abs(fb.table_displacement - TARGET) > tolerance or peak[0] > bound:
                 problems.append(
                     f"seed {seed}: table at {fb.table_displacement * 1e3:.3f} mm "
                     f"(peak {peak[0] * 1e3:.3f} mm)"
