@@ -30,6 +30,9 @@ Safety (docs/protocol.md, "State machine")
   reset are refused while it lasts.
 * Table beyond the stroke (``[limits] stroke``) -> FAULT STROKE_LIMIT.
 * A run of ``max_bad_run`` bad received frames while armed -> FAULT LINK.
+* One owner (docs/protocol.md, "Ownership"): the ARM it accepts names the owner; while
+  armed an ARM, DISARM or RESET of another owner is refused (REFUSED_OWNED) and a command
+  of another session discarded and counted; DISARM, ESTOP and every fault end it.
 
 Fault injection is declared with :class:`FaultInjection`.
 """
@@ -51,21 +54,31 @@ from drivers.protocol import (
     FEEDBACK_HYDRAULIC,
     FEEDBACK_MOTION,
     HEARTBEAT,
+    OWNER,
+    SESSION_MASK,
     AckResult,
     DeviceState,
     FaultCode,
     FrameAccounting,
     ProtocolIds,
     Request,
-    Verdict,
     check_frame,
+    command_session,
+    control_owner,
     unwrap,
 )
 from drivers.stats import LinkStats
+from sim_backend.hydraulics import Hydraulics
 from stsi_physics.errors import ModelError
 from stsi_physics.parameters import SystemParameters
 
-__all__ = ["CLOCKS", "CHANNELS", "FaultInjection", "DeviceCounters", "SimulatedServoController"]
+__all__ = [
+    "CLOCKS",
+    "CHANNELS",
+    "FaultInjection",
+    "DeviceCounters",
+    "SimulatedServoController",
+]
 
 CLOCKS = ("lockstep", "realtime")
 #: sensor channels that can be made stuck or spiking, with their default spike size (SI)
@@ -180,6 +193,10 @@ class DeviceCounters(LinkStats):
         Non-zero commands while not armed.
     repeats_answered : int
         Lockstep: repeated commands answered with the same feedback again.
+    commands_foreign : int
+        Commands of another session (not the owner's) discarded while armed.
+    requests_refused_owned : int
+        ARM, DISARM or RESET requests of another owner refused while armed.
     overruns : int
         Real-time ticks the device itself was late for (not held against the controller).
     injected : dict
@@ -193,6 +210,8 @@ class DeviceCounters(LinkStats):
     commands_missed: int = 0
     commands_refused: int = 0
     repeats_answered: int = 0
+    commands_foreign: int = 0
+    requests_refused_owned: int = 0
     overruns: int = 0
     injected: dict = field(default_factory=dict)
 
@@ -276,19 +295,11 @@ class SimulatedServoController:
         self.watchdog_periods = int(watchdog_periods)
         self.lockstep_timeout = float(lockstep_timeout)
         self.heartbeat_interval = float(heartbeat_interval)
-        self.supply_low = float(supply_low)
         self.faults = faults or FaultInjection()
-        if plant is None:
-            from sim_backend.plant import Plant
-
-            plant = Plant(params, control_period=self.period, effects=effects, seed=seed)
-        # one step and back to rest before serving: the kernels' first call may compile or
-        # load from the cache (up to seconds), which must not land inside a watchdog window
-        plant.step(0.0)
-        plant.reset()
-        self.plant = plant
-        self.supply_nominal = float(getattr(plant, "supply_pressure", 21e6))
-        self.stroke = float(params.limits.get("stroke") or 0.0)
+        self.hydraulics = Hydraulics(
+            params, self.period, self.faults, supply_low, effects=effects, seed=seed, plant=plant
+        )
+        self.plant = self.hydraulics.plant
         self._acct = FrameAccounting(max_bad_run=max_bad_run)
         self._acct.stats = DeviceCounters()
         self._rng = random.Random(self.faults.seed)
@@ -299,7 +310,10 @@ class SimulatedServoController:
         self._thread: threading.Thread | None = None
         self._closed = False
         self.error: BaseException | None = None
-        # device state
+        self._power_up()
+
+    def _power_up(self) -> None:
+        """The device state after power-up: DISARMED at cycle 0, the plant's first sample."""
         self.state = DeviceState.DISARMED
         self.fault_code = FaultCode.NONE
         self.cycle = 0
@@ -309,10 +323,8 @@ class SimulatedServoController:
         self._last_valid = time.monotonic()
         self._ack_seq = 0
         self._ack_result = AckResult.OK
-        self.supply_pressure = self.supply_nominal
-        self._supply_loss_time: float | None = None
         self._stuck_value: float | None = None
-        m = plant.measure()
+        m = self.plant.measure()
         self._sample = (
             m.table_displacement,
             m.table_acceleration,
@@ -321,6 +333,15 @@ class SimulatedServoController:
             bool(m.saturated),
         )
         self._flags = (False, False)  # refused, held
+        self._release()
+
+    def _release(self) -> None:
+        """No owner (DISARM, ESTOP, a fault, power-up)."""
+        self.owner = 0  #: owner id of the accepted ARM (0 = none)
+        self._nonce = 0
+        self._session = -1  # no command matches while not owned
+        self._owned_at = time.monotonic()
+        self._foreign = 0
 
     def __repr__(self) -> str:
         return (
@@ -426,16 +447,8 @@ class SimulatedServoController:
             if cmd is not None and cmd != 0.0:
                 refused = True
                 st.commands_refused += 1
-        inj = self.faults
-        factor = 1.0
-        if inj.supply_loss_at is not None and self.cycle >= inj.supply_loss_at:
-            if self._supply_loss_time is None:
-                self._supply_loss_time = self.cycle * self.period
-            dt = self.cycle * self.period - self._supply_loss_time
-            self.supply_pressure = self.supply_nominal * math.exp(-dt / inj.supply_decay)
-            # the valve's flow scales with the square root of the pressure drop it sees
-            factor = math.sqrt(max(self.supply_pressure, 0.0) / self.supply_nominal)
-        m = self.plant.step(self._u_held * factor)
+        hyd = self.hydraulics
+        m = self.plant.step(self._u_held * hyd.flow_factor(self.cycle))
         self.cycle += 1
         st.ticks += 1
         x, a, p, s = m.table_displacement, m.table_acceleration, m.load_pressure, m.spool
@@ -446,19 +459,14 @@ class SimulatedServoController:
         if self.state == DeviceState.ARMED:
             if held and self._missed >= self.watchdog_periods:
                 self._fault(FaultCode.WATCHDOG, detail=min(self._missed, 0xFFFF))
-            elif self.stroke and abs(x) > self.stroke:
+            elif hyd.beyond_stroke(x):
                 self._fault(FaultCode.STROKE_LIMIT, detail=min(int(abs(x) * 1e3), 0xFFFF))
-        if self._supply_is_low() and self.state in (DeviceState.ARMED, DeviceState.DISARMED):
-            self._fault(
-                FaultCode.SUPPLY_PRESSURE, detail=min(int(self.supply_pressure / 1e5), 0xFFFF)
-            )
+        if hyd.supply_low and self.state in (DeviceState.ARMED, DeviceState.DISARMED):
+            self._fault(FaultCode.SUPPLY_PRESSURE, detail=min(int(hyd.pressure / 1e5), 0xFFFF))
         x, a, p, s = self._sensors(x, a, p, s)
         self._sample = (x, a, p, s, bool(m.saturated))
         self._flags = (refused, held)
         self._send_feedback()
-
-    def _supply_is_low(self) -> bool:
-        return self.supply_pressure < self.supply_low * self.supply_nominal
 
     def _sensors(self, x: float, a: float, p: float, s: float) -> tuple[float, ...]:
         inj = self.faults
@@ -480,6 +488,7 @@ class SimulatedServoController:
         """Latch a fault: valve to zero, FAULT (or ESTOP) state, a FAULT frame."""
         self._u_held = 0.0
         self._command = None
+        self._release()
         self.state = DeviceState.ESTOP if code == FaultCode.ESTOP else DeviceState.FAULT
         self.fault_code = code
         self._emit(FAULT, (int(code), self.cycle & 0xFFFF, int(detail), int(self.state)))
@@ -492,21 +501,27 @@ class SimulatedServoController:
             self._count("command_drop")
             return
         acct = self._acct
-        if not frame.ok:
-            acct.corrupted()
-        elif frame.can_id not in self._controller_ids:
-            acct.foreign()
+        cid, data = frame.can_id, frame.data
+        # the rolling counters are judged for the owner's frames only: another
+        # controller's frames interleave with counters of their own
+        judge = True
+        if cid == self._control_id:
+            judge = self.owner != 0 and frame.ok and control_owner(data) == self.owner
+        elif (
+            cid == self._command_id
+            and self.owner
+            and frame.ok
+            and check_frame(cid, data)
+            and command_session(data) != self._session
+        ):
+            acct.accept(frame, self._controller_ids, judge=False)
+            self._on_foreign_command()
             return
-        elif not check_frame(frame.can_id, frame.data):
-            acct.corrupted()
-        else:
-            cid, data = frame.can_id, frame.data
-            verdict = acct.counter(cid, data[6] >> 4)
-            if verdict != Verdict.REPEATED:
-                if cid == self._command_id:
-                    self._on_command(*COMMAND.unpack(data))
-                elif cid == self._control_id:
-                    self._on_control(*CONTROL.unpack(data))
+        if acct.accept(frame, self._controller_ids, judge=judge):
+            if cid == self._command_id:
+                self._on_command(*COMMAND.unpack(data)[:2])
+            elif cid == self._control_id:
+                self._on_control(*CONTROL.unpack(data))
         if acct.fault:
             acct.clear_fault()
             if self.state == DeviceState.ARMED:
@@ -531,24 +546,43 @@ class SimulatedServoController:
         else:
             st.commands_future += 1
 
-    def _on_control(self, request: int, seq: int) -> None:
+    def _on_foreign_command(self) -> None:
+        """A command of another session while armed: discarded (never a tick), counted;
+        the first of a session is reported at once, the rest with the heartbeats."""
+        self.stats.commands_foreign += 1
+        self._foreign += 1
+        if self._foreign == 1:
+            self._send_owner()
+
+    def _on_control(self, request: int, seq: int, owner: int = 0, nonce: int = 0) -> None:
         state = self.state
         result = AckResult.OK
-        if request == Request.ARM:
-            if state == DeviceState.DISARMED:
-                if self._supply_is_low():
+        other = state == DeviceState.ARMED and owner != self.owner
+        if other and request in (Request.ARM, Request.DISARM, Request.RESET):
+            result = AckResult.REFUSED_OWNED
+            self.stats.requests_refused_owned += 1
+        elif request == Request.ARM:
+            if not (owner and nonce):
+                result = AckResult.UNKNOWN_REQUEST  # an ARM must name its owner and nonce
+            elif state == DeviceState.DISARMED:
+                if self.hydraulics.supply_low:
                     result = AckResult.REFUSED_INTERLOCK
                 else:
                     self.state = DeviceState.ARMED
                     self._u_held = 0.0
                     self._missed = 0
                     self._last_valid = time.monotonic()
-            elif state != DeviceState.ARMED:
+                    self._own(owner, nonce)
+            elif state == DeviceState.ARMED:
+                if nonce != self._nonce:  # the owner armed again: a new session
+                    self._own(owner, nonce)
+            else:
                 result = AckResult.REFUSED_STATE
         elif request == Request.DISARM:
             if state == DeviceState.ARMED:
                 self.state = DeviceState.DISARMED
                 self._u_held = 0.0
+                self._release()
             elif state != DeviceState.DISARMED:
                 result = AckResult.REFUSED_STATE
         elif request == Request.ESTOP:
@@ -556,7 +590,7 @@ class SimulatedServoController:
                 self._fault(FaultCode.ESTOP)
         elif request == Request.RESET:
             if state in (DeviceState.FAULT, DeviceState.ESTOP):
-                if self._supply_is_low():
+                if self.hydraulics.supply_low:
                     result = AckResult.REFUSED_INTERLOCK
                 else:
                     self.state = DeviceState.DISARMED
@@ -574,8 +608,21 @@ class SimulatedServoController:
             self._send_feedback()
         self._send_heartbeat()
 
+    def _own(self, owner: int, nonce: int) -> None:
+        self.owner, self._nonce = owner, nonce
+        self._session = nonce & SESSION_MASK
+        self._owned_at = time.monotonic()
+        self._foreign = 0
+        # the owner's counters start here (another controller's may have come before)
+        self._acct.resync()
+
     # ------------------------------------------------------------------ frames out
+    def _send_owner(self) -> None:
+        owned_for = int(time.monotonic() - self._owned_at) if self.owner else 0
+        self._emit(OWNER, (self.owner, self._nonce, min(owned_for, 4095), min(self._foreign, 255)))
+
     def _send_heartbeat(self) -> None:
+        self._send_owner()  # first: the answer to an ARM is judged by it
         self._emit(
             HEARTBEAT,
             (
@@ -604,7 +651,7 @@ class SimulatedServoController:
                 int(sat),
                 int(refused),
                 int(held),
-                int(self._supply_is_low()),
+                int(self.hydraulics.supply_low),
             ),
         )
 
