@@ -11,6 +11,7 @@ every one of them.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field, fields, replace
 
@@ -57,8 +58,13 @@ class SystemParameters:
         Rigid mass on the table (kg): a rigid payload plus any specimen base mass.
     Kt : float
         Table-to-ground stiffness (N/m).
-    delay, loop_rate, computation_delay : float
-        Pure forward delay (s), controller rate (Hz, 0 = continuous), computation delay (s).
+    delay, loop_rate : float
+        Pure forward delay (s), controller rate (Hz, 0 = continuous).
+    computation_delay : float
+        Digital loop: time from taking a sample to applying the command computed from it
+        (s). Any value in [0, 1/loop_rate] means itself (0 = at the sample instant); NaN,
+        the default, means "not declared" and is read as one loop period
+        (:attr:`effective_computation_delay`).
     valve_fn, valve_zeta : float
         Second-order valve natural frequency (Hz, 0 = first-order lag) and damping.
     Mf, Kf, Cf : float
@@ -84,7 +90,7 @@ class SystemParameters:
     Kt: float = 0.0
     delay: float = 0.0
     loop_rate: float = 0.0
-    computation_delay: float = 0.0
+    computation_delay: float = math.nan  # NaN: not declared, one loop period
     valve_fn: float = 0.0
     valve_zeta: float = 0.7
     Mf: float = 0.0
@@ -98,6 +104,16 @@ class SystemParameters:
     def K0(self) -> float:
         """Forward flow gain per metre of error, 0.1·CF·Gp·Kv in SI (m²/s)."""
         return self.valve_gain * self.CF * self.Gp * self.Kv
+
+    @property
+    def effective_computation_delay(self) -> float:
+        """Computation delay in effect (s): the declared ``computation_delay`` (0 means 0),
+        one loop period when none is declared, 0 for a continuous loop."""
+        if self.loop_rate <= 0:
+            return 0.0
+        if math.isnan(self.computation_delay):
+            return 1.0 / self.loop_rate
+        return float(self.computation_delay)
 
     @property
     def n_dof(self) -> int:
@@ -169,7 +185,7 @@ def batch(params: Sequence[SystemParameters]) -> dict[str, np.ndarray]:
 
 def same_configuration(a: SystemParameters, b: SystemParameters) -> bool:
     """True when every scalar of the layout and every specimen matrix are equal."""
-    if not np.array_equal(vector(a), vector(b)):
+    if not np.array_equal(vector(a), vector(b), equal_nan=True):
         return False
     return all(
         getattr(a, m).shape == getattr(b, m).shape and np.array_equal(getattr(a, m), getattr(b, m))

@@ -205,3 +205,27 @@ def test_sampled_runs_use_their_own_level():
     c1 = Friction.equivalent_damping({"v": v1}, 1000.0)
     c2 = Friction.equivalent_damping({"v": 10 * v1}, 1000.0)
     assert c1 == pytest.approx(10 * c2)
+
+
+@pytest.mark.parametrize("size", [1, 2, 3, 4, 5])
+def test_every_subset_size_of_free_symbols_fits(size):
+    """``--free`` with one symbol once ended in an IndexError inside scipy's bounded
+    trust-region step (issue 12, class 7). Every subset size, first and last subset of
+    each: the fit runs and moves the freed symbols toward the truth."""
+    from itertools import combinations
+
+    base = load_system("nbut", "nbut-sdof").with_(loop_rate=1000.0, computation_delay=0.0)
+    names = ("Ka", "Cl", "Gp", "Td", "Ct")
+    subsets = list(combinations(names, size))
+    for subset in {subsets[0], subsets[-1]}:
+        truth = base.with_(**{k: getattr(base, k) * TRUE[k] for k in subset})
+        run = _run(base, truth, eps=0.003, seed=size)
+        pr = Problem([run], parse_free(",".join(subset), [run]))
+        fit = solve(pr)
+        assert fit.names == list(subset)
+        assert (
+            fit.chi2 < pr.residual(pr.theta0()[None, :])[0] @ pr.residual(pr.theta0()[None, :])[0]
+        )
+        for k in subset:
+            if k != "Cl":  # C_l is weakly determined by the displacement FRF alone
+                assert fit.values[k] == pytest.approx(getattr(truth, k), rel=0.05), (subset, k)

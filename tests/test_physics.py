@@ -30,7 +30,10 @@ SYMBOLS = (
 
 def _random_system(rng, n_dof=1):
     base = load_system("nbut", "nbut-sdof" if n_dof == 1 else "nbut-2dof")
-    return base.with_(**{k: rng.uniform(0.5, 2.0) * (getattr(base, k) or 1.0) for k in SYMBOLS})
+    # an undeclared computation delay is NaN: draw every symbol about 1 where unset
+    val = {k: getattr(base, k) for k in SYMBOLS}
+    val = {k: v if v == v and v else 1.0 for k, v in val.items()}
+    return base.with_(**{k: rng.uniform(0.5, 2.0) * v for k, v in val.items()})
 
 
 def test_the_layout_holds_every_symbol_and_batches_them_by_name():

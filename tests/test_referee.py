@@ -285,7 +285,6 @@ def test_digital_loop_agrees_with_project_calibration_loops(table, specimen, cd)
         np.testing.assert_allclose(H[o], L[o][0], rtol=1e-8, err_msg=o)
 
 
-@pytest.mark.xfail(strict=True, reason=PROJECT_ZERO_DELAY)
 @pytest.mark.parametrize("table, specimen", CONFIGS, ids=CONFIG_IDS)
 def test_digital_loop_zero_delay_agrees_with_project_calibration_loops(table, specimen):
     H, q, _ = _digital_pair(table, specimen, 0.0)

@@ -113,6 +113,8 @@ def nominal_value(p: SystemParameters, name: str) -> float:
         if p.n_dof == 0:
             raise ProfileError(f"--free {name}: the configuration has no flexible specimen")
         return 1.0
+    if name == "computation_delay":
+        return p.effective_computation_delay
     return float(getattr(p, name))
 
 
@@ -585,7 +587,10 @@ class _LeastSquares:
             method="trf",
             x_scale="jac",
             max_nfev=nfev,
-            tr_solver="lsmr",
+            # lsmr's bounded step solves in the 2-D subspace spanned by the gradient and
+            # the lsmr step, which does not exist for one parameter: scipy then indexes
+            # past its 1x1 matrix. One parameter takes the exact (dense) solver.
+            tr_solver="lsmr" if x0.size > 1 else "exact",
             ftol=1e-10,
             xtol=1e-10,
             gtol=1e-10,

@@ -107,8 +107,11 @@ class LoopBatch:
     Lg : numpy.ndarray
         Extra first-order stage 1 + τ·s in the valve (P, 2) (a pilot stage ahead of a
         second-order main spool); 1 when there is none.
-    loop_rate, computation_delay : float
-        Controller rate (Hz, 0 = continuous) and computation delay (s, 0 = one period).
+    loop_rate : float
+        Controller rate (Hz, 0 = continuous), shared by the batch.
+    computation_delay : numpy.ndarray
+        Computation delay in effect per set (s): a declared value means itself (0: the
+        command leaves at the sampling instant), an undeclared one is one period.
     """
 
     lp: model.LoopPolynomials
@@ -120,7 +123,7 @@ class LoopBatch:
     Zf: np.ndarray
     Lg: np.ndarray
     loop_rate: float
-    computation_delay: float
+    computation_delay: np.ndarray
 
     @property
     def size(self) -> int:
@@ -257,7 +260,7 @@ def loop_batch(
         Zf=Zf,
         Lg=Lg,
         loop_rate=float(params[0].loop_rate),
-        computation_delay=float(params[0].computation_delay),
+        computation_delay=np.array([p.effective_computation_delay for p in params]),
     )
 
 
@@ -386,7 +389,8 @@ def closed_loop_outputs(batch: LoopBatch, f_hz, outputs) -> dict[str, np.ndarray
     num_x, den_x = batch.path("table_displacement")
     if batch.loop_rate > 0:
         T = 1.0 / batch.loop_rate
-        tau = batch.delay + (batch.computation_delay if batch.computation_delay > 0 else T)
+        # the computation delay in effect: 0 means 0, an undeclared one is one period
+        tau = batch.delay + batch.computation_delay
         L = _sampled(num_x, den_x, f, tau, T)
         ev = lambda n, d: _sampled(n, d, f, tau, T)  # noqa: E731
     else:

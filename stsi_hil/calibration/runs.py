@@ -124,7 +124,7 @@ def _valve_response(p: SystemParameters, f: np.ndarray) -> np.ndarray:
     gv = np.polyval(Vn[0, ::-1], s) / np.polyval(Vd[0, ::-1], s)
     lag = p.delay
     if p.loop_rate > 0:
-        lag += (p.computation_delay or 1.0 / p.loop_rate) + 0.5 / p.loop_rate
+        lag += p.effective_computation_delay + 0.5 / p.loop_rate
     return gv * np.exp(-s * lag)
 
 
