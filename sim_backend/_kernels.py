@@ -9,7 +9,7 @@ Everything here works on flat arrays that :class:`sim_backend.plant.Plant` build
 * ``ip`` integer flags and sizes, indices ``I_*``;
 * ``MK``, ``MC`` (nm x nm) = M⁻¹K, M⁻¹C and ``mb`` (nm) = M⁻¹·b of the mechanical DOFs
   (:func:`stsi_physics.mechanics.mechanical_matrices`);
-* state ``x`` = [q (nm), q̇ (nm), P_L, spool, (spool rate)];
+* state ``x`` = [q (nm), q̇ (nm), P_L, spool, (spool rate), (pilot)];
 * ``dbuf``/``istate``: ring buffer of the transport delay (in internal steps) and its index;
 * ``fb``/``fa``/``fz``: sensor-filter biquad coefficients and states (4 channels x 2).
 
@@ -76,7 +76,7 @@ _valve_acceleration = njit(cache=True)(mechanics.valve_acceleration)
 # integer flags
 I_NM = 0  # mechanical DOFs
 I_IFOUND = 1  # index of the foundation DOF, -1 = rigid ground
-I_VORDER = 2  # 1 = first-order lag, 2 = second-order spool
+I_VORDER = 2  # 1 = first-order lag, 2 = second-order spool, 3 = T_d pilot + second order
 I_SAT = 3  # spool/command saturation on
 I_FLOWLAW = 4  # square-root pressure-drop flow law on
 I_FRIC = 5  # friction on
@@ -154,6 +154,9 @@ def rhs(x, u, fp, ip, MK, MC, mb, dx):
     if ip[I_VORDER] == 1:
         dx[iP + 1] = _valve_rate(u, x[iP + 1], fp[F_TD])
     else:
+        if ip[I_VORDER] == 3:  # a two-stage valve: the T_d pilot drives the main stage
+            dx[iP + 3] = _valve_rate(u, x[iP + 3], fp[F_TD])
+            u = x[iP + 3]
         dx[iP + 1] = x[iP + 2]
         dx[iP + 2] = _valve_acceleration(u, x[iP + 1], x[iP + 2], fp[F_WV], fp[F_ZV])
 

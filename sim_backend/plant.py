@@ -33,7 +33,7 @@ Example
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import asdict, dataclass, field, fields, replace
 from typing import NamedTuple
 
 import numpy as np
@@ -41,14 +41,19 @@ import numpy as np
 from sim_backend import _kernels as _k
 from stsi_physics import parameters
 from stsi_physics.constants import STANDARD_GRAVITY
-from stsi_physics.errors import ModelError
+from stsi_physics.errors import ModelError, PhysicsError
 from stsi_physics.mechanics import mechanical_matrices
 from stsi_physics.parameters import SystemParameters
+from stsi_physics.units import SI_UNITS, split_quantity, to_si
 
 __all__ = [
     "DEFAULT_SUPPLY_PRESSURE",
     "Measurement",
     "PlantEffects",
+    "DiscoverableEffect",
+    "DISCOVERABLE",
+    "apply_effect",
+    "parse_effect",
     "Plant",
     "simulate_closed_loop",
     "fixed_base_response",
@@ -112,6 +117,12 @@ class PlantEffects:
     sensor_filter_hz : float
         Cut-off (Hz) of a second-order Butterworth anti-alias/sensor filter on the measured
         displacement, velocity, acceleration and pressure; 0 = none.
+    valve_pilot : bool
+        With a second-order valve (``valve_fn > 0``), keep the first-order T_d stage as a
+        pilot ahead of it (a two-stage valve); off: the second-order stage alone.
+
+    The effects the calibration can name map onto these fields and the parameters'
+    through one table, :data:`DISCOVERABLE`.
     """
 
     spool_saturation: bool = False
@@ -132,6 +143,7 @@ class PlantEffects:
     acceleration_resolution: float = 0.0
     pressure_resolution: float = 0.0
     sensor_filter_hz: float = 0.0
+    valve_pilot: bool = False
 
     #: the unit (dimension name of :mod:`stsi_physics.units`) of each numeric field
     DIMENSIONS = {
@@ -221,6 +233,257 @@ class PlantEffects:
         return cls(**base)
 
 
+# ------------------------------------------------------------------ the effect vocabulary
+
+
+@dataclass(frozen=True)
+class DiscoverableEffect:
+    """An effect the calibration can name (``stsi_hil.calibration``'s library), and where it
+    lives in the plant: fields of :class:`SystemParameters` (which the frequency-domain
+    model reads too) or of :class:`PlantEffects` (the plant only).
+
+    Attributes
+    ----------
+    name : str
+        The effect's one name: in the calibration's report, ``stsi simulate --effect`` and
+        the ``sim:`` device's ``effect=`` option.
+    meaning : str
+    parameters : tuple of (str, str, str)
+        (name, dimension of :mod:`stsi_physics.units`, meaning) of each parameter, SI.
+    options : dict
+        Word options (name -> allowed values, the first the default).
+    carried_by : str
+        What switches it on: ``SystemParameters.<fields>`` or ``PlantEffects.<fields>``.
+    """
+
+    name: str
+    meaning: str
+    parameters: tuple[tuple[str, str, str], ...]
+    carried_by: str
+    _apply: object = None
+    options: dict = field(default_factory=dict)
+
+    def apply(self, params: SystemParameters, effects: PlantEffects, values: dict, **options):
+        """``(params, effects)`` with the effect on at ``values`` (SI, by parameter name)."""
+        want = {n for n, _d, _m in self.parameters}
+        missing = want - set(values)
+        if missing:
+            raise ModelError(f"effect {self.name}: needs {', '.join(sorted(missing))}")
+        extra = set(values) - want
+        if extra:
+            raise ModelError(f"effect {self.name}: unknown parameter {sorted(extra)[0]!r}")
+        for k, allowed in self.options.items():
+            options.setdefault(k, allowed[0])
+            if options[k] not in allowed:
+                raise ModelError(
+                    f"effect {self.name}: {k}={options[k]!r} (expected {' or '.join(allowed)})"
+                )
+        return self._apply(params, effects, {k: float(v) for k, v in values.items()}, **options)
+
+
+def _append_mode(p: SystemParameters, m: float, k: float, c: float, attach: str):
+    """The specimen with one more oscillator (relative fixed-base coordinates): on the table
+    (a parallel mode) or carried by the specimen's top DOF (the new top)."""
+    n = p.n_dof
+    M, K, C = (np.zeros((n + 1, n + 1)) for _ in range(3))
+    if attach == "top" and n > 0:
+        M[:n, :n], K[:n, :n], C[:n, :n] = p.Ms, p.Ks, p.Cs
+        M[n, n], K[n, n], C[n, n] = m, k, c
+        for mat, v in ((K, k), (C, c)):
+            mat[n - 1, n - 1] += v
+            mat[n - 1, n] -= v
+            mat[n, n - 1] -= v
+    else:  # first, so that the specimen's own top DOF stays the top
+        M[1:, 1:], K[1:, 1:], C[1:, 1:] = p.Ms, p.Ks, p.Cs
+        M[0, 0], K[0, 0], C[0, 0] = m, k, c
+    return p.with_(Ms=M, Ks=K, Cs=C)
+
+
+def _specimen_mode(p, e, v, attach="table"):
+    m, w = v["mode_mass"], 2 * math.pi * v["mode_hz"]
+    return _append_mode(p, m, m * w * w, 2 * v["mode_zeta"] * m * w, attach), e
+
+
+def _foundation(p, e, v):
+    mf, w = v["Mf"], 2 * math.pi * v["foundation_hz"]
+    return p.with_(Mf=mf, Kf=mf * w * w, Cf=2 * v["foundation_zeta"] * mf * w), e
+
+
+def _flow(p, e, v):
+    # a value at its null (no pressure drop, no stop within reach) leaves that part off
+    law = v["supply_pressure"] < FLOW_LAW_OFF
+    stop = v["max_opening"] < SATURATION_OFF
+    p = p.with_(limits={**p.limits, "max_opening": v["max_opening"]}) if stop else p
+    return p, e.with_(
+        flow_law=e.flow_law or law,
+        supply_pressure=v["supply_pressure"] if law else e.supply_pressure,
+        spool_saturation=e.spool_saturation or stop,
+    )
+
+
+#: A supply pressure at or above this (Pa) is no flow law at all: the pressure drop never
+#: matters (the calibration's null value of the parameter).
+FLOW_LAW_OFF = 1e9
+#: A spool stop at or above this fraction of full opening is never reached.
+SATURATION_OFF = 5.0
+
+#: The one effect vocabulary of the plant, the model and the calibration.
+DISCOVERABLE: dict[str, DiscoverableEffect] = {
+    d.name: d
+    for d in (
+        DiscoverableEffect(
+            "transport_delay",
+            "pure delay between the controller output and the valve, e^{-s·tau}",
+            (("tau", "time", "delay"),),
+            "SystemParameters.delay",
+            lambda p, e, v: (p.with_(delay=p.delay + v["tau"]), e),
+        ),
+        DiscoverableEffect(
+            "valve_dynamics",
+            "second-order main stage (natural frequency, damping) behind the first-order T_d "
+            "stage, a two-stage valve",
+            (
+                ("valve_fn", "frequency", "main-stage natural frequency"),
+                ("valve_zeta", "dimensionless", "main-stage damping ratio"),
+            ),
+            "SystemParameters.valve_fn, valve_zeta; PlantEffects.valve_pilot",
+            lambda p, e, v: (
+                p.with_(valve_fn=v["valve_fn"], valve_zeta=v["valve_zeta"]),
+                e.with_(valve_pilot=True),
+            ),
+        ),
+        DiscoverableEffect(
+            "flow_nonlinearity",
+            "square-root pressure-drop flow law (supply P_s) and the spool stopping at a "
+            "fraction of its full opening (flow saturation)",
+            (
+                ("supply_pressure", "pressure", "supply pressure P_s"),
+                ("max_opening", "dimensionless", "spool stop, fraction of full opening"),
+            ),
+            "PlantEffects.flow_law, supply_pressure, spool_saturation; [limits] max_opening",
+            _flow,
+        ),
+        DiscoverableEffect(
+            "friction",
+            "Coulomb friction on the actuator",
+            (("coulomb_force", "force", "Coulomb force F_c"),),
+            "PlantEffects.coulomb_force",
+            lambda p, e, v: (p, e.with_(coulomb_force=v["coulomb_force"])),
+        ),
+        DiscoverableEffect(
+            "foundation_compliance",
+            "reaction mass under the actuator on a spring and damper to ground",
+            (
+                ("Mf", "mass", "reaction mass"),
+                ("foundation_hz", "frequency", "sqrt(Kf/Mf)/2pi"),
+                ("foundation_zeta", "dimensionless", "Cf/(2 sqrt(Kf Mf))"),
+            ),
+            "SystemParameters.Mf, Kf, Cf",
+            _foundation,
+        ),
+        DiscoverableEffect(
+            "specimen_mode",
+            "one more specimen mode (modal mass, fixed-base frequency, damping), on the table "
+            "or carried by the specimen's top DOF",
+            (
+                ("mode_mass", "mass", "modal mass"),
+                ("mode_hz", "frequency", "fixed-base frequency"),
+                ("mode_zeta", "dimensionless", "damping ratio"),
+            ),
+            "SystemParameters.Ms, Ks, Cs",
+            _specimen_mode,
+            {"attach": ("table", "top")},
+        ),
+        DiscoverableEffect(
+            "sensor_filter",
+            "second-order Butterworth filter on the measured channels (fed back too)",
+            (("sensor_filter_hz", "frequency", "cut-off frequency"),),
+            "PlantEffects.sensor_filter_hz",
+            lambda p, e, v: (p, e.with_(sensor_filter_hz=v["sensor_filter_hz"])),
+        ),
+        DiscoverableEffect(
+            "leakage",
+            "leakage coefficient changed by a factor (cross-port and valve leakage)",
+            (("Cl_factor", "dimensionless", "Cl / nominal Cl"),),
+            "SystemParameters.Cl",
+            lambda p, e, v: (p.with_(Cl=p.Cl * v["Cl_factor"]), e),
+        ),
+        DiscoverableEffect(
+            "table_stiffness",
+            "table-to-ground horizontal stiffness",
+            (("Kt", "stiffness", "stiffness to ground"),),
+            "SystemParameters.Kt",
+            lambda p, e, v: (p.with_(Kt=p.Kt + v["Kt"]), e),
+        ),
+    )
+}
+
+
+def apply_effect(
+    params: SystemParameters, effects: PlantEffects | None, name: str, values: dict, **options
+) -> tuple[SystemParameters, PlantEffects]:
+    """``params`` and ``effects`` with the discoverable effect ``name`` switched on.
+
+    Raises
+    ------
+    ModelError
+        Unknown effect, or a missing or unknown parameter.
+    """
+    if name not in DISCOVERABLE:
+        raise ModelError(f"unknown effect {name!r} (known: {', '.join(DISCOVERABLE)})")
+    return DISCOVERABLE[name].apply(params, effects or PlantEffects(), values, **options)
+
+
+def parse_effect(text: str) -> tuple[str, dict, dict]:
+    """Read ``NAME:PARAM=VALUE,...`` (values with their units, e.g.
+    ``transport_delay:tau=3ms``, ``specimen_mode:mode_mass=2t,mode_hz=20Hz,mode_zeta=0.02,
+    attach=top``) into (name, SI values, word options).
+
+    Raises
+    ------
+    ModelError
+        With what is wrong, in one line.
+    """
+    name, _, rest = text.strip().partition(":")
+    name = name.strip()
+    if name not in DISCOVERABLE:
+        raise ModelError(
+            f"effect {text!r}: unknown effect {name!r} (known: {', '.join(DISCOVERABLE)})"
+        )
+    d = DISCOVERABLE[name]
+    dims = {n: dim for n, dim, _m in d.parameters}
+    values, options = {}, {}
+    for item in (s.strip() for s in rest.split(",") if s.strip()):
+        key, eq, val = item.partition("=")
+        key, val = key.strip(), val.strip()
+        if not eq:
+            raise ModelError(f"effect {text!r}: expected PARAM=VALUE, got {item!r}")
+        if key in d.options:
+            options[key] = val
+        elif key in dims:
+            values[key] = _quantity(text, key, val, dims[key])
+        else:
+            known = ", ".join([*dims, *d.options])
+            raise ModelError(f"effect {text!r}: unknown parameter {key!r} (known: {known})")
+    missing = [n for n in dims if n not in values]
+    if missing:
+        raise ModelError(f"effect {text!r}: needs {', '.join(missing)}")
+    return name, values, options
+
+
+def _quantity(text: str, key: str, val: str, dim: str) -> float:
+    q = split_quantity(val)
+    if q is None:
+        raise ModelError(f"effect {text!r}: {key}={val!r} is not a number with a unit")
+    try:
+        v = to_si(q[0], q[1] or SI_UNITS[dim], dim)
+    except PhysicsError as err:
+        raise ModelError(f"effect {text!r}: {key}: {err}") from None
+    if not math.isfinite(v) or v < 0:
+        raise ModelError(f"effect {text!r}: {key} must be finite and >= 0")
+    return float(v)
+
+
 class Plant:
     """The table as a real-time loop sees it: one call advances one control period.
 
@@ -284,12 +547,14 @@ class Plant:
         self._MC = np.ascontiguousarray(Minv @ mech.C)
         self._mb = np.ascontiguousarray(Minv @ mech.b)
         second = p.valve_fn > 0
-        self.n_states = 2 * nm + 2 + (1 if second else 0)
+        pilot = second and e.valve_pilot and p.Td > 0
+        self.n_states = 2 * nm + 2 + (1 if second else 0) + (1 if pilot else 0)
         self.state_names = tuple(
             [f"x_{n}" for n in mech.names]
             + [f"v_{n}" for n in mech.names]
             + ["load_pressure", "spool"]
             + (["spool_rate"] if second else [])
+            + (["pilot"] if pilot else [])
         )
         self.max_opening = p.max_opening
         self.supply_pressure = float(
@@ -309,7 +574,7 @@ class Plant:
         ip = np.zeros(_k.N_IP, dtype=np.int64)
         ip[_k.I_NM] = nm
         ip[_k.I_IFOUND] = mech.foundation
-        ip[_k.I_VORDER] = 2 if second else 1
+        ip[_k.I_VORDER] = 3 if pilot else 2 if second else 1
         ip[_k.I_SAT] = int(e.spool_saturation)
         ip[_k.I_FLOWLAW] = int(e.flow_law)
         ip[_k.I_FRIC] = int(e.coulomb_force > 0 or e.viscous_friction > 0)

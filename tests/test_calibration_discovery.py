@@ -68,7 +68,7 @@ def test_names_the_undeclared_effect(table, effect, magnitude):
         assert got["valve_fn"] == pytest.approx(v[0], rel=0.05)
         assert got["valve_zeta"] == pytest.approx(v[1], rel=0.1)
     elif effect == "sensor_filter":
-        assert got["cutoff_hz"] == pytest.approx(v, rel=0.05)
+        assert got["sensor_filter_hz"] == pytest.approx(v, rel=0.05)
     elif effect == "specimen_mode":
         assert got["mode_hz"] == pytest.approx(v[1], rel=0.03)
     elif effect == "flow_nonlinearity":
@@ -109,5 +109,5 @@ def test_second_effect_on_top_of_the_first():
     )
     assert sorted(cal.effects) == ["sensor_filter", "transport_delay"]
     assert cal.fit_after.values["tau"] == pytest.approx(3e-3, rel=0.05)
-    assert cal.fit_after.values["cutoff_hz"] == pytest.approx(25.0, rel=0.05)
+    assert cal.fit_after.values["sensor_filter_hz"] == pytest.approx(25.0, rel=0.05)
     assert cal.error_after <= 1.5 * cal.noise_floor < cal.error_before / 5

@@ -5,17 +5,32 @@
 1. the profile as given (no fitting): ``error_profile``;
 2. fit the free nominal symbols: ``error_before``, the adequacy test (is a significant
    discrepancy left?), parameters with uncertainty and identifiability flags;
-3. for each candidate effect (``LIBRARY`` in ``stsi_hil/calibration/effects.py``): augment, refit the
-   nominal symbols with the effect's own parameters (from a start grid), score;
-4. name the best candidate **only if** it is significant beyond noise:
-   ΔBIC < −10 against the model without it, the F-test p-value below α/m (m candidates
-   tried, Bonferroni), and — when the nominal model fails the adequacy test — the effect
-   removes at least half of the excess χ² (a partial explanation is not named), and the
-   FRF error does not grow. A
-   nonlinear candidate is named only with evidence of nonlinearity: FRFs that change
-   with the level, or a distortion index above :data:`DISTORTION_LIMIT`. Otherwise the
-   answer is "no missing effect found";
-5. optionally iterate for a further effect on top of the named one.
+3. **trace** the residual of that fit without a parametric effect
+   (:mod:`stsi_hil.calibration.trace`): the ratio H_measured/H_model with its
+   uncertainty, its phase slope and a low-order rational fit (poles, zeros), the band
+   where it is off the model;
+4. for each candidate effect (:data:`~stsi_hil.calibration.effects.CANDIDATES`, every
+   variant): augment, refit the nominal symbols with the effect's own parameters — a
+   global fit: starts from the trace and from a grid over every frequency-like parameter
+   across the measured band, short screening fits from the best start of every region,
+   a full local solve from every basin about as good as the best — and score;
+5. name the best candidate **only if** it explains more than noise can
+   (:func:`_verdict`): ΔBIC < −10 against the model without it, the F-test p-value below
+   α/m (m candidates, Bonferroni), the metric error lowered by more than fitting its
+   parameters to noise would lower it, at least half of the excess χ² explained when the
+   nominal model is inadequate, its parameters identified (not unidentifiable, key
+   parameters not poorly identified, not at a bound, not beyond the start grid, no
+   equally good optimum elsewhere), and — for a nonlinear effect — evidence of
+   nonlinearity (FRFs that change with the level, or distortion). Candidates that
+   explain the data equally well (errors within the noise of each other) are reported in
+   ``ambiguous_with``, and the one with the fewest parameters is named;
+6. when no effect brings the error below :data:`UNEXPLAINED_RATIO` × the noise floor, the
+   result says ``unexplained`` and where the residual lives (band, residual poles);
+7. close the loop in the time domain (:mod:`stsi_hil.calibration.timecheck`): the
+   calibrated model with the named effect, switched on in the time-domain plant by the
+   one effect table, driven by the measured reference, against the measured output;
+   a calibration that makes it worse is flagged;
+8. optionally iterate for a further effect on top of the named one.
 """
 
 from __future__ import annotations
@@ -27,7 +42,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from stsi_hil.calibration.effects import LIBRARY, Effect, get_effect
+from stsi_hil.calibration.effects import LIBRARY, Effect, variants
 from stsi_hil.calibration.fit import (
     FREE_SYMBOLS,
     FitResult,
@@ -47,9 +62,17 @@ from stsi_hil.calibration.residual import (
     time_nrmse,
 )
 from stsi_hil.calibration.runs import Run
+from stsi_hil.calibration.trace import Trace, trace
 from stsi_hil.errors import ProfileError
 
-__all__ = ["DISTORTION_LIMIT", "CandidateResult", "Calibration", "calibrate", "METRIC"]
+__all__ = [
+    "DISTORTION_LIMIT",
+    "UNEXPLAINED_RATIO",
+    "CandidateResult",
+    "Calibration",
+    "calibrate",
+    "METRIC",
+]
 
 #: Distortion index above which a run counts as evidence of nonlinearity.
 DISTORTION_LIMIT = 3.0
@@ -59,6 +82,11 @@ BIC_MARGIN = 10.0
 MIN_EXPLAINED = 0.5
 #: A named candidate must not leave the FRF error above this fraction of the error without it.
 MAX_ERROR_RATIO = 1.01
+#: A residual above this multiple of its noise floor, that no effect explains, is reported
+#: as unexplained.
+UNEXPLAINED_RATIO = 2.0
+#: Equally good optima of a key frequency further apart than this factor: not identified.
+MULTIMODAL_FACTOR = 1.5
 
 METRIC = (
     "RMS over all fitted lines of the relative complex error of the table-displacement "
@@ -71,10 +99,10 @@ METRIC = (
 
 @dataclass
 class CandidateResult:
-    """One candidate effect tried against the model without it."""
+    """One candidate effect (its better variant) tried against the model without it."""
 
     name: str
-    status: str  # "named", "rejected", "not applicable"
+    status: str  # "named", "rejected", "not applicable", "eligible" (before naming)
     reason: str = ""
     fit: FitResult | None = None
     problem: Problem | None = None
@@ -84,6 +112,22 @@ class CandidateResult:
     p_value: float | None = None
     explained: float | None = None
     seconds: float = 0.0
+    variant: dict = field(default_factory=dict)
+    k_effect: int = 0
+    effect: Effect | None = None
+    error_drop_needed: float | None = None
+    variants_tried: int = 1
+    #: output -> (error before, error with the effect, drop of error² noise could give)
+    channels: dict = field(default_factory=dict)
+
+    @property
+    def beyond_noise(self) -> bool:
+        """Some measured channel's error drops by more than noise can make it drop."""
+        return any(b * b - a * a > need for b, a, need in self.channels.values())
+
+    @property
+    def channel_text(self) -> str:
+        return ", ".join(f"{k} {b:.4g} → {a:.4g}" for k, (b, a, _n) in self.channels.items())
 
     @property
     def score(self) -> float | None:
@@ -101,9 +145,19 @@ class CandidateResult:
             "p_value": self.p_value,
             "explained": self.explained,
             "seconds": self.seconds,
+            "variant": dict(self.variant),
+            "variants_tried": self.variants_tried,
+            "channels": {
+                k: {"error_before": b, "error_after": a, "noise_can_lower_squared_by": n}
+                for k, (b, a, n) in self.channels.items()
+            },
         }
         if self.fit is not None:
             d["parameters"] = _entries(self.problem, self.fit, owner=self.name)
+            d["local_solves"] = self.fit.n_local
+            d["screened_starts"] = self.fit.n_screened
+            d["optima"] = self.fit.optima
+            d["spread"] = self.fit.spread
         return d
 
 
@@ -133,6 +187,10 @@ class Calibration:
     ambiguous_with: list[str] = field(default_factory=list)
     seconds: float = 0.0
     theta_profile: np.ndarray | None = None
+    trace_before: Trace | None = None
+    trace_after: Trace | None = None
+    time_domain: dict | None = None
+    variants: dict = field(default_factory=dict)
 
     @property
     def effect(self) -> str | None:
@@ -142,6 +200,42 @@ class Calibration:
     @property
     def candidates(self) -> list[CandidateResult]:
         return self.rounds[0] if self.rounds else []
+
+    @property
+    def unexplained(self) -> bool:
+        """The error stays above :data:`UNEXPLAINED_RATIO` × the noise floor."""
+        return bool(self.error_after > UNEXPLAINED_RATIO * self.noise_floor)
+
+    def residual(self) -> dict:
+        """Where the residual that is left lives: band and residual poles (after)."""
+        tr = self.trace_after or self.trace_before
+        if tr is None:
+            return {}
+        d = tr.as_dict()
+        return {
+            "band_hz": d["band_hz"],
+            "poles": d["poles"],
+            "zeros": d["zeros"],
+            "delay_s": d["delay_s"],
+            "summary": tr.summary(),
+        }
+
+    def simulate_with(self) -> str | None:
+        """The ``--effect`` argument that switches the named effects on in ``stsi
+        simulate`` (and the ``sim:`` device's ``effect=`` option)."""
+        if not self.effects:
+            return None
+        v = self.fit_after.values
+        from sim_backend.plant import DISCOVERABLE
+
+        out = []
+        for e in self.effects:
+            d = DISCOVERABLE[e]
+            units = {"time": "s", "frequency": "Hz", "mass": "kg", "force": "N"}
+            parts = [f"{n}={v[n]:.6g}{units.get(dim, '')}" for n, dim, _m in d.parameters if n in v]
+            parts += [f"{k}={val}" for k, val in self.variants.get(e, {}).items()]
+            out.append(f"{e}:{','.join(parts)}")
+        return " ".join(out)
 
     def as_dict(self) -> dict:
         eff_params = {}
@@ -158,12 +252,18 @@ class Calibration:
             "noise_floor": self.noise_floor,
             "candidates": [c.as_dict() for c in self.candidates],
             # beyond the required keys
+            "unexplained": self.unexplained,
+            "residual": self.residual(),
             "effects": list(self.effects),
+            "variants": {k: dict(v) for k, v in self.variants.items()},
+            "simulate_with": self.simulate_with(),
             "ambiguous_with": list(self.ambiguous_with),
             "metric": METRIC,
             "error_profile": self.error_profile,
             "nrmse_time_profile": self.nrmse_time_profile,
             "noise_floor_time": self.noise_floor_time,
+            "time_domain": self.time_domain,
+            "trace": self.trace_before.as_dict() if self.trace_before else None,
             "parameters_before": _entries(self.problem_before, self.fit_before, owner="nominal"),
             "test_before": self.test_before.as_dict(),
             "test_after": self.test_after.as_dict(),
@@ -224,6 +324,25 @@ def _errors(problem: Problem, theta: np.ndarray) -> tuple[float, float]:
     return frf_error([b.block for b in problem.report_blocks], [H[0] for H in Hs])
 
 
+def channel_errors(problem: Problem, theta: np.ndarray) -> dict[str, tuple[float, float, int]]:
+    """Per measured output (table displacement, spool, ...): (error², floor², lines) of the
+    FRF metric over every run's block of that output, at θ."""
+    blocks = [
+        type(problem.report_blocks[0])(i, b, slice(0, 0))
+        for i, r in enumerate(problem.runs)
+        for b in r.blocks
+    ]
+    Hs = problem.responses(np.asarray(theta)[None, :], blocks)
+    out: dict[str, list] = {}
+    for blk, H in zip(blocks, Hs):
+        b = blk.block
+        acc = out.setdefault(b.output, [0.0, 0.0, 0])
+        acc[0] += float(np.sum(np.abs(H[0] / b.response - 1.0) ** 2))
+        acc[1] += float(np.sum(b.random_error**2))
+        acc[2] += b.frequency_hz.size
+    return {k: (a / n, f / n, n) for k, (a, f, n) in out.items()}
+
+
 def _best(problem: Problem, theta: np.ndarray, domain: str) -> tuple[Problem, np.ndarray]:
     """Parameters minimizing the documented metric (FRF error, or time NRMSE), from θ.
 
@@ -241,6 +360,7 @@ def _best(problem: Problem, theta: np.ndarray, domain: str) -> tuple[Problem, np
         fixed_effects=problem.fixed_effects,
         domain=domain,
         weighting="metric",
+        trace=problem.trace,
     )
     fit = solve(pm, theta[None, :], n_local=1, max_nfev=40)
     return pm, fit.theta
@@ -296,22 +416,87 @@ class _Search:
     weighting: str
     alpha: float
     evidence: dict
+    floor: float
+    trace: Trace | None
 
 
-def _try(effects: list[Effect], base: _Stage, search: _Search, m: int) -> CandidateResult:
-    runs, free, domain, weighting = search.runs, search.free, search.domain, search.weighting
-    fixed, prefix = [], base.fit.theta
-    base_fit, base_test, base_err = base.fit, base.test, base.error
-    alpha, evidence = search.alpha, search.evidence
-    eff = effects[-1]
-    t0 = time.perf_counter()
-    reason = eff.unavailable(runs, [s.name for s in free])
-    if reason:
-        return CandidateResult(eff.name, "not applicable", reason)
-    pr = Problem(runs, free, effects, fixed_effects=fixed, domain=domain, weighting=weighting)
+def noise_drop(floor: float, k: int, kappa: float, n_lines: int) -> float:
+    """How far (in error²) fitting ``k`` parameters to pure noise can lower the error metric.
+
+    Each fitted parameter takes about one whitened real observation out of the residual
+    (χ² with k degrees of freedom, mean k, standard deviation √(2k)); the metric's
+    mean-square error is noise_floor² per line and κ lines per independent observation,
+    so a drop beyond (k + 3√(2k))·κ/(2·n_lines)·floor² is more than noise can do.
+    """
+    return (k + 3.0 * math.sqrt(2.0 * k)) * kappa / (2.0 * max(n_lines, 1)) * floor**2
+
+
+def _at_far_bound(pr: Problem, fit: FitResult) -> list[str]:
+    """Effect parameters that ended on a bound other than the one where they vanish."""
+    k = len(pr.free)
+    out = []
+    for j, (_e, ep) in enumerate(pr.effect_params):
+        if "at a bound" not in fit.flags.get(ep.name, []):
+            continue
+        v = fit.theta[k + j]
+        if ep.null is not None and abs(v - math.log(ep.null)) < 0.05:
+            continue  # the effect switched itself off: the other tests decide
+        out.append(f"{ep.name} at its bound ({fit.values[ep.name]:.3g} {ep.unit})")
+    return out
+
+
+def _verdict(c: CandidateResult, base: _Stage, search: _Search, m: int) -> list[str]:
+    """Why candidate ``c`` may not be named (empty: it may)."""
+    fit, pr, eff = c.fit, c.problem, c.effect
+    why = []
+    if not c.delta_bic < -BIC_MARGIN:
+        why.append(f"ΔBIC {c.delta_bic:+.1f} not below −{BIC_MARGIN:g}")
+    if not c.p_value < search.alpha / m:
+        why.append(f"F-test p = {c.p_value:.2g} not below α/m = {search.alpha / m:.2g}")
+    if base.test.significant and (c.explained is None or c.explained < MIN_EXPLAINED):
+        share = 0 if c.explained is None else 100 * c.explained
+        why.append(f"explains {share:.0f} % of the excess χ² (< {100 * MIN_EXPLAINED:.0f} %)")
+    if not c.error <= MAX_ERROR_RATIO * base.error:
+        why.append(f"FRF error {c.error:.3g} above {MAX_ERROR_RATIO:g} × {base.error:.3g}")
+    elif not c.beyond_noise:
+        why.append(
+            "lowers the error of no measured channel by more than fitting "
+            f"{c.k_effect} parameter(s) to noise would ({c.channel_text})"
+        )
+    params = [ep for e, ep in pr.effect_params if e is eff]
+    ok, reason = eff.identified(fit, params)
+    if not ok:
+        why.append(reason)
+    why += _at_far_bound(pr, fit)
+    for ep in params:
+        if not (ep.frequency and ep.key):
+            continue
+        n = ep.name
+        if "beyond the start grid" in fit.flags.get(n, []):
+            why.append(f"{n} = {fit.values[n]:.3g} {ep.unit} beyond its start grid")
+        lo, hi = fit.spread.get(n, (1.0, 1.0))
+        if hi > MULTIMODAL_FACTOR * lo:
+            why.append(f"equally good optima of {n} from {lo:.3g} to {hi:.3g}")
+    if eff.nonlinear and not search.evidence["nonlinearity"]:
+        why.append("no evidence of nonlinearity (no amplitude dependence, no distortion)")
+    return why
+
+
+def _fit_variant(eff: Effect, effects: list[Effect], base: _Stage, search: _Search):
+    """The global fit of one variant of a candidate: (problem, fit)."""
+    runs, free = search.runs, search.free
+    pr = Problem(
+        runs,
+        free,
+        effects + [eff],
+        domain=search.domain,
+        weighting=search.weighting,
+        trace=search.trace,
+    )
+    prefix = base.fit.theta
     if eff.replaces:
         # a replaced nominal symbol drops out of θ: rebuild the prefix without it
-        keep = [j for j, nm in enumerate(base_fit.names) if nm not in eff.replaces]
+        keep = [j for j, nm in enumerate(base.fit.names) if nm not in eff.replaces]
         prefix = prefix[keep]
     # start from the fit without the effect (whose nominal values absorbed part of it) and
     # from the profile's values (earlier effects kept at their fitted values)
@@ -320,39 +505,61 @@ def _try(effects: list[Effect], base: _Stage, search: _Search, m: int) -> Candid
     profile[:k] = pr.theta0()[:k]
     s1, s2 = pr.starts(prefix), pr.starts(profile)
     fit = solve(pr, np.vstack([s1, s2]), n_local=2, groups=(len(s1), len(s2)))
+    return pr, fit
+
+
+def _try(name: str, named: list[Effect], base: _Stage, search: _Search, m: int):
+    """Every variant of candidate ``name`` on top of ``named``; the better one scored."""
+    t0 = time.perf_counter()
+    free = [s.name for s in search.free]
+    vs = [v for v in variants(name) if v.unavailable(search.runs, free) is None]
+    if not vs:
+        reason = variants(name)[0].unavailable(search.runs, free)
+        return CandidateResult(name, "not applicable", reason)
+    tried = [(v, *_fit_variant(v, named, base, search)) for v in vs]
+    eff, pr, fit = min(tried, key=lambda t: t[2].bic)
     pf, tf = _best(pr, fit.theta, "frf")
     err, _ = _errors(pf, tf)
-    F, p = f_test(base_fit.chi2_norm, base_fit.k, fit.chi2_norm, fit.k, fit.n_eff)
-    dbic = fit.bic - base_fit.bic
-    expected = base_fit.n_eff - base_fit.k
-    excess = base_fit.chi2_norm - expected
-    explained = (base_fit.chi2_norm - fit.chi2_norm) / excess if excess > 0 else None
-    why = []
-    if not dbic < -BIC_MARGIN:
-        why.append(f"ΔBIC {dbic:+.1f} not below −{BIC_MARGIN:g}")
-    if not p < alpha / m:
-        why.append(f"F-test p = {p:.2g} not below α/m = {alpha / m:.2g}")
-    if base_test.significant and (explained is None or explained < MIN_EXPLAINED):
-        why.append(
-            f"explains {0 if explained is None else 100 * explained:.0f} % of the excess χ² (< {100 * MIN_EXPLAINED:.0f} %)"
+    F, p = f_test(base.fit.chi2_norm, base.fit.k, fit.chi2_norm, fit.k, fit.n_eff)
+    expected = base.fit.n_eff - base.fit.k
+    excess = base.fit.chi2_norm - expected
+    explained = (base.fit.chi2_norm - fit.chi2_norm) / excess if excess > 0 else None
+    k_eff = fit.k - base.fit.k
+    lines = sum(b.block.frequency_hz.size for b in pr.report_blocks)
+    kappa = pr.mean_kappa()
+    ch0 = channel_errors(base.problem, base.fit.theta)
+    ch1 = channel_errors(pr, fit.theta)
+    channels = {
+        o: (
+            math.sqrt(ch0[o][0]),
+            math.sqrt(ch1[o][0]),
+            noise_drop(math.sqrt(ch0[o][1]), k_eff, kappa, ch0[o][2]),
         )
-    if not err <= MAX_ERROR_RATIO * base_err:
-        why.append(f"FRF error {err:.3g} above {MAX_ERROR_RATIO:g} × {base_err:.3g}")
-    if eff.nonlinear and not evidence["nonlinearity"]:
-        why.append("no evidence of nonlinearity (no amplitude dependence, no distortion)")
-    return CandidateResult(
-        eff.name,
-        "rejected" if why else "eligible",
-        "; ".join(why),
+        for o in ch0
+    }
+    c = CandidateResult(
+        name,
+        "eligible",
+        "",
         fit,
         pr,
         err,
-        dbic,
+        fit.bic - base.fit.bic,
         F,
         p,
         explained,
-        time.perf_counter() - t0,
+        variant=dict(eff.variant),
+        k_effect=k_eff,
+        effect=eff,
+        error_drop_needed=noise_drop(search.floor, k_eff, kappa, lines),
+        variants_tried=len(tried),
+        channels=channels,
     )
+    why = _verdict(c, base, search, m)
+    if why:
+        c.status, c.reason = "rejected", "; ".join(why)
+    c.seconds = time.perf_counter() - t0
+    return c
 
 
 def _nominal_fit(p0: Problem, theta: np.ndarray, alpha: float) -> tuple[_Stage, float | None]:
@@ -364,62 +571,86 @@ def _nominal_fit(p0: Problem, theta: np.ndarray, alpha: float) -> tuple[_Stage, 
     return _Stage(p0, fit, adequacy_test(fit.chi2_norm, fit.n_eff, fit.k, alpha=alpha), err), nt
 
 
-def _library(candidates: Sequence[str] | None) -> list[Effect]:
-    lib: list[Effect] = []
-    for n in list(candidates) if candidates is not None else list(LIBRARY):
-        try:
-            lib.append(get_effect(n))
-        except KeyError as err:
-            raise ProfileError(f"--candidates: {err.args[0]}") from None
-    return lib
+def _library(candidates: Sequence[str] | None) -> list[str]:
+    """Candidate names to try (``--candidates``), in the library's order."""
+    if candidates is None:
+        return list(LIBRARY)
+    out = []
+    for n in candidates:
+        if n not in LIBRARY:
+            raise ProfileError(f"--candidates: unknown effect {n!r} (known: {', '.join(LIBRARY)})")
+        if n not in out:
+            out.append(n)
+    return out
 
 
-def _round(pool: list[Effect], named: list[Effect], base: _Stage, search: _Search, say):
+def _round(pool: list[str], named: list[Effect], base: _Stage, search: _Search, say):
     """Every candidate of ``pool`` on top of the named effects, against ``base``."""
     free = [s.name for s in search.free]
-    m = sum(1 for e in pool if e.unavailable(search.runs, free) is None)
+    m = sum(1 for n in pool if any(v.unavailable(search.runs, free) is None for v in variants(n)))
     results = []
-    for e in pool:
-        c = _try(named + [e], base, search, max(m, 1))
+    for n in pool:
+        c = _try(n, named, base, search, max(m, 1))
         say(
             f"  {c.name}: {c.status}"
-            + (f", error {c.error:.4g}, ΔBIC {c.delta_bic:+.1f}" if c.fit else "")
+            + (
+                f", error {c.error:.4g}, ΔBIC {c.delta_bic:+.1f}, {c.fit.n_local} local "
+                f"solves ({c.fit.n_screened} screened)"
+                if c.fit
+                else ""
+            )
             + f" ({c.seconds:.2f} s)"
         )
         results.append(c)
     return results
 
 
-def _name_best(results: list[CandidateResult]) -> tuple[CandidateResult | None, list[str]]:
-    """Name the best eligible candidate (the others rejected); and those nearly as good."""
+def _name_best(
+    results: list[CandidateResult], drop_needed: float
+) -> tuple[CandidateResult | None, list[str]]:
+    """Name one eligible candidate; report those that explain the data as well.
+
+    Candidates whose error² is within ``drop_needed`` (what noise can do) of the best
+    eligible one's, or whose BIC is within :data:`BIC_MARGIN`, are equal explanations:
+    of those, the one with the fewest parameters is named (then the lowest BIC), the
+    others go to ``ambiguous_with``.
+    """
     ok = [c for c in results if c.status == "eligible"]
     for c in ok:
-        c.status, c.reason = "rejected", "a better candidate was named"
+        c.status, c.reason = "rejected", "a simpler or better candidate was named"
     if not ok:
         return None, []
-    best = min(ok, key=lambda c: c.fit.bic)
+    top = min(ok, key=lambda c: c.fit.bic)
+    equal = [
+        c
+        for c in ok
+        if c.fit.bic - top.fit.bic < BIC_MARGIN or abs(c.error**2 - top.error**2) <= drop_needed
+    ]
+    best = min(equal, key=lambda c: (c.k_effect, c.fit.bic))
     best.status, best.reason = "named", ""
-    return best, [c.name for c in ok if c is not best and c.fit.bic - best.fit.bic < BIC_MARGIN]
+    return best, [c.name for c in equal if c is not best]
 
 
-def _search_effects(lib: list[Effect], before: _Stage, search: _Search, max_effects: int, say):
+def _search_effects(pool_names, before: _Stage, search: _Search, max_effects: int, say):
     """Name up to ``max_effects`` effects, one round each, each on top of the ones named:
-    (named effects, rounds of candidates, the final stage, candidates nearly as good as
-    the first named)."""
+    (named effects, rounds of candidates, the final stage, candidates as good as the first
+    named)."""
     named: list[Effect] = []
     rounds: list[list[CandidateResult]] = []
     base, ambiguous = before, []
     alpha = search.alpha
     for _ in range(max(0, int(max_effects))):
-        pool = [e for e in lib if e not in named]
+        pool = [n for n in pool_names if n not in {e.name for e in named}]
         if not pool:
             break
         rounds.append(_round(pool, named, base, search, say))
-        best, near = _name_best(rounds[-1])
+        eligible = [c for c in rounds[-1] if c.status == "eligible"]
+        need = max((c.error_drop_needed for c in eligible), default=0.0)
+        best, near = _name_best(rounds[-1], need)
         if best is None:
             break
         ambiguous = ambiguous if named else near
-        named.append(get_effect(best.name))
+        named.append(best.effect)
         f = best.fit
         test = adequacy_test(f.chi2_norm, f.n_eff, f.k, alpha=alpha)
         base = _Stage(best.problem, f, test, best.error)
@@ -437,6 +668,7 @@ def calibrate(
     alpha: float = ALPHA,
     domain: str = "frf",
     weighting: str = "complex",
+    time_check: bool = True,
     progress: Callable[[str], None] | None = None,
 ) -> Calibration:
     """Calibrate the nominal model on ``runs`` and look for the missing effect.
@@ -456,6 +688,9 @@ def calibrate(
     domain : {"frf", "time"}
         Fit the measured FRFs or the simulation error of the time histories.
     weighting : {"complex", "log"}
+    time_check : bool
+        Close the loop in the time domain with the plant
+        (:func:`stsi_hil.calibration.timecheck.time_domain_check`).
     progress : callable, optional
         Called with a short line as each step finishes.
 
@@ -467,7 +702,7 @@ def calibrate(
     runs = list(runs)
     say = progress or (lambda _s: None)
     free_syms = parse_free(free, runs)
-    lib = _library(candidates)
+    pool = _library(candidates)
     p0 = Problem(runs, free_syms, domain=domain, weighting=weighting)
     th_prof = p0.theta0()
     profile = (*_errors(p0, th_prof), *_time_errors(p0, th_prof))  # error, floor, NRMSE, floor
@@ -476,12 +711,23 @@ def calibrate(
         f"nominal fit: error {before.error:.4g} (profile {profile[0]:.4g}, floor "
         f"{profile[1]:.4g}), χ²/dof {before.test.statistic:.3g}, p = {before.test.p_value:.2g}"
     )
-    search = _Search(runs, free_syms, domain, weighting, alpha, _nonlinearity_evidence(runs))
-    named, rounds, base, ambiguous = _search_effects(lib, before, search, max_effects, say)
+    tr = trace(p0, before.fit.theta)
+    say(f"trace: {tr.summary()}")
+    search = _Search(
+        runs,
+        free_syms,
+        domain,
+        weighting,
+        alpha,
+        _nonlinearity_evidence(runs),
+        profile[1],
+        tr,
+    )
+    named, rounds, base, ambiguous = _search_effects(pool, before, search, max_effects, say)
     err_after, nt_after = (
         _best_errors(base.problem, base.fit.theta) if named else (before.error, nt0)
     )
-    return Calibration(
+    cal = Calibration(
         runs=runs,
         free=free_syms,
         problem_before=p0,
@@ -502,6 +748,14 @@ def calibrate(
         noise_floor_time=profile[3],
         evidence=search.evidence,
         ambiguous_with=ambiguous,
-        seconds=time.perf_counter() - t_start,
         theta_profile=th_prof,
+        trace_before=tr,
+        trace_after=trace(base.problem, base.fit.theta) if named else tr,
+        variants={e.name: dict(e.variant) for e in named},
     )
+    if time_check:
+        from stsi_hil.calibration.timecheck import time_domain_check
+
+        cal.time_domain = time_domain_check(cal)
+    cal.seconds = time.perf_counter() - t_start
+    return cal

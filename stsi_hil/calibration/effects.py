@@ -2,25 +2,34 @@
 
 Each :class:`Effect` is a documented physical augmentation of the linear loop of
 :mod:`stsi_hil.model` with its own parameters (SI, fitted in log space within bounds).
-``docs/calibration.md`` describes each one; in short:
+Names, parameters and where each effect lives in the plant and the model are one table,
+:data:`sim_backend.plant.DISCOVERABLE`: a named effect is switched on in ``stsi simulate
+--effect`` and the ``sim:`` device's ``effect=`` option by the same name and parameters,
+and the linear ones are applied to the model by that table too. ``docs/calibration.md``
+describes each one; in short:
 
 ========================  ==============================================================
 ``transport_delay``       pure delay τ in the forward path (valve command), e^{−sτ}
 ``valve_dynamics``        second-order main spool ω²/(s² + 2ζωs + ω²) behind the first-order
                           T_d stage (a two-stage valve; ω → ∞ is the nominal valve)
 ``flow_nonlinearity``     orifice law Q = Q_r·sat(s)·√(1 − sgn(s)·P_L/P_s) with the spool
-                          saturating at ±max_opening; linearized per run (below)
+                          stopping at ``max_opening``; linearized per run (below)
 ``friction``              Coulomb friction F_c·sgn(ẋ) on the actuator; linearized per run
 ``foundation_compliance`` reaction mass M_f under the actuator on a spring K_f and damper
                           C_f to ground (given as M_f, f_f, ζ_f)
-``specimen_mode``         one more specimen mode on the table: modal mass m, frequency f,
-                          damping ζ (a parallel fixed-base oscillator)
+``specimen_mode``         one more specimen mode: modal mass m, frequency f, damping ζ, on
+                          the table (a parallel oscillator) or carried by the specimen's top
+                          DOF (two variants, the better one kept)
 ``sensor_filter``         second-order Butterworth F(s) at f_c on the measured channels;
                           in the feedback *and* the measurement (the controller feeds
                           back the measured displacement)
 ``leakage``               the leakage C_l refitted (only when C_l is not a free parameter)
 ``table_stiffness``       a table-to-ground spring K_t (only when K_t is not free)
 ========================  ==============================================================
+
+Every frequency-like parameter is started on a grid across the whole measured band (three
+points per octave) plus the frequencies the residual trace points at
+(:mod:`stsi_hil.calibration.trace`); a delay starts at the trace's phase slope too.
 
 **Nonlinear candidates** enter through equivalent linearization on each run's own
 operating samples (table velocity v, spool s and load pressure P_L of that run, see
@@ -41,11 +50,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from sim_backend.plant import DISCOVERABLE, FLOW_LAW_OFF, SATURATION_OFF, PlantEffects
 from stsi_physics.constants import STANDARD_GRAVITY
 from stsi_physics.mechanics import orifice_flow
 from stsi_physics.parameters import SystemParameters
 
-__all__ = ["EffectParameter", "Effect", "LIBRARY", "get_effect"]
+__all__ = ["EffectParameter", "Effect", "LIBRARY", "CANDIDATES", "get_effect"]
+
+#: Start points per octave of the measured band for frequency-like parameters.
+PER_OCTAVE = 3
 
 
 @dataclass(frozen=True)
@@ -67,6 +80,12 @@ class EffectParameter:
     factor : bool
         True: the value multiplies the nominal value of ``name``'s nominal symbol.
     meaning : str
+    frequency : bool
+        A frequency-like parameter (a frequency, a corner, a delay): started on a grid
+        across the measured band, its optima compared for multi-modality.
+    key : bool
+        The effect is not identified unless this parameter is (see
+        :meth:`Effect.identified`).
     """
 
     name: str
@@ -77,17 +96,19 @@ class EffectParameter:
     null: float | None = None
     factor: bool = False
     meaning: str = ""
+    frequency: bool = False
+    key: bool = True
 
 
 class Effect:
     """Base of the candidate effects.
 
-    Subclasses set :attr:`name`, :attr:`meaning`, :attr:`nonlinear` and implement
-    :meth:`parameters` and :meth:`apply`.
+    Subclasses set :attr:`name`, :attr:`nonlinear` and implement :meth:`parameters` (and
+    :meth:`apply` when the table's own application is not the model's, i.e. nonlinear
+    effects, which are linearized).
     """
 
     name = ""
-    meaning = ""
     nonlinear = False
     #: nominal symbols that the effect makes meaningless (not fitted with it)
     replaces: tuple[str, ...] = ()
@@ -95,8 +116,25 @@ class Effect:
     present: tuple[str, str] | None = None
     #: a nominal symbol that, when it is free, already covers the effect
     covered_by: str | None = None
+    #: groups of parameters of which one must be identified (default: the key ones)
+    key_groups: tuple[tuple[str, ...], ...] | None = None
 
-    def parameters(self, runs) -> list[EffectParameter]:  # pragma: no cover - abstract
+    def __init__(self, **variant):
+        #: word options of the table's entry (``attach="top"``)
+        self.variant = dict(variant)
+
+    @property
+    def meaning(self) -> str:
+        return DISCOVERABLE[self.name].meaning
+
+    @property
+    def label(self) -> str:
+        """The name, with the variant when there is one (``specimen_mode (attach=top)``)."""
+        if not self.variant:
+            return self.name
+        return f"{self.name} ({', '.join(f'{k}={v}' for k, v in self.variant.items())})"
+
+    def parameters(self, runs, trace=None) -> list[EffectParameter]:  # pragma: no cover
         raise NotImplementedError
 
     def unavailable(self, runs, free: Sequence[str]) -> str | None:
@@ -114,8 +152,47 @@ class Effect:
 
     def apply(self, p: SystemParameters, values: dict, run) -> tuple[SystemParameters, dict]:
         """Augmented parameters for one run, and extra loop blocks: ``sensor_filter_hz``
-        (Butterworth cut-off, Hz) and ``pilot_lag_s`` (first-order valve stage, s)."""
-        raise NotImplementedError  # pragma: no cover - abstract
+        (Butterworth cut-off, Hz) and ``pilot_lag_s`` (first-order valve stage, s).
+
+        The linear effects go through the one table (:data:`sim_backend.plant.DISCOVERABLE`);
+        what it switches on in :class:`~sim_backend.plant.PlantEffects` becomes a loop block.
+        """
+        q, e = DISCOVERABLE[self.name].apply(p, PlantEffects(), values, **self.variant)
+        extra = {}
+        if e.sensor_filter_hz > 0:
+            extra["sensor_filter_hz"] = e.sensor_filter_hz
+        if e.valve_pilot and q.valve_fn > 0:
+            extra["pilot_lag_s"] = p.Td
+        return q, extra
+
+    def identified(self, fit, params: Sequence[EffectParameter]) -> tuple[bool, str]:
+        """Whether the fit determines the effect: no parameter unidentifiable, and every
+        key parameter identified (or, with :attr:`key_groups`, every one of some group).
+
+        Returns
+        -------
+        (bool, str)
+            The verdict and, when False, why.
+        """
+        names = [ep.name for ep in params]
+        bad = [n for n in names if not _ok(fit, n, strict=False)]
+        groups = self.key_groups or (tuple(ep.name for ep in params if ep.key),)
+        if bad and not self.key_groups:
+            return False, f"{', '.join(bad)} not determined by the data"
+        for g in groups:
+            if all(_ok(fit, n, strict=True) for n in g):
+                return True, ""
+        return False, f"{' or '.join(', '.join(g) for g in groups)} not identified by the data"
+
+
+def _ok(fit, name: str, *, strict: bool) -> bool:
+    fl = fit.flags.get(name, [])
+    if any(f.startswith("unidentifiable") for f in fl):
+        return False
+    return not (strict and any(f.startswith("poorly") for f in fl))
+
+
+# ------------------------------------------------------------------ start grids
 
 
 def _freqs(runs) -> tuple[float, float]:
@@ -128,12 +205,35 @@ def _grid(lo: float, hi: float, n: int) -> tuple[float, ...]:
     return tuple(float(v) for v in np.geomspace(lo, hi, n))
 
 
-def _frequency(name: str, runs, above: float, meaning: str) -> EffectParameter:
-    """A corner frequency (Hz) whose effect vanishes at 100 kHz: started on a grid from the
-    lowest measured line to ``above`` × the highest."""
-    lo, hi = _freqs(runs)
+def band_grid(lo: float, hi: float, *, per_octave: int = PER_OCTAVE) -> tuple[float, ...]:
+    """Log-spaced start values from ``lo`` to ``hi``, ``per_octave`` per octave (≥ 3)."""
+    n = max(3, int(math.ceil(per_octave * math.log2(max(hi / lo, 1.0 + 1e-9)))) + 1)
+    return _grid(lo, hi, n)
+
+
+def _with_seeds(grid, seeds, lo: float, hi: float) -> tuple[float, ...]:
+    """The grid plus the trace's seeds inside [lo, hi], sorted, near-duplicates merged."""
+    vals = sorted({*grid, *(float(s) for s in seeds if lo <= s <= hi)})
+    out: list[float] = []
+    for v in vals:
+        if not out or v > out[-1] * 1.03:
+            out.append(v)
+    return tuple(out)
+
+
+def _frequency(name, runs, trace, lo_f, hi_f, meaning, *, null=1e5) -> EffectParameter:
+    """A corner frequency (Hz) whose effect vanishes at ``null``: started on a band grid
+    from ``lo_f`` to ``hi_f`` and at the trace's frequencies."""
+    seeds = trace.seed_frequencies if trace is not None else ()
     return EffectParameter(
-        name, "Hz", 0.5, 1e5, _grid(max(lo, 1.0), above * hi, 7), 1e5, meaning=meaning
+        name,
+        "Hz",
+        0.5,
+        1e5,
+        _with_seeds(band_grid(lo_f, hi_f), seeds, lo_f / 2, 2 * hi_f),
+        null,
+        meaning=meaning,
+        frequency=True,
     )
 
 
@@ -142,54 +242,74 @@ def _moving_mass(runs) -> float:
     return p.Mt + p.specimen_mass
 
 
+# ------------------------------------------------------------------ the effects
+
+
 class TransportDelay(Effect):
     name = "transport_delay"
-    meaning = "pure delay in the forward path (valve command to spool), e^{-s·tau}"
 
-    def parameters(self, runs):
-        return [EffectParameter("tau", "s", 1e-6, 0.1, _grid(2e-4, 2e-2, 7), 1e-6, meaning="delay")]
-
-    def apply(self, p, values, run):
-        return p.with_(delay=p.delay + values["tau"]), {}
+    def parameters(self, runs, trace=None):
+        starts = _grid(1e-4, 2e-2, 10)
+        if trace is not None and trace.tau != 0:
+            t = abs(trace.tau)
+            starts = _with_seeds(starts, (t, 0.5 * t, 2 * t), 1e-6, 0.1)
+        return [
+            EffectParameter("tau", "s", 1e-6, 0.1, starts, 1e-6, meaning="delay", frequency=True)
+        ]
 
 
 class ValveDynamics(Effect):
     name = "valve_dynamics"
-    meaning = "second-order main-spool dynamics (natural frequency, damping) behind the first-order T_d stage"
 
     #: the model has it already when this field is > 0 (and what it then has)
     present = ("valve_fn", "a second-order valve")
 
-    def parameters(self, runs):
+    def parameters(self, runs, trace=None):
+        lo, hi = _freqs(runs)
         return [
-            _frequency("valve_fn", runs, 8, "spool natural frequency"),
+            _frequency("valve_fn", runs, trace, max(lo, 1.0), 8 * hi, "spool natural frequency"),
             EffectParameter(
-                "valve_zeta", "1", 0.05, 3.0, (0.4, 0.8), 0.7, meaning="spool damping ratio"
+                "valve_zeta",
+                "1",
+                0.05,
+                3.0,
+                (0.4, 0.8),
+                0.7,
+                meaning="spool damping ratio",
+                key=False,
             ),
         ]
-
-    def apply(self, p, values, run):
-        # the model's second-order valve replaces its T_d lag: keep T_d as a first stage
-        return p.with_(valve_fn=values["valve_fn"], valve_zeta=values["valve_zeta"]), {
-            "pilot_lag_s": p.Td
-        }
 
 
 class FlowNonlinearity(Effect):
     name = "flow_nonlinearity"
-    meaning = "square-root pressure-drop flow law and spool saturation, linearized per run"
     nonlinear = True
+    #: the orifice law, the spool stop, or both: one of the two must be identified
+    key_groups = (("supply_pressure",), ("max_opening",))
 
-    def parameters(self, runs):
+    def parameters(self, runs, trace=None):
+        sig = max(
+            (float(np.std(r.samples["s"])) for r in runs if r.samples is not None), default=0.0
+        )
+        stops = tuple(f * sig for f in (0.8, 1.5, 3.0) if sig > 0) + (2 * SATURATION_OFF,)
         return [
             EffectParameter(
                 "supply_pressure",
                 "Pa",
                 5e5,
-                1e10,
-                _grid(3e6, 2e8, 6),
-                1e10,
+                10 * FLOW_LAW_OFF,
+                (*_grid(3e6, 2e8, 6), 10 * FLOW_LAW_OFF),
+                10 * FLOW_LAW_OFF,
                 meaning="supply pressure P_s",
+            ),
+            EffectParameter(
+                "max_opening",
+                "1",
+                1e-4,
+                2 * SATURATION_OFF,
+                stops,
+                2 * SATURATION_OFF,
+                meaning="spool stop, fraction of full opening",
             ),
         ]
 
@@ -206,7 +326,9 @@ class FlowNonlinearity(Effect):
         return float(k[0]), float(k[1])
 
     def apply(self, p, values, run):
-        ks, kp = self.gains(run.samples, values["supply_pressure"], p.max_opening)
+        ks, kp = self.gains(
+            run.samples, values["supply_pressure"], min(values["max_opening"], p.max_opening)
+        )
         ks = max(ks, 1e-3)
         qr = p.rated_flow
         # the flow per opening drops, the opening per volt does not: scale the flow gain
@@ -223,10 +345,9 @@ class FlowNonlinearity(Effect):
 
 class Friction(Effect):
     name = "friction"
-    meaning = "Coulomb friction on the actuator, equivalent viscous damping per run"
     nonlinear = True
 
-    def parameters(self, runs):
+    def parameters(self, runs, trace=None):
         w = _moving_mass(runs) * STANDARD_GRAVITY
         return [
             EffectParameter(
@@ -252,44 +373,45 @@ class Friction(Effect):
 
 class FoundationCompliance(Effect):
     name = "foundation_compliance"
-    meaning = "reaction mass under the actuator on a spring and damper to ground"
 
     present = ("Mf", "a reaction mass")
 
-    def parameters(self, runs):
+    def parameters(self, runs, trace=None):
         m = _moving_mass(runs)
         lo, hi = _freqs(runs)
+        f = _frequency("foundation_hz", runs, trace, max(lo, 0.5), 3 * hi, "sqrt(Kf/Mf)/2π")
         return [
             EffectParameter(
-                "Mf", "kg", 0.02 * m, 100 * m, (0.3 * m, 3 * m), m, meaning="reaction mass"
+                "Mf", "kg", 0.02 * m, 100 * m, (0.3 * m, 1.5 * m, 6 * m), m, meaning="reaction mass"
             ),
             EffectParameter(
-                "foundation_hz",
-                "Hz",
-                0.3,
-                1e5,
-                _grid(max(lo, 1.0), 4 * hi, 20),
-                1e5,
-                meaning="sqrt(Kf/Mf)/2π",
+                f.name, "Hz", 0.3, 1e5, f.starts, 1e5, meaning=f.meaning, frequency=True
             ),
             EffectParameter(
-                "foundation_zeta", "1", 0.002, 2.0, (0.05,), 0.05, meaning="Cf/(2·sqrt(Kf·Mf))"
+                "foundation_zeta",
+                "1",
+                0.002,
+                2.0,
+                (0.05,),
+                0.05,
+                meaning="Cf/(2·sqrt(Kf·Mf))",
+                key=False,
             ),
         ]
-
-    def apply(self, p, values, run):
-        mf = values["Mf"]
-        w = 2 * math.pi * values["foundation_hz"]
-        return p.with_(Mf=mf, Kf=mf * w * w, Cf=2 * values["foundation_zeta"] * mf * w), {}
 
 
 class SpecimenMode(Effect):
     name = "specimen_mode"
-    meaning = "one more specimen mode (modal mass, frequency, damping) on the table"
 
-    def parameters(self, runs):
+    def unavailable(self, runs, free):
+        if self.variant.get("attach") == "top" and runs[0].base.n_dof == 0:
+            return "no specimen DOF to carry it (the table variant applies)"
+        return super().unavailable(runs, free)
+
+    def parameters(self, runs, trace=None):
         m = _moving_mass(runs)
         lo, hi = _freqs(runs)
+        f = _frequency("mode_hz", runs, trace, max(lo, 0.3), 1.2 * hi, "fixed-base frequency")
         return [
             EffectParameter(
                 "mode_mass",
@@ -301,56 +423,28 @@ class SpecimenMode(Effect):
                 meaning="modal mass",
             ),
             EffectParameter(
-                "mode_hz",
-                "Hz",
-                0.2,
-                1000.0,
-                _grid(max(lo, 0.3), hi, 24),
-                hi,
-                meaning="fixed-base frequency",
+                f.name, "Hz", 0.2, 1000.0, f.starts, hi, meaning=f.meaning, frequency=True
             ),
-            EffectParameter("mode_zeta", "1", 1e-3, 0.7, (0.03,), 0.03, meaning="damping ratio"),
+            EffectParameter(
+                "mode_zeta", "1", 1e-3, 0.7, (0.03,), 0.03, meaning="damping ratio", key=False
+            ),
         ]
-
-    def apply(self, p, values, run):
-        m = values["mode_mass"]
-        w = 2 * math.pi * values["mode_hz"]
-        return (
-            p.with_(
-                Ms=_append_mode(p.Ms, m),
-                Ks=_append_mode(p.Ks, m * w * w),
-                Cs=_append_mode(p.Cs, 2 * values["mode_zeta"] * m * w),
-            ),
-            {},
-        )
-
-
-def _append_mode(mat: np.ndarray, value: float) -> np.ndarray:
-    n = mat.shape[0]
-    out = np.zeros((n + 1, n + 1))
-    out[:n, :n] = mat
-    out[n, n] = value
-    return out
 
 
 class SensorFilter(Effect):
     name = "sensor_filter"
-    meaning = "second-order Butterworth filter on the measured (fed-back) channels"
 
-    def parameters(self, runs):
-        return [_frequency("cutoff_hz", runs, 10, "cut-off frequency")]
-
-    def apply(self, p, values, run):
-        return p, {"sensor_filter_hz": values["cutoff_hz"]}
+    def parameters(self, runs, trace=None):
+        lo, hi = _freqs(runs)
+        return [_frequency("sensor_filter_hz", runs, trace, max(lo, 1.0), 10 * hi, "cut-off")]
 
 
 class Leakage(Effect):
     name = "leakage"
-    meaning = "leakage coefficient refitted (cross-port and valve leakage)"
 
     covered_by = "Cl"
 
-    def parameters(self, runs):
+    def parameters(self, runs, trace=None):
         return [
             EffectParameter(
                 "Cl_factor",
@@ -364,51 +458,50 @@ class Leakage(Effect):
             )
         ]
 
-    def apply(self, p, values, run):
-        return p.with_(Cl=p.Cl * values["Cl_factor"]), {}
-
 
 class TableStiffness(Effect):
     name = "table_stiffness"
-    meaning = "table-to-ground horizontal stiffness"
 
     covered_by = "Kt"
 
-    def parameters(self, runs):
+    def parameters(self, runs, trace=None):
         m = _moving_mass(runs)
         lo, hi = _freqs(runs)
-        ks = tuple(m * (2 * math.pi * f) ** 2 for f in _grid(max(lo, 0.2), hi, 12))
+        seeds = trace.seed_frequencies if trace is not None else ()
+        fs = _with_seeds(band_grid(max(lo, 0.2), hi), seeds, lo / 2, hi)
         return [
             EffectParameter(
                 "Kt",
                 "N/m",
                 m * (2 * math.pi * 0.002) ** 2,
                 m * (2 * math.pi * 500) ** 2,
-                ks,
+                tuple(m * (2 * math.pi * f) ** 2 for f in fs),
                 m * (2 * math.pi * 0.002) ** 2,
                 meaning="stiffness to ground",
+                frequency=True,
             )
         ]
 
-    def apply(self, p, values, run):
-        return p.with_(Kt=p.Kt + values["Kt"]), {}
 
+#: Every candidate tried, in order; a name may come in variants (the better one is kept).
+CANDIDATES: tuple[Effect, ...] = (
+    TransportDelay(),
+    ValveDynamics(),
+    FlowNonlinearity(),
+    Friction(),
+    FoundationCompliance(),
+    SpecimenMode(attach="table"),
+    SpecimenMode(attach="top"),
+    SensorFilter(),
+    Leakage(),
+    TableStiffness(),
+)
 
-#: The candidate library, in the order they are tried.
-LIBRARY: dict[str, Effect] = {
-    e.name: e
-    for e in (
-        TransportDelay(),
-        ValveDynamics(),
-        FlowNonlinearity(),
-        Friction(),
-        FoundationCompliance(),
-        SpecimenMode(),
-        SensorFilter(),
-        Leakage(),
-        TableStiffness(),
-    )
-}
+#: The candidate library by name (the first variant of each).
+LIBRARY: dict[str, Effect] = {}
+for _e in CANDIDATES:
+    LIBRARY.setdefault(_e.name, _e)
+assert set(LIBRARY) == set(DISCOVERABLE), "the calibration library and the plant's table differ"
 
 
 def get_effect(name: str) -> Effect:
@@ -423,3 +516,8 @@ def get_effect(name: str) -> Effect:
         return LIBRARY[name]
     except KeyError:
         raise KeyError(f"unknown effect {name!r} (known: {', '.join(LIBRARY)})") from None
+
+
+def variants(name: str) -> list[Effect]:
+    """Every variant of the candidate ``name``."""
+    return [e for e in CANDIDATES if e.name == name]

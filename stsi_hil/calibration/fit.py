@@ -196,6 +196,8 @@ class Problem:
         Effect parameter values held fixed (from an earlier iteration), name -> SI.
     domain : {"frf", "time"}
     weighting : {"complex", "log", "metric"}
+    trace : stsi_hil.calibration.trace.Trace, optional
+        The residual trace whose frequencies and phase slope seed the effects' starts.
     """
 
     def __init__(
@@ -207,6 +209,7 @@ class Problem:
         fixed_effects: Sequence[tuple[Effect, dict]] = (),
         domain: str = "frf",
         weighting: str = "complex",
+        trace=None,
     ):
         if domain not in ("frf", "time"):
             raise ModelError(f"unknown fit domain {domain!r} (frf or time)")
@@ -224,7 +227,8 @@ class Problem:
         lo = [math.log(s.lower) for s in self.free]
         hi = [math.log(s.upper) for s in self.free]
         self.effect_params = []
-        self._eparams = {e.name: e.parameters(self.runs) for e in self.effects}
+        self.trace = trace
+        self._eparams = {e.name: e.parameters(self.runs, trace) for e in self.effects}
         for e in self.effects:
             for ep in self._eparams[e.name]:
                 self.effect_params.append((e, ep))
@@ -265,6 +269,18 @@ class Problem:
     @property
     def n_params(self) -> int:
         return len(self.names)
+
+    @property
+    def frequency_index(self) -> list[int]:
+        """Positions in θ of the effects' frequency-like parameters."""
+        k = len(self.free)
+        return [k + j for j, (_e, ep) in enumerate(self.effect_params) if ep.frequency]
+
+    def start_range(self, i: int) -> tuple[float, float]:
+        """Lowest and highest start value (θ) of effect parameter ``i`` of θ."""
+        ep = self.effect_params[i - len(self.free)][1]
+        v = np.log(np.array(ep.starts, dtype=float))
+        return float(v.min()), float(v.max())
 
     def theta0(self) -> np.ndarray:
         """Nominal values for the nominal symbols (factor 1, clipped into bounds); the
@@ -318,12 +334,11 @@ class Problem:
             out[ep.name] = float(math.exp(theta[k + j]))
         return out
 
-    def system(self, theta: np.ndarray, run: int) -> tuple[SystemParameters, dict]:
-        """Parameters (and extra loop blocks, see :meth:`Effect.apply`) of one run at θ."""
+    def nominal_system(self, theta: np.ndarray, run: int) -> SystemParameters:
+        """The nominal parameters of one run at θ, without any effect."""
         r = self.runs[run]
         p = r.base
-        changes = {}
-        mats = {}
+        changes, mats = {}, {}
         for j, s in enumerate(self.free):
             val = math.exp(theta[j])
             if s.name in ("Mst", "Kst", "Cst"):
@@ -331,10 +346,20 @@ class Problem:
                 mats[key] = getattr(p, key) * val
             elif s.name in ("Ms", "Ks", "Cs"):
                 mats[s.name] = getattr(p, s.name) * val
+            elif s.name == "computation_delay":
+                changes[s.name] = val if not s.factor else p.effective_computation_delay * val
             else:
                 changes[s.name] = getattr(p, s.name) * val if s.factor else val
-        if changes or mats:
-            p = p.with_(**changes, **mats)
+        return p.with_(**changes, **mats) if changes or mats else p
+
+    def effect_names(self, effect: str) -> list[str]:
+        """Parameter names of one of the problem's effects."""
+        return [ep.name for e, ep in self.effect_params if e.name == effect]
+
+    def system(self, theta: np.ndarray, run: int) -> tuple[SystemParameters, dict]:
+        """Parameters (and extra loop blocks, see :meth:`Effect.apply`) of one run at θ."""
+        r = self.runs[run]
+        p = self.nominal_system(theta, run)
         extra: dict = {}
         for e, vals in self.fixed_effects:
             p, x = e.apply(p, vals, r)
@@ -499,6 +524,18 @@ class FitResult:
     nfev: int = 0
     success: bool = True
     singular_values: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    #: local optima found (best first): ``chi2_norm`` and the frequency-like values
+    optima: list[dict] = field(default_factory=list)
+    #: full local solves run, and short (screening) ones
+    n_local: int = 0
+    n_screened: int = 0
+    #: frequency-like parameter -> [lowest, highest] over optima as good as the best
+    spread: dict[str, list[float]] = field(default_factory=dict)
+
+    @property
+    def multimodal(self) -> bool:
+        """Equally good optima at frequencies more than 10 % apart."""
+        return any(hi > 1.1 * lo for lo, hi in self.spread.values())
 
     @property
     def k(self) -> int:
@@ -523,7 +560,8 @@ def _uncertainty(problem: Problem, theta: np.ndarray, r: np.ndarray, J: np.ndarr
         return np.zeros(0), np.zeros((0, 0)), {}, np.zeros(0)
     U, S, Vt = np.linalg.svd(J, full_matrices=False)
     smax = S.max() if S.size else 0.0
-    inv = np.where(S > 1e-9 * smax, 1.0 / np.maximum(S, 1e-300) ** 2, np.inf)
+    with np.errstate(over="ignore", divide="ignore"):
+        inv = np.where(S > 1e-9 * smax, 1.0 / np.maximum(S, 1e-300) ** 2, np.inf)
     dof = max(problem.n_residuals - n, 1)
     s2 = max(problem.mean_c(), float(r @ r) / dof)
     with np.errstate(invalid="ignore"):
@@ -598,16 +636,46 @@ class _LeastSquares:
         self.nfev += res.nfev
         return res
 
-    def screened(self, starts, order, groups, screen: int, n_local: int) -> list[np.ndarray]:
-        """The ``n_local`` best after four iterations from the best starts of each group."""
-        bounds = np.cumsum([0, *groups]) if groups else np.array([0, len(starts)])
-        ng = len(bounds) - 1
-        per = max(2, -(-screen // ng))
-        picks = []
-        for g in range(ng):
-            picks.extend([i for i in order if bounds[g] <= i < bounds[g + 1]][:per])
-        short = sorted((self.local(starts[i], 4) for i in picks), key=lambda r: r.cost)
-        return [r.x for r in short[:n_local]]
+    def screened(self, starts, picks: Sequence[int]) -> list:
+        """Four iterations from each start of ``picks``: the short fits, best first."""
+        return sorted((self.local(starts[i], 4) for i in picks), key=lambda r: r.cost)
+
+
+#: Optima whose normalized χ² is within this of the best count as equally good.
+EQUAL_CHI2 = 10.0
+#: Full local solves at most, when the screened landscape has that many distinct basins.
+MAX_LOCAL = 6
+
+
+def _picks(problem: Problem, starts, costs, order, groups, screen: int) -> list[int]:
+    """Starts to screen: the best ``screen`` of each group, and the best start on every
+    grid value of each frequency-like parameter (so each region of the band gets tried)."""
+    bounds = np.cumsum([0, *groups]) if groups else np.array([0, len(starts)])
+    ng = len(bounds) - 1
+    per = max(2, -(-screen // ng))
+    picks: list[int] = []
+    for g in range(ng):
+        picks.extend([i for i in order if bounds[g] <= i < bounds[g + 1]][:per])
+    for j in problem.frequency_index:
+        col = np.round(starts[:, j], 6)
+        for v in np.unique(col):
+            best = next((i for i in order if col[i] == v and np.isfinite(costs[i])), None)
+            if best is not None:
+                picks.append(best)
+    return list(dict.fromkeys(picks))
+
+
+def _basins(problem: Problem, results) -> list:
+    """Short fits grouped by their frequency-like values (≥ 5 % apart = another basin):
+    the best of each basin, best first."""
+    idx = problem.frequency_index
+    out: list = []
+    for r in results:  # sorted by cost
+        if not idx:
+            return results[:1]
+        if all(np.max(np.abs(r.x[idx] - o.x[idx])) > 0.05 for o in out):
+            out.append(r)
+    return out
 
 
 def solve(
@@ -659,19 +727,34 @@ def solve(
     )
     order = np.argsort(np.where(np.isfinite(costs), costs, np.inf))
     ls = _LeastSquares(problem, step)
+    n_screened = 0
     # the nominal parameters were fitted without the effect and have absorbed part of it:
-    # a few iterations from each of the best starts (of each group) before ranking them
+    # a few iterations from each of the best starts (of each group, and of each region of
+    # the band) before ranking them; every basin about as good as the best gets a full
+    # local solve (more of them where the landscape is multi-modal)
     if len(order) > n_local and screen > 0:
-        seeds = ls.screened(starts, order, groups, screen, n_local)
+        picks = _picks(problem, starts, costs, order, groups, screen)
+        short = ls.screened(starts, picks)
+        n_screened = len(short)
+        basins = _basins(problem, short)
+        c0 = max(basins[0].cost, 1e-300)
+        good = [b for b in basins if b.cost <= 1.5 * c0 + EQUAL_CHI2]
+        seeds = [b.x for b in (good if len(good) > n_local else basins[:n_local])][:MAX_LOCAL]
     else:
         seeds = [starts[i] for i in order[: max(1, n_local)]]
-    best = min((ls.local(x0, max_nfev) for x0 in seeds), key=lambda res: res.cost)
+    fulls = sorted((ls.local(x0, max_nfev) for x0 in seeds), key=lambda res: res.cost)
+    best = fulls[0]
     fun, jac, total = ls.fun, ls.jac, ls.nfev
     theta = best.x
     r = fun(theta)
     J = jac(theta)
     std, corr, flags, S = _uncertainty(problem, theta, r, J)
     chi, neff = problem.statistics(r)
+    optima, spread = _optima(problem, fulls, chi)
+    for j in problem.frequency_index:
+        lo_s, hi_s = problem.start_range(j)
+        if theta[j] > hi_s + 0.1 or theta[j] < lo_s - 0.1:
+            flags[problem.names[j]].append("beyond the start grid")
     return FitResult(
         theta=theta,
         names=list(problem.names),
@@ -686,4 +769,36 @@ def solve(
         nfev=total,
         success=bool(best.success),
         singular_values=S,
+        optima=optima,
+        n_local=len(fulls),
+        n_screened=n_screened,
+        spread=spread,
     )
+
+
+def _optima(problem: Problem, fulls, chi_best: float) -> tuple[list[dict], dict]:
+    """The distinct local optima of the full solves (best first) and the spread of each
+    frequency-like parameter over those as good as the best (normalized χ² within
+    :data:`EQUAL_CHI2`)."""
+    idx = problem.frequency_index
+    seen: list[np.ndarray] = []
+    optima = []
+    c_best = max(fulls[0].cost, 1e-300)
+    for res in fulls:
+        if any(np.max(np.abs(res.x - x)) < 1e-3 for x in seen):
+            continue
+        seen.append(res.x)
+        # the normalized χ² scales with the cost (Σ r² = 2·cost)
+        chi = chi_best * res.cost / c_best
+        optima.append(
+            {
+                "chi2_norm": float(chi),
+                **{problem.names[j]: float(math.exp(res.x[j])) for j in idx},
+            }
+        )
+    spread = {}
+    for j in idx:
+        name = problem.names[j]
+        vals = [o[name] for o in optima if o["chi2_norm"] - chi_best <= EQUAL_CHI2]
+        spread[name] = [min(vals), max(vals)]
+    return optima, spread

@@ -1,0 +1,124 @@
+"""The loop closed in the time domain: the calibrated model, with the named effect switched
+on in the time-domain plant, driven by the measured reference, against the measured output.
+
+The frequency-domain fit judges a model by its FRF; a person judges it by the time
+history it predicts. :func:`time_domain_check` runs :func:`sim_backend.plant.simulate_closed_loop`
+(the thesis' digital P loop around the plant, RK4 at ≥ 10 kHz) on each run's own reference
+three times — the profile as given, the calibrated nominal model, and the calibrated model
+with the named effects applied through the one effect table
+(:data:`sim_backend.plant.DISCOVERABLE`, nonlinear effects in their own nonlinear form, not
+linearized) — and compares the simulated table displacement with the measured one:
+
+    NRMSE = sqrt(Σ (x − x̂)² / Σ (x − x̄)²)   over the samples of every run,
+
+with the measurement-noise floor sqrt(noise variance / Σ (x − x̄)²/n) beside it. A
+calibration whose NRMSE after exceeds the one before (or the profile's) by more than
+:data:`WORSE_MARGIN` is flagged ``worsened``.
+
+The plant applies a computation delay in whole control periods and a transport delay in
+whole internal steps: their sum is applied as one delay, rounded to the nearest internal
+step (reported as ``delay_rounding_s``, at most half a step).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from sim_backend.plant import PlantEffects, apply_effect, simulate_closed_loop
+from stsi_hil.errors import ModelError, ProfileError
+from stsi_physics.parameters import SystemParameters
+
+__all__ = ["time_domain_check", "WORSE_MARGIN", "INTERNAL_RATE"]
+
+#: Relative increase of the NRMSE that counts as worse.
+WORSE_MARGIN = 0.02
+#: Lowest internal rate of the plant (Hz).
+INTERNAL_RATE = 10_000.0
+
+
+def _signals(run) -> tuple[np.ndarray, np.ndarray]:
+    td = run.time
+    r = np.fft.irfft(td.R, td.n_fft)[: td.n]
+    x = np.fft.irfft(td.X, td.n_fft)[: td.n]
+    return r, x
+
+
+def _simulate(p: SystemParameters, eff: PlantEffects, r: np.ndarray) -> tuple[np.ndarray, float]:
+    """Plant displacement for reference ``r``, and the delay rounding (s)."""
+    T = 1.0 / p.loop_rate
+    nsub = max(1, math.ceil(T * INTERNAL_RATE - 1e-9))
+    h = T / nsub
+    total = p.delay + p.effective_computation_delay
+    steps = round(total / h)
+    q = p.with_(delay=steps * h, computation_delay=0.0)
+    out = simulate_closed_loop(
+        q, r, effects=eff, internal_rate=nsub / T, control_period=T, computation_delay=0.0
+    )
+    return out["table_displacement"], steps * h - total
+
+
+def time_domain_check(cal) -> dict | None:
+    """Time-domain NRMSE of the profile, the calibrated nominal model and the model with the
+    named effects (module docstring); None without time histories.
+
+    Returns
+    -------
+    dict
+        ``simulator``, ``nrmse_profile``, ``nrmse_before``, ``nrmse_after``,
+        ``noise_floor``, ``worsened`` (after worse than before), ``worse_than_profile``
+        (the calibrated model, with the effect, worse than the profile), ``effects`` (what
+        was switched on, with the ``--effect`` text), ``delay_rounding_s``, or ``error``
+        when the plant could not run it.
+    """
+    idx = [i for i, r in enumerate(cal.runs) if r.time is not None and r.base.loop_rate > 0]
+    if not idx:
+        return None
+    err = {"profile": [], "before": [], "after": []}
+    dev, noise, rounding = [], 0.0, 0.0
+    values = cal.fit_after.values
+    try:
+        for i in idx:
+            run = cal.runs[i]
+            r, x = _signals(run)
+            models = {
+                "profile": (run.base, PlantEffects()),
+                "before": (
+                    cal.problem_before.nominal_system(cal.fit_before.theta, i),
+                    PlantEffects(),
+                ),
+            }
+            p = cal.problem_after.nominal_system(cal.fit_after.theta, i)
+            eff = PlantEffects()
+            for name in cal.effects:
+                own = {n: values[n] for n in cal.problem_after.effect_names(name)}
+                p, eff = apply_effect(p, eff, name, own, **cal.variants.get(name, {}))
+            models["after"] = (p, eff)
+            for key, (q, e) in models.items():
+                xs, dr = _simulate(q, e, r)
+                err[key].append(x - xs)
+                rounding = max(rounding, abs(dr))
+            dev.append(x - x.mean())
+            noise += run.time.noise_var * run.time.n
+    except (ModelError, ProfileError, FloatingPointError) as exc:
+        return {"simulator": "sim_backend.plant", "error": str(exc)}
+    d = np.concatenate(dev)
+    ss = float(d @ d)
+
+    def nr(key):
+        e = np.concatenate(err[key])
+        return float(math.sqrt(float(e @ e) / ss)) if ss > 0 else math.inf
+
+    out = {
+        "simulator": "sim_backend.plant (RK4, nonlinear effects in their own form)",
+        "nrmse_profile": nr("profile"),
+        "nrmse_before": nr("before"),
+        "nrmse_after": nr("after"),
+        "noise_floor": math.sqrt(noise / ss) if ss > 0 else None,
+        "effects": cal.simulate_with(),
+        "delay_rounding_s": rounding,
+    }
+    out["worsened"] = bool(out["nrmse_after"] > (1 + WORSE_MARGIN) * out["nrmse_before"])
+    out["worse_than_profile"] = bool(out["nrmse_after"] > (1 + WORSE_MARGIN) * out["nrmse_profile"])
+    return out
