@@ -475,6 +475,8 @@ def _quantity(text: str, key: str, val: str, dim: str) -> float:
     q = split_quantity(val)
     if q is None:
         raise ModelError(f"effect {text!r}: {key}={val!r} is not a number with a unit")
+    if not q[1] and dim != "dimensionless":
+        raise ModelError(f"effect {text!r}: {key}={val!r} needs a unit ({SI_UNITS[dim]} in SI)")
     try:
         v = to_si(q[0], q[1] or SI_UNITS[dim], dim)
     except PhysicsError as err:

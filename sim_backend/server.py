@@ -13,6 +13,9 @@ process behind ``stsi sim``.
 ``heartbeat_interval``    s (default 0.1)
 ``supply_low``            low supply-pressure fault threshold, fraction (default 0.5)
 ``effects``               ``none`` (default) or ``typical`` (:meth:`PlantEffects.typical`)
+``effect``                effects by the names ``stsi calibrate`` reports
+                          (:data:`~sim_backend.plant.DISCOVERABLE`), ``;``-separated:
+                          ``effect=transport_delay:tau=3ms;sensor_filter:sensor_filter_hz=30Hz``
 ``seed``                  seed of sensor noise and injected faults
 ``node``                  own-protocol node number, 1 to 12 (its identifiers; default 1)
 fault injection           every :class:`~sim_backend.device.FaultInjection` field:
@@ -33,7 +36,7 @@ from drivers.protocol import ProtocolIds
 from drivers.registry import DeviceUrl, as_float, as_int, device_options, protocol_ids
 from drivers.serial_driver import SerialDevice, SerialLink
 from sim_backend.device import CHANNELS, CLOCKS, FaultInjection, SimulatedServoController
-from sim_backend.plant import PlantEffects
+from sim_backend.plant import PlantEffects, apply_effect, parse_effect
 from stsi_physics.errors import PhysicsError
 from stsi_physics.profiles import load_system
 
@@ -60,6 +63,7 @@ SIM_OPTIONS = (
         "heartbeat_interval",
         "supply_low",
         "effects",
+        "effect",
         "seed",
         "node",
     )
@@ -105,6 +109,7 @@ def simulator_from_options(u: DeviceUrl, table: str, opts: dict, link_factory):
                 raise u.error(f"option {key}={v!r}: expected one of {', '.join(CHANNELS)}")
             inj[key] = v
     effects_name = opts.pop("effects", "none")
+    effect_text = opts.pop("effect", "")
     ids = protocol_ids(u, opts)
     if ids is not None:
         kw["ids"] = ids
@@ -116,6 +121,9 @@ def simulator_from_options(u: DeviceUrl, table: str, opts: dict, link_factory):
             kw["effects"] = PlantEffects.typical(params)
         elif effects_name != "none":
             raise u.error(f"option effects={effects_name!r}: expected none or typical")
+        for text in (t for t in effect_text.split(";") if t.strip()):
+            name, values, options = parse_effect(text)
+            params, kw["effects"] = apply_effect(params, kw.get("effects"), name, values, **options)
         faults = FaultInjection(**inj)
     except PhysicsError as err:
         raise DriverUrlError(f"device URL {u.url!r}: {err}") from err

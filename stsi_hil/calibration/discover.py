@@ -42,6 +42,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from sim_backend.plant import DISCOVERABLE
 from stsi_hil.calibration.effects import LIBRARY, Effect, variants
 from stsi_hil.calibration.fit import (
     FREE_SYMBOLS,
@@ -64,6 +65,7 @@ from stsi_hil.calibration.residual import (
 from stsi_hil.calibration.runs import Run
 from stsi_hil.calibration.trace import Trace, trace
 from stsi_hil.errors import ProfileError
+from stsi_physics.units import SI_UNITS
 
 __all__ = [
     "DISTORTION_LIMIT",
@@ -226,13 +228,14 @@ class Calibration:
         if not self.effects:
             return None
         v = self.fit_after.values
-        from sim_backend.plant import DISCOVERABLE
-
         out = []
         for e in self.effects:
             d = DISCOVERABLE[e]
-            units = {"time": "s", "frequency": "Hz", "mass": "kg", "force": "N"}
-            parts = [f"{n}={v[n]:.6g}{units.get(dim, '')}" for n, dim, _m in d.parameters if n in v]
+            parts = [
+                f"{n}={v[n]:.6g}{'' if dim == 'dimensionless' else SI_UNITS[dim]}"
+                for n, dim, _m in d.parameters
+                if n in v
+            ]
             parts += [f"{k}={val}" for k, val in self.variants.get(e, {}).items()]
             out.append(f"{e}:{','.join(parts)}")
         return " ".join(out)
@@ -508,13 +511,14 @@ def _fit_variant(eff: Effect, effects: list[Effect], base: _Stage, search: _Sear
     return pr, fit
 
 
-def _try(name: str, named: list[Effect], base: _Stage, search: _Search, m: int):
-    """Every variant of candidate ``name`` on top of ``named``; the better one scored."""
+def _try(name, options: list[Effect], named: list[Effect], base: _Stage, search: _Search, m):
+    """Every variant (``options``) of candidate ``name`` on top of ``named``; the better
+    one scored."""
     t0 = time.perf_counter()
     free = [s.name for s in search.free]
-    vs = [v for v in variants(name) if v.unavailable(search.runs, free) is None]
+    vs = [v for v in options if v.unavailable(search.runs, free) is None]
     if not vs:
-        reason = variants(name)[0].unavailable(search.runs, free)
+        reason = options[0].unavailable(search.runs, free)
         return CandidateResult(name, "not applicable", reason)
     tried = [(v, *_fit_variant(v, named, base, search)) for v in vs]
     eff, pr, fit = min(tried, key=lambda t: t[2].bic)
@@ -571,26 +575,52 @@ def _nominal_fit(p0: Problem, theta: np.ndarray, alpha: float) -> tuple[_Stage, 
     return _Stage(p0, fit, adequacy_test(fit.chi2_norm, fit.n_eff, fit.k, alpha=alpha), err), nt
 
 
-def _library(candidates: Sequence[str] | None) -> list[str]:
-    """Candidate names to try (``--candidates``), in the library's order."""
+def _library(candidates: Sequence[str] | None, runs) -> dict[str, list[Effect]]:
+    """Candidates to try (``--candidates``), name -> its variants, in the library's order.
+
+    An item is ``NAME`` or ``NAME:PARAM=LO:HI[,PARAM=LO:HI]`` (SI), which holds that
+    parameter within the range.
+
+    Raises
+    ------
+    ProfileError
+        An unknown name or parameter, a malformed or impossible range.
+    """
     if candidates is None:
-        return list(LIBRARY)
-    out = []
-    for n in candidates:
-        if n not in LIBRARY:
-            raise ProfileError(f"--candidates: unknown effect {n!r} (known: {', '.join(LIBRARY)})")
-        if n not in out:
-            out.append(n)
+        return {n: variants(n) for n in LIBRARY}
+    out: dict[str, list[Effect]] = {}
+    for item in candidates:
+        name, _, rest = item.partition(":")
+        name = name.strip()
+        if name not in LIBRARY:
+            raise ProfileError(
+                f"--candidates: unknown effect {name!r} (known: {', '.join(LIBRARY)})"
+            )
+        bounds = {}
+        for part in (t.strip() for t in rest.split(",") if t.strip()):
+            key, eq, rng = part.partition("=")
+            try:
+                lo_s, hi_s = rng.split(":")
+                lo, hi = float(lo_s), float(hi_s)
+            except ValueError:
+                raise ProfileError(
+                    f"--candidates {item}: expected PARAM=LO:HI, got {part!r}"
+                ) from None
+            if not eq or not (0 < lo < hi) or not math.isfinite(hi):
+                raise ProfileError(f"--candidates {item}: need 0 < LO < HI in {part!r}")
+            bounds[key.strip()] = (lo, hi)
+        vs = variants(name)
+        out[name] = [v.restricted(bounds, runs) for v in vs] if bounds else vs
     return out
 
 
-def _round(pool: list[str], named: list[Effect], base: _Stage, search: _Search, say):
+def _round(pool: dict, named: list[Effect], base: _Stage, search: _Search, say):
     """Every candidate of ``pool`` on top of the named effects, against ``base``."""
     free = [s.name for s in search.free]
-    m = sum(1 for n in pool if any(v.unavailable(search.runs, free) is None for v in variants(n)))
+    m = sum(1 for vs in pool.values() if any(v.unavailable(search.runs, free) is None for v in vs))
     results = []
-    for n in pool:
-        c = _try(n, named, base, search, max(m, 1))
+    for n, vs in pool.items():
+        c = _try(n, vs, named, base, search, max(m, 1))
         say(
             f"  {c.name}: {c.status}"
             + (
@@ -640,7 +670,7 @@ def _search_effects(pool_names, before: _Stage, search: _Search, max_effects: in
     base, ambiguous = before, []
     alpha = search.alpha
     for _ in range(max(0, int(max_effects))):
-        pool = [n for n in pool_names if n not in {e.name for e in named}]
+        pool = {n: vs for n, vs in pool_names.items() if n not in {e.name for e in named}}
         if not pool:
             break
         rounds.append(_round(pool, named, base, search, say))
@@ -702,7 +732,7 @@ def calibrate(
     runs = list(runs)
     say = progress or (lambda _s: None)
     free_syms = parse_free(free, runs)
-    pool = _library(candidates)
+    pool = _library(candidates, runs)
     p0 = Problem(runs, free_syms, domain=domain, weighting=weighting)
     th_prof = p0.theta0()
     profile = (*_errors(p0, th_prof), *_time_errors(p0, th_prof))  # error, floor, NRMSE, floor

@@ -46,11 +46,12 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from sim_backend.plant import DISCOVERABLE, FLOW_LAW_OFF, SATURATION_OFF, PlantEffects
+from stsi_hil.errors import ProfileError
 from stsi_physics.constants import STANDARD_GRAVITY
 from stsi_physics.mechanics import orifice_flow
 from stsi_physics.parameters import SystemParameters
@@ -119,9 +120,63 @@ class Effect:
     #: groups of parameters of which one must be identified (default: the key ones)
     key_groups: tuple[tuple[str, ...], ...] | None = None
 
+    #: how far above the highest measured line a frequency of the effect is still seen
+    #: (a resonance must lie in the band; a corner's phase lag reaches far below it)
+    reach = 1.2
+
     def __init__(self, **variant):
         #: word options of the table's entry (``attach="top"``)
         self.variant = dict(variant)
+        #: parameter -> (lower, upper) the user restricted it to (``--candidates``)
+        self.bounds: dict[str, tuple[float, float]] = {}
+
+    def restricted(self, bounds: dict[str, tuple[float, float]], runs) -> Effect:
+        """A copy whose parameters are held within ``bounds`` (SI).
+
+        Raises
+        ------
+        ProfileError
+            An unknown parameter, a range outside the parameter's own bounds, or a
+            frequency range the measured band does not reach.
+        """
+        import copy
+
+        own = {ep.name: ep for ep in self.parameters(runs)}
+        lo_f, hi_f = _freqs(runs)
+        for name, (lo, hi) in bounds.items():
+            if name not in own:
+                raise ProfileError(
+                    f"--candidates {self.name}: unknown parameter {name!r} "
+                    f"(known: {', '.join(own)})"
+                )
+            ep = own[name]
+            if hi < ep.lower or lo > ep.upper:
+                raise ProfileError(
+                    f"--candidates {self.name}:{name}={lo:g}:{hi:g} lies outside its bounds "
+                    f"{ep.lower:g}–{ep.upper:g} {ep.unit}"
+                )
+            if ep.unit == "Hz" and (hi < lo_f / 2 or lo > self.reach * hi_f):
+                raise ProfileError(
+                    f"--candidates {self.name}:{name}={lo:g}:{hi:g} Hz: the data do not reach "
+                    f"it (lines {lo_f:.3g}–{hi_f:.3g} Hz; a {self.name} is seen up to "
+                    f"{self.reach:g} x the highest line)"
+                )
+        out = copy.copy(self)
+        out.bounds = dict(bounds)
+        return out
+
+    def bounded_parameters(self, runs, trace=None) -> list[EffectParameter]:
+        """:meth:`parameters` within the user's :attr:`bounds` (starts inside them)."""
+        out = []
+        for ep in self.parameters(runs, trace):
+            if ep.name in self.bounds:
+                lo, hi = self.bounds[ep.name]
+                lo, hi = max(lo, ep.lower), min(hi, ep.upper)
+                starts = tuple(v for v in ep.starts if lo <= v <= hi) or (math.sqrt(lo * hi),)
+                null = ep.null if ep.null is not None and lo <= ep.null <= hi else None
+                ep = replace(ep, lower=lo, upper=hi, starts=starts, null=null)
+            out.append(ep)
+        return out
 
     @property
     def meaning(self) -> str:
@@ -260,6 +315,7 @@ class TransportDelay(Effect):
 
 class ValveDynamics(Effect):
     name = "valve_dynamics"
+    reach = 8.0
 
     #: the model has it already when this field is > 0 (and what it then has)
     present = ("valve_fn", "a second-order valve")
@@ -373,6 +429,7 @@ class Friction(Effect):
 
 class FoundationCompliance(Effect):
     name = "foundation_compliance"
+    reach = 3.0
 
     present = ("Mf", "a reaction mass")
 
@@ -433,6 +490,7 @@ class SpecimenMode(Effect):
 
 class SensorFilter(Effect):
     name = "sensor_filter"
+    reach = 10.0
 
     def parameters(self, runs, trace=None):
         lo, hi = _freqs(runs)
@@ -461,6 +519,7 @@ class Leakage(Effect):
 
 class TableStiffness(Effect):
     name = "table_stiffness"
+    reach = 1.0
 
     covered_by = "Kt"
 

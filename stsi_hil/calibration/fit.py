@@ -228,7 +228,7 @@ class Problem:
         hi = [math.log(s.upper) for s in self.free]
         self.effect_params = []
         self.trace = trace
-        self._eparams = {e.name: e.parameters(self.runs, trace) for e in self.effects}
+        self._eparams = {e.name: e.bounded_parameters(self.runs, trace) for e in self.effects}
         for e in self.effects:
             for ep in self._eparams[e.name]:
                 self.effect_params.append((e, ep))

@@ -194,6 +194,41 @@ def _parallel_modes(params: Sequence[SystemParameters], q: dict) -> model.LoopPo
     return loop_polynomials_from(q, N, D)
 
 
+def _poly_from_roots(roots: np.ndarray) -> np.ndarray:
+    """Monic polynomials (P, d + 1), lowest power first, with the given roots (P, d)."""
+    P, d = roots.shape
+    c = np.zeros((P, d + 1), dtype=complex)
+    c[:, 0] = 1.0  # highest power first while building
+    for j in range(d):
+        c[:, 1 : j + 2] = c[:, 1 : j + 2] - roots[:, j : j + 1] * c[:, : j + 1]
+    return c.real[:, ::-1]
+
+
+def _mdof_batch(params: Sequence[SystemParameters], q: dict) -> model.LoopPolynomials:
+    """Batch loop polynomials of coupled MDOF specimens of one size: the model's own
+    construction (:func:`stsi_hil.model.loop_polynomials`, N = det(sI − A_s) and the
+    s⁴ term from det(sI − A_s + b·c)) with every set's eigenvalues in one call."""
+    n = params[0].n_dof
+    P = len(params)
+    Ms = np.array([p.Ms for p in params])
+    Minv = np.linalg.inv(Ms)
+    As = np.zeros((P, 2 * n, 2 * n))
+    As[:, :n, n:] = np.eye(n)
+    As[:, n:, :n] = -Minv @ np.array([p.Ks for p in params])
+    As[:, n:, n:] = -Minv @ np.array([p.Cs for p in params])
+    c = np.concatenate([np.einsum("i,pij->pj", np.ones(n), Ms), np.zeros((P, n))], axis=1)
+    b = np.concatenate([np.zeros(n), np.ones(n)])
+    N = _poly_from_roots(np.linalg.eigvals(As))
+    G = (_poly_from_roots(np.linalg.eigvals(As - b[None, :, None] * c[:, None, :])) - N)[
+        :, : 2 * n - 1
+    ]
+    mass = q["Mt"] + q["added_mass"] + Ms.sum(axis=(1, 2))
+    base = np.stack([q["Kt"], q["Ct"], mass], axis=1)
+    D = polymul(base, N)
+    D[:, 4 : 4 + G.shape[1]] -= G
+    return loop_polynomials_from(q, N, D)
+
+
 def loop_batch(
     params: Sequence[SystemParameters], *, sensor_filter_hz=None, pilot_lag_s=None
 ) -> LoopBatch:
@@ -228,6 +263,8 @@ def loop_batch(
         lp = model.loop_polynomials(d)
     elif all(_diagonal(p) for p in params) and len({p.n_dof for p in params}) == 1:
         lp = _parallel_modes(params, q)
+    elif len({p.n_dof for p in params}) == 1:
+        lp = _mdof_batch(params, q)
     else:
         parts = [model.loop_polynomials(p) for p in params]
         lp = model.LoopPolynomials(

@@ -15,6 +15,8 @@ with the measurement-noise floor sqrt(noise variance / Σ (x − x̄)²/n) besid
 calibration whose NRMSE after exceeds the one before (or the profile's) by more than
 :data:`WORSE_MARGIN` is flagged ``worsened``.
 
+A log taken every k-th loop period (``fs`` = loop rate / k) is upsampled to the loop rate
+by a band-limited polyphase filter and the plant's output compared at the log's instants.
 The plant applies a computation delay in whole control periods and a transport delay in
 whole internal steps: their sum is applied as one delay, rounded to the nearest internal
 step (reported as ``delay_rounding_s``, at most half a step).
@@ -25,6 +27,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from scipy import signal
 
 from sim_backend.plant import PlantEffects, apply_effect, simulate_closed_loop
 from stsi_hil.errors import ModelError, ProfileError
@@ -45,8 +48,31 @@ def _signals(run) -> tuple[np.ndarray, np.ndarray]:
     return r, x
 
 
-def _simulate(p: SystemParameters, eff: PlantEffects, r: np.ndarray) -> tuple[np.ndarray, float]:
-    """Plant displacement for reference ``r``, and the delay rounding (s)."""
+def _upsampling(run) -> int:
+    """Loop periods per logged sample (a log may be decimated from the loop rate).
+
+    Raises
+    ------
+    ModelError
+        When the loop rate is not a whole multiple of the log's sample rate.
+    """
+    k = run.base.loop_rate / run.time.fs
+    if abs(k - round(k)) > 1e-6 or round(k) < 1:
+        raise ModelError(
+            f"the log's {run.time.fs:g} Hz is not the loop's {run.base.loop_rate:g} Hz "
+            "divided by a whole number"
+        )
+    return int(round(k))
+
+
+def _simulate(
+    p: SystemParameters, eff: PlantEffects, r: np.ndarray, k: int = 1
+) -> tuple[np.ndarray, float]:
+    """Plant displacement for reference ``r`` logged every ``k`` loop periods (upsampled to
+    the loop rate by a band-limited polyphase filter, the output taken back at the log's
+    instants), and the delay rounding (s)."""
+    if k > 1:
+        r = signal.resample_poly(r, k, 1)
     T = 1.0 / p.loop_rate
     nsub = max(1, math.ceil(T * INTERNAL_RATE - 1e-9))
     h = T / nsub
@@ -56,7 +82,7 @@ def _simulate(p: SystemParameters, eff: PlantEffects, r: np.ndarray) -> tuple[np
     out = simulate_closed_loop(
         q, r, effects=eff, internal_rate=nsub / T, control_period=T, computation_delay=0.0
     )
-    return out["table_displacement"], steps * h - total
+    return out["table_displacement"][::k], steps * h - total
 
 
 def time_domain_check(cal) -> dict | None:
@@ -82,6 +108,7 @@ def time_domain_check(cal) -> dict | None:
         for i in idx:
             run = cal.runs[i]
             r, x = _signals(run)
+            k = _upsampling(run)
             models = {
                 "profile": (run.base, PlantEffects()),
                 "before": (
@@ -96,7 +123,7 @@ def time_domain_check(cal) -> dict | None:
                 p, eff = apply_effect(p, eff, name, own, **cal.variants.get(name, {}))
             models["after"] = (p, eff)
             for key, (q, e) in models.items():
-                xs, dr = _simulate(q, e, r)
+                xs, dr = _simulate(q, e, r, k)
                 err[key].append(x - xs)
                 rounding = max(rounding, abs(dr))
             dev.append(x - x.mean())

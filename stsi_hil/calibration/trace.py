@@ -116,6 +116,7 @@ class Trace:
             "lines_off": self.lines_off,
             "lines": int(self.f.size),
             "max_z": float(self.z.max()) if self.z.size else 0.0,
+            "summary": self.summary(),
         }
 
     def summary(self) -> str:

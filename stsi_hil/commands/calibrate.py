@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
 
@@ -24,7 +25,21 @@ def register(sub) -> None:
         "UFF58) or run logs; report the residual against the noise floor and the missing "
         "effect, if the data show one (docs/calibration.md).",
     )
-    p.add_argument("data", nargs="+", type=Path, metavar="DATA", help="measured data files")
+    p.add_argument("data", nargs="*", type=Path, metavar="DATA", help="measured data files")
+    add_folder(
+        p,
+        "--batch",
+        "calibrate every test in this folder (files NAME-L1, NAME-L2… are levels of one "
+        "test) on dask.distributed; one result per test",
+    )
+    p.add_argument(
+        "--scheduler",
+        metavar="ADDRESS",
+        help="with --batch: a running dask scheduler (default: a local cluster on 127.0.0.1)",
+    )
+    p.add_argument(
+        "--workers", type=int, default=1, help="with --batch: local worker processes (default 1)"
+    )
     add_table_arguments(
         p,
         table_required=False,
@@ -41,7 +56,9 @@ def register(sub) -> None:
         "nominal value (default Ka,Cl,Gp,Td,Ct; Gp stands for the loop gain CF*Gp)",
     )
     p.add_argument(
-        "--candidates", help="effects to try, comma separated (default: the whole library)"
+        "--candidates",
+        help="effects to try, separated by ';' or ',' (default: the whole library); "
+        "NAME:PARAM=LO:HI holds a parameter in a range (SI), e.g. specimen_mode:mode_hz=10:30",
     )
     p.add_argument(
         "--max-effects", type=int, default=1, help="name at most this many effects (iterating)"
@@ -66,7 +83,31 @@ def register(sub) -> None:
     p.set_defaults(func=cmd_calibrate)
 
 
+def _candidates(text: str | None) -> list[str] | None:
+    """``a,b`` or ``a:x=1:2,y=3:4;b``: names split at ';', or at ',' before a name."""
+    if not text:
+        return None
+    out: list[str] = []
+    for chunk in text.split(";"):
+        for part in (t.strip() for t in chunk.split(",")):
+            if not part:
+                continue
+            if out and "=" in part and ":" not in part.split("=", 1)[0]:
+                out[-1] += "," + part  # another PARAM=LO:HI of the same candidate
+            else:
+                out.append(part)
+    return out
+
+
 def _check(args) -> None:
+    if args.batch is None and not args.data:
+        raise ProfileError("calibrate: give data files, or --batch DIR")
+    if args.batch is not None and args.data:
+        raise ProfileError("calibrate: give data files or --batch DIR, not both")
+    if args.scheduler and args.batch is None:
+        raise ProfileError("--scheduler: only with --batch")
+    if not 1 <= args.workers <= 64:
+        raise ProfileError(f"--workers: must be 1..64, got {args.workers}")
     for name in ("resolution", "fmin", "fmax"):
         v = getattr(args, name)
         if v is not None and not (math.isfinite(v) and v > 0):
@@ -79,13 +120,8 @@ def _check(args) -> None:
         raise ProfileError(f"--max-effects: must be 0..5, got {args.max_effects}")
 
 
-def cmd_calibrate(args) -> int:
-    _check(args)
-    items = []
-    for path in args.data:
-        items.extend(read_data(path))
-    runs = prepare_runs(
-        items,
+def _options(args) -> tuple[dict, dict]:
+    prepare = dict(
         table=args.table,
         specimen=args.specimen,
         overrides=args.overrides,
@@ -94,18 +130,27 @@ def cmd_calibrate(args) -> int:
         fmax=args.fmax,
         spool=not args.no_spool,
     )
-    cands = None
-    if args.candidates:
-        cands = [c.strip() for c in args.candidates.split(",") if c.strip()]
-    cal = calibrate(
-        runs,
+    cal = dict(
         free=args.free,
-        candidates=cands,
+        candidates=_candidates(args.candidates),
         max_effects=args.max_effects,
         alpha=args.alpha,
         domain=args.fit,
         weighting=args.weighting,
     )
+    return prepare, cal
+
+
+def cmd_calibrate(args) -> int:
+    _check(args)
+    if args.batch is not None:
+        return _batch(args)
+    items = []
+    for path in args.data:
+        items.extend(read_data(path))
+    prepare, options = _options(args)
+    runs = prepare_runs(items, **prepare)
+    cal = calibrate(runs, **options)
     files = {}
     if args.plot:
         files["plot"] = str(overview_plot(cal, args.plot))
@@ -117,13 +162,67 @@ def cmd_calibrate(args) -> int:
     return 0
 
 
+def _batch(args) -> int:
+    """Every test of the folder on dask; one JSON line (``--json``) or one row per test."""
+    from stsi_hil.calibration.batch import calibrate_files, group_files, run_map
+
+    groups = group_files(args.batch)
+    prepare, options = _options(args)
+    jobs = [
+        {
+            "name": name,
+            "files": [str(f) for f in files],
+            "prepare": prepare,
+            "calibrate": options,
+            "report": str(args.report) if args.report else None,
+        }
+        for name, files in groups.items()
+    ]
+    rows = []
+    for _i, d, _t in run_map(calibrate_files, jobs, scheduler=args.scheduler, workers=args.workers):
+        if args.json:
+            print(json.dumps(d, default=json_default), flush=True)
+        rows.append(d)
+    if not args.json:
+        _print_batch(sorted(rows, key=lambda d: d.get("name", "")))
+    return 2 if rows and all("error" in d for d in rows) else 0
+
+
+def _print_batch(rows: list[dict]) -> None:
+    t = Table(title="calibrations")
+    for col in ("test", "effect", "FRF error before → after (floor)", "unexplained", "note"):
+        t.add_column(col)
+    for d in rows:
+        if "error" in d and "effect" not in d:
+            t.add_row(d.get("name", "?"), "—", "—", "—", d["error"])
+            continue
+        t.add_row(
+            d["name"],
+            d["effect"] or "none",
+            f"{d['error_before']:.4g} → {d['error_after']:.4g} ({d['noise_floor']:.4g})",
+            "yes" if d["unexplained"] else "no",
+            ", ".join(d["ambiguous_with"]),
+        )
+    Console().print(t)
+
+
 def _print(d: dict) -> None:
     c = Console()
     eff = d["effect"] or "none found"
+    if d["effect"] and d["variants"].get(d["effect"]):
+        eff += " (" + ", ".join(f"{k}={v}" for k, v in d["variants"][d["effect"]].items()) + ")"
     c.print(
         f"[bold]missing effect:[/bold] {eff}"
-        + (f" (nearly as good: {', '.join(d['ambiguous_with'])})" if d["ambiguous_with"] else "")
+        + (f" (as good: {', '.join(d['ambiguous_with'])})" if d["ambiguous_with"] else "")
     )
+    res = d["residual"]
+    if d["unexplained"]:
+        c.print(
+            f"[bold]unexplained:[/bold] the error stays above 2 × the noise floor; "
+            f"{res.get('summary', '')}"
+        )
+    if d["trace"]:
+        c.print(f"trace (calibrated nominal model): {d['trace']['summary']}")
     c.print(
         f"FRF error {d['error_profile']:.4g} (profile) → {d['error_before']:.4g} (calibrated) → "
         f"{d['error_after']:.4g} (with effect); noise floor {d['noise_floor']:.4g}"
@@ -133,6 +232,19 @@ def _print(d: dict) -> None:
             f"time NRMSE {d['nrmse_time_before']:.4g} → {d['nrmse_time_after']:.4g}; "
             f"noise floor {d['noise_floor_time']:.4g}"
         )
+    td = d.get("time_domain")
+    if td and "error" not in td:
+        c.print(
+            f"time domain (plant, measured reference): NRMSE profile {td['nrmse_profile']:.4g}, "
+            f"calibrated {td['nrmse_before']:.4g}, with effect {td['nrmse_after']:.4g}; "
+            f"floor {td['noise_floor']:.4g}"
+            + ("  [bold red]WORSE than before[/bold red]" if td["worsened"] else "")
+            + ("  [bold red]WORSE than the profile[/bold red]" if td["worse_than_profile"] else "")
+        )
+    elif td:
+        c.print(f"time domain: not simulated ({td['error']})")
+    if d.get("simulate_with"):
+        c.print(f"switch it on: stsi simulate --effect {d['simulate_with']}")
     tb, ta = d["test_before"], d["test_after"]
     c.print(
         f"χ² test: before {tb['statistic']:.3g}/dof (p = {tb['p_value']:.2g}), after "

@@ -20,7 +20,13 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
-from sim_backend.plant import PlantEffects, fixed_base_response, simulate_closed_loop
+from sim_backend.plant import (
+    PlantEffects,
+    apply_effect,
+    fixed_base_response,
+    parse_effect,
+    simulate_closed_loop,
+)
 from stsi_hil import __version__
 from stsi_hil.commands import add_choice, add_command, add_table_arguments, show
 from stsi_hil.errors import InputDataError, ProfileError
@@ -105,6 +111,15 @@ def register(sub) -> None:
         _PRESETS,
         "effect preset before --set: none (thesis linear model, default), "
         "valve (saturation + flow law), typical (every effect, example magnitudes)",
+    )
+    p.add_argument(
+        "--effect",
+        action="append",
+        default=[],
+        metavar="NAME:PARAM=VALUE,...",
+        help="switch on an effect by the name and parameters `stsi calibrate` reports, "
+        "e.g. transport_delay:tau=3ms or specimen_mode:mode_mass=2t,mode_hz=20Hz,"
+        "mode_zeta=0.02,attach=top (repeatable; after --effects and --set)",
     )
     p.add_argument(
         "--rate",
@@ -197,6 +212,9 @@ def cmd_simulate(args) -> int:
     else:
         eff = PlantEffects()
     eff = eff.with_(**eff_items)
+    for text in args.effect:
+        name, values, options = parse_effect(text)
+        p, eff = apply_effect(p, eff, name, values, **options)
 
     ex = load_excitation(
         args.input,
@@ -233,6 +251,8 @@ def cmd_simulate(args) -> int:
         write_csv(args.out, res)
     if args.plot:
         plot_run(args.plot, res, summary)
+    if args.effect:
+        summary["effect"] = list(args.effect)  # switched on by name (--effect)
     summary["files"] = {k: str(v) for k, v in (("out", args.out), ("plot", args.plot)) if v}
     show(summary, args.json, _print_summary)
     return 0
