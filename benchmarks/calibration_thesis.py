@@ -11,7 +11,7 @@ digital loop's delay must come out as the missing effect. The "measurement" is
 :func:`stsi_hil.model.frf` with ``loop_rate = 1000`` plus 1 % complex random error (a
 measurement over the virtual bus can replace it).
 
-Run: python benchmarks/calibration_thesis.py [--no-write]
+Run: python benchmarks/calibration_thesis.py [--no-write] [--quick]  (--quick writes nothing)
 """
 
 from __future__ import annotations
@@ -29,6 +29,11 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+from benchmarks._report import add_quick  # noqa: E402
+
 BEGIN, END = "<!-- thesis:begin -->", "<!-- thesis:end -->"
 KA_UNIT = 0.0254**3 / 6.894757293168e6  # 1 in³/ksi in m³/Pa
 CL_UNIT = KA_UNIT  # 1 in³/(ksi·s) in m³/(Pa·s)
@@ -65,7 +70,7 @@ def part_a() -> list[str]:
     )
     eff = {
         "transport_delay": [EffectParameter("tau", "s", 1e-5, 0.05, (1e-3, 3e-3, 1e-2))],
-        "sensor_filter": [EffectParameter("cutoff_hz", "Hz", 1.0, 1e4, (20.0, 50.0, 150.0))],
+        "sensor_filter": [EffectParameter("sensor_filter_hz", "Hz", 1.0, 1e4, (20.0, 50.0, 150.0))],
         "table_stiffness": [EffectParameter("Kt", "N/m", 1e5, 1e10, (1e6, 1e7, 7e7))],
         "leakage": [EffectParameter("Cl_factor", "1", 0.01, 100.0, (0.1, 0.3, 1.0))],
     }
@@ -112,7 +117,7 @@ def part_a() -> list[str]:
                 parts.append(f"Td = {1e3 * v:.3g} ms")
             elif k == "tau":
                 parts.append(f"τ = {1e3 * v:.3g} ms")
-            elif k == "cutoff_hz":
+            elif k == "sensor_filter_hz":
                 parts.append(f"f_c = {v:.3g} Hz")
             elif k == "Kt":
                 parts.append(f"Kt = {v / 175126.8:.3g} kip/in")
@@ -182,10 +187,11 @@ def part_b() -> list[str]:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--no-write", action="store_true")
+    add_quick(ap)
     args = ap.parse_args()
     md = "\n".join(part_a() + part_b()) + "\n"
     print(md)
-    if not args.no_write:
+    if not (args.no_write or args.quick):
         from stsi_hil.io import atomic_write
 
         doc = ROOT / "docs" / "calibration.md"

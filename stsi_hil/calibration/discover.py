@@ -507,7 +507,13 @@ def _fit_variant(eff: Effect, effects: list[Effect], base: _Stage, search: _Sear
     profile = prefix.copy()
     profile[:k] = pr.theta0()[:k]
     s1, s2 = pr.starts(prefix), pr.starts(profile)
-    fit = solve(pr, np.vstack([s1, s2]), n_local=2, groups=(len(s1), len(s2)))
+    fit = solve(
+        pr,
+        np.vstack([s1, s2]),
+        n_local=2,
+        groups=(len(s1), len(s2)),
+        baseline_cost=0.5 * base.fit.chi2 if base.problem.n_residuals == pr.n_residuals else None,
+    )
     return pr, fit
 
 

@@ -657,7 +657,8 @@ def _picks(problem: Problem, starts, costs, order, groups, screen: int) -> list[
     for g in range(ng):
         picks.extend([i for i in order if bounds[g] <= i < bounds[g + 1]][:per])
     for j in problem.frequency_index:
-        col = np.round(starts[:, j], 6)
+        # one region per octave of the parameter's start values
+        col = np.floor(starts[:, j] / math.log(2.0) + 1e-9)
         for v in np.unique(col):
             best = next((i for i in order if col[i] == v and np.isfinite(costs[i])), None)
             if best is not None:
@@ -687,6 +688,7 @@ def solve(
     groups: Sequence[int] | None = None,
     max_nfev: int = 100,
     step: float = 1e-5,
+    baseline_cost: float | None = None,
 ) -> FitResult:
     """Least-squares fit of ``problem`` from the best of ``starts``.
 
@@ -707,6 +709,9 @@ def solve(
         Function evaluations per local fit.
     step : float
         Forward-difference step in θ for the Jacobian.
+    baseline_cost : float, optional
+        ½Σr² of the model without the effects: when no screened start beats it, the
+        landscape is flat in the effect and one local solve is enough.
     """
     lo, hi = problem.lower, problem.upper
     if starts is None:
@@ -738,8 +743,10 @@ def solve(
         n_screened = len(short)
         basins = _basins(problem, short)
         c0 = max(basins[0].cost, 1e-300)
-        good = [b for b in basins if b.cost <= 1.5 * c0 + EQUAL_CHI2]
+        good = [b for b in basins if b.cost <= 1.05 * c0 + EQUAL_CHI2]
         seeds = [b.x for b in (good if len(good) > n_local else basins[:n_local])][:MAX_LOCAL]
+        if baseline_cost is not None and c0 >= baseline_cost - EQUAL_CHI2:
+            seeds = seeds[:1]  # nothing better than the model without it: one solve
     else:
         seeds = [starts[i] for i in order[: max(1, n_local)]]
     fulls = sorted((ls.local(x0, max_nfev) for x0 in seeds), key=lambda res: res.cost)

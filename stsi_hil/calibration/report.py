@@ -30,6 +30,7 @@ __all__ = [
     "bode_plot",
     "residual_plot",
     "time_plot",
+    "trace_plot",
     "write_report",
     "summary_markdown",
 ]
@@ -127,19 +128,74 @@ def _time_axes(ax, cal) -> bool:
     return False
 
 
+def _trace_axes(ax_m, ax_p, cal) -> bool:
+    """What is missing: the ratio H_measured/H_model of the calibrated nominal model with
+    its ±2σ band, the rational fit of the ratio, its poles (dashed) and zeros (dotted)."""
+    tr = cal.trace_before
+    if tr is None or tr.f.size == 0:
+        return False
+    o = np.argsort(tr.f, kind="stable")
+    f, rho, sig = tr.f[o], tr.ratio[o], tr.sigma[o]
+    db = 20 * np.log10(np.abs(rho))
+    band = 20 * np.log10(1 + np.minimum(2 * sig / np.abs(rho), 0.99))
+    ax_m.fill_between(f, db - band, db + band, color="0.85", lw=0, label="±2σ")
+    ax_m.plot(f, db, ".", ms=2.5, color="k", label="H_measured / H_model")
+    ax_p.plot(f, np.degrees(np.angle(rho)), ".", ms=2.5, color="k")
+    fm = np.geomspace(f.min(), f.max(), 600)
+    R = tr.model(fm)
+    lab = f"rational fit, degree {tr.degree}" + (
+        f", delay {1e3 * tr.tau:+.3g} ms" if tr.tau else ""
+    )
+    ax_m.plot(fm, 20 * np.log10(np.abs(R)), "-", color="C3", lw=1.2, label=lab)
+    ax_p.plot(fm, np.degrees(np.angle(R)), "-", color="C3", lw=1.2)
+    for p in tr.poles:
+        for ax in (ax_m, ax_p):
+            ax.axvline(p["hz"], color="C0", ls="--", lw=0.8)
+    for z in tr.zeros:
+        for ax in (ax_m, ax_p):
+            ax.axvline(z["hz"], color="C2", ls=":", lw=0.8)
+    if tr.band:
+        ax_m.axvspan(*tr.band, color="C1", alpha=0.08, label="off the model")
+    ax_m.axhline(0, color="0.4", lw=0.6)
+    ax_m.set_xscale("log")
+    ax_p.set_xscale("log")
+    ax_m.set_ylabel("missing (dB)")
+    ax_p.set_ylabel("missing (deg)")
+    ax_m.set_title("what is missing: poles --, zeros ··", fontsize=8)
+    ax_m.legend(fontsize=6, loc="best")
+    for ax in (ax_m, ax_p):
+        ax.grid(True, which="both", alpha=0.3)
+    return True
+
+
+def trace_plot(cal: Calibration, path: str | Path) -> Path | None:
+    """The residual trace alone (:func:`_trace_axes`)."""
+    plt = pyplot()
+    fig, (am, ap) = plt.subplots(2, 1, figsize=(7.5, 4.8), sharex=True)
+    if not _trace_axes(am, ap, cal):
+        plt.close(fig)
+        return None
+    ap.set_xlabel("frequency (Hz)")
+    fig.suptitle(cal.trace_before.summary(), fontsize=7)
+    fig.tight_layout()
+    return save(fig, path)
+
+
 def overview_plot(cal: Calibration, path: str | Path) -> Path:
-    """One figure: Bode (magnitude, phase), residual vs noise floor, time overlay."""
+    """One figure: Bode (magnitude, phase), what is missing (the trace), residual vs noise
+    floor, time overlay."""
     plt = pyplot()
     resp = model_responses(cal)
     has_time = any(r.time is not None for r in cal.runs)
-    n = 4 if has_time else 3
-    fig, axes = plt.subplots(n, 1, figsize=(7.5, 2.5 * n + 0.6))
+    n = 6 if has_time else 5
+    fig, axes = plt.subplots(n, 1, figsize=(7.5, 2.3 * n + 0.6))
     _bode_axes(axes[0], axes[1], cal, resp)
     axes[1].sharex(axes[0])
-    _residual_axes(axes[2], cal, resp)
-    axes[2].set_xlabel("frequency (Hz)")
+    _trace_axes(axes[2], axes[3], cal)
+    _residual_axes(axes[4], cal, resp)
+    axes[4].set_xlabel("frequency (Hz)")
     if has_time:
-        _time_axes(axes[3], cal)
+        _time_axes(axes[5], cal)
     fig.suptitle(_title(cal), fontsize=9)
     fig.tight_layout()
     return save(fig, path)
@@ -147,6 +203,8 @@ def overview_plot(cal: Calibration, path: str | Path) -> Path:
 
 def _title(cal: Calibration) -> str:
     e = ", ".join(cal.effects) or "no missing effect found"
+    if cal.unexplained:
+        e += " — residual unexplained"
     return f"{e}: FRF error {cal.error_before:.3g} → {cal.error_after:.3g} (noise floor {cal.noise_floor:.3g})"
 
 
@@ -190,8 +248,58 @@ def summary_markdown(cal: Calibration) -> str:
     d = cal.as_dict()
     lines = ["# Calibration report", ""]
     lines.append(f"**Missing effect:** {d['effect'] or 'none found'}")
+    for k, v in d["variants"].items():
+        if v:
+            lines.append(f"({k}: {', '.join(f'{a}={b}' for a, b in v.items())})")
     if d["ambiguous_with"]:
-        lines.append(f"(nearly as good: {', '.join(d['ambiguous_with'])})")
+        lines.append(
+            f"(as good an explanation: {', '.join(d['ambiguous_with'])}; the one with the "
+            "fewest parameters is named)"
+        )
+    if d["unexplained"]:
+        lines += [
+            "",
+            "**Unexplained:** the error stays above 2 × the noise floor and no candidate "
+            f"explains it: {d['residual'].get('summary', '')}.",
+        ]
+    if d["simulate_with"]:
+        lines += [
+            "",
+            f"Switch it on in a simulation: `stsi simulate --effect {d['simulate_with']}`.",
+        ]
+    if d["trace"]:
+        t = d["trace"]
+        lines += [
+            "",
+            "## What is missing (trace of the calibrated nominal model)",
+            "",
+            f"{t['summary']}.",
+            "",
+            "| | frequency (Hz) | damping ratio |",
+            "| --- | --- | --- |",
+        ]
+        lines += [f"| residual pole | {p['hz']:.4g} | {p['zeta']:.3g} |" for p in t["poles"]]
+        lines += [f"| residual zero | {z['hz']:.4g} | {z['zeta']:.3g} |" for z in t["zeros"]]
+        lines.append(
+            f"\nPhase slope {1e3 * t['delay_s']:+.4g} ms (± {1e3 * t['delay_std_s']:.2g}); "
+            f"rational fit of degree {t['rational_degree']}, misfit {t['rational_misfit']:.3g} "
+            "(1 = within noise)."
+        )
+    td = d["time_domain"]
+    if td and "error" not in td:
+        lines += [
+            "",
+            "## Time domain (the plant, driven by the measured reference)",
+            "",
+            "| profile as given | calibrated nominal | with the effect | noise floor |",
+            "| --- | --- | --- | --- |",
+            f"| {td['nrmse_profile']:.4g} | {td['nrmse_before']:.4g} | {td['nrmse_after']:.4g} | "
+            f"{_fmt(td['noise_floor'])} |",
+            "",
+            ("**The calibration worsens the time-domain fit.** " if td["worsened"] else "")
+            + ("**It ends worse than the profile as given.** " if td["worse_than_profile"] else "")
+            + f"({td['simulator']}; delays rounded by at most {1e6 * td['delay_rounding_s']:.3g} µs.)",
+        ]
     lines += [
         "",
         f"Error metric: {d['metric']}.",
@@ -218,13 +326,14 @@ def summary_markdown(cal: Calibration) -> str:
         "",
         "## Candidates",
         "",
-        "| effect | status | FRF error | BIC | ΔBIC | reason |",
-        "| --- | --- | --- | --- | --- | --- |",
+        "| effect | status | FRF error | BIC | ΔBIC | local solves | seconds | reason |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for c in d["candidates"]:
         lines.append(
             f"| {c['name']} | {c['status']} | {_fmt(c['error'])} | {_fmt(c['score'])} | "
-            f"{_fmt(c['delta_bic'])} | {c['reason']} |"
+            f"{_fmt(c['delta_bic'])} | {c.get('local_solves', '—')} | {c['seconds']:.2f} | "
+            f"{c['reason']} |"
         )
     ev = d["evidence"]
     lines += [
@@ -284,6 +393,9 @@ def write_report(cal: Calibration, directory: str | Path) -> dict[str, str]:
     tp = time_plot(cal, out / "time.png")
     if tp is not None:
         files["time_plot"] = str(tp)
+    tr = trace_plot(cal, out / "trace.png")
+    if tr is not None:
+        files["trace_plot"] = str(tr)
     with atomic_write(out / "report.md") as fh:
         fh.write(summary_markdown(cal))
     files["report"] = str(out / "report.md")
