@@ -303,12 +303,18 @@ def _cases(args):
             else:
                 keep.append(cases[int(part)])
         cases = keep
+    by = defaultdict(list)
+    for c in cases:
+        by[c.klass].append(c)
     if args.per_class:
-        by = defaultdict(list)
-        for c in cases:
-            by[c.klass].append(c)
-        cases = [c for k in by for c in by[k][: args.per_class]]
-    return cases
+        by = {k: v[: args.per_class] for k, v in by.items()}
+    # round robin over the classes: a run stopped early still covers every class
+    return [
+        v[i]
+        for i in range(max(map(len, by.values()), default=0))
+        for v in by.values()
+        if i < len(v)
+    ]
 
 
 def _run(cases, out: Path | None, *, workers: int, scheduler: str | None, say=print):

@@ -435,11 +435,12 @@ def noise_drop(floor: float, k: int, kappa: float, n_lines: int) -> float:
 
 
 def _at_far_bound(pr: Problem, fit: FitResult) -> list[str]:
-    """Effect parameters that ended on a bound other than the one where they vanish."""
+    """Key effect parameters that ended on a bound other than the one where they vanish."""
     k = len(pr.free)
     out = []
-    for j, (_e, ep) in enumerate(pr.effect_params):
-        if "at a bound" not in fit.flags.get(ep.name, []):
+    for j, (e, ep) in enumerate(pr.effect_params):
+        key = ep.key or any(ep.name in g for g in (e.key_groups or ()))
+        if not key or "at a bound" not in fit.flags.get(ep.name, []):
             continue
         v = fit.theta[k + j]
         if ep.null is not None and abs(v - math.log(ep.null)) < 0.05:

@@ -60,6 +60,7 @@ __all__ = ["EffectParameter", "Effect", "LIBRARY", "CANDIDATES", "get_effect"]
 
 #: Start points per octave of the measured band for frequency-like parameters.
 PER_OCTAVE = 3
+_NO_EFFECTS = PlantEffects()
 
 
 @dataclass(frozen=True)
@@ -212,7 +213,7 @@ class Effect:
         The linear effects go through the one table (:data:`sim_backend.plant.DISCOVERABLE`);
         what it switches on in :class:`~sim_backend.plant.PlantEffects` becomes a loop block.
         """
-        q, e = DISCOVERABLE[self.name].apply(p, PlantEffects(), values, **self.variant)
+        q, e = DISCOVERABLE[self.name].apply(p, _NO_EFFECTS, values, **self.variant)
         extra = {}
         if e.sensor_filter_hz > 0:
             extra["sensor_filter_hz"] = e.sensor_filter_hz
@@ -221,17 +222,17 @@ class Effect:
         return q, extra
 
     def identified(self, fit, params: Sequence[EffectParameter]) -> tuple[bool, str]:
-        """Whether the fit determines the effect: no parameter unidentifiable, and every
-        key parameter identified (or, with :attr:`key_groups`, every one of some group).
+        """Whether the fit determines the effect: every key parameter identified (or, with
+        :attr:`key_groups`, every one of some group); secondary ones may stay open.
 
         Returns
         -------
         (bool, str)
             The verdict and, when False, why.
         """
-        names = [ep.name for ep in params]
-        bad = [n for n in names if not _ok(fit, n, strict=False)]
         groups = self.key_groups or (tuple(ep.name for ep in params if ep.key),)
+        # a secondary parameter (a damping ratio) may stay undetermined: it is flagged
+        bad = [ep.name for ep in params if ep.key and not _ok(fit, ep.name, strict=False)]
         if bad and not self.key_groups:
             return False, f"{', '.join(bad)} not determined by the data"
         for g in groups:

@@ -123,6 +123,9 @@ def time_domain_check(cal) -> dict | None:
                 p, eff = apply_effect(p, eff, name, own, **cal.variants.get(name, {}))
             models["after"] = (p, eff)
             for key, (q, e) in models.items():
+                if key == "after" and not cal.effects:  # the same model as before
+                    err[key].append(err["before"][-1])
+                    continue
                 xs, dr = _simulate(q, e, r, k)
                 err[key].append(x - xs)
                 rounding = max(rounding, abs(dr))
