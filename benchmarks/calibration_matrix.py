@@ -21,7 +21,7 @@ Run::
 
     python benchmarks/calibration_matrix.py --out matrix.jsonl --workers 2   # all 360
     python benchmarks/calibration_matrix.py --select half_sample_delay,null --no-write
-    python benchmarks/calibration_matrix.py --throughput 8     # 8 cases on 1 and 2 workers
+    python benchmarks/calibration_matrix.py --throughput 8     # 8 short cases on 1 and 2 workers
     python benchmarks/calibration_matrix.py --quick            # 3 short cases, 1 worker
     python benchmarks/calibration_matrix.py --report matrix.jsonl   # tables from a run
 """
@@ -411,8 +411,21 @@ def main() -> int:
         return _write_docs(md) if args.write else 0
     cases = _cases(args)
     if args.throughput:
-        step = max(1, len(cases) // args.throughput)
-        emit(_throughput(cases[::step][: args.throughput], args.scheduler))
+        # the cheapest records (samples × levels), one per class first: a throughput
+        # figure in minutes, not hours
+        cost = sorted(
+            cases,
+            key=lambda c: (
+                c.excitation["duration"] * c.loop_truth["loop_rate"] * len(c.excitation["levels"])
+            ),
+        )
+        pick, seen = [], set()
+        for c in cost:
+            if c.klass not in seen:
+                pick.append(c)
+                seen.add(c.klass)
+        pick = (pick + [c for c in cost if c not in pick])[: args.throughput]
+        emit(_throughput(pick, args.scheduler))
         return 0
     rows, dt = _run(
         cases, args.out, workers=1 if args.quick else args.workers, scheduler=args.scheduler
