@@ -121,6 +121,9 @@ class CandidateResult:
     variants_tried: int = 1
     #: output -> (error before, error with the effect, drop of error² noise could give)
     channels: dict = field(default_factory=dict)
+    #: nonlinear candidates: share of the excess time-domain error² (above its floor) the
+    #: effect removes when the plant runs it in its own nonlinear form (None: not run)
+    time_explained: float | None = None
 
     @property
     def beyond_noise(self) -> bool:
@@ -149,6 +152,7 @@ class CandidateResult:
             "seconds": self.seconds,
             "variant": dict(self.variant),
             "variants_tried": self.variants_tried,
+            "time_explained": self.time_explained,
             "channels": {
                 k: {"error_before": b, "error_after": a, "noise_can_lower_squared_by": n}
                 for k, (b, a, n) in self.channels.items()
@@ -457,9 +461,16 @@ def _verdict(c: CandidateResult, base: _Stage, search: _Search, m: int) -> list[
         why.append(f"ΔBIC {c.delta_bic:+.1f} not below −{BIC_MARGIN:g}")
     if not c.p_value < search.alpha / m:
         why.append(f"F-test p = {c.p_value:.2g} not below α/m = {search.alpha / m:.2g}")
-    if base.test.significant and (c.explained is None or c.explained < MIN_EXPLAINED):
+    partial = base.test.significant and (c.explained is None or c.explained < MIN_EXPLAINED)
+    if partial and not (eff.nonlinear and c.time_explained is not None):
         share = 0 if c.explained is None else 100 * c.explained
         why.append(f"explains {share:.0f} % of the excess χ² (< {100 * MIN_EXPLAINED:.0f} %)")
+    if eff.nonlinear and c.time_explained is not None and c.time_explained < MIN_EXPLAINED:
+        why.append(
+            f"in the time domain (the plant with the effect in its nonlinear form) it "
+            f"explains {100 * c.time_explained:.0f} % of the excess error (< "
+            f"{100 * MIN_EXPLAINED:.0f} %)"
+        )
     if not c.error <= MAX_ERROR_RATIO * base.error:
         why.append(f"FRF error {c.error:.3g} above {MAX_ERROR_RATIO:g} × {base.error:.3g}")
     elif not c.beyond_noise:
@@ -566,11 +577,29 @@ def _try(name, options: list[Effect], named: list[Effect], base: _Stage, search:
         variants_tried=len(tried),
         channels=channels,
     )
+    if eff.nonlinear and search.evidence["nonlinearity"]:
+        c.time_explained = _time_explained(c, base)
     why = _verdict(c, base, search, m)
     if why:
         c.status, c.reason = "rejected", "; ".join(why)
     c.seconds = time.perf_counter() - t0
     return c
+
+
+def _time_explained(c: CandidateResult, base: _Stage) -> float | None:
+    """Share of the excess time-domain error² the candidate removes, the plant running the
+    effect in its own nonlinear form (equivalent linearization is an approximation, so the
+    FRF χ² understates what a nonlinear effect explains)."""
+    from stsi_hil.calibration.timecheck import plant_nrmse
+
+    own = {n: c.fit.values[n] for n in c.problem.effect_names(c.name)}
+    before = plant_nrmse(base.problem, base.fit.theta)
+    after = plant_nrmse(c.problem, c.fit.theta, [(c.name, own, c.variant)])
+    if before is None or after is None:
+        return None
+    (e0, fl), (e1, _fl) = before, after
+    excess = e0 * e0 - fl * fl
+    return float((e0 * e0 - e1 * e1) / excess) if excess > 0 else None
 
 
 def _nominal_fit(p0: Problem, theta: np.ndarray, alpha: float) -> tuple[_Stage, float | None]:

@@ -152,3 +152,30 @@ def time_domain_check(cal) -> dict | None:
     out["worsened"] = bool(out["nrmse_after"] > (1 + WORSE_MARGIN) * out["nrmse_before"])
     out["worse_than_profile"] = bool(out["nrmse_after"] > (1 + WORSE_MARGIN) * out["nrmse_profile"])
     return out
+
+
+def plant_nrmse(problem, theta: np.ndarray, effects=()) -> tuple[float, float] | None:
+    """Time-domain NRMSE of ``problem``'s nominal model at ``theta`` with ``effects``
+    ((name, values, variant) each, switched on in the plant by the effect table), and its
+    noise floor; None when the runs have no time history or the plant cannot run it."""
+    idx = [i for i, r in enumerate(problem.runs) if r.time is not None and r.base.loop_rate > 0]
+    if not idx:
+        return None
+    num = ss = noise = 0.0
+    try:
+        for i in idx:
+            run = problem.runs[i]
+            r, x = _signals(run)
+            p, eff = problem.nominal_system(theta, i), PlantEffects()
+            for name, values, variant in effects:
+                p, eff = apply_effect(p, eff, name, values, **variant)
+            xs, _dr = _simulate(p, eff, r, _upsampling(run))
+            e, d = x - xs, x - x.mean()
+            num += float(e @ e)
+            ss += float(d @ d)
+            noise += run.time.noise_var * run.time.n
+    except (ModelError, ProfileError, FloatingPointError):
+        return None
+    if ss <= 0:
+        return None
+    return math.sqrt(num / ss), math.sqrt(noise / ss)
