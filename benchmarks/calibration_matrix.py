@@ -93,19 +93,23 @@ def case_runs(case, folder: Path):
 
 
 def judge(case_dict: dict) -> dict:
-    """Generate one case, calibrate it, and score the answer (runs on a worker)."""
+    """Generate one case, calibrate it, and score the answer (runs on a worker).
+    ``case_dict["spool"] = False`` leaves the spool channel out (``--no-spool``)."""
     from benchmarks.referee.cases import Case
     from stsi_hil.calibration import calibrate, prepare_runs
 
+    case_dict = dict(case_dict)
+    spool = case_dict.pop("spool", True)
     case = Case.from_dict(case_dict)
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory() as d:
         runs, res = case_runs(case, Path(d))
         t_gen = time.perf_counter() - t0
-        cal = calibrate(prepare_runs(runs), free=list(case.declared["free"]))
+        cal = calibrate(prepare_runs(runs, spool=spool), free=list(case.declared["free"]))
     td = cal.time_domain or {}
     row = {
         "name": case.name,
+        "spool": spool,
         "klass": case.klass,
         "expected": case.expected,
         "named": cal.effect,
@@ -284,6 +288,10 @@ def _cases(args):
     from benchmarks.referee import validation_matrix
     from benchmarks.referee.cases import CLASS_COUNTS
 
+    if args.issue:
+        from benchmarks.referee.cases import issue_examples
+
+        return issue_examples()
     if args.quick:
         counts = {"null": 1, "transport_delay": 1, "specimen_mode": 1}
         cases = validation_matrix(seed=args.seed, counts=counts)
@@ -317,7 +325,7 @@ def _cases(args):
     ]
 
 
-def _run(cases, out: Path | None, *, workers: int, scheduler: str | None, say=print):
+def _run(cases, out: Path | None, *, workers: int, scheduler: str | None, say=print, spool=True):
     from stsi_hil.calibration.batch import run_map
 
     done = {}
@@ -331,7 +339,7 @@ def _run(cases, out: Path | None, *, workers: int, scheduler: str | None, say=pr
     rows = [done[c.name] for c in cases if c.name in done]
     fh = open(out, "a", encoding="utf-8") if out is not None else None  # noqa: SIM115
     try:
-        dicts = [c.to_dict() for c in todo]
+        dicts = [{**c.to_dict(), "spool": spool} for c in todo]
         for i, row, t in run_map(judge, dicts, scheduler=scheduler, workers=workers):
             if "error" in row and "klass" not in row:
                 row = {"name": todo[i].name, "klass": todo[i].klass, "failed": row["error"]}
@@ -403,6 +411,8 @@ def main() -> int:
         "--throughput", type=int, metavar="N", help="time N cases on 1 and on 2 workers"
     )
     ap.add_argument("--write", action="store_true", help="write the tables into docs")
+    ap.add_argument("--issue", action="store_true", help="the six cases of issue 12 instead")
+    ap.add_argument("--no-spool", action="store_true", help="leave the spool channel out")
     args = ap.parse_args()
     if args.report:
         rows = [json.loads(s) for s in args.report.read_text().splitlines() if s.strip()]
@@ -428,9 +438,13 @@ def main() -> int:
         emit(_throughput(pick, args.scheduler))
         return 0
     rows, dt = _run(
-        cases, args.out, workers=1 if args.quick else args.workers, scheduler=args.scheduler
+        cases,
+        args.out,
+        workers=1 if args.quick else args.workers,
+        scheduler=args.scheduler,
+        spool=not args.no_spool,
     )
-    md = markdown(rows, seconds=dt)
+    md = case_table(rows) if args.issue or args.no_spool else markdown(rows, seconds=dt)
     print(md)
     ok = sum(r["correct"] for r in rows)
     emit(
@@ -454,9 +468,55 @@ def main() -> int:
             ),
         ]
     )
-    if args.write and not args.quick:
+    if args.write and not (args.quick or args.issue or args.no_spool):
         return _write_docs(md)
     return 0
+
+
+def case_table(rows: list[dict]) -> str:
+    """One row per case: what was in it, what was named, errors and time-domain NRMSE."""
+    lines = [
+        "| case | in the data | named (as good) | error before → after (floor) | "
+        "time NRMSE profile / before / after (floor) | fitted |",
+        "| --- | --- | --- | --- | --- | --- |",
+    ]
+    for r in rows:
+        truth = ", ".join(
+            f"{k} {v:.3g}" for k, v in r["effect_params"].items() if isinstance(v, float)
+        )
+        named = (r["named"] or "none") + (" ✓" if r["correct"] else " ✗")
+        if r["ambiguous_with"]:
+            named += f" ({', '.join(r['ambiguous_with'])})"
+        if r["unexplained"]:
+            named += ", unexplained"
+        keys = {
+            "tau": ("τ", 1e3, "ms"),
+            "mode_hz": ("f", 1, "Hz"),
+            "foundation_hz": ("f_f", 1, "Hz"),
+            "Mf": ("M_f", 1e-3, "t"),
+            "mode_mass": ("m", 1e-3, "t"),
+            "supply_pressure": ("P_s", 1e-6, "MPa"),
+            "max_opening": ("stop", 1, ""),
+            "valve_fn": ("f_v", 1, "Hz"),
+            "sensor_filter_hz": ("f_c", 1, "Hz"),
+        }
+        fit = ", ".join(
+            f"{lab} {r['fitted'][k] * sc:.3g} {u}".strip()
+            for k, (lab, sc, u) in keys.items()
+            if k in r["fitted"]
+        )
+        nt = (
+            f"{r['nrmse_profile']:.4f} / {r['nrmse_before']:.4f} / {r['nrmse_after']:.4f} "
+            f"({r['nrmse_floor']:.4f})"
+            if r.get("nrmse_after") is not None
+            else "—"
+        )
+        lines.append(
+            f"| {r['name']} | {r['klass'].replace('_', ' ')}: {truth or '—'} | {named} | "
+            f"{r['error_before']:.4f} → {r['error_after']:.4f} ({r['noise_floor']:.4f}) | "
+            f"{nt} | {fit or '—'} |"
+        )
+    return "\n".join(lines) + "\n"
 
 
 if __name__ == "__main__":
