@@ -5,16 +5,19 @@
   (exact for an input that is linear between samples). Each oscillator is stepped with at
   least ``samples_per_period`` (default 10) steps per natural period: where the record's
   step is coarser, the step is subdivided and the input interpolated linearly — the same
-  piecewise-linear input, so the recurrence stays exact and only the peak is sampled more
-  finely. 0 ≤ ζ < 1 uses the closed-form coefficients of Nigam & Jennings (1969); ζ ≥ 1
+  piecewise-linear input, so the recurrence stays exact. The peak between two steps is
+  found on the cubic through u and u̇ at both ends (error O(h⁴); the sampled peak alone reads
+  up to 1 − cos(π/10) ≈ 5 % low at 10 steps a period). Against eqsig on real records
+  (tests/test_certification_spectra_records.py) the default agrees within 3e-4.
+  0 ≤ ζ < 1 uses the closed-form coefficients of Nigam & Jennings (1969); ζ ≥ 1
   (over-damped) the same recurrence with its matrices from a matrix exponential.
-* :func:`srp_371_match` — the US NRC SRP 3.7.1 match of a test spectrum (TRS) to its target
-  (RRS): ≥ 100 log-spaced points per decade from 0.1 to 50 Hz at 5 % damping, no point more
-  than 10 % below the target, no more than 9 adjacent points below it, none more than 30 %
-  above it.
-* :func:`envelope_match` — the enveloping check used with AC156 / IEEE 693 and user tables:
-  TRS ≥ (1 − lower)·RRS and ≤ (1 + upper)·RRS over a band, with the tolerances stated by the
-  caller (see docs/certification.md for what is and is not sourced).
+* :func:`srp_371_match` — the lab's adaptation to a TRS of the NUREG-0800 SRP 3.7.1 (Rev. 4)
+  §II Option 1 Approach 2 matching rules for design time histories, as NRC staff code
+  paraphrases them: ≥ 100 log-spaced points per decade, 5 % damping, no point more than
+  10 % below the target, no more than 9 adjacent points below it, none more than 30 % above.
+* :func:`envelope_match` — a lab-defined enveloping check: TRS ≥ (1 − lower)·RRS and
+  ≤ (1 + upper)·RRS over a band, with the tolerances the profile states (no standard's
+  tolerance could be sourced; docs/certification.md).
 * :func:`read_rrs_csv`, :func:`ac156_rrs`, :func:`ieee693_rrs` — required spectra.
 """
 
@@ -114,8 +117,42 @@ def _expm_coefficients(omega: float, zeta: float, h: float) -> tuple[np.ndarray,
     return A, B
 
 
-def _peak_py(acc, m, A, B):
-    """max|u| over the record with m sub-steps per input step (input linear in between)."""
+def _hermite_peak_py(u0, v0, u1, v1, h):
+    """max|u| on a step from the cubic through (u0, v0) and (u1, v1): the extremum where
+    u̇ changes sign inside the step (error O(h⁴), against O(h²) for the sampled peak)."""
+    # du/ds of the cubic Hermite interpolant on s in [0, 1] is a·s² + b·s + c
+    a = 6.0 * (u0 - u1) + 3.0 * h * (v0 + v1)
+    b = 6.0 * (u1 - u0) - h * (4.0 * v0 + 2.0 * v1)
+    c = h * v0
+    best = max(abs(u0), abs(u1))
+    if abs(a) < 1e-300:
+        roots = (-c / b if b != 0.0 else -1.0, -1.0)
+    else:
+        disc = b * b - 4.0 * a * c
+        if disc < 0.0:
+            return best
+        r = math.sqrt(disc)
+        roots = ((-b - r) / (2.0 * a), (-b + r) / (2.0 * a))
+    for s in roots:
+        if 0.0 < s < 1.0:
+            s2 = s * s
+            s3 = s2 * s
+            u = (
+                (2 * s3 - 3 * s2 + 1) * u0
+                + (s3 - 2 * s2 + s) * h * v0
+                + (3 * s2 - 2 * s3) * u1
+                + (s3 - s2) * h * v1
+            )
+            best = max(best, abs(u))
+    return best
+
+
+_hermite_peak = njit(cache=True)(_hermite_peak_py)
+
+
+def _peak_py(acc, m, A, B, h):
+    """max|u| over the record with m sub-steps per input step (input linear in between);
+    where u̇ changes sign within a step, the peak is refined by :func:`_hermite_peak`."""
     u = 0.0
     v = 0.0
     peak = 0.0
@@ -128,8 +165,13 @@ def _peak_py(acc, m, A, B):
             p = a0 + da * s
             q = p + da
             un = a11 * u + a12 * v + b11 * p + b12 * q
-            v = a21 * u + a22 * v + b21 * p + b22 * q
+            vn = a21 * u + a22 * v + b21 * p + b22 * q
+            if v * vn <= 0.0:
+                pk = _hermite_peak(u, v, un, vn, h)
+                if pk > peak:
+                    peak = pk
             u = un
+            v = vn
             if abs(u) > peak:
                 peak = abs(u)
     return peak
@@ -184,7 +226,7 @@ def response_spectrum(
     for i, fi in enumerate(f):
         m = max(1, math.ceil(samples_per_period * dt * fi - 1e-9))
         A, B = nigam_jennings_coefficients(2 * math.pi * fi, damping, dt / m)
-        sd[i] = _PEAK(a, m, A, B)
+        sd[i] = _PEAK(a, m, A, B, dt / m)
     return ResponseSpectrum(f, (2 * np.pi * f) ** 2 * sd, sd, float(damping))
 
 
@@ -355,13 +397,15 @@ def read_rrs_csv(path: str | Path, *, damping: float = 0.05) -> RequiredSpectrum
 
 
 def ac156_rrs(*, sds: float, z_over_h: float = 0.0) -> RequiredSpectrum:
-    """ICC-ES AC156 horizontal RRS (5 % damping) from S_DS (in g) and z/h.
+    """AC156-style horizontal RRS (5 % damping) from S_DS (in g) and z/h.
 
-    A_FLX-H = S_DS·(1 + 2·z/h) and A_RIG-H = 0.4·S_DS·(1 + 2·z/h) (AC156 §6.5); the caps
-    A_FLX-H ≤ 1.6·S_DS and A_RIG-H ≤ 1.2·S_DS, the corners 1.3 / 8.3 / 33.3 Hz, the rise
-    ∝ f below 1.3 Hz and the straight line (log-log) from 8.3 to 33.3 Hz are as recalled
-    from the standard's figure, not checked against its text here: see docs/certification.md.
-    The test band is 1.3–33.3 Hz.
+    A_FLX-H = S_DS·(1 + 2·z/h) ≤ 1.6·S_DS and A_RIG-H = 0.4·S_DS·(1 + 2·z/h) (≤ 1.2·S_DS
+    since z/h ≤ 1); flat at A_FLX-H from 1.3 to 8.3 Hz, a straight line in log-log from
+    (8.3 Hz, A_FLX-H) to (33.3 Hz, A_RIG-H), flat at A_RIG-H above; below 1.3 Hz the
+    log-log line through (0.1 Hz, 0.1·A_FLX-H). Source: two public secondary sources (a
+    test-lab summary of ICC-ES AC156 §6 and an independent open-source implementation), **not
+    the standard's text**: a lab must check it against the AC156 edition it holds
+    (docs/certification.md, "What is sourced"). The test band is 1.3–33.3 Hz.
     """
     if not (sds > 0 and z_over_h >= 0):
         raise InputDataError("ac156_rrs: sds must be positive and z/h ≥ 0")
@@ -369,19 +413,28 @@ def ac156_rrs(*, sds: float, z_over_h: float = 0.0) -> RequiredSpectrum:
     flx = min(sds * amp, 1.6 * sds) * G
     rig = min(0.4 * sds * amp, 1.2 * sds) * G
     f = np.array([0.1, 1.3, 8.3, 33.3, 100.0])
-    a = np.array([flx * 0.1 / 1.3, flx, flx, rig, rig])
+    a = np.array([0.1 * flx, flx, flx, rig, rig])
     return RequiredSpectrum(
-        f"AC156 S_DS={sds:g} g z/h={z_over_h:g}", f, a, 0.05, (1.3, 33.3), "ICC-ES AC156"
+        f"AC156-style S_DS={sds:g} g z/h={z_over_h:g}",
+        f,
+        a,
+        0.05,
+        (1.3, 33.3),
+        "AC156-style horizontal RRS (secondary sources, not verified against the standard)",
     )
 
 
 def ieee693_rrs(*, level: str = "high", damping: float = 0.02) -> RequiredSpectrum:
-    """IEEE 693 required response spectrum (in g, then m/s²) for a seismic level and damping.
+    """IEEE Std 693-2005 required response spectrum (in g, then m/s²), horizontal,
+    qualification level, for a seismic level and damping.
 
     With β = (3.21 − 0.68·ln(100·ζ))/2.1156 (high level; the moderate level is half):
-    Sa = 1.144·β·f (f ≤ 1.1 Hz), 1.25·β (1.1–8 Hz), (13.2β − 5.28)/f − 0.4β + 0.66
-    (8–33 Hz), 0.5 g (≥ 33 Hz). Recalled from the 2005 edition's Annex A; verify against the
-    edition your lab certifies to (docs/certification.md).
+    Sa = 1.144·β·f (0.3 ≤ f ≤ 1.1 Hz; below 0.3 Hz the same line), 1.25·β (1.1–8 Hz),
+    (13.2β − 5.28)/f − 0.4β + 0.66 (8–33 Hz), 0.5 g (above 33 Hz, any damping). The plateau is
+    1.25 g at 5 % and 1.618 g at 2 % (high). As implemented alike in two independent public
+    codes that cite IEEE 693-2005 (T. Irvine's Vibrationdata ``IEEE_RSS.m``; A. H. Nielsen's
+    Qtools ``ieee693_2005``); to be confirmed against a licensed copy of the edition the lab
+    certifies to (docs/certification.md).
     """
     scale = {"high": 1.0, "moderate": 0.5}.get(level)
     if scale is None:
@@ -400,5 +453,11 @@ def ieee693_rrs(*, level: str = "high", damping: float = 0.02) -> RequiredSpectr
         ),
     )
     return RequiredSpectrum(
-        f"IEEE 693 {level} ζ={damping:g}", f, sa * scale * G, damping, (0.3, 33.0), "IEEE 693"
+        f"IEEE 693-2005 {level} ζ={damping:g}",
+        f,
+        sa * scale * G,
+        damping,
+        (0.3, 33.0),
+        f"IEEE Std 693-2005 RRS, {level} level (two public implementations agree; confirm against "
+        "the licensed standard)",
     )
