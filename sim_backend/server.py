@@ -13,6 +13,9 @@ process behind ``stsi sim``.
 ``heartbeat_interval``    s (default 0.1)
 ``supply_low``            low supply-pressure fault threshold, fraction (default 0.5)
 ``effects``               ``none`` (default) or ``typical`` (:meth:`PlantEffects.typical`)
+``effect``                effects by the names ``stsi calibrate`` reports
+                          (:data:`~sim_backend.plant.DISCOVERABLE`), ``;``-separated:
+                          ``effect=transport_delay:tau=3ms;sensor_filter:sensor_filter_hz=30Hz``
 ``seed``                  seed of sensor noise and injected faults
 ``node``                  own-protocol node number, 1 to 12 (its identifiers; default 1)
 ``owner``                 the controller's owner id, 1 to 65535 (default random)
@@ -41,7 +44,7 @@ from drivers.registry import (
 )
 from drivers.serial_driver import SerialDevice, SerialLink
 from sim_backend.device import CHANNELS, CLOCKS, FaultInjection, SimulatedServoController
-from sim_backend.plant import PlantEffects
+from sim_backend.plant import PlantEffects, apply_effect, parse_effect
 from stsi_physics.errors import PhysicsError
 from stsi_physics.profiles import load_system
 
@@ -68,6 +71,7 @@ SIM_OPTIONS = (
         "heartbeat_interval",
         "supply_low",
         "effects",
+        "effect",
         "seed",
         "node",
     )
@@ -113,6 +117,7 @@ def simulator_from_options(u: DeviceUrl, table: str, opts: dict, link_factory):
                 raise u.error(f"option {key}={v!r}: expected one of {', '.join(CHANNELS)}")
             inj[key] = v
     effects_name = opts.pop("effects", "none")
+    effect_text = opts.pop("effect", "")
     ids = protocol_ids(u, opts)
     if ids is not None:
         kw["ids"] = ids
@@ -124,6 +129,9 @@ def simulator_from_options(u: DeviceUrl, table: str, opts: dict, link_factory):
             kw["effects"] = PlantEffects.typical(params)
         elif effects_name != "none":
             raise u.error(f"option effects={effects_name!r}: expected none or typical")
+        for text in (t for t in effect_text.split(";") if t.strip()):
+            name, values, options = parse_effect(text)
+            params, kw["effects"] = apply_effect(params, kw.get("effects"), name, values, **options)
         faults = FaultInjection(**inj)
     except PhysicsError as err:
         raise DriverUrlError(f"device URL {u.url!r}: {err}") from err
