@@ -7,10 +7,9 @@ simulation — are held against closed forms (the thesis' printed Eq. 3.12 in ki
 second, and the digital loop of Eq. 3.12 by a modified z-transform derived here) and
 against the project's ``stsi_hil.model.frf`` and ``stsi_hil.calibration.loops``.
 
-Where the project disagrees the test is marked ``xfail(strict=True)`` with the reason:
-issue 12, item 1 — a computation delay of 0 does not mean itself in
-``stsi_hil.calibration.loops`` yet (``model.frf`` reads it as itself, and any part of a
-period). Those markers must go when it is fixed.
+Where the project disagrees the test is marked ``xfail(strict=True)`` with the reason;
+none is left: both ``model.frf`` and ``stsi_hil.calibration.loops`` read a declared
+computation delay as itself (0 and any part of a period; issue 12, item 1).
 
 Run as a script to print the agreement table (dB, degrees) over the specimens, tables and
 computation delays::
@@ -72,9 +71,6 @@ CONFIG_IDS = [f"{t}+{s or 'bare'}" for t, s in CONFIGS]
 F = np.geomspace(0.1, 60.0, 400)
 FS = 1000.0
 T = 1.0 / FS
-PROJECT_ZERO_DELAY = (
-    "calibration.loops reads computation_delay = 0 as one period (issue 12, item 1)"
-)
 PRINTED = {
     "eerc": dict(Mt=0.2588, Ct=6.126, Td=0.015, Kv=1894.6, Ka=1.191, Cl=23, A=25.4, CFGp=1.67),
     "nbut": dict(Mt=0.0885, Ct=6, Td=0.001, Kv=1361.4, Ka=1, Cl=7, A=10, CFGp=1.67),
@@ -278,7 +274,6 @@ def test_digital_loop_agrees_with_project_calibration_loops(table, specimen, cd)
         np.testing.assert_allclose(H[o], L[o][0], rtol=1e-8, err_msg=o)
 
 
-@pytest.mark.xfail(strict=True, reason=PROJECT_ZERO_DELAY)
 @pytest.mark.parametrize("table, specimen", CONFIGS, ids=CONFIG_IDS)
 def test_digital_loop_zero_delay_agrees_with_project_calibration_loops(table, specimen):
     H, q, _ = _digital_pair(table, specimen, 0.0)
