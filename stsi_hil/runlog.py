@@ -12,7 +12,10 @@ Layout (one file per run)::
                          state (enum code)
     /events              fixed-length JSON rows {time, kind, message}
 
-The loop thread only appends a tuple to a list (≈ 0.3 µs); a writer thread swaps the list
+The writer is one of the run engine's listeners (:mod:`stsi_hil.run.listeners`): the
+engine hands it each cycle (:meth:`RunLogWriter.on_cycle`) and each event
+(:meth:`RunLogWriter.on_event`) and closes it when the run ends. The loop thread only
+appends a tuple to a list (≈ 0.3 µs); a writer thread swaps the list
 out every ``flush_interval`` (default 25 ms) and appends it in SWMR mode, flushing each
 time, so a run killed with SIGKILL leaves a readable file that lacks at most the last
 interval or so. One 2-D dataset (not one per channel) keeps each flush to three HDF5 calls:
@@ -20,6 +23,13 @@ a busy loop thread hands the writer the GIL only every few milliseconds, so the 
 calls per flush, not the bytes, bounds how far the file can lag. Files are pinned to the HDF5 1.10 format so MATLAB and older h5py
 read them. A finished run sets ``complete = True``. Logs written before the spool channel
 got its name call it ``valve``; :func:`read_run` hands it out as ``spool``.
+
+Reading a run back: :func:`read_run` gives a :class:`RunRecord` — channels, attributes,
+events, and what every reader of a run needs: :meth:`RunRecord.running` (the cycles the
+program ran in), :meth:`RunRecord.running_part` (those cycles about where the program
+started, as a compensation or certification step compares them with its drive),
+:attr:`RunRecord.gains`, :attr:`RunRecord.frf_settings`, :attr:`RunRecord.reference_meta`
+and :attr:`RunRecord.final_state`.
 """
 
 from __future__ import annotations
@@ -36,8 +46,17 @@ import h5py
 import numpy as np
 
 from stsi_hil.errors import InputDataError, StsiError
+from stsi_hil.safety import State
 
-__all__ = ["CHANNELS", "RunLogWriter", "RunRecord", "read_run", "free_run_path", "default_run_path"]
+__all__ = [
+    "CHANNELS",
+    "RunLogWriter",
+    "RunRecord",
+    "RunningPart",
+    "read_run",
+    "free_run_path",
+    "default_run_path",
+]
 
 CHANNELS = (
     "time",
@@ -168,6 +187,18 @@ class RunLogWriter:
         with self._lock:
             self._events.append({"time": float(t), "kind": kind, "message": message})
 
+    # -- as a run listener (stsi_hil.run.listeners.Listener)
+    on_cycle = append
+
+    def on_event(self, event: dict) -> None:
+        """Record an event dict ``{time, kind, message, …}`` (extra keys are kept)."""
+        with self._lock:
+            self._events.append(dict(event, time=float(event["time"])))
+
+    def on_finish(self, final_state: str) -> None:
+        """The run ended: flush, mark it complete with ``final_state``, close."""
+        self.close(final_state=final_state)
+
     @property
     def events(self) -> list[dict]:
         """A copy of the events recorded so far (``time``, ``kind``, ``message``)."""
@@ -245,9 +276,66 @@ class RunLogWriter:
             warnings.warn(f"run log {self.path} was not closed", ResourceWarning, stacklevel=1)
 
 
+#: state code of the cycles in which the program ran
+_RUNNING = float(State.RUNNING)
+
+
+def _json_attr(attrs: dict, key: str) -> dict:
+    v = attrs.get(key)
+    if isinstance(v, str):
+        try:
+            v = json.loads(v)
+        except ValueError:
+            return {}
+    return dict(v) if isinstance(v, dict) else {}
+
+
+@dataclass
+class RunningPart:
+    """The cycles a program ran in, about where it started on the table.
+
+    Attributes
+    ----------
+    time : numpy.ndarray
+        s from the program's first cycle.
+    reference, table_displacement : numpy.ndarray
+        m, about :attr:`origin` (the program's own frame: its first sample is the drive's).
+    table_acceleration : numpy.ndarray
+        m/s².
+    command, spool : numpy.ndarray
+        Fractions of full opening.
+    load_pressure : numpy.ndarray
+        Pa.
+    origin : float
+        Where the table stood when the program started (m).
+    fs : float
+        Loop rate (Hz).
+    cycles : slice
+        The cycles of the run log.
+    """
+
+    time: np.ndarray
+    reference: np.ndarray
+    table_displacement: np.ndarray
+    table_acceleration: np.ndarray
+    command: np.ndarray
+    spool: np.ndarray
+    load_pressure: np.ndarray
+    origin: float
+    fs: float
+    cycles: slice
+
+    def __len__(self) -> int:
+        return int(self.time.size)
+
+
 @dataclass
 class RunRecord:
-    """A run log read back: channels in SI, root attributes, events."""
+    """A run log read back: channels in SI, root attributes, events, and the running part.
+
+    The one reader of a run for everything that uses one (``stsi run``'s summary, the FRF
+    measurement, compensation, certification, calibration).
+    """
 
     path: Path
     channels: dict[str, np.ndarray]
@@ -266,8 +354,96 @@ class RunRecord:
     def complete(self) -> bool:
         return bool(self.attrs.get("complete", False))
 
+    @property
+    def final_state(self) -> str | None:
+        """How the run ended (COMPLETE, ABORTED, TRIPPED, ESTOPPED), None if cut short."""
+        v = self.attrs.get("final_state")
+        return None if v is None else str(v)
+
+    @property
+    def gains(self) -> dict:
+        """The controller gains the run used (``Gp``, ``CF``, ``Ki`` …)."""
+        return _json_attr(self.attrs, "gains")
+
+    @property
+    def frf_settings(self) -> dict:
+        """The test profile's ``[frf]`` settings (SI)."""
+        return _json_attr(self.attrs, "frf")
+
+    @property
+    def reference_meta(self) -> dict:
+        """Facts about the reference (multisine ``period_samples``, ``lines`` …)."""
+        return _json_attr(self.attrs, "reference_meta")
+
     def __len__(self) -> int:
         return len(self.channels.get("time", ()))
+
+    def running(self, *, min_cycles: int = 1, purpose: str = "for this") -> slice:
+        """The cycles the program ran in (state RUNNING), first to last; the whole record
+        when it has no ``state`` channel.
+
+        Raises
+        ------
+        InputDataError
+            Fewer than ``min_cycles`` such cycles (``purpose`` says for what).
+        """
+        ch = self.channels
+        if "state" not in ch:
+            idx = np.arange(len(self))
+        else:
+            idx = np.flatnonzero(ch["state"] == _RUNNING)
+        if idx.size < min_cycles:
+            raise InputDataError(
+                f"{self.path}: the run holds {idx.size} running cycles; too few {purpose}"
+            )
+        return slice(int(idx[0]), int(idx[-1]) + 1)
+
+    @property
+    def origin(self) -> float:
+        """Where the table stood when the program started (m): recorded with the RUNNING
+        event, else the reference at the first running cycle (a program starts at rest)."""
+        for e in self.events:
+            if e.get("kind") == "state" and e.get("message") == "RUNNING" and "origin_m" in e:
+                return float(e["origin_m"])
+        sl = self.running()
+        return float(self.channels["reference"][sl.start])
+
+    def running_part(self, length: int | None = None, *, purpose: str = "for this") -> RunningPart:
+        """The running cycles about :attr:`origin`, the first ``length`` of them (the
+        drive's length) when given.
+
+        Raises
+        ------
+        InputDataError
+            No running cycle, or fewer than ``length``.
+        """
+        sl = self.running(purpose=purpose)
+        n = sl.stop - sl.start if length is None else int(length)
+        if sl.stop - sl.start < n:
+            raise InputDataError(
+                f"{self.path}: the run holds {sl.stop - sl.start} running cycles, not the "
+                f"{n} of its drive (stopped early?)"
+            )
+        sl = slice(sl.start, sl.start + n)
+        ch = self.channels
+        x0 = self.origin
+        zeros = np.zeros(n)
+
+        def get(name):
+            return np.asarray(ch[name][sl], dtype=float) if name in ch else zeros.copy()
+
+        return RunningPart(
+            time=np.arange(n) / self.fs,
+            reference=get("reference") - x0,
+            table_displacement=get("table_displacement") - x0,
+            table_acceleration=get("table_acceleration"),
+            command=get("command"),
+            spool=get("spool"),
+            load_pressure=get("load_pressure"),
+            origin=x0,
+            fs=self.fs,
+            cycles=sl,
+        )
 
 
 def read_run(path: str | Path) -> RunRecord:

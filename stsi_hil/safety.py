@@ -1,17 +1,22 @@
-"""Safety: the run state machine, per-cycle limit checks, the ramp to rest, pre-flight.
+"""Safety: the run states, the limits, pre-flight, and the limit monitor.
 
-States::
+States (the run log's ``state`` channel)::
 
-    DISARMED ──arm──► ARMED ──start──► RUNNING ──end of profile──► COMPLETE
-        ▲                │                │
-        │                └─────abort──────┤──abort/trip──► ABORTING / TRIPPED ──at rest──► (disarm)
-        └────────────────────────────────────────────────────────────────────────┘
+    DISARMED ─arm─► ARMED ─start─► RUNNING ─end─► COMPLETE ─┐
+                     ▲  │            │  ▲                     │
+          RETURNING ◄┘  │     hold ──┤  └── resume            ├─ at rest ─► (disarm)
+                        │          HOLDING                    │
+                        └─ abort ────┴─ abort ─► ABORTING ────┤
+                                     └─ limit ─► TRIPPED ─────┤
+                                     └─ e-stop ► ESTOPPED ────┘
 
-Nothing moves unless ARMED or RUNNING. An abort (operator) or a trip (a limit) switches the
-reference to :class:`RestRamp`: the reference keeps its position and velocity at that
-instant and decelerates with a raised-cosine velocity profile to a stop — never a step —
-then holds; the controller then disarms the device. Limits are declarations
-(:class:`Limits`) checked once per cycle by :class:`LimitMonitor`.
+Nothing moves unless armed. A stop never extrapolates the motion of the moment: a program
+stop, an abort and a limit trip taper the program's amplitude to the test's mean through
+its own time history (:mod:`stsi_hil.run.program`); a lost or implausible feedback closes
+the valve; an e-stop e-stops the device. The interlocks are declarations
+(:mod:`stsi_hil.run.interlocks`) built from :class:`Limits`; :class:`LimitMonitor` checks
+one cycle against them. :func:`preflight` refuses a demand beyond the limits before
+anything is armed; :func:`level_ceiling` is the highest level a test may be stepped to.
 """
 
 from __future__ import annotations
@@ -22,25 +27,38 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from stsi_hil.errors import StsiError
+from stsi_hil.errors import ProfileError, StsiError
+from stsi_hil.run.interlocks import BRAKE_ACCELERATION, InterlockBank, Tier, default_checks
 
-__all__ = ["State", "Limits", "Trip", "LimitMonitor", "RestRamp", "PreflightError", "preflight"]
+__all__ = [
+    "State",
+    "Limits",
+    "ReturnLimits",
+    "Trip",
+    "LimitMonitor",
+    "PreflightError",
+    "preflight",
+    "level_ceiling",
+    "BRAKE_ACCELERATION",
+]
 
-
-#: m/s² the stroke check assumes the table can brake with when no acceleration limit is
-#: declared (about 1 g; an assumption, not a table property)
-BRAKE_ACCELERATION = 10.0
+#: a return to zero when the table profile declares no speed (m/s) or acceleration (m/s²)
+RETURN_VELOCITY = 0.010
+RETURN_ACCELERATION = 0.100
 
 
 class State(enum.IntEnum):
     """Run states (the integer goes into the run log's ``state`` channel)."""
 
     DISARMED = 0
-    ARMED = 1
-    RUNNING = 2
-    COMPLETE = 3
-    ABORTING = 4
-    TRIPPED = 5
+    ARMED = 1  #: holding position before the start or after the run
+    RUNNING = 2  #: the program runs (its index advances at its level)
+    COMPLETE = 3  #: the program has played to its end
+    ABORTING = 4  #: an operator abort: tapering to the test's mean
+    TRIPPED = 5  #: a limit or an interlock acted
+    HOLDING = 6  #: held: settling to, or resting at, the program's running mean
+    RETURNING = 7  #: moving to zero or to a named position
+    ESTOPPED = 8  #: emergency stop: valve closed, device e-stopped
 
 
 class PreflightError(StsiError, ValueError):
@@ -100,8 +118,38 @@ class Limits:
 
 
 @dataclass(frozen=True)
+class ReturnLimits:
+    """Speed and acceleration of a return to zero or to a named position: the table
+    profile's ``[limits] return_velocity`` and ``return_acceleration``, else 10 mm/s and
+    100 mm/s² (never above the table's own limits)."""
+
+    velocity: float = RETURN_VELOCITY
+    acceleration: float = RETURN_ACCELERATION
+
+    @classmethod
+    def for_table(cls, p, limits: Limits) -> ReturnLimits:
+        """Raises ProfileError when a declared value exceeds the table's limit."""
+        lim = p.limits
+        v = float(lim.get("return_velocity", min(RETURN_VELOCITY, limits.velocity)))
+        a = float(lim.get("return_acceleration", min(RETURN_ACCELERATION, limits.acceleration)))
+        for key, val, bound, unit in (
+            ("return_velocity", v, limits.velocity, "m/s"),
+            ("return_acceleration", a, limits.acceleration, "m/s^2"),
+        ):
+            if not val > 0:
+                raise ProfileError(f"table {p.table_name!r}: [limits] {key} must be positive")
+            if val > bound:
+                raise ProfileError(
+                    f"table {p.table_name!r}: [limits] {key} {val:.4g} {unit} exceeds the "
+                    f"table's limit of {bound:.4g} {unit}"
+                )
+        return cls(velocity=v, acceleration=a)
+
+
+@dataclass(frozen=True)
 class Trip:
-    """Why a run tripped: which limit, when, what value."""
+    """Why a run tripped: which check, when, what value; ``detail`` is the message for
+    people (:mod:`stsi_hil.run.messages`) when the engine wrote one."""
 
     limit: str
     time: float
@@ -111,18 +159,20 @@ class Trip:
 
     def __str__(self) -> str:
         if self.detail:
-            return f"{self.limit} tripped at t = {self.time:.3f} s: {self.detail}"
+            return self.detail
         return f"{self.limit} limit tripped at t = {self.time:.3f} s: {self.value:.4g} beyond {self.bound:.4g}"
 
 
 class LimitMonitor:
-    """Checks one cycle of feedback against :class:`Limits`.
+    """Checks one cycle against :class:`Limits`: the declared checks of
+    :func:`~stsi_hil.run.interlocks.default_checks` on an
+    :class:`~stsi_hil.run.interlocks.InterlockBank` without a device.
 
-    Velocity is the measured one when the device reports it, otherwise a backward
-    difference of displacement (one period).
+    Velocity is the measured one when given, otherwise a backward difference of
+    displacement (one period).
     """
 
-    __slots__ = ("lim", "T", "_x_prev", "_sat_since", "_missing", "margins", "brake_acceleration")
+    __slots__ = ("lim", "T", "bank", "brake_acceleration")
 
     def __init__(self, limits: Limits, period: float):
         self.lim = limits
@@ -132,101 +182,43 @@ class LimitMonitor:
         self.brake_acceleration = (
             limits.acceleration if math.isfinite(limits.acceleration) else BRAKE_ACCELERATION
         )
-        self._x_prev = None
-        self._sat_since = None
-        self._missing = 0
-        # fraction of each limit used so far (the console shows these)
-        self.margins = {"stroke": 0.0, "velocity": 0.0, "acceleration": 0.0, "following_error": 0.0}
+        self.bank = InterlockBank(
+            default_checks(limits, period=period),
+            period,
+            brake_acceleration=self.brake_acceleration,
+        )
+
+    @property
+    def margins(self) -> dict[str, float]:
+        """Peak fraction of each limit used so far."""
+        return self.bank.margins()
 
     def feedback_missing(self, t: float) -> Trip | None:
         """Count one cycle without fresh feedback; a trip after the configured run."""
-        self._missing += 1
-        if self._missing >= self.lim.feedback_timeout_cycles:
-            return Trip("feedback_timeout", t, self._missing, self.lim.feedback_timeout_cycles)
+        self.bank.missing += 1
+        n = self.bank.missing
+        if n >= self.lim.feedback_timeout_cycles:
+            return Trip("feedback_timeout", t, n, self.lim.feedback_timeout_cycles)
         return None
 
     def feedback_ok(self) -> None:
         """Fresh feedback arrived: the run of missing cycles ends."""
-        self._missing = 0
+        self.bank.missing = 0
 
     def check(
         self, t: float, r: float, x: float, a: float, saturated: bool, v: float | None = None
     ) -> Trip | None:
         """Check one cycle; returns the first limit exceeded, or None."""
-        lim = self.lim
-        if v is None:
-            v = 0.0 if self._x_prev is None else (x - self._x_prev) / self.T
-        self._x_prev = x
-        m = self.margins
-        # moving outward, the table needs v²/(2a) to stop: trip before the end, not at it
-        brake = v * v / (2 * self.brake_acceleration) if x * v > 0 else 0.0
-        for name, val, bound in (
-            ("stroke", abs(x) + brake, lim.stroke),
-            ("velocity", abs(v), lim.velocity),
-            ("acceleration", abs(a), lim.acceleration),
-            ("following_error", abs(r - x), lim.following_error),
-        ):
-            frac = val / bound
-            if frac > m[name]:
-                m[name] = frac
-            if val > bound:
-                return Trip(name, t, val, bound)
-        if saturated:
-            if self._sat_since is None:
-                self._sat_since = t
-            elif t - self._sat_since > lim.saturation_time:
-                return Trip("valve_saturation", t, t - self._sat_since, lim.saturation_time)
-        else:
-            self._sat_since = None
-        return None
-
-
-class RestRamp:
-    """Reference from (x0, v0) to rest: raised-cosine velocity decay over ``duration``.
-
-    r(τ) = x0 + v0/2·(τ + D/π·sin(πτ/D)) for 0 ≤ τ ≤ D, then x0 + v0·D/2. Continuous in
-    position and velocity at τ = 0 and τ = D; peak deceleration π·|v0|/(2D), kept within half
-    the acceleration limit. Moving outward, D is shortened so the stop (x0 + v0·D/2) stays
-    within 90 % of the stroke: staying inside the stroke wins over a gentle deceleration.
-    """
-
-    def __init__(
-        self,
-        x0: float,
-        v0: float,
-        *,
-        max_acceleration: float = math.inf,
-        min_duration: float = 0.2,
-        stroke: float = math.inf,
-    ):
-        self.x0, self.v0 = float(x0), float(v0)
-        need = (
-            math.pi * abs(v0) / (2 * max_acceleration) if math.isfinite(max_acceleration) else 0.0
-        )
-        D = max(min_duration, 2 * need)  # half the limit, for margin
-        if math.isfinite(stroke) and self.v0 * self.x0 >= 0 and abs(self.v0) > 0:
-            room = max(0.9 * stroke - abs(self.x0), 0.0)
-            D = min(D, max(2 * room / abs(self.v0), 0.02))
-        self.duration = D
-
-    def __call__(self, tau: float) -> float:
-        D = self.duration
-        if tau >= D:
-            return self.x0 + self.v0 * D / 2
-        return self.x0 + 0.5 * self.v0 * (tau + D / math.pi * math.sin(math.pi * tau / D))
-
-    def velocity(self, tau: float) -> float:
-        """dr/dτ (m/s): v0·(1 + cos(πτ/D))/2, zero after D."""
-        D = self.duration
-        return 0.0 if tau >= D else 0.5 * self.v0 * (1 + math.cos(math.pi * tau / D))
-
-    def acceleration(self, tau: float) -> float:
-        """d²r/dτ² (m/s²): −v0·π/(2D)·sin(πτ/D), zero after D."""
-        D = self.duration
-        return 0.0 if tau >= D else -0.5 * self.v0 * math.pi / D * math.sin(math.pi * tau / D)
-
-    def at_rest(self, tau: float) -> bool:
-        return tau >= self.duration
+        bank = self.bank
+        missing = bank.missing
+        bank.missing = 0  # counted by feedback_missing, not judged here
+        bank.measure(r, x, a, saturated, True, v=v)
+        bank.missing = missing
+        i = bank.evaluate()
+        if i < 0:
+            return None
+        c = bank.checks[i]
+        return Trip(c.name, t, bank.signal(c.signal), c.bound) if c.tier >= Tier.TAPER else None
 
 
 def preflight(reference: np.ndarray, fs: float, limits: Limits, *, where: str = "profile") -> dict:
@@ -274,4 +266,24 @@ def preflight(reference: np.ndarray, fs: float, limits: Limits, *, where: str = 
                 f"{where}: demand exceeds the {name} limit at t = {i / fs:.3f} s: "
                 f"{peak:.4g} {unit} > {bound:.4g} {unit}"
             )
+    return out
+
+
+def level_ceiling(reference, fs: float, limits: Limits, *, x0: float = 0.0) -> float:
+    """The highest level (1 = 100 %) at which ``reference``, scaled about its mean and run
+    about ``x0``, stays within stroke, velocity and acceleration (inf when none binds)."""
+    r = np.asarray(reference, dtype=float)
+    m = float(r.mean())
+    v = np.gradient(r, 1.0 / fs)
+    a = np.gradient(v, 1.0 / fs)
+    out = math.inf
+    for peak, bound in (
+        (float(np.max(np.abs(v))), limits.velocity),
+        (float(np.max(np.abs(a))), limits.acceleration),
+    ):
+        if peak > 0 and math.isfinite(bound):
+            out = min(out, bound / peak)
+    spread = float(np.max(np.abs(r - m)))
+    if spread > 0 and math.isfinite(limits.stroke):
+        out = min(out, max(limits.stroke - abs(x0 + m), 0.0) / spread)
     return out

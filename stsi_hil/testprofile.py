@@ -36,7 +36,23 @@ f_max = { value = 40, unit = "Hz" }
 following_error = { value = 10, unit = "mm" }
 saturation_time = { value = 0.5, unit = "s" }
 feedback_timeout_cycles = 5
+
+[stop]                         # optional: how a stop tapers the amplitude to the test's mean
+window = { value = 6, unit = "s" }        # program stop, abort (default: 3 periods of the
+trip_window = { value = 1.5, unit = "s" } # lowest band frequency, 1 … 8 s; a trip: 1/4 of it)
+
+[level]                        # optional: what the operator's level step may do
+min = { value = 10, unit = "%" }
+max = { value = 100, unit = "%" }
+step = { value = 10, unit = "%" }
 ```
+
+A stop tapers the dynamic part of the reference to the test's mean (:mod:`stsi_hil.run.program`)
+over ``[stop] window``; without it the window is :data:`STOP_PERIODS` periods of the test's
+lowest band frequency (:meth:`TestProfile.lowest_frequency`), bounded to
+:data:`STOP_WINDOW_BOUNDS`, and a limit trip tapers over a quarter of it (at least
+:data:`TRIP_WINDOW_MIN`). A window longer than the test, or a trip window longer than the
+stop window, is refused.
 
 Signal keys by kind (:data:`KINDS`, declared like every profile with
 :mod:`stsi_physics.schema`): ``sine_dwell`` frequency, amplitude, duration; ``sine_sweep``
@@ -51,6 +67,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
+
+import numpy as np
 
 from stsi_hil import excitation
 from stsi_hil.errors import ERRORS, ProfileError
@@ -74,7 +92,23 @@ __all__ = [
     "RAMP_KEYS",
     "SIGNAL_POSITIVE",
     "FRF_KEYS",
+    "STOP_PERIODS",
+    "STOP_WINDOW_BOUNDS",
+    "TRIP_WINDOW_MIN",
+    "lowest_band_frequency",
 ]
+
+#: a default stop window holds this many periods of the test's lowest band frequency …
+STOP_PERIODS = 3.0
+#: … bounded to this range (s): a lightly damped specimen needs about a second to follow an
+#: amplitude change without ringing (docs/controller.md, "Stops")
+STOP_WINDOW_BOUNDS = (1.0, 8.0)
+#: shortest default trip window (s); the default is a quarter of the stop window
+TRIP_WINDOW_MIN = 0.25
+#: the level range and step when the profile declares none (%)
+LEVEL_DEFAULTS = {"min": 10.0, "max": 100.0, "step": 10.0}
+#: no level above this (%), whatever a profile declares
+LEVEL_CEILING = 200.0
 
 _HEAD = declare("""
     name         text                                              optional  profile name (default: the file stem)
@@ -149,7 +183,16 @@ _LIMITS = declare("""
     acceleration             acceleration  optional  table acceleration limit
     feedback_timeout_cycles  integer       optional  cycles without feedback before a trip
 """)
-_SECTIONS = ("test", "signal", "controller", "frf", "limits")
+_STOP = declare("""
+    window       time  optional  taper of a program stop or abort to the test's mean
+    trip_window  time  optional  taper after a limit trip (at most the window)
+""")
+_LEVEL = declare("""
+    min   in:%  optional  lowest level an operator may step to
+    max   in:%  optional  highest level an operator may step to
+    step  in:%  optional  one level step
+""")
+_SECTIONS = ("test", "signal", "controller", "frf", "limits", "stop", "level")
 
 
 @dataclass
@@ -167,6 +210,8 @@ class TestProfile:
     limits: dict = field(default_factory=dict)
     text: str = ""
     description: str = ""
+    stop: dict = field(default_factory=dict)
+    level: dict = field(default_factory=lambda: dict(LEVEL_DEFAULTS))
 
     def loop_rate(self, default: float = 1000.0) -> float:
         return float(self.controller.get("loop_rate", default))
@@ -183,6 +228,68 @@ class TestProfile:
             Kaf=c.get("Kaf", 0.0),
         )
 
+    def duration(self) -> float | None:
+        """The test's length (s) as declared, or None where only the signal tells
+        (earthquake records)."""
+        sig = self.signal
+        if "duration" in sig:
+            return float(sig["duration"])
+        if self.kind == "multisine":
+            return float(sig["period"]) * int(sig.get("periods", 10))
+        return None
+
+    def lowest_frequency(self, reference=None, fs: float | None = None) -> float:
+        """The test's lowest band frequency (Hz): the dwell frequency, the lower end of a
+        sweep or band, or for a record the frequency below which a tenth of its
+        displacement power lies (``reference`` at ``fs`` is needed then)."""
+        sig = self.signal
+        if self.kind == "sine_dwell":
+            return float(sig["frequency"])
+        if self.kind == "sine_sweep":
+            return float(min(sig["f_start"], sig["f_stop"]))
+        if "f_low" in sig:
+            return float(sig["f_low"])
+        if reference is None or fs is None:
+            raise ValueError(f"{self.path}: a {self.kind} test's band needs its reference")
+        return lowest_band_frequency(reference, fs)
+
+    def stop_windows(self, reference, fs: float) -> tuple[float, float]:
+        """(stop window, trip window) in s for the test's reference at ``fs``.
+
+        Raises
+        ------
+        ProfileError
+            A declared window longer than the test, or a trip window longer than the stop
+            window (one line naming the file and key).
+        """
+        n = len(reference)
+        length = n / fs
+        declared = self.stop.get("window")
+        if declared is None:
+            f_low = self.lowest_frequency(reference, fs)
+            lo, hi = STOP_WINDOW_BOUNDS
+            window = min(max(STOP_PERIODS / f_low, lo), hi, length)
+        else:
+            window = float(declared)
+        if window > length + 0.5 / fs:
+            raise ProfileError(
+                f"{self.path}: [stop] window {window:g} s is longer than the test ({length:g} s)"
+            )
+        trip = self.stop.get("trip_window")
+        if trip is None:
+            trip = min(max(window / 4, TRIP_WINDOW_MIN), window)
+        elif trip > window:
+            raise ProfileError(
+                f"{self.path}: [stop] trip_window {trip:g} s is longer than the stop window "
+                f"({window:g} s): a trip must taper faster than a stop"
+            )
+        if min(window, trip) * fs < 2:
+            raise ProfileError(
+                f"{self.path}: [stop] a window of {min(window, trip):g} s is shorter than two "
+                f"loop periods"
+            )
+        return float(window), float(trip)
+
     def reference(self, fs: float) -> Excitation:
         """The demanded table displacement (m) at ``fs`` as an Excitation."""
         values = {"periods": 10, **self.signal, "ramp": self.signal.get("ramp_in")}
@@ -196,6 +303,55 @@ class TestProfile:
         except ERRORS as err:
             raise ProfileError(f"{self.path}: [signal] {err}") from None
         return Excitation(x, fs, f"{self.name} ({self.kind})", meta)
+
+
+def lowest_band_frequency(x, fs: float, fraction: float = 0.1) -> float:
+    """The frequency (Hz) below which ``fraction`` of the displacement power of ``x`` lies
+    (its mean removed), at least one line of its spectrum."""
+    x = np.asarray(x, dtype=float)
+    X = np.abs(np.fft.rfft(x - x.mean())) ** 2
+    f = np.fft.rfftfreq(x.size, 1.0 / fs)
+    cum = np.cumsum(X[1:])
+    if cum.size == 0 or cum[-1] <= 0:
+        return float(fs / max(x.size, 1))
+    i = int(np.searchsorted(cum, fraction * cum[-1]))
+    return float(max(f[1 + min(i, cum.size - 1)], f[1]))
+
+
+def _read_level(path: Path, data) -> dict:
+    level = {
+        **LEVEL_DEFAULTS,
+        **read_section(path, "[level]", data.get("level", {}), _LEVEL),
+    }
+    lo, hi, step = level["min"], level["max"], level["step"]
+    if not 0 < lo <= 100 <= hi <= LEVEL_CEILING:
+        raise ProfileError(
+            f"{path}: [level] needs 0 % < min <= 100 % <= max <= {LEVEL_CEILING:g} %, "
+            f"got min {lo:g} %, max {hi:g} %"
+        )
+    if not step > 0 or (hi > lo and step > hi - lo):
+        raise ProfileError(
+            f"{path}: [level] step must be positive and at most max - min ({hi - lo:g} %), "
+            f"got {step:g} %"
+        )
+    return level
+
+
+def _read_stop(path: Path, data, duration: float | None) -> dict:
+    stop = read_section(
+        path, "[stop]", data.get("stop", {}), _STOP, positive=("window", "trip_window")
+    )
+    w, tw = stop.get("window"), stop.get("trip_window")
+    if duration is not None and w is not None and w > duration:
+        raise ProfileError(
+            f"{path}: [stop] window {w:g} s is longer than the test ({duration:g} s)"
+        )
+    if tw is not None and tw > (w if w is not None else STOP_WINDOW_BOUNDS[1]):
+        raise ProfileError(
+            f"{path}: [stop] trip_window {tw:g} s is longer than the stop window: a trip must "
+            "taper faster than a stop"
+        )
+    return stop
 
 
 def read_signal(path: Path, where: str, raw, kind: str, *, required: bool = True) -> dict:
@@ -235,7 +391,7 @@ def load_test_profile(name_or_path: str | Path) -> TestProfile:
         raise ProfileError(
             f"{path}: [frf] overlap must be a number in [0, 1), got {frf['overlap']!r}"
         )
-    return TestProfile(
+    tp = TestProfile(
         name=head.get("name", path.stem),
         path=path,
         kind=kind,
@@ -245,4 +401,7 @@ def load_test_profile(name_or_path: str | Path) -> TestProfile:
         limits=read_section(path, "[limits]", data.get("limits", {}), _LIMITS),
         text=text,
         description=head.get("description", ""),
+        level=_read_level(path, data),
     )
+    tp.stop = _read_stop(path, data, tp.duration())
+    return tp

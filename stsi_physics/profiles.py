@@ -70,6 +70,8 @@ TABLE_KEYS: dict[str, Section] = {
         max_acceleration  acceleration   optional  table acceleration limit
         supply_pressure   pressure       optional  hydraulic supply pressure
         max_opening       dimensionless  optional  spool saturation, fraction of full opening
+        return_velocity      velocity      optional  speed of a return to zero or to a named position
+        return_acceleration  acceleration  optional  acceleration of a return to zero or to a named position
     """),
     "options": declare("""
         Kt            stiffness      optional  table-to-ground horizontal stiffness (0 = none)

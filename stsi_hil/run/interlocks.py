@@ -1,0 +1,402 @@
+"""Interlocks as declarations: a list of checks, each on one monitored signal, with a bound
+in SI, a tier and the action that tier takes.
+
+Every cycle :meth:`InterlockBank.measure` computes the monitored signals (:data:`SIGNALS`,
+plain floats) from the feedback, and :meth:`InterlockBank.evaluate` compares each declared
+:class:`Check` with its bound. A check trips when its signal exceeds the bound. Tiers, as
+the field's controllers grade their limit actions (indicate → program stop → interlock →
+station power off):
+
+``INDICATE``
+    Reported once (an event, the console) each time the signal crosses the bound; the run
+    goes on.
+``TAPER``
+    A limit: the program's amplitude tapers fast to the test's mean (the trip window of
+    :meth:`stsi_hil.testprofile.TestProfile.stop_windows`), then the device disarms.
+``CLOSE_VALVE``
+    The loop cannot be closed (no feedback, implausible feedback, the device left ARMED,
+    the link failed): the valve is commanded closed and the device disarmed at once. No
+    taper: a taper on a position that cannot be trusted would steer blind.
+``ESTOP``
+    The device is e-stopped.
+
+Adding an interlock is adding a :class:`Check` to the list (:func:`default_checks` builds
+the table's and test's); a check on a quantity not yet monitored also adds its signal to
+:data:`SIGNALS` and one line to :meth:`InterlockBank.measure`. Per-channel sensor
+plausibility already has its signals (``sensor:<channel>``, fed by the driver's fault
+reports through :data:`SENSOR_CHANNELS`), and so have the device's ``command_held`` flag
+and the link's run of bad frames: tiering a channel the loop needs (``CLOSE_VALVE``)
+against one only a limit uses (``TAPER``), or acting on a device that does not take its
+commands, is a matter of declaring those checks.
+
+The per-cycle path is two small functions on plain floats and lists allocated once.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass
+
+__all__ = [
+    "Tier",
+    "Check",
+    "SIGNALS",
+    "SENSOR_CHANNELS",
+    "InterlockBank",
+    "default_checks",
+    "BRAKE_ACCELERATION",
+]
+
+#: m/s² the stroke check assumes the table can brake with when no acceleration limit is
+#: declared (about 1 g; an assumption, not a table property)
+BRAKE_ACCELERATION = 10.0
+
+
+class Tier(enum.IntEnum):
+    """What a tripped check does (module docstring); higher tiers act first."""
+
+    INDICATE = 0
+    TAPER = 1
+    CLOSE_VALVE = 2
+    ESTOP = 3
+
+
+#: the monitored signals, in the order :meth:`InterlockBank.measure` fills them
+SIGNALS = (
+    "stroke",  # |x| plus the braking distance v²/(2a) when moving outward (m)
+    "velocity",  # |v|, backward difference of x (m/s)
+    "acceleration",  # |a| measured (m/s²)
+    "following_error",  # |r − x| (m)
+    "saturation_time",  # continuous valve saturation so far (s)
+    "feedback_missing",  # cycles in a row without fresh feedback
+    "device_not_armed",  # 1 when the device's feedback says it is not ARMED
+    "sensor:table_displacement",  # implausible-feedback reports per channel since arming
+    "sensor:table_acceleration",
+    "sensor:load_pressure",
+    "sensor:spool",
+    "link_bad_run",  # bad frames in a row on the link now
+    "link_fault",  # 1 once the driver has latched a link fault
+    "commands_held",  # cycles in a row the device held its previous command
+    "supply_low",  # 1 while the device reports low supply pressure
+)
+_IX = {name: i for i, name in enumerate(SIGNALS)}
+
+#: units of checks that count (cycles, frames): their bound sits half-way below the count
+#: that trips
+_COUNTS = ("cycles", "frames")
+
+#: driver fault code -> the channel it indicts. The driver's checks today judge the
+#: displacement (a frozen value; a second difference that disagrees with the
+#: accelerometer is taken against the displacement, which the loop closes on).
+SENSOR_CHANNELS = {
+    "STUCK_SENSOR": "table_displacement",
+    "IMPLAUSIBLE_FEEDBACK": "table_displacement",
+}
+
+
+@dataclass(frozen=True)
+class Check:
+    """One declared interlock.
+
+    Attributes
+    ----------
+    name : str
+        What the operator reads (``stroke``, ``following_error``, ``sensor``).
+    signal : str
+        The monitored signal (:data:`SIGNALS`) it compares.
+    bound : float
+        Trips when the signal exceeds it (SI).
+    tier : Tier
+    unit : str
+        Engineering unit shown (``mm``).
+    scale : float
+        Display value = SI value × scale.
+    what : str
+        The signal in words, for the console and the messages.
+    """
+
+    name: str
+    signal: str
+    bound: float
+    tier: Tier
+    unit: str = ""
+    scale: float = 1.0
+    what: str = ""
+
+    def __post_init__(self):
+        if self.signal not in _IX:
+            raise ValueError(f"check {self.name!r}: unknown signal {self.signal!r}")
+        if not self.bound >= 0 or not math.isfinite(self.bound):
+            raise ValueError(f"check {self.name!r}: bound must be finite and >= 0")
+
+    def number(self, si: float) -> str:
+        """An SI value of this check's signal as a number in its engineering unit."""
+        if self.unit in _COUNTS:
+            return f"{int(round(si))}"
+        v = si * self.scale
+        return f"{v:.1f}" if abs(v) >= 100 else f"{v:.3f}"
+
+    def shown(self, si: float) -> str:
+        """An SI value of this check's signal in its engineering unit."""
+        return f"{self.number(si)} {self.unit}".strip()
+
+    @property
+    def threshold(self) -> str:
+        """The bound as the operator reads it (a count trips at the next whole number)."""
+        if self.unit in _COUNTS:
+            return f"{int(math.floor(self.bound)) + 1} {self.unit}"
+        return self.shown(self.bound)
+
+
+def default_checks(limits, *, period: float) -> list[Check]:
+    """The interlocks of a run: the table's and test's limits (finite ones only: a limit
+    that is not declared has no check) and the loop's own conditions.
+
+    Parameters
+    ----------
+    limits : stsi_hil.safety.Limits
+    period : float
+        Loop period (s).
+    """
+    out = []
+    for name, signal, bound, unit, scale, what in (
+        ("stroke", "stroke", limits.stroke, "mm", 1e3, "displacement + braking distance"),
+        ("velocity", "velocity", limits.velocity, "mm/s", 1e3, "table velocity"),
+        ("acceleration", "acceleration", limits.acceleration, "m/s²", 1.0, "acceleration"),
+        ("following_error", "following_error", limits.following_error, "mm", 1e3, "|r − x|"),
+        (
+            "valve_saturation",
+            "saturation_time",
+            limits.saturation_time,
+            "s",
+            1.0,
+            "time fully open",
+        ),
+    ):
+        if math.isfinite(bound):
+            out.append(Check(name, signal, float(bound), Tier.TAPER, unit, scale, what))
+    n = int(limits.feedback_timeout_cycles)
+    out += [
+        # trips on the n-th missing cycle in a row
+        Check(
+            "feedback_timeout",
+            "feedback_missing",
+            n - 0.5,
+            Tier.CLOSE_VALVE,
+            "cycles",
+            1.0,
+            "cycles without feedback",
+        ),
+        Check("device_state", "device_not_armed", 0.5, Tier.CLOSE_VALVE, "", 1.0, "not ARMED"),
+        Check(
+            "sensor",
+            "sensor:table_displacement",
+            0.5,
+            Tier.CLOSE_VALVE,
+            "",
+            1.0,
+            "implausible displacement",
+        ),
+        Check("link", "link_fault", 0.5, Tier.CLOSE_VALVE, "", 1.0, "link fault latched"),
+        Check(
+            "link_quality",
+            "link_bad_run",
+            1.5,
+            Tier.INDICATE,
+            "frames",
+            1.0,
+            "bad frames in a row",
+        ),
+        Check(
+            "commands_held",
+            "commands_held",
+            9.5,
+            Tier.INDICATE,
+            "cycles",
+            1.0,
+            "commands held by the device",
+        ),
+        Check("supply_low", "supply_low", 0.5, Tier.INDICATE, "", 1.0, "supply pressure low"),
+    ]
+    del period  # the bounds are in SI already; kept in the signature for cycle-based checks
+    return out
+
+
+class InterlockBank:
+    """The declared checks evaluated once per cycle.
+
+    Parameters
+    ----------
+    checks : sequence of Check
+    period : float
+        Loop period (s).
+    brake_acceleration : float
+        m/s² the stroke check assumes for braking.
+    device : drivers.device.Device, optional
+        Source of the link and sensor-plausibility signals (its ``stats``, ``faults`` and
+        ``link_fault``); without one those signals stay 0.
+
+    Attributes
+    ----------
+    value : list of float
+        The monitored signals of the last cycle (:data:`SIGNALS` order).
+    peak : list of float
+        Largest value of each check's signal so far.
+    missing : int
+        Cycles in a row without fresh feedback (the engine counts them).
+    indicated : list of int
+        Indices of ``INDICATE`` checks that crossed their bound and were not yet reported
+        (the engine empties it).
+    """
+
+    __slots__ = (
+        "checks",
+        "value",
+        "peak",
+        "missing",
+        "indicated",
+        "detail",
+        "_trips",
+        "_indicators",
+        "_latched",
+        "_fs",
+        "_T",
+        "_inv_2a",
+        "_x_prev",
+        "_primed",
+        "_sat",
+        "_held",
+        "_stats",
+        "_device",
+        "_sensor_seen",
+    )
+
+    def __init__(self, checks, period: float, *, brake_acceleration: float, device=None):
+        self.checks = tuple(checks)
+        self._T = float(period)
+        self._fs = 1.0 / self._T
+        self._inv_2a = 1.0 / (2.0 * brake_acceleration)
+        self.value = [0.0] * len(SIGNALS)
+        self.peak = [0.0] * len(self.checks)
+        self.indicated: list[int] = []
+        #: per signal: the last driver message that raised it (sensor signals)
+        self.detail: dict[str, str] = {}
+        order = sorted(range(len(self.checks)), key=lambda i: -self.checks[i].tier)
+        self._trips = tuple(
+            (i, _IX[self.checks[i].signal], self.checks[i].bound)
+            for i in order
+            if self.checks[i].tier > Tier.INDICATE
+        )
+        self._indicators = tuple(
+            (i, _IX[self.checks[i].signal], self.checks[i].bound)
+            for i in order
+            if self.checks[i].tier == Tier.INDICATE
+        )
+        self._latched = [False] * len(self.checks)
+        self._device = device
+        self._stats = getattr(device, "stats", None)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the motion history and the sensor reports so far (on arming)."""
+        self._primed = False
+        self._x_prev = 0.0
+        self._sat = 0
+        self._held = 0
+        self.missing = 0
+        st = self._stats
+        self._sensor_seen = (st.stuck + st.implausible) if st is not None else 0
+        self.detail.clear()
+        v = self.value
+        for j in range(len(v)):
+            v[j] = 0.0
+
+    # ------------------------------------------------------------------ per cycle
+    def measure(
+        self,
+        r: float,
+        x: float,
+        a: float,
+        saturated: bool,
+        armed: bool,
+        held: bool = False,
+        supply_low: bool = False,
+        v: float | None = None,
+    ) -> None:
+        """Fill :attr:`value` from one cycle's reference and feedback."""
+        s = self.value
+        if v is None:
+            v = (x - self._x_prev) * self._fs if self._primed else 0.0
+        self._x_prev = x
+        self._primed = True
+        s[0] = (abs(x) + v * v * self._inv_2a) if x * v > 0.0 else abs(x)
+        s[1] = abs(v)
+        s[2] = abs(a)
+        s[3] = abs(r - x)
+        self._sat = self._sat + 1 if saturated else 0
+        s[4] = self._sat * self._T
+        s[5] = self.missing
+        s[6] = 0.0 if armed else 1.0
+        self._held = self._held + 1 if held else 0
+        s[13] = self._held
+        s[14] = 1.0 if supply_low else 0.0
+        st = self._stats
+        if st is not None:
+            s[11] = st.bad_run
+            if st.stuck + st.implausible != self._sensor_seen:
+                self._sensor_reports()
+            if self._device.link_fault is not None:
+                s[12] = 1.0
+
+    def evaluate(self) -> int:
+        """Index (into :attr:`checks`) of the first tripped check, highest tier first, or
+        -1. ``INDICATE`` checks that crossed their bound go to :attr:`indicated`."""
+        s, pk = self.value, self.peak
+        for i, j, bound in self._trips:
+            val = s[j]
+            if val > pk[i]:
+                pk[i] = val
+            if val > bound:
+                return i
+        latched = self._latched
+        for i, j, bound in self._indicators:
+            val = s[j]
+            if val > pk[i]:
+                pk[i] = val
+            if val > bound:
+                if not latched[i]:
+                    latched[i] = True
+                    self.indicated.append(i)
+            elif latched[i]:
+                latched[i] = False
+        return -1
+
+    # ------------------------------------------------------------------ slow paths
+    def _sensor_reports(self) -> None:
+        """New plausibility reports from the driver: count them against their channel (the
+        newest reports; the driver keeps only its last few hundred)."""
+        st = self._stats
+        count = st.stuck + st.implausible
+        todo, self._sensor_seen = count - self._sensor_seen, count
+        for f in reversed(self._device.faults):
+            if todo <= 0:
+                break
+            channel = SENSOR_CHANNELS.get(f.code)
+            if channel is not None and f.source == "driver":
+                todo -= 1
+                sig = "sensor:" + channel
+                self.value[_IX[sig]] += 1.0
+                self.detail.setdefault(sig, f.message)
+
+    def signal(self, name: str) -> float:
+        """The last value of a monitored signal, by name."""
+        return self.value[_IX[name]]
+
+    def margins(self) -> dict[str, float]:
+        """Peak fraction of each limit used so far (checks of tier ``TAPER``)."""
+        return {
+            c.name: (self.peak[i] / c.bound if c.bound > 0 else 0.0)
+            for i, c in enumerate(self.checks)
+            if c.tier == Tier.TAPER
+        }

@@ -1,0 +1,374 @@
+"""What the loop is asked to follow: the test's program with its amplitude under control, a
+held position, and a move at bounded velocity and acceleration.
+
+:class:`Program` plays the test's reference p[k] about the position the table stood at
+(x0) with an amplitude gain g and a centre m::
+
+    r = x0 + m·(1 − g) + g·p[k]
+
+At full level g = level and m is the test's mean, so r = x0 + p[k] at 100 %. Every change
+of g and m — a stop (g → 0, m → the test's mean), a hold (g → 0, m → the running mean),
+a resume (g → level, m → the test's mean), a level step (g → the new level) — is a fade
+over a window D with the raised cosine w(τ) = (1 + cos(πτ/D))/2, from the values of the
+moment it starts::
+
+    g(τ) = g1 + w(τ)·(g0 − g1),   m(τ) = m1 + w(τ)·(m0 − m1)
+
+so the reference is continuous in position and velocity (no step of the valve command),
+and the program goes on through its own time history while it fades: a random or
+earthquake test fades *through its own motion*, never along a line extrapolated from the
+moment of the stop. During a fade |r − x0 − m| ≤ max|p − m| at every instant: a stop
+stays inside the test's own envelope. A hold freezes the program index once the fade has
+ended; a resume continues from there.
+
+Past the end of the test the program is extended — periodically for a periodic test
+(``period_samples``), otherwise by point reflection about the last sample, which keeps
+position and velocity continuous — so that a stop near the end, or a test that ends
+moving (a multisine stops mid-period), still fades through motion of its own kind.
+
+:class:`Move` is the return to zero or to a named position: a trapezoidal velocity profile
+within the table's return velocity and acceleration, which can be halted (decelerated at
+the same acceleration) at any time. :class:`Hold` is a constant reference.
+
+Each generator's :meth:`step` advances one loop period and returns r (m); it leaves the
+reference's velocity and acceleration (the PID's feed-forward) in ``rd`` and ``rdd``. The
+state is plain floats; the arrays are built once.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+__all__ = ["Program", "Move", "Hold"]
+
+_PI = math.pi
+
+
+class Hold:
+    """A constant reference (m)."""
+
+    __slots__ = ("r", "rd", "rdd")
+
+    def __init__(self, r: float):
+        self.r = float(r)
+        self.rd = 0.0
+        self.rdd = 0.0
+
+    def step(self) -> float:
+        return self.r
+
+
+class Program:
+    """The test's reference under amplitude control (module docstring).
+
+    Parameters
+    ----------
+    reference : array
+        The test's reference p (m) at ``fs``, starting at rest.
+    fs : float
+        Loop rate (Hz).
+    x0 : float
+        Where the table stands when the program starts (m).
+    level : float
+        Initial level (1 = 100 %).
+    extension : int
+        Samples of extension past the end (at least the longest fade).
+    period_samples : int, optional
+        Period of a periodic reference (extended periodically).
+    running_mean_samples : int
+        Length of the running mean a hold settles to.
+
+    Attributes
+    ----------
+    k : int
+        Program index of the next sample.
+    n : int
+        Length of the test (samples).
+    g, m : float
+        Amplitude gain and centre (m, program frame).
+    advancing : bool
+        False while held (the index is frozen).
+    """
+
+    __slots__ = (
+        "p",
+        "pd",
+        "pdd",
+        "n",
+        "k",
+        "x0",
+        "mean",
+        "level",
+        "g",
+        "m",
+        "gd",
+        "md",
+        "gdd",
+        "mdd",
+        "advancing",
+        "rd",
+        "rdd",
+        "fs",
+        "T",
+        "_cs",
+        "_run_len",
+        "_g0",
+        "_g1",
+        "_m0",
+        "_m1",
+        "_i",
+        "_len",
+        "_inv_d",
+        "_fading",
+        "_freeze",
+        "stopping",
+    )
+
+    def __init__(
+        self,
+        reference,
+        fs: float,
+        *,
+        x0: float = 0.0,
+        level: float = 1.0,
+        extension: int = 0,
+        period_samples: int | None = None,
+        running_mean_samples: int = 1,
+    ):
+        p = np.asarray(reference, dtype=float)
+        n = p.size
+        self.n = n
+        self.fs = float(fs)
+        self.T = 1.0 / self.fs
+        ext = max(int(extension), 2)
+        if period_samples and n % int(period_samples) == 0 and n >= int(period_samples):
+            idx = n + np.arange(ext)
+            tail = p[idx % int(period_samples)]
+        else:  # point reflection about the last sample: position and velocity continue
+            j = np.arange(1, ext + 1)
+            tail = 2.0 * p[-1] - p[np.clip(n - 1 - j, 0, n - 1)]
+        full = np.concatenate([p, tail])
+        self.p = full
+        pd = np.gradient(full, self.T)
+        self.pd = pd
+        self.pdd = np.gradient(pd, self.T)
+        self.mean = float(p.mean())
+        self._cs = np.concatenate([[0.0], np.cumsum(full)])
+        self._run_len = max(1, int(running_mean_samples))
+        self.x0 = float(x0)
+        self.level = float(level)
+        self.k = 0
+        self.g = self.level
+        self.m = self.mean
+        self.gd = self.md = self.gdd = self.mdd = 0.0
+        self.advancing = True
+        self.stopping = False
+        self.rd = 0.0
+        self.rdd = 0.0
+        self._fading = False
+        self._freeze = False
+        self._g0 = self._g1 = self.g
+        self._m0 = self._m1 = self.m
+        self._i = self._len = 0
+        self._inv_d = 0.0
+
+    # ------------------------------------------------------------------ per cycle
+    def step(self) -> float:
+        """The next reference sample (m); ``rd``, ``rdd`` its derivatives."""
+        k = self.k
+        last = self.p.size - 1
+        if k > last:
+            k = last
+        if self.advancing:
+            p, pd, pdd = self.p[k], self.pd[k], self.pdd[k]
+            self.k += 1
+        else:
+            p, pd, pdd = self.p[k], 0.0, 0.0
+        if self._fading:
+            self._i += 1
+            if self._i >= self._len:
+                self._fading = False
+                self.g, self.m = self._g1, self._m1
+                self.gd = self.md = self.gdd = self.mdd = 0.0
+                if self._freeze:
+                    self.advancing = False
+            else:
+                ph = _PI * self._i / self._len
+                c = math.cos(ph)
+                w = 0.5 * (1.0 + c)
+                wd = -0.5 * _PI * math.sin(ph) * self._inv_d
+                wdd = -0.5 * _PI * _PI * c * self._inv_d * self._inv_d
+                dg, dm = self._g0 - self._g1, self._m0 - self._m1
+                self.g = self._g1 + w * dg
+                self.m = self._m1 + w * dm
+                self.gd, self.gdd = wd * dg, wdd * dg
+                self.md, self.mdd = wd * dm, wdd * dm
+        g, m, gd, md = self.g, self.m, self.gd, self.md
+        dev = p - m
+        self.rd = md * (1.0 - g) + gd * dev + g * pd
+        self.rdd = self.mdd * (1.0 - g) - 2.0 * md * gd + self.gdd * dev + 2.0 * gd * pd + g * pdd
+        return self.x0 + m + g * dev
+
+    # ------------------------------------------------------------------ requests
+    def fade(self, gain: float, centre: float, window: float, *, freeze: bool = False) -> None:
+        """Fade g to ``gain`` and m to ``centre`` (m, program frame) over ``window`` s from
+        where they stand now; with ``freeze`` the program index stops at the end."""
+        self._g0, self._g1 = self.g, float(gain)
+        self._m0, self._m1 = self.m, float(centre)
+        self._len = max(2, int(round(window * self.fs)))
+        self._inv_d = 1.0 / (self._len * self.T)
+        self._i = 0
+        self._fading = True
+        self._freeze = freeze
+
+    def stop(self, window: float) -> None:
+        """Taper to the test's mean over ``window`` s (a stop, an abort, a trip). A stop
+        already under way is not slowed down."""
+        if self.stopping and self._fading and (self._len - self._i) * self.T <= window:
+            return
+        self.stopping = True
+        self.fade(0.0, self.mean, window, freeze=not self.advancing)
+
+    def hold(self, window: float) -> None:
+        """Settle to the running mean over ``window`` s, then freeze."""
+        self.fade(0.0, self.running_mean(), window, freeze=True)
+
+    def resume(self, window: float) -> None:
+        """Continue from where the program froze, fading back in over ``window`` s."""
+        self.advancing = True
+        self.fade(self.level, self.mean, window)
+
+    def set_level(self, level: float, window: float) -> None:
+        """A new level (1 = 100 %), reached over ``window`` s (kept for the resume when
+        held)."""
+        self.level = float(level)
+        if self.advancing and not self.stopping:
+            self.fade(self.level, self.m if not self._fading else self._m1, window)
+
+    def running_mean(self) -> float:
+        """Mean of the played reference over the last running-mean length (program
+        frame)."""
+        k = min(self.k, self.p.size)
+        j = max(0, k - self._run_len)
+        pm = (self._cs[k] - self._cs[j]) / (k - j) if k > j else float(self.p[0])
+        return self.m * (1.0 - self.g) + self.g * pm
+
+    # ------------------------------------------------------------------ status
+    @property
+    def fading(self) -> bool:
+        return self._fading
+
+    @property
+    def held(self) -> bool:
+        """True once a hold has settled (the program index is frozen)."""
+        return not self.advancing
+
+    @property
+    def ended(self) -> bool:
+        """The test has played to its end."""
+        return self.k >= self.n
+
+    @property
+    def stopped(self) -> bool:
+        """A stop has tapered to the test's mean."""
+        return self.stopping and not self._fading
+
+    @property
+    def centre(self) -> float:
+        """Where the test's mean lies on the table (m)."""
+        return self.x0 + self.mean
+
+    def ends_moving(self, tolerance: float = 0.01) -> bool:
+        """True if the test's last sample is not at rest: its velocity there is more than
+        ``tolerance`` of its peak velocity (a stop must then follow its end)."""
+        n = self.n
+        peak = float(np.max(np.abs(self.pd[:n]))) if n else 0.0
+        return peak > 0 and abs(float(self.pd[n - 1])) > tolerance * peak
+
+
+class Move:
+    """A point-to-point move within velocity and acceleration limits (trapezoidal velocity).
+
+    Parameters
+    ----------
+    start, target : float
+        m.
+    velocity, acceleration : float
+        Limits (m/s, m/s²), positive.
+    period : float
+        Loop period (s).
+    """
+
+    __slots__ = ("r", "rd", "rdd", "target", "vmax", "amax", "T", "_t", "_plan", "done")
+
+    def __init__(
+        self, start: float, target: float, *, velocity: float, acceleration: float, period: float
+    ):
+        if not (velocity > 0 and acceleration > 0):
+            raise ValueError("a move needs positive velocity and acceleration limits")
+        self.r = float(start)
+        self.rd = 0.0
+        self.rdd = 0.0
+        self.target = float(target)
+        self.vmax = float(velocity)
+        self.amax = float(acceleration)
+        self.T = float(period)
+        self._t = 0.0
+        self.done = False
+        self._plan = self._trapezoid(self.r, 0.0, self.target)
+
+    def _trapezoid(self, x0: float, v0: float, x1: float) -> tuple:
+        """Phases (start time, x, v, a, end time) from (x0, v0 = 0) to x1."""
+        d = x1 - x0
+        sgn = 1.0 if d >= 0 else -1.0
+        dist = abs(d)
+        a, vmax = self.amax, self.vmax
+        if dist <= vmax * vmax / a:  # triangular: never reaches vmax
+            vp = math.sqrt(dist * a)
+            ta, tc = vp / a, 0.0
+        else:
+            vp = vmax
+            ta, tc = vmax / a, (dist - vmax * vmax / a) / vmax
+        x_a = x0 + sgn * 0.5 * a * ta * ta
+        x_c = x_a + sgn * vp * tc
+        return (
+            (0.0, x0, 0.0, sgn * a, ta),
+            (ta, x_a, sgn * vp, 0.0, ta + tc),
+            (ta + tc, x_c, sgn * vp, -sgn * a, 2 * ta + tc),
+        )
+
+    def step(self) -> float:
+        """The next reference sample (m)."""
+        self._t += self.T
+        t = self._t
+        for t0, x, v, a, t1 in self._plan:
+            if t < t1:
+                dt = t - t0
+                self.r = x + v * dt + 0.5 * a * dt * dt
+                self.rd = v + a * dt
+                self.rdd = a
+                return self.r
+        t0, x, v, a, t1 = self._plan[-1]
+        dt = t1 - t0
+        self.r = x + v * dt + 0.5 * a * dt * dt
+        self.rd = self.rdd = 0.0
+        self.done = True
+        return self.r
+
+    def halt(self) -> None:
+        """Decelerate to rest at the acceleration limit from where the move is now."""
+        if self.done:
+            return
+        v = self.rd
+        stop = self.r + (v * abs(v)) / (2 * self.amax)
+        tb = abs(v) / self.amax
+        a = -math.copysign(self.amax, v) if v else 0.0
+        self._plan = ((self._t, self.r, v, a, self._t + tb),)
+        self.target = stop
+
+    @property
+    def duration(self) -> float:
+        """s the whole move takes (as planned)."""
+        return self._plan[-1][4]
