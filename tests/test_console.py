@@ -6,6 +6,7 @@ import re
 import select
 import subprocess
 import sys
+import threading
 import time
 
 import pytest
@@ -16,12 +17,13 @@ ANSI = re.compile(r"\x1b\[[0-9;?]*[A-Za-z]|\x1b[()][A-Z0-9]")
 
 
 class Terminal:
-    """A child process on a pty; collects its screen output as plain text."""
+    """A child process on a pty; a reader thread collects its screen output as plain text,
+    as a terminal would (a child writing to a pty nobody reads blocks)."""
 
-    def __init__(self, args, cwd):
+    def __init__(self, args, cwd, env=None):
         self.master, slave = pty.openpty()
-        os.set_blocking(self.master, False)
-        env = dict(os.environ, COLUMNS="120", LINES="40", TERM="xterm-256color")
+        self.slave = slave
+        env = dict(os.environ, COLUMNS="120", LINES="60", TERM="xterm-256color", **(env or {}))
         self.proc = subprocess.Popen(
             args,
             stdin=slave,
@@ -32,27 +34,48 @@ class Terminal:
             close_fds=True,
             start_new_session=True,
         )
-        os.close(slave)
         self.text = ""
+        self.raw = b""
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._reader = threading.Thread(target=self._read_all, daemon=True)
+        self._reader.start()
 
-    def read(self, seconds=0.2):
-        end = time.monotonic() + seconds
-        while time.monotonic() < end:
+    def _read_all(self):
+        while not self._stop.is_set():
             r, _, _ = select.select([self.master], [], [], 0.05)
             if r:
                 try:
-                    self.text += ANSI.sub("", os.read(self.master, 65536).decode(errors="ignore"))
+                    data = os.read(self.master, 65536)
                 except OSError:
-                    break
-        return self.text
+                    return
+                if not data:
+                    return
+                with self._lock:
+                    self.raw += data
+                    self.text += ANSI.sub("", data.decode(errors="ignore"))
 
-    def wait_for(self, pattern, timeout=60):
+    def read(self, seconds=0.2):
+        time.sleep(seconds)
+        with self._lock:
+            return self.text
+
+    def mark(self) -> int:
+        """Position in the output from which :meth:`wait_for` may look (``since``)."""
+        with self._lock:
+            return len(self.text)
+
+    def wait_for(self, pattern, timeout=60, since=0):
         end = time.monotonic() + timeout
         while time.monotonic() < end:
-            self.read(0.1)
-            if re.search(pattern, self.text):
-                return True
-        raise AssertionError(f"{pattern!r} not on screen; last output:\n{self.text[-2000:]}")
+            with self._lock:
+                m = re.search(pattern, self.text[since:])
+            if m:
+                return m
+            time.sleep(0.05)
+        with self._lock:
+            tail = self.text[-3000:]
+        raise AssertionError(f"{pattern!r} not on screen; last output:\n{tail}")
 
     def send(self, keys: str):
         os.write(self.master, keys.encode())
@@ -61,7 +84,10 @@ class Terminal:
         if self.proc.poll() is None:
             self.proc.kill()
         self.proc.wait(timeout=10)
+        self._stop.set()
+        self._reader.join(timeout=5)
         os.close(self.master)
+        os.close(self.slave)
 
 
 def _stsi(*args):

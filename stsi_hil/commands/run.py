@@ -9,8 +9,11 @@ from drivers.registry import open_device
 from stsi_hil.commands import add_command, add_device_arguments, print_json
 from stsi_hil.console import run_with_console
 from stsi_hil.controller import Controller, abort_on_signals, system_for_device
-from stsi_hil.errors import ProfileError
-from stsi_hil.runlog import default_run_path
+from stsi_hil.errors import InputDataError, ProfileError
+from stsi_hil.run.engine import NAMED_POSITIONS, resolve_position
+from stsi_hil.runlog import default_run_path, read_run
+from stsi_hil.safety import Limits
+from stsi_hil.signals import parse_quantity
 from stsi_hil.testprofile import load_test_profile
 
 
@@ -30,7 +33,28 @@ def register(sub) -> None:
     p.add_argument(
         "--rt-priority", type=int, help="ask for SCHED_FIFO at this priority (real time)"
     )
+    p.add_argument(
+        "--level",
+        type=float,
+        metavar="PERCENT",
+        help="start at this level of the test (within its [level] range and the limits)",
+    )
+    p.add_argument(
+        "--return-to",
+        metavar="POSITION",
+        help=f"unattended: after the run, move to {' or '.join(NAMED_POSITIONS)} or a length "
+        "(e.g. -20mm) at the table's return speed, then disarm",
+    )
     p.set_defaults(func=cmd_run)
+
+
+def _position(text: str | None):
+    """``--return-to``: a named position, or a length with its unit (SI m)."""
+    if text is None or text in NAMED_POSITIONS:
+        return text
+    return parse_quantity(
+        text, "length", where=f"--return-to (one of {', '.join(NAMED_POSITIONS)} or a length): "
+    )[0]
 
 
 def cmd_run(args) -> int:
@@ -44,8 +68,18 @@ def cmd_run(args) -> int:
         raise ProfileError(
             "unattended run (no console or no terminal) needs --yes to arm and start"
         )
-    # pre-flight happens in Controller() before the device is armed; open the device after
-    # the profile and table are known to be good
+    level = None if args.level is None else args.level / 100.0
+    if level is not None:
+        lo, hi = tp.level["min"], tp.level["max"]
+        if not lo <= args.level <= hi:
+            raise ProfileError(
+                f"--level {args.level:g} %: outside {tp.path}'s [level] range {lo:g} … {hi:g} %"
+            )
+    target = _position(args.return_to)
+    if target is not None and target != "start":
+        resolve_position(target, Limits.for_table(p, **tp.limits).stroke)
+    # the profile, table, level and target are checked (and pre-flight happens in
+    # Controller() before the device is armed): only then is the device opened
     with open_device(args.device) as dev:
         c = Controller(
             dev,
@@ -55,6 +89,8 @@ def cmd_run(args) -> int:
             realtime=True if args.realtime else None,
             rt_priority=args.rt_priority,
             device_url=args.device,
+            level=level,
+            return_to=target,
         )
         if interactive:
             summary = run_with_console(c)
@@ -64,8 +100,20 @@ def cmd_run(args) -> int:
     if args.json:
         print_json(summary)
     else:
+        rec = read_run(summary["run_file"])
         trips = "; ".join(summary["trips"] + summary.get("errors", [])) or "none"
+        x = summary.get("final_position_m")
+        where = "" if x is None else f"; the table stands at {x * 1e3:.2f} mm"
         print(
-            f"{summary['state']}: {summary['samples']} cycles logged to {summary['run_file']}; trips: {trips}"
+            f"{summary['state']}: {summary['samples']} cycles logged to {summary['run_file']} "
+            f"({_running(rec)} running){where}; trips: {trips}"
         )
     return 0 if summary["state"] == "COMPLETE" else 1
+
+
+def _running(rec) -> str:
+    try:
+        sl = rec.running()
+    except InputDataError:
+        return "none"
+    return f"{(sl.stop - sl.start) / rec.fs:.2f} s"
