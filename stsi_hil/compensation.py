@@ -49,7 +49,7 @@ from stsi_hil.controller import Controller, abort_on_signals
 from stsi_hil.errors import StsiError
 from stsi_hil.measure import delay, nrms, welch_frf
 from stsi_hil.runlog import free_run_path, read_run
-from stsi_hil.safety import Limits, State
+from stsi_hil.safety import Limits
 from stsi_physics.parameters import SystemParameters
 
 __all__ = [
@@ -754,19 +754,13 @@ def device_runner(
             raise CompensationError(
                 f"{path}: drive run {res.state}: {'; '.join(res.trips) or 'no trip'}"
             )
-        rec = read_run(path)
-        ch = rec.channels
-        running = np.flatnonzero(ch["state"] == float(State.RUNNING))
-        i0, n = int(running[0]), len(drive)
-        x_offset = float(ch["reference"][i0] - drive[0])
-        sl = slice(i0, i0 + n)
-        u = np.asarray(ch["command"][sl])
+        part = read_run(path).running_part(len(drive))
         return {
-            "time": np.arange(n) / rec.fs,
-            "table_displacement": np.asarray(ch["table_displacement"][sl]) - x_offset,
-            "table_acceleration": np.asarray(ch["table_acceleration"][sl]),
-            "command": u,
-            "saturated": np.abs(u) >= p.max_opening * (1 - 1e-9),
+            "time": part.time,
+            "table_displacement": part.table_displacement,
+            "table_acceleration": part.table_acceleration,
+            "command": part.command,
+            "saturated": np.abs(part.command) >= p.max_opening * (1 - 1e-9),
             "run_file": str(path),
         }
 

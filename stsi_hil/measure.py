@@ -23,7 +23,6 @@ cross-correlation peak, refined between samples) and the FRF statistics
 
 from __future__ import annotations
 
-import json
 import math
 
 import numpy as np
@@ -31,7 +30,6 @@ from scipy import signal
 
 from stsi_hil.errors import InputDataError
 from stsi_hil.frf import FRF
-from stsi_hil.safety import State
 
 __all__ = [
     "welch_frf",
@@ -293,31 +291,20 @@ def run_frf(
     given: ``welch`` with ``resolution`` (Hz, default 0.25) and 50 % Hann overlap, or
     ``multisine`` with the period recorded for the reference.
     """
-    attrs = record.attrs
-    settings = attrs.get("frf", "{}")
-    settings = json.loads(settings) if isinstance(settings, str) else dict(settings)
+    settings = record.frf_settings
     method = method or settings.get("method", "welch")
     if method == "none":
         method = "welch"
     fmin = settings.get("f_min") if fmin is None else fmin
     fmax = settings.get("f_max") if fmax is None else fmax
     ch = record.channels
-    running = (
-        ch["state"] == float(State.RUNNING) if "state" in ch else np.ones(len(ch["time"]), bool)
-    )
-    idx = np.nonzero(running)[0]
-    if idx.size < 16:
-        raise InputDataError(
-            f"{record.path}: the run holds {idx.size} running cycles; too few for an FRF"
-        )
-    sl = slice(idx[0], idx[-1] + 1)
+    sl = record.running(min_cycles=16, purpose="for an FRF")
     x, y = ch["reference"][sl], ch[output][sl]
     fs = record.fs
     where = str(record.path)
     try:
         if method == "multisine":
-            meta = attrs.get("reference_meta", "{}")
-            meta = json.loads(meta) if isinstance(meta, str) else dict(meta)
+            meta = record.reference_meta
             if "period_samples" not in meta:
                 raise InputDataError(
                     f"{where}: multisine FRF needs the reference period (reference_meta)"

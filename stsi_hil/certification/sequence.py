@@ -52,7 +52,6 @@ from stsi_hil.controller import Controller, abort_on_signals, system_for_device
 from stsi_hil.errors import ERRORS, ProfileError
 from stsi_hil.measure import run_frf
 from stsi_hil.runlog import free_run_path, read_run
-from stsi_hil.safety import State
 from stsi_hil.testprofile import FRF_KEYS, TestProfile, load_test_profile, read_signal
 from stsi_physics.schema import check_sections, declare, read_section, read_toml, resolve
 
@@ -295,16 +294,13 @@ def _step_url(url: str, specimen: str | None) -> str:
 
 
 def _step_data(record, drive: np.ndarray, tp, fs: float) -> StepData:
-    ch = record.channels
-    idx = np.nonzero(ch["state"] == float(State.RUNNING))[0]
-    n = min(idx.size, drive.size)
-    sl = slice(idx[0], idx[0] + n)
-    offset = ch["reference"][idx[0]] - drive[0]  # the profile runs about where the table stood
+    sl = record.running()
+    part = record.running_part(min(sl.stop - sl.start, drive.size))  # about where it started
     d = StepData(
-        time=ch["time"][sl] - ch["time"][idx[0]],
-        reference=ch["reference"][sl] - offset,
-        displacement=ch["table_displacement"][sl] - offset,
-        acceleration=ch["table_acceleration"][sl],
+        time=part.time,
+        reference=part.reference,
+        displacement=part.table_displacement,
+        acceleration=part.table_acceleration,
         fs=fs,
     )
     method = tp.frf.get(

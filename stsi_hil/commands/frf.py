@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import csv
-import json
 from pathlib import Path
 
 import numpy as np
@@ -48,8 +47,7 @@ def _model_for_run(rec):
         p = load_system(table, None if specimen in (None, "", "bare") else specimen)
     except ProfileError:
         return None
-    gains = json.loads(rec.attrs.get("gains", "{}"))
-    return p.with_(loop_rate=rec.fs, Gp=gains.get("Gp", p.Gp))
+    return p.with_(loop_rate=rec.fs, Gp=rec.gains.get("Gp", p.Gp))
 
 
 def cmd_frf(args) -> int:

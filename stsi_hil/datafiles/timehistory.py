@@ -18,7 +18,6 @@ from stsi_hil.datafiles.csvtable import DataConfig
 from stsi_hil.errors import InputDataError
 from stsi_hil.io import atomic_write, read_text_lines
 from stsi_hil.runlog import read_run
-from stsi_hil.safety import State
 from stsi_physics.units import DIMENSIONS, SI_UNITS, dimension_name, parse_unit
 
 __all__ = [
@@ -235,14 +234,8 @@ def read_run_log(path: str | Path) -> TimeHistory:
     """
     path = Path(path)
     rec = read_run(path)
-    ch = {k: np.asarray(v, dtype=float) for k, v in rec.channels.items()}
-    if "state" in ch:
-        idx = np.nonzero(ch["state"] == float(State.RUNNING))[0]
-        if idx.size < 16:
-            raise InputDataError(
-                f"{path}: the run holds {idx.size} running cycles; too few to calibrate"
-            )
-        ch = {k: v[idx[0] : idx[-1] + 1] for k, v in ch.items()}
+    sl = rec.running(min_cycles=16, purpose="to calibrate")
+    ch = {k: np.asarray(v[sl], dtype=float) for k, v in rec.channels.items()}
     out = {k: v for k, v in ch.items() if k in CHANNELS}
     for name, v in out.items():
         if not np.all(np.isfinite(v)):
@@ -259,7 +252,7 @@ def read_run_log(path: str | Path) -> TimeHistory:
                 return {}
         return v if isinstance(v, dict) else {}
 
-    gains = js("gains")
+    gains = rec.gains
     extra = [k for k in ("Ki", "Kd", "Kvf", "Kaf") if float(gains.get(k, 0.0) or 0.0) != 0.0]
     if extra:
         raise InputDataError(
