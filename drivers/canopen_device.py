@@ -686,7 +686,8 @@ class CanopenDevice(Device):
             st.bad_run,
             (
                 f"link fault: {st.bad_run} bad PDOs in a row (lost {st.lost}, late {st.late}, "
-                f"stale {st.stale} in total)"
+                f"stale {st.stale} since the device was opened); the valves were set to zero. "
+                "Check the cable and the bus termination, then reset the device"
             ),
             time.monotonic(),
         )
@@ -889,7 +890,7 @@ class CanopenDevice(Device):
         deadline = time.monotonic() + timeout
         while True:
             if self._link_fault is not None:
-                raise DriverFaultError(f"{self.url}: {self._link_fault.message}; call reset()")
+                raise DriverFaultError(f"{self.url}: {self._link_fault.message}")
             fb = self._take(cycle)
             if fb is not None:
                 return fb
@@ -948,7 +949,7 @@ class CanopenDevice(Device):
     def send_command(self, cycle: int, u: float) -> None:
         self._check_open()
         if self._link_fault is not None:
-            raise DriverFaultError(f"{self.url}: {self._link_fault.message}; call reset()")
+            raise DriverFaultError(f"{self.url}: {self._link_fault.message}")
         try:
             u = float(u)
         except (TypeError, ValueError) as err:
@@ -1039,7 +1040,7 @@ class CanopenDevice(Device):
     def arm(self, *, timeout: float | None = None) -> None:
         self._check_open()
         if self._link_fault is not None:
-            raise DriverFaultError(f"{self.url}: {self._link_fault.message}; call reset()")
+            raise DriverFaultError(f"{self.url}: {self._link_fault.message}")
         self.poll()
         bad = [n for n in self._nodes if n.faulted or n.heartbeat_lost]
         if bad:

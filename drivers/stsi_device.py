@@ -639,7 +639,7 @@ class StsiDevice(Device):
     def _raise_if_link_fault(self) -> None:
         f = self._link_fault
         if f is not None:
-            raise DriverFaultError(f"{self.url}: {f.message}; call reset()")
+            raise DriverFaultError(f"{self.url}: {f.message}")
 
     def _latch_link_fault(self) -> None:
         st = self.stats
@@ -649,8 +649,10 @@ class StsiDevice(Device):
             cycle=self._ref_cycle,
             detail=st.bad_run,
             message=(
-                f"link fault: {st.bad_run} bad frames in a row (lost {st.lost}, "
-                f"repeated {st.repeated}, late {st.late}, corrupted {st.corrupted} in total)"
+                f"link fault: {max(st.bad_run, st.longest_bad_run)} bad frames in a row (lost "
+                f"{st.lost}, repeated {st.repeated}, late {st.late}, corrupted {st.corrupted} "
+                "since the device was opened); the driver disarmed the device. Check the cable "
+                "and the bus termination, then reset the device"
             ),
             received=time.monotonic(),
         )
