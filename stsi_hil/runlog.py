@@ -10,7 +10,7 @@ Layout (one file per run)::
                          full opening), table_displacement (m), table_acceleration (m/s²),
                          load_pressure (Pa), spool (measured spool position, fraction),
                          state (enum code)
-    /events              fixed-length JSON rows {time, kind, message}
+    /events              fixed-length JSON rows {time, kind, message, …} (1024 bytes)
 
 The writer is one of the run engine's listeners (:mod:`stsi_hil.run.listeners`): the
 engine hands it each cycle (:meth:`RunLogWriter.on_cycle`) and each event
@@ -88,17 +88,21 @@ class RunLogError(StsiError, OSError):
     """A run log cannot be created or written."""
 
 
+#: bytes of one event row: an operator message (what happened, what the table did, what to
+#: do) is a few hundred characters
+EVENT_BYTES = 1024
+
+
 def _event_row(event: dict) -> bytes:
-    """One event as a valid JSON row of at most 256 bytes (a long message is shortened)."""
+    """One event as a valid JSON row of at most :data:`EVENT_BYTES` (a long message is
+    shortened)."""
     row = json.dumps(event).encode()
-    if len(row) <= 256:
+    if len(row) <= EVENT_BYTES:
         return row
-    short = dict(
-        event,
-        message=event["message"][: max(0, len(event["message"]) - (len(row) - 256) - 3)] + "...",
-    )
+    cut = len(event["message"]) - (len(row) - EVENT_BYTES) - 3
+    short = dict(event, message=event["message"][: max(0, cut)] + "...")
     row = json.dumps(short).encode()
-    while len(row) > 256:  # multi-byte characters: trim until it fits
+    while len(row) > EVENT_BYTES:  # multi-byte characters: trim until it fits
         short["message"] = short["message"][:-4] + "..."
         row = json.dumps(short).encode()
     return row
@@ -156,7 +160,7 @@ class RunLogWriter:
         self._file.attrs["complete"] = False
         # fixed-length rows: SWMR can append to a dataset but not grow variable-length data
         self._ev_ds = self._file.create_dataset(
-            "events", shape=(0,), maxshape=(None,), dtype="S256", chunks=(64,)
+            "events", shape=(0,), maxshape=(None,), dtype=f"S{EVENT_BYTES}", chunks=(64,)
         )
         self._ev_written = 0
         g = self._file.create_group("cycles")

@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from stsi_hil.run.program import Move, Program
+from stsi_hil.run.program import MOVE_RAMP, Move, Program
 from stsi_hil.safety import LimitMonitor, Limits, PreflightError, level_ceiling, preflight
 from stsi_physics.profiles import load_system
 
@@ -148,7 +148,8 @@ def test_a_test_that_ends_moving_is_continued_with_continuous_velocity():
 
 
 def test_a_return_move_keeps_its_velocity_and_acceleration_limits():
-    # referee: the trapezoid's closed-form duration d/v + v/a
+    # referee: the closed-form duration d/v + t_ramp of a move that reaches its speed,
+    # with t_ramp = max(2v/a, MOVE_RAMP)
     T, vmax, amax = 1e-3, 0.01, 0.1
     m = Move(0.023, -0.004, velocity=vmax, acceleration=amax, period=T)
     r = [m.r]
@@ -160,24 +161,34 @@ def test_a_return_move_keeps_its_velocity_and_acceleration_limits():
     a = np.diff(v) / T
     assert np.max(np.abs(v)) <= vmax * (1 + 1e-9)
     assert np.max(np.abs(a)) <= amax * (1 + 1e-6) + 1e-9
-    assert m.duration == pytest.approx(0.027 / vmax + vmax / amax, rel=1e-12)
+    ramp = max(2 * vmax / amax, MOVE_RAMP)
+    assert m.duration == pytest.approx(0.027 / vmax + ramp, rel=1e-12)
     assert (r.size - 1) * T == pytest.approx(m.duration, abs=2 * T)
-    # a short move never reaches the velocity limit: triangular, 2·sqrt(d/a)
+    # no jerk step: the acceleration starts and ends at zero
+    assert abs(a[0]) < 1e-3 * amax and abs(a[-1]) < 1e-2 * amax
+    # a short move never reaches the velocity limit: two ramps, 2·t_ramp
     short = Move(0.0, 0.0005, velocity=vmax, acceleration=amax, period=T)
-    assert short.duration == pytest.approx(2 * np.sqrt(0.0005 / amax), rel=1e-12)
+    assert short.duration == pytest.approx(2 * ramp, rel=1e-12)
+    # a fast table: the acceleration limit sets the ramp
+    fast = Move(0.0, 1.5, velocity=0.5, acceleration=0.5, period=T)
+    assert fast.duration == pytest.approx(1.5 / 0.5 + 2 * 0.5 / 0.5, rel=1e-12)
 
 
 def test_a_halted_move_stops_within_its_braking_distance():
     T, vmax, amax = 1e-3, 0.01, 0.1
     m = Move(0.0, 0.05, velocity=vmax, acceleration=amax, period=T)
-    for _ in range(1500):
+    for _ in range(2500):
         m.step()
     x_halt, v_halt = m.r, m.rd
+    assert v_halt == pytest.approx(vmax)
     m.halt()
+    r = [x_halt]
     while not m.done:
-        m.step()
-    assert m.r == pytest.approx(x_halt + v_halt**2 / (2 * amax), abs=1e-6)
-    assert m.r < 0.05
+        r.append(m.step())
+    tb = max(2 * vmax / amax, MOVE_RAMP)
+    assert m.r == pytest.approx(x_halt + v_halt * tb / 2, abs=1e-9)
+    a = np.diff(np.diff(r)) / T**2
+    assert np.max(np.abs(a)) <= amax * (1 + 1e-6)
 
 
 def test_preflight_refuses_over_stroke_naming_limit_time_value():

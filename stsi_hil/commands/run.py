@@ -40,6 +40,12 @@ def register(sub) -> None:
         help="start at this level of the test (within its [level] range and the limits)",
     )
     p.add_argument(
+        "--start-at",
+        metavar="POSITION",
+        help="before the start, move to zero or a length (e.g. 10mm) at the table's return "
+        "speed, so that the test runs about it (default: about where the table stands)",
+    )
+    p.add_argument(
         "--return-to",
         metavar="POSITION",
         help=f"unattended: after the run, move to {' or '.join(NAMED_POSITIONS)} or a length "
@@ -75,9 +81,13 @@ def cmd_run(args) -> int:
             raise ProfileError(
                 f"--level {args.level:g} %: outside {tp.path}'s [level] range {lo:g} … {hi:g} %"
             )
+    stroke = Limits.for_table(p, **tp.limits).stroke
     target = _position(args.return_to)
     if target is not None and target != "start":
-        resolve_position(target, Limits.for_table(p, **tp.limits).stroke)
+        resolve_position(target, stroke)
+    start_at = _position(args.start_at)
+    if start_at is not None:
+        resolve_position(start_at, stroke)
     # the profile, table, level and target are checked (and pre-flight happens in
     # Controller() before the device is armed): only then is the device opened
     with open_device(args.device) as dev:
@@ -90,6 +100,7 @@ def cmd_run(args) -> int:
             rt_priority=args.rt_priority,
             device_url=args.device,
             level=level,
+            start_at=start_at,
             return_to=target,
         )
         if interactive:

@@ -295,6 +295,9 @@ class RunEngine:
         Facts about that reference kept in the run log (e.g. multisine ``period_samples``).
     level : float, optional
         Initial level (1 = 100 %), within the profile's ``[level]`` range and the limits.
+    start_at : str or float, optional
+        Before the start, move to this position (``zero`` or m) and settle there, so that
+        the test runs about it rather than about wherever the table stands.
     return_to : str or float, optional
         Unattended: after the run has stopped and settled, move to this position (``zero``,
         ``start`` or m) before disarming.
@@ -323,6 +326,7 @@ class RunEngine:
         reference: np.ndarray | None = None,
         reference_meta: dict | None = None,
         level: float | None = None,
+        start_at: str | float | None = None,
         return_to: str | float | None = None,
         hold_after: bool = False,
         post_hold_timeout: float = 600.0,
@@ -376,15 +380,15 @@ class RunEngine:
         self.level_step = lv["step"] / 100.0
         self.level = 1.0 if level is None else float(level)
         self._check_level(self.level, x0=0.0, what="--level")
-        self.return_to = None
-        if return_to is not None:
-            # resolved now where possible: a target outside the stroke is refused before
-            # anything moves
-            self.return_to = (
-                return_to
-                if return_to == "start"
-                else resolve_position(return_to, self.limits.stroke)
-            )
+        self.start_at = None
+        if start_at is not None:
+            if start_at == "start":
+                raise ProfileError("start_at 'start' is where the table stands already")
+            self.start_at = resolve_position(start_at, self.limits.stroke)
+        self.return_to = return_to
+        if return_to is not None and return_to != "start":
+            # a target outside the stroke is refused before anything moves
+            resolve_position(return_to, self.limits.stroke)
         self.hold_after = bool(hold_after)
         self.extra_listeners = list(listeners)
         self.checks = default_checks(self.limits, period=self.T)
@@ -429,6 +433,7 @@ class RunEngine:
         self._pace_rt = False
         self._t0 = 0.0
         self._record_work = False
+        self._gated = False
         self._armed_at = math.inf
 
     # ------------------------------------------------------------------ requests (any thread)
@@ -611,7 +616,7 @@ class RunEngine:
         st.acceleration, st.pressure, st.spool, st.error = a, fb.load_pressure, fb.spool, r - x
         st.device_state, st.supply_low = fb.state, fb.supply_low
         if self._record_work:
-            self.timing.add("work", time.perf_counter() - w0)
+            self.timing.work(time.perf_counter() - w0)
         if bank.indicated:
             self._indications()
         if self._close_valve:
@@ -673,13 +678,17 @@ class RunEngine:
         else:
             action = messages.HELD_STILL
             self._close_valve = True
-        fault = self._newest_device_fault()
+        fault = self._newest_device_fault() if c.signal == "device_not_armed" else None
+        detail = bank.detail.get(c.signal, "")
+        link = getattr(self.dev, "link_fault", None)
+        if c.signal == "link_fault" and link is not None:
+            detail = link.message.split(";")[0]  # what the driver saw, not its advice again
         text = messages.trip_message(
             c,
             value,
             t,
             action=action,
-            detail=bank.detail.get(c.signal, ""),
+            detail=detail,
             device_state=fb.state,
             fault=fault,
         )
@@ -721,7 +730,7 @@ class RunEngine:
             if name == "estop":
                 reason, confirmed = self._estop or (arg, False)
                 self._set_state(State.ESTOPPED)
-                x = self._fb.table_displacement if self._fb is not None else 0.0
+                x = self._fb.table_displacement if self._fb is not None else None
                 text = messages.estop_message(reason, self._k * self.T, x, confirmed=confirmed)
                 self._trips.append(Trip("estop", self._k * self.T, 0.0, 0.0, detail=text))
                 self._event("estop", text)
@@ -805,6 +814,7 @@ class RunEngine:
             Wait for :meth:`request_arm`, then hold position armed until
             :meth:`request_start` (the operator console). Otherwise arm and start at once.
         """
+        self._gated = bool(gated)
         if not gated:
             self._arm_req.set()
             self._start_req.set()
@@ -922,8 +932,13 @@ class RunEngine:
         self._pace_rt = self.realtime and self.dev.lockstep
 
     def _phase_pre_hold(self) -> bool:
-        """Hold where the table stands until the start; True when started."""
+        """Hold where the table stands (or move to ``start_at`` first) until the start;
+        True when started."""
         self._gen = Hold(self._fb.table_displacement)
+        if self.start_at is not None:
+            self._start_move(self.start_at, self.start_at)
+            self._phase_hold(Phase.PRE_HOLD, until_still=True)
+            self.phase = self.status.phase = Phase.PRE_HOLD
         self._phase_hold(Phase.PRE_HOLD, until_start=True)
         return self._start_req.is_set() and self._state == State.ARMED
 
@@ -955,8 +970,10 @@ class RunEngine:
             if limit is not None and self._k - k0 > limit:
                 self._event("warning", "no operator answer after the run: disarming")
                 return
-            if self.dev.lockstep and not self._pace_rt:
-                time.sleep(self.T)  # a real-time device paces itself: no sleeping then
+            if self._gated and self.dev.lockstep and not self._pace_rt:
+                # an operator is waiting: hold at about the loop rate, not as fast as a
+                # lockstep device answers (a real-time device paces itself)
+                time.sleep(self.T)
 
     def _start_move(self, x: float, target) -> None:
         r_now = self.status.reference if self._k else self._fb.table_displacement
@@ -1076,13 +1093,15 @@ class RunEngine:
         with contextlib.suppress(DriverError):
             if self._last is not None:
                 self.dev.send_command(self._last.cycle, 0.0)
-        if self._state != State.ESTOPPED and self._arm_req.is_set():
+        # a device in FAULT or ESTOP has closed its valve itself: nothing to disarm
+        latched = self.dev.state in (DeviceState.FAULT, DeviceState.ESTOP)
+        if self._state != State.ESTOPPED and self._arm_req.is_set() and not latched:
             try:
                 self.dev.disarm()
             except DriverError as err:
                 self._event(
                     "error",
-                    f"the device did not answer the disarm ({err}): an e-stop was sent. "
+                    f"the device did not take the disarm ({err}): an e-stop was sent. "
                     "Check the device before touching the table.",
                 )
                 with contextlib.suppress(DriverError):

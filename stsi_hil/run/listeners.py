@@ -80,13 +80,14 @@ class LoopTiming:
     (device-paced) and lateness (host-paced): constant memory whatever the run's length.
     """
 
-    __slots__ = ("_h", "_max", "_n", "max_us")
+    __slots__ = ("_h", "_max", "_n", "max_us", "_work_h")
 
     def __init__(self, max_us: int = 50_000):
         self.max_us = int(max_us)
         self._h = {k: [0] * (self.max_us + 1) for k in ("work", "response", "late")}
         self._max = {k: 0.0 for k in self._h}
         self._n = {k: 0 for k in self._h}
+        self._work_h = self._h["work"]
 
     def add(self, kind: str, seconds: float) -> None:
         """One sample (s) of ``kind`` (``work``, ``response``, ``late``)."""
@@ -97,6 +98,15 @@ class LoopTiming:
         if us > self._max[kind]:
             self._max[kind] = us
         self._n[kind] += 1
+
+    def work(self, seconds: float) -> None:
+        """One cycle's work (s): :meth:`add` for ``work``, without the lookups."""
+        us = seconds * 1e6
+        i = int(us) if us > 0 else 0
+        self._work_h[i if i < self.max_us else self.max_us] += 1
+        if us > self._max["work"]:
+            self._max["work"] = us
+        self._n["work"] += 1
 
     def count(self, kind: str) -> int:
         return self._n[kind]

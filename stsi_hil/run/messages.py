@@ -189,13 +189,18 @@ def abort_message(
     )
 
 
-def estop_message(reason: str, t: float, x: float, *, confirmed: bool) -> str:
+def estop_message(reason: str, t: float, x: float | None, *, confirmed: bool) -> str:
     """An emergency stop: distinct from an abort, and says what it did."""
     how = (
         "the device confirmed the e-stop"
         if confirmed
         else "the device did not confirm the e-stop: use the hardware e-stop"
     )
+    if x is None:
+        return (
+            f"estop at t = {t:.3f} s ({reason}): EMERGENCY STOP. The device was not armed "
+            f"and nothing moved; it was e-stopped ({how}). Reset the device before arming it."
+        )
     return (
         f"estop at t = {t:.3f} s ({reason}): EMERGENCY STOP. The valve was commanded closed "
         f"and the device e-stopped ({how}); the program was not tapered and the table "

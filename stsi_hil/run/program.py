@@ -26,9 +26,10 @@ Past the end of the test the program is extended — periodically for a periodic
 position and velocity continuous — so that a stop near the end, or a test that ends
 moving (a multisine stops mid-period), still fades through motion of its own kind.
 
-:class:`Move` is the return to zero or to a named position: a trapezoidal velocity profile
-within the table's return velocity and acceleration, which can be halted (decelerated at
-the same acceleration) at any time. :class:`Hold` is a constant reference.
+:class:`Move` is the return to zero or to a named position: the speed rises and falls with
+a sin² acceleration within the table's return velocity and acceleration (and over at least
+:data:`MOVE_RAMP`, so as not to ring the table), and it can be halted the same way at any
+time. :class:`Hold` is a constant reference.
 
 Each generator's :meth:`step` advances one loop period and returns r (m); it leaves the
 reference's velocity and acceleration (the PID's feed-forward) in ``rd`` and ``rdd``. The
@@ -37,11 +38,12 @@ state is plain floats; the arrays are built once.
 
 from __future__ import annotations
 
+import array
 import math
 
 import numpy as np
 
-__all__ = ["Program", "Move", "Hold"]
+__all__ = ["Program", "Move", "Hold", "MOVE_RAMP"]
 
 _PI = math.pi
 
@@ -150,10 +152,12 @@ class Program:
             j = np.arange(1, ext + 1)
             tail = 2.0 * p[-1] - p[np.clip(n - 1 - j, 0, n - 1)]
         full = np.concatenate([p, tail])
-        self.p = full
         pd = np.gradient(full, self.T)
-        self.pd = pd
-        self.pdd = np.gradient(pd, self.T)
+        # array.array: indexing gives plain floats (numpy scalars would make every
+        # operation of the cycle several times slower), and a C loop can take the buffer
+        self.p = array.array("d", full)
+        self.pd = array.array("d", pd)
+        self.pdd = array.array("d", np.gradient(pd, self.T))
         self.mean = float(p.mean())
         self._cs = np.concatenate([[0.0], np.cumsum(full)])
         self._run_len = max(1, int(running_mean_samples))
@@ -178,7 +182,7 @@ class Program:
     def step(self) -> float:
         """The next reference sample (m); ``rd``, ``rdd`` its derivatives."""
         k = self.k
-        last = self.p.size - 1
+        last = len(self.p) - 1
         if k > last:
             k = last
         if self.advancing:
@@ -250,7 +254,7 @@ class Program:
     def running_mean(self) -> float:
         """Mean of the played reference over the last running-mean length (program
         frame)."""
-        k = min(self.k, self.p.size)
+        k = min(self.k, len(self.p))
         j = max(0, k - self._run_len)
         pm = (self._cs[k] - self._cs[j]) / (k - j) if k > j else float(self.p[0])
         return self.m * (1.0 - self.g) + self.g * pm
@@ -284,12 +288,22 @@ class Program:
         """True if the test's last sample is not at rest: its velocity there is more than
         ``tolerance`` of its peak velocity (a stop must then follow its end)."""
         n = self.n
-        peak = float(np.max(np.abs(self.pd[:n]))) if n else 0.0
+        peak = float(np.max(np.abs(np.asarray(self.pd)[:n]))) if n else 0.0
         return peak > 0 and abs(float(self.pd[n - 1])) > tolerance * peak
 
 
+#: s a move takes at least to reach its speed (and to stop): a slower change of speed than
+#: the limits alone would allow keeps a move from ringing the table–specimen resonance of a
+#: few hertz (the table's own velocity then stays within about 1 % of the reference's)
+MOVE_RAMP = 1.0
+
+
 class Move:
-    """A point-to-point move within velocity and acceleration limits (trapezoidal velocity).
+    """A point-to-point move within velocity and acceleration limits.
+
+    The speed rises and falls with a sin² acceleration (no jerk step) over at least
+    :data:`MOVE_RAMP`, and cruises at the velocity limit in between; a short move only
+    reaches the speed that covers it. :meth:`halt` stops it the same way from where it is.
 
     Parameters
     ----------
@@ -317,58 +331,63 @@ class Move:
         self.T = float(period)
         self._t = 0.0
         self.done = False
-        self._plan = self._trapezoid(self.r, 0.0, self.target)
-
-    def _trapezoid(self, x0: float, v0: float, x1: float) -> tuple:
-        """Phases (start time, x, v, a, end time) from (x0, v0 = 0) to x1."""
-        d = x1 - x0
+        d = self.target - self.r
         sgn = 1.0 if d >= 0 else -1.0
-        dist = abs(d)
-        a, vmax = self.amax, self.vmax
-        if dist <= vmax * vmax / a:  # triangular: never reaches vmax
-            vp = math.sqrt(dist * a)
-            ta, tc = vp / a, 0.0
+        ta = max(2.0 * self.vmax / self.amax, MOVE_RAMP)
+        if abs(d) >= self.vmax * ta:
+            vp, tc = self.vmax, (abs(d) - self.vmax * ta) / self.vmax
         else:
-            vp = vmax
-            ta, tc = vmax / a, (dist - vmax * vmax / a) / vmax
-        x_a = x0 + sgn * 0.5 * a * ta * ta
-        x_c = x_a + sgn * vp * tc
-        return (
-            (0.0, x0, 0.0, sgn * a, ta),
-            (ta, x_a, sgn * vp, 0.0, ta + tc),
-            (ta + tc, x_c, sgn * vp, -sgn * a, 2 * ta + tc),
+            vp, tc = abs(d) / ta, 0.0
+        A = sgn * 2.0 * vp / ta  # peak acceleration: 2·vp/ta <= amax
+        x0 = self.r
+        x1 = x0 + sgn * vp * ta / 2
+        x2 = x1 + sgn * vp * tc
+        self._plan = (
+            (0.0, ta, x0, 0.0, A),
+            (ta, ta + tc, x1, sgn * vp, 0.0),
+            (ta + tc, 2 * ta + tc, x2, sgn * vp, -A),
         )
+
+    @staticmethod
+    def _at(t: float, phase: tuple) -> tuple[float, float, float]:
+        """Position, velocity, acceleration at ``t`` in a phase whose acceleration is
+        A·sin²(π t'/τ)."""
+        t0, t1, x0, v0, A = phase
+        tp = t - t0
+        if A == 0.0:
+            return x0 + v0 * tp, v0, 0.0
+        tau = t1 - t0
+        w = 2.0 * math.pi / tau
+        c = math.cos(w * tp)
+        a = 0.5 * A * (1.0 - c)
+        v = v0 + 0.5 * A * (tp - math.sin(w * tp) / w)
+        x = x0 + v0 * tp + 0.5 * A * (0.5 * tp * tp + (c - 1.0) / (w * w))
+        return x, v, a
 
     def step(self) -> float:
         """The next reference sample (m)."""
         self._t += self.T
         t = self._t
-        for t0, x, v, a, t1 in self._plan:
-            if t < t1:
-                dt = t - t0
-                self.r = x + v * dt + 0.5 * a * dt * dt
-                self.rd = v + a * dt
-                self.rdd = a
+        for ph in self._plan:
+            if t < ph[1]:
+                self.r, self.rd, self.rdd = self._at(t, ph)
                 return self.r
-        t0, x, v, a, t1 = self._plan[-1]
-        dt = t1 - t0
-        self.r = x + v * dt + 0.5 * a * dt * dt
+        self.r = self._at(self._plan[-1][1], self._plan[-1])[0]
         self.rd = self.rdd = 0.0
         self.done = True
         return self.r
 
     def halt(self) -> None:
-        """Decelerate to rest at the acceleration limit from where the move is now."""
+        """Stop from where the move is now, the same smooth way, within the limits."""
         if self.done:
             return
         v = self.rd
-        stop = self.r + (v * abs(v)) / (2 * self.amax)
-        tb = abs(v) / self.amax
-        a = -math.copysign(self.amax, v) if v else 0.0
-        self._plan = ((self._t, self.r, v, a, self._t + tb),)
-        self.target = stop
+        tb = max(2.0 * abs(v) / self.amax, MOVE_RAMP * abs(v) / self.vmax, 2 * self.T)
+        A = -2.0 * v / tb
+        self._plan = ((self._t, self._t + tb, self.r, v, A),)
+        self.target = self.r + v * tb / 2
 
     @property
     def duration(self) -> float:
         """s the whole move takes (as planned)."""
-        return self._plan[-1][4]
+        return self._plan[-1][1]
