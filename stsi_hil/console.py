@@ -1,10 +1,11 @@
 """Operator console: a live view of the run and the keys that drive it.
 
 The loop runs on its own thread (:meth:`RunEngine.run` with ``gated=True`` and
-``hold_after=True``); the console runs on the main thread, redraws ten times a second
-(rich ``Live``) from the engine's :class:`~stsi_hil.run.engine.LoopStatus`, its declared
-interlocks and two listeners — the last cycles (:class:`RecentCycles`) and the events
-(:class:`EventLog`) — and reads keys from the terminal in raw mode (not echoed).
+``hold_after=True``); the console runs on the main thread, redraws five times a second and
+at once after a key (rich ``Live``) from the engine's
+:class:`~stsi_hil.run.engine.LoopStatus`, its declared interlocks and two listeners — the
+last cycles (:class:`RecentCycles`) and the events (:class:`EventLog`) — and reads keys
+from the terminal in raw mode (not echoed).
 
 What it shows, as the field's consoles do:
 
@@ -210,7 +211,9 @@ class _View:
     def progress(self) -> Group:
         st = self.c.status
         armed = max(st.time, 0.0)
-        bar = ProgressBar(total=max(st.total_cycles, 1), completed=min(st.cycle, st.total_cycles))
+        bar = ProgressBar(
+            total=max(st.total_cycles, 1), completed=min(st.cycle, st.total_cycles), width=30
+        )
         held = "  HELD" if st.held else ""
         text = Text(
             f"program {st.elapsed:.2f} / {st.total_cycles / st.fs:.2f} s "
@@ -223,7 +226,9 @@ class _View:
             f"bus lost {stats.lost} corrupted {stats.corrupted}",
             style="dim",
         )
-        return Group(bar, text, loop)
+        line = Table.grid(padding=(0, 2))
+        line.add_row(bar, text)
+        return Group(line, loop)
 
     def channels(self) -> Table:
         st = self.c.status
@@ -414,15 +419,20 @@ def run_with_console(c: RunEngine, *, console: Console | None = None) -> dict:
     th = threading.Thread(target=loop, name="control-loop")
     fd = sys.stdin.fileno()
     view = _View(c, recent, events)
+    # one render a fifth of a second, and at once after a key: the loop thread shares the
+    # interpreter, so the screen is drawn from this thread only, never more often
+    period = 0.2
     with (
         _raw_keys(fd),
-        Live(view.render(), console=console, refresh_per_second=10, transient=False) as live,
+        Live(view.render(), console=console, auto_refresh=False, transient=False) as live,
     ):
         th.start()
         deadline = None
+        next_draw = 0.0
         while True:
             keep = True
-            for key in _keys(fd, 0.1):
+            keys = _keys(fd, max(0.0, min(period, next_draw - time.monotonic())))
+            for key in keys:
                 keep = _handle_key(c, view, key) and keep
             if not th.is_alive():
                 th.join()
@@ -431,10 +441,11 @@ def run_with_console(c: RunEngine, *, console: Console | None = None) -> dict:
                 if deadline is None:  # never wait on a non-interactive session forever
                     deadline = time.monotonic() + 60.0
                 if not keep or view.quitting or time.monotonic() > deadline:
-                    live.update(view.render())
-                    live.refresh()
+                    live.update(view.render(), refresh=True)
                     break
-            live.update(view.render())
+            if keys or time.monotonic() >= next_draw:
+                live.update(view.render(), refresh=True)
+                next_draw = time.monotonic() + period
     th.join()
     if failure:
         raise failure[0]

@@ -966,7 +966,7 @@ class RunEngine:
                         raise _Leave
                     if until_still:
                         return
-                    self.phase = self.status.phase = phase
+                self.phase = self.status.phase = phase
             if limit is not None and self._k - k0 > limit:
                 self._event("warning", "no operator answer after the run: disarming")
                 return
