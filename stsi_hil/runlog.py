@@ -24,6 +24,13 @@ calls per flush, not the bytes, bounds how far the file can lag. Files are pinne
 read them. A finished run sets ``complete = True``. Logs written before the spool channel
 got its name call it ``valve``; :func:`read_run` hands it out as ``spool``.
 
+A failed write (a full disk: ENOSPC, a failing one: EIO) stops the writer at once: the
+HDF5 file is closed with its descriptor pointed at ``/dev/null``, so the library frees
+its state without writing again (a retried flush on a full disk is what crashed the
+process). What is on disk is what the last successful flush left — a SWMR-consistent file
+with ``complete = False``, like one cut short by SIGKILL; :attr:`RunLogWriter.failed`
+holds the error and the engine trips the run (tapered) and reports it.
+
 Reading a run back: :func:`read_run` gives a :class:`RunRecord` — channels, attributes,
 events, and what every reader of a run needs: :meth:`RunRecord.running` (the cycles the
 program ran in), :meth:`RunRecord.running_part` (those cycles about where the program
@@ -35,7 +42,10 @@ and :attr:`RunRecord.final_state`.
 from __future__ import annotations
 
 import collections
+import contextlib
+import errno
 import json
+import os
 import threading
 import time
 import warnings
@@ -93,6 +103,16 @@ class RunLogError(StsiError, OSError):
 EVENT_BYTES = 1024
 
 
+def _reason(err: BaseException) -> str:
+    """A write error in one line: the OS's words when it has them (HDF5 wraps them)."""
+    text = " ".join(str(err).split())
+    for code in (errno.ENOSPC, errno.EIO, errno.EFBIG, errno.EDQUOT):
+        name = os.strerror(code)
+        if getattr(err, "errno", None) == code or f"errno = {code}," in text:
+            return f"{name} (errno {code})"
+    return text or type(err).__name__
+
+
 def _event_row(event: dict) -> bytes:
     """One event as a valid JSON row of at most :data:`EVENT_BYTES` (a long message is
     shortened)."""
@@ -140,7 +160,12 @@ class RunLogWriter:
         self.path = Path(path)
         if self.path.exists():
             raise RunLogError(f"{self.path}: run log exists already; not overwriting it")
-        self.path.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as err:
+            raise RunLogError(
+                f"{self.path}: cannot make its folder {self.path.parent}: {err.strerror or err}"
+            ) from None
         self.channels = tuple(channels)
         # deque: append (loop thread) and popleft (writer) are atomic, no row can fall
         # between a swap and an append
@@ -151,10 +176,27 @@ class RunLogWriter:
         self._error: BaseException | None = None
         self._closed = False
         self.flush_interval = float(flush_interval)
+        self._abandoned = False
         try:
             self._file = h5py.File(self.path, "w-", libver=("v110", "v110"))
         except OSError as err:
-            raise RunLogError(f"{self.path}: cannot create run log: {err}") from err
+            if not isinstance(err, FileExistsError):  # a full disk: no 0-byte file stays
+                with contextlib.suppress(OSError):
+                    self.path.unlink()
+            raise RunLogError(f"{self.path}: cannot create run log: {_reason(err)}") from None
+        try:
+            self._create(attrs, chunk)
+        except Exception as err:
+            # a full disk fails here, at the first flush: nothing half-written stays behind
+            self._abandon()
+            with contextlib.suppress(OSError):
+                self.path.unlink()
+            self._closed = True
+            raise RunLogError(f"{self.path}: cannot create run log: {_reason(err)}") from None
+        self._thread = threading.Thread(target=self._run, name="runlog-writer", daemon=True)
+        self._thread.start()
+
+    def _create(self, attrs: dict | None, chunk: int) -> None:
         for k, v in (attrs or {}).items():
             self._file.attrs[k] = json.dumps(v) if isinstance(v, (dict, list, tuple)) else v
         self._file.attrs["complete"] = False
@@ -178,8 +220,6 @@ class RunLogWriter:
         self._ds.attrs["units"] = json.dumps([UNITS.get(c, "") for c in self.channels])
         self._file.swmr_mode = True
         self._n = 0
-        self._thread = threading.Thread(target=self._run, name="runlog-writer", daemon=True)
-        self._thread.start()
 
     # -- loop-thread side: cheap
     def append(self, row: tuple) -> None:
@@ -200,8 +240,9 @@ class RunLogWriter:
             self._events.append(dict(event, time=float(event["time"])))
 
     def on_finish(self, final_state: str) -> None:
-        """The run ended: flush, mark it complete with ``final_state``, close."""
-        self.close(final_state=final_state)
+        """The run ended: flush, mark it complete with ``final_state``, close; a failed
+        write stays in :attr:`failure` (never raised into the engine's disarm)."""
+        self.finish(final_state=final_state)
 
     @property
     def events(self) -> list[dict]:
@@ -237,11 +278,35 @@ class RunLogWriter:
             self._drain()
         except BaseException as err:  # reported by close(); never kills the loop thread
             self._error = err
+            self._abandon()
+
+    def _abandon(self) -> None:
+        """Close the HDF5 file without writing to the disk again: its descriptor is
+        pointed at ``/dev/null`` first, so the library's last flushes go nowhere and it
+        frees its state (retrying them on a full disk crashed the process)."""
+        if self._abandoned:
+            return
+        self._abandoned = True
+        with contextlib.suppress(Exception):
+            fd = self._file.id.get_vfd_handle()
+            if isinstance(fd, int) and fd >= 0:
+                null = os.open(os.devnull, os.O_RDWR)
+                try:
+                    os.dup2(null, fd)
+                finally:
+                    os.close(null)
+        with contextlib.suppress(Exception):
+            self._file.close()
 
     @property
     def failed(self) -> BaseException | None:
         """The writer thread's error, if writing has failed (the loop checks it)."""
         return self._error
+
+    @property
+    def failure(self) -> str | None:
+        """Why writing failed, in one line (None while it has not)."""
+        return None if self._error is None else _reason(self._error)
 
     @property
     def samples(self) -> int:
@@ -256,18 +321,27 @@ class RunLogWriter:
         self._stop.set()
         self._thread.join()
         try:
-            self._file.close()
             if self._error is None:
+                self._file.close()
                 # attributes cannot be written in SWMR mode: reopen to mark completion
                 with h5py.File(self.path, "r+", libver=("v110", "v110")) as fh:
                     fh.attrs["complete"] = True
                     if final_state is not None:
                         fh.attrs["final_state"] = final_state
-        finally:
-            if self._error is not None:
-                raise RunLogError(
-                    f"{self.path}: writing the run log failed: {self._error}"
-                ) from self._error
+        except Exception as err:  # the last flush or the marking failed: same as mid-run
+            self._error = err
+            self._abandon()
+        if self._error is not None:
+            raise RunLogError(f"{self.path}: writing the run log failed: {self.failure}")
+
+    def finish(self, *, final_state: str | None = None) -> str | None:
+        """:meth:`close`, but a failed write is returned (one line), not raised: the run
+        engine reports it in the run's summary."""
+        try:
+            self.close(final_state=final_state)
+        except RunLogError:
+            return self.failure
+        return None
 
     def __enter__(self) -> RunLogWriter:
         return self
@@ -475,6 +549,11 @@ def read_run(path: str | Path) -> RunRecord:
             raise InputDataError(f"{path}: not a run log: no /cycles/data with channel names")
         names = json.loads(g["data"].attrs["channels"])
         data = np.asarray(g["data"][()])
+        if not fh.attrs.get("complete", False) and data.ndim == 2 and len(data) > 1:
+            # a write cut short (SIGKILL, a full disk) can leave the extent ahead of the
+            # rows: trailing all-zero rows were never written (a cycle's time is > 0)
+            written = np.flatnonzero(np.any(data != 0.0, axis=1))
+            data = data[: max(1, int(written[-1]) + 1 if written.size else 1)]
         ch = {_RENAMED.get(k, k): data[:, j] for j, k in enumerate(names)}
         missing = [c for c in ("time", "reference", "table_displacement") if c not in ch]
         if missing:

@@ -5,6 +5,7 @@ bad input refused before anything moves, and the one RunRecord every reader uses
 The figures are computed here from the run logs with numpy, not with the engine's code."""
 
 import math
+import time
 
 import numpy as np
 import pytest
@@ -560,3 +561,48 @@ def test_no_motion_unless_armed_and_abort_before_arming(tmp_path):
         assert dev.heartbeat.state.name == "ESTOP"
     assert res.state == "ESTOPPED" and len(read_run(tmp_path / "run.h5")) == 0
     assert math.isfinite(res.stop["window_s"])
+
+
+# ------------------------------------------------------------------ a device that holds commands
+class Stall(Listener):
+    """Stalls the loop thread once, ``seconds`` long, after ``after`` s of running."""
+
+    def __init__(self, after: float, seconds: float):
+        self.after, self.seconds, self.t0, self.done = after, seconds, None, False
+
+    def on_cycle(self, row):
+        if row[7] == State.RUNNING and self.t0 is None:
+            self.t0 = row[0]
+        if not self.done and self.t0 is not None and row[0] - self.t0 >= self.after:
+            self.done = True
+            time.sleep(self.seconds)
+
+
+def test_a_device_that_holds_our_commands_trips_the_run(tmp_path):
+    # a real-time device with a 1 s watchdog keeps ticking on its own clock and holds its
+    # previous command whenever ours misses its tick (issue 14: 1,255 commands held and the
+    # controller never noticed). The loop also stalls for 0.4 s after 1 s of the program,
+    # so the device goes without our commands whatever the machine's timing. The device's
+    # own counters are the referee for what happened on its side.
+    tp = _profile(tmp_path, _sine(duration_s=6.0))
+    p = load_system("nbut", "nbut-sdof")
+    url = "sim:nbut?specimen=nbut-sdof&clock=realtime&watchdog=1000"
+    with open_device(url) as dev:
+        c = Controller(dev, p, tp, run_path=tmp_path / "run.h5", realtime=True)
+        c.extra_listeners.append(Stall(1.0, 0.4))
+        res = c.run()
+        ds = dev.simulator.stats
+        # ticks the device held its previous command: ours missed it, or the device's own
+        # tick came late (a loaded machine) and took none
+        held = ds.commands_missed + ds.overruns
+        device_faults = [f.code for f in dev.faults if f.source == "device"]
+    assert held >= 100  # the device went without our commands for 0.1 s or more
+    assert res.state == "TRIPPED", (res.state, res.trips)
+    assert res.trips[0].startswith("commands_not_taken at t = ")
+    assert "not taking our commands" in res.trips[0]
+    assert "valve was commanded closed" in res.trips[0]
+    assert "WATCHDOG" not in device_faults  # the run tripped before the device's watchdog
+    rec = read_run(tmp_path / "run.h5")
+    trip = [e for e in rec.events if e["kind"] == "trip"]
+    assert trip and trip[0]["check"] == "commands_not_taken"
+    assert trip[0]["tier"] == "CLOSE_VALVE"

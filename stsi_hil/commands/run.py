@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+import os
 import sys
 from pathlib import Path
 
@@ -15,6 +17,12 @@ from stsi_hil.runlog import default_run_path, read_run
 from stsi_hil.safety import Limits
 from stsi_hil.signals import parse_quantity
 from stsi_hil.testprofile import load_test_profile
+
+#: exit status when the run log could not be written (0 complete, 1 stopped early, 2 bad
+#: input): the run was tripped and the JSON summary went to stderr
+EXIT_LOG_FAILED = 3
+#: free bytes a run log needs to start (its header and first chunks)
+MIN_FREE_BYTES = 256 * 1024
 
 
 def register(sub) -> None:
@@ -69,6 +77,7 @@ def cmd_run(args) -> int:
     out = args.out or default_run_path("runs", tp.name)
     if out.exists():
         raise ProfileError(f"--out {out}: file exists; not overwriting a run log")
+    _check_out_folder(out, explicit=args.out is not None)
     interactive = not args.no_console and sys.stdin.isatty() and sys.stdout.isatty()
     if not interactive and not args.yes:
         raise ProfileError(
@@ -108,6 +117,16 @@ def cmd_run(args) -> int:
         else:
             with abort_on_signals(c):
                 summary = c.run().as_dict()
+    if summary.get("log_error"):
+        # the run log is short of the run: the summary must survive somewhere else
+        print(json.dumps(summary, indent=1, default=str), file=sys.stderr)
+        print(
+            f"{summary['state']}: the run log {summary['run_file']} could not be written "
+            f"({summary['log_error']}); it keeps the first {summary['samples']} cycles and "
+            "complete = False. The run was stopped; this summary is the rest of its record.",
+            file=sys.stderr,
+        )
+        return EXIT_LOG_FAILED
     if args.json:
         print_json(summary)
     else:
@@ -120,6 +139,30 @@ def cmd_run(args) -> int:
             f"({_running(rec)} running){where}; trips: {trips}"
         )
     return 0 if summary["state"] == "COMPLETE" else 1
+
+
+def _check_out_folder(out: Path, *, explicit: bool) -> None:
+    """Refuse, before the device is opened, a run log that cannot be created: a folder
+    that is missing (``--out``) or not a folder, or a disk without room for a start."""
+    folder = out.parent
+    where = f"--out {out}" if explicit else f"run log {out}"
+    if folder.exists() and not folder.is_dir():
+        raise ProfileError(f"{where}: {folder} is not a folder")
+    if not folder.exists():
+        if explicit:
+            raise ProfileError(f"{where}: the folder {folder} does not exist; create it first")
+        ancestor = next((a for a in folder.parents if a.exists()), Path("."))
+        if not ancestor.is_dir():
+            raise ProfileError(f"{where}: {ancestor} is not a folder")
+        folder = ancestor
+    st = os.statvfs(folder)
+    free = st.f_bavail * st.f_frsize
+    if free < MIN_FREE_BYTES:
+        raise ProfileError(
+            f"{where}: {free / 1024:.0f} KiB free on the disk of {folder}; a run log needs "
+            f"at least {MIN_FREE_BYTES // 1024} KiB to start. Free disk space or choose "
+            "another --out"
+        )
 
 
 def _running(rec) -> str:

@@ -193,6 +193,9 @@ class RunResult:
     errors: list = field(default_factory=list)
     final_position_m: float | None = None
     stop: dict = field(default_factory=dict)
+    #: why the run log could not be written (None when it was): the file then holds the
+    #: ``samples`` cycles written before the failure, ``complete = False``
+    log_error: str | None = None
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -891,6 +894,7 @@ class RunEngine:
                 "trip_window_s": self.trip_window,
                 "level": self.status.level,
             },
+            log_error=log.failure,
         )
 
     def _phase_idle(self) -> None:
@@ -957,6 +961,8 @@ class RunEngine:
             self._cycle(self._gen)
             if self._requests:
                 self._requests_pending()
+            if (self._k & 0xFF) == 0 and self._log.failed is not None:
+                self._log_failed_holding(self._log.failure)
             gen = self._gen
             if isinstance(gen, Move) and gen.done:
                 self._end_move(phase)
@@ -1038,7 +1044,7 @@ class RunEngine:
             if self._requests:
                 self._requests_pending()
             if (self._k & 0xFF) == 0 and log.failed is not None and not prog.stopping:
-                self._log_failed(log.failed)
+                self._log_failed(log.failure)
             if prog.stopping:
                 if prog.stopped:
                     break
@@ -1063,6 +1069,16 @@ class RunEngine:
         self._event("trip", text, check="run_log")
         self.program.stop(self.stop_window)
         self.phase = self.status.phase = Phase.STOP
+
+    def _log_failed_holding(self, err) -> None:
+        """The run log failed while the table held (or moved) outside the program:
+        nothing may run unrecorded, so the device disarms where the table stands."""
+        t = self._k * self.T
+        text = messages.log_failed_message(err, t, None)
+        self._trips.append(Trip("run_log", t, 0.0, 0.0, detail=text))
+        self._set_state(State.TRIPPED)
+        self._event("trip", text, check="run_log")
+        raise _Leave
 
     def _phase_settle(self) -> None:
         """Hold until the table is at rest (or the settle timeout)."""

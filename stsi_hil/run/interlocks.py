@@ -46,6 +46,7 @@ __all__ = [
     "InterlockBank",
     "default_checks",
     "BRAKE_ACCELERATION",
+    "COMMANDS_NOT_TAKEN_S",
 ]
 
 #: m/s² the stroke check assumes the table can brake with when no acceleration limit is
@@ -149,6 +150,10 @@ class Check:
         return self.shown(self.bound)
 
 
+#: s a device may hold its previous command (ours not taken) before the run trips
+COMMANDS_NOT_TAKEN_S = 0.1
+
+
 def default_checks(limits, *, period: float) -> list[Check]:
     """The interlocks of a run: the table's and test's limits (finite ones only: a limit
     that is not declared has no check) and the loop's own conditions.
@@ -217,9 +222,19 @@ def default_checks(limits, *, period: float) -> list[Check]:
             1.0,
             "commands held by the device",
         ),
+        # a device that has held its previous command for a tenth of a second is not
+        # taking ours: the loop is open, a taper would not reach the valve
+        Check(
+            "commands_not_taken",
+            "commands_held",
+            max(10.0, math.ceil(COMMANDS_NOT_TAKEN_S / period)) - 0.5,
+            Tier.CLOSE_VALVE,
+            "cycles",
+            1.0,
+            "commands held by the device in a row",
+        ),
         Check("supply_low", "supply_low", 0.5, Tier.INDICATE, "", 1.0, "supply pressure low"),
     ]
-    del period  # the bounds are in SI already; kept in the signature for cycle-based checks
     return out
 
 

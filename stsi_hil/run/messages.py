@@ -136,6 +136,16 @@ def trip_message(
             f" ({detail})" if detail else ""
         )
         todo = "Check that transducer and its cabling before re-arming."
+    elif name == "commands_not_taken":
+        what = (
+            f"the device held its previous command for {int(round(value))} cycles in a row: "
+            "it is not taking our commands (they come late, are lost, or another controller "
+            "holds it)"
+        )
+        todo = (
+            "Check the loop's timing (--realtime, --rt-priority), the bus load and that no "
+            "other controller talks to the device, then re-arm."
+        )
     elif name == "link":
         what = "the bus link failed" + (f" ({detail})" if detail else "")
         todo = "Check the cable and the bus termination, then reset the device and re-arm."
@@ -209,10 +219,13 @@ def estop_message(reason: str, t: float, x: float | None, *, confirmed: bool) ->
     )
 
 
-def log_failed_message(err, t: float, window: float) -> str:
-    """The run log cannot be written: nothing may run unrecorded."""
+def log_failed_message(reason: str, t: float, window: float | None) -> str:
+    """The run log cannot be written (``reason``: why, one line): nothing may run
+    unrecorded (``window`` None: the table was holding, not running a program)."""
+    did = HELD_STILL if window is None else TAPER_DONE.format(window=window)
     return (
-        f"run_log at t = {t:.3f} s: the run log cannot be written ({err}). "
-        + TAPER_DONE.format(window=window)
-        + " Free disk space or choose another --out, then run again."
+        f"run_log at t = {t:.3f} s: the run log cannot be written ({reason}); "
+        "it keeps the cycles written before. "
+        + did
+        + " Free disk space (or check the disk) or choose another --out, then run again."
     )
