@@ -606,3 +606,25 @@ def test_a_device_that_holds_our_commands_trips_the_run(tmp_path):
     trip = [e for e in rec.events if e["kind"] == "trip"]
     assert trip and trip[0]["check"] == "commands_not_taken"
     assert trip[0]["tier"] == "CLOSE_VALVE"
+
+
+def test_a_stall_of_the_loop_counts_as_held_commands_and_no_false_speed():
+    # the loop stalled 0.4 s and the next feedback is 400 device cycles on: the device held
+    # its command through all of them (no command of ours existed), and the table moved
+    # 4 mm in 0.4 s — 10 mm/s, not the 4 m/s a one-period difference would claim (a false
+    # stroke trip with a braking distance of metres, seen in a stalled real-time run)
+    from stsi_hil.run.interlocks import InterlockBank, Tier, default_checks
+
+    p = load_system("nbut", "nbut-sdof")
+    limits = Limits.for_table(p)
+    bank = InterlockBank(default_checks(limits, period=1e-3), 1e-3, brake_acceleration=10.0)
+    for _ in range(10):
+        bank.measure(0.0, 0.0, 0.0, False, True)
+        assert bank.evaluate() == -1
+    bank.measure(0.004, 0.004, 0.0, False, True, True, False, None, 399)
+    hit = bank.evaluate()
+    assert hit >= 0
+    c = bank.checks[hit]
+    assert c.name == "commands_not_taken" and c.tier == Tier.CLOSE_VALVE
+    assert bank.signal("velocity") == pytest.approx(0.004 / 0.4)
+    assert bank.signal("stroke") < 0.005  # 4 mm plus 5 µm of braking distance

@@ -416,6 +416,8 @@ class RunEngine:
         self._start_req = threading.Event()
         self._abort_reason: str | None = None
         self._estop: tuple[str, bool] | None = None
+        self._estop_sent = False
+        self._skipped = 0  # device cycles the last receive skipped (a stall)
         self._state = State.DISARMED
         self._state_f = float(State.DISARMED)
         self._k = 0
@@ -466,6 +468,7 @@ class RunEngine:
         """Emergency stop: the device is e-stopped at once from this thread (no taper); the
         loop then closes the valve and ends the run."""
         confirmed = False
+        self._estop_sent = True  # before the device hears it: its ESTOP is then no trip
         with contextlib.suppress(DriverError):
             confirmed = bool(self.dev.estop())
         self._estop = (reason, confirmed)
@@ -601,7 +604,17 @@ class RunEngine:
         a = fb.table_acceleration
         u = self.pid.update(r, x, gen.rd, gen.rdd)
         bank = self._bank
-        bank.measure(r, x, a, fb.saturated, fb.state == _ARMED, fb.command_held, fb.supply_low)
+        bank.measure(
+            r,
+            x,
+            a,
+            fb.saturated,
+            fb.state == _ARMED,
+            fb.command_held,
+            fb.supply_low,
+            None,
+            self._skipped,
+        )
         hit = bank.evaluate()
         if hit >= 0:
             u = self._on_trip(hit, u)
@@ -641,13 +654,17 @@ class RunEngine:
             fb = self.dev.recv_feedback(last.cycle + 1, timeout=self._fb_timeout)
         except DriverTimeoutError:
             self._bank.missing += 1  # the feedback_timeout check trips on the n-th
+            self._skipped = 0
             return last
         except DriverFaultError:
+            self._skipped = 0
             return last  # the link check sees the latched fault next cycle
         if not self.dev.lockstep:
             self.timing.add("response", time.monotonic() - fb.received)
-        if fb.cycle > last.cycle + 1:
-            self.status.overruns += fb.cycle - last.cycle - 1
+        skipped = fb.cycle - last.cycle - 1
+        if skipped > 0:
+            self.status.overruns += skipped
+        self._skipped = max(skipped, 0)
         self._last = fb
         self._bank.missing = 0
         return fb
@@ -659,6 +676,13 @@ class RunEngine:
         c = bank.checks[i]
         if i in self._tripped and c.tier < Tier.CLOSE_VALVE:
             return u
+        if c.signal == "device_not_armed" and self._estop_sent:
+            # the device left ARMED on our own e-stop before its request reached the loop:
+            # the e-stop, not a trip (the requesting thread queues it within moments)
+            t_end = time.monotonic() + 1.0
+            while not self._requests and time.monotonic() < t_end:
+                time.sleep(1e-3)
+            self._requests_pending()  # records the e-stop and leaves
         self._tripped.add(i)
         value = bank.signal(c.signal)
         t = self._k * self.T

@@ -338,11 +338,13 @@ class InterlockBank:
         held: bool = False,
         supply_low: bool = False,
         v: float | None = None,
+        skipped: int = 0,
     ) -> None:
-        """Fill :attr:`value` from one cycle's reference and feedback."""
+        """Fill :attr:`value` from one cycle's reference and feedback (``skipped``: device
+        cycles since the previous feedback that the loop never saw — a stall)."""
         s = self.value
         if v is None:
-            v = (x - self._x_prev) * self._fs if self._primed else 0.0
+            v = (x - self._x_prev) * self._fs / (1 + skipped) if self._primed else 0.0
         self._x_prev = x
         self._primed = True
         s[0] = (abs(x) + v * v * self._inv_2a) if x * v > 0.0 else abs(x)
@@ -353,7 +355,8 @@ class InterlockBank:
         s[4] = self._sat * self._T
         s[5] = self.missing
         s[6] = 0.0 if armed else 1.0
-        self._held = self._held + 1 if held else 0
+        # cycles the loop skipped had no command of ours: the device held through them
+        self._held = self._held + 1 + skipped if held else 0
         s[13] = self._held
         s[14] = 1.0 if supply_low else 0.0
         st = self._stats
