@@ -117,6 +117,10 @@ def cmd_run(args) -> int:
         else:
             with abort_on_signals(c):
                 summary = c.run().as_dict()
+    if c.arm_refused is not None:
+        # another controller owns the device: nothing ran; one line, no empty run log
+        out.unlink(missing_ok=True)
+        raise c.arm_refused
     if summary.get("log_error"):
         # the run log is short of the run: the summary must survive somewhere else
         print(json.dumps(summary, indent=1, default=str), file=sys.stderr)

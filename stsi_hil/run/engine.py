@@ -69,7 +69,7 @@ from pathlib import Path
 import numpy as np
 
 from drivers.device import Device, Feedback
-from drivers.errors import DriverError, DriverFaultError, DriverTimeoutError
+from drivers.errors import DriverError, DriverFaultError, DriverOwnedError, DriverTimeoutError
 from drivers.protocol import DeviceState
 from stsi_hil import __version__
 from stsi_hil.errors import ProfileError, StsiError
@@ -417,6 +417,8 @@ class RunEngine:
         self._abort_reason: str | None = None
         self._estop: tuple[str, bool] | None = None
         self._estop_sent = False
+        #: the refusal, when the device was armed by another controller (nothing ran)
+        self.arm_refused: DriverOwnedError | None = None
         self._skipped = 0  # device cycles the last receive skipped (a stall)
         self._state = State.DISARMED
         self._state_f = float(State.DISARMED)
@@ -936,7 +938,11 @@ class RunEngine:
 
     def _phase_arming(self) -> None:
         self.phase = self.status.phase = Phase.ARMING
-        self.dev.arm()
+        try:
+            self.dev.arm()
+        except DriverOwnedError as err:
+            self.arm_refused = err  # another controller owns the device: never touch it
+            raise
         self._set_state(State.ARMED)
         self._event("state", "ARMED")
         fb = self.dev.recv_feedback()
@@ -1135,7 +1141,8 @@ class RunEngine:
                 self.dev.send_command(self._last.cycle, 0.0)
         # a device in FAULT or ESTOP has closed its valve itself: nothing to disarm
         latched = self.dev.state in (DeviceState.FAULT, DeviceState.ESTOP)
-        if self._state != State.ESTOPPED and self._arm_req.is_set() and not latched:
+        ours = self.arm_refused is None  # a device another controller armed is not disarmed
+        if self._state != State.ESTOPPED and self._arm_req.is_set() and not latched and ours:
             try:
                 self.dev.disarm()
             except DriverError as err:
