@@ -77,13 +77,15 @@ def _replay(pid: PID, rows: dict, j: int, profile: tuple) -> tuple[int, bool]:
             u = update(x0 + ref[i], x[k], rd[i], rdd[i])
         else:
             u = update(x0 + last, x[k], 0.0, 0.0)
+        if not armed[k]:
+            # the device left ARMED: the run engine closes the valve (u = 0) on this row,
+            # its reference is still the profile's
+            return k - j + 1, True
         # the driver saturates u to ±1, the wire to its range
         want = round((1.0 if u > 1.0 else -1.0 if u < -1.0 else u) / step)
         want = lo if want < lo else hi if want > hi else want
         if abs(want - raw[k]) > 1:
             return k - j, False
-        if not armed[k]:
-            return k - j + 1, True
     return len(x) - j, False
 
 
@@ -180,6 +182,9 @@ def rebuild(
     elif off < n:
         state[off:] = float(State.ABORTING)
         end = State.ABORTING
+    if end == State.COMPLETE and profile is not None:
+        # the run engine logs the cycles after the program's last sample (settling) COMPLETE
+        state[min(start + r.size, n) :] = float(State.COMPLETE)
     channels = {
         "time": np.arange(n) * T,
         "reference": reference,

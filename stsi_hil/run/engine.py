@@ -420,6 +420,7 @@ class RunEngine:
         #: the refusal, when the device was armed by another controller (nothing ran)
         self.arm_refused: DriverOwnedError | None = None
         self._skipped = 0  # device cycles the last receive skipped (a stall)
+        self._sent_cycle: int | None = None  # the cycle of the last command sent
         self._state = State.DISARMED
         self._state_f = float(State.DISARMED)
         self._k = 0
@@ -625,6 +626,7 @@ class RunEngine:
         except DriverFaultError:
             if not self._close_valve:  # the link check closes the valve this very cycle
                 raise
+        self._sent_cycle = fb.cycle
         row = (self._k * self.T, r, u, x, a, fb.load_pressure, fb.spool, self._state_f)
         for f in self._cycle_fns:
             f(row)
@@ -1137,7 +1139,11 @@ class RunEngine:
     def _phase_disarm(self) -> None:
         self.phase = self.status.phase = Phase.DISARM
         with contextlib.suppress(DriverError):
-            if self._last is not None:
+            # the last commanded cycle again, valve closed (then the disarm closes it): a
+            # command for a cycle the loop did not run would be a row the log lacks
+            if self._sent_cycle is not None:
+                self.dev.send_command(self._sent_cycle, 0.0)
+            elif self._last is not None:
                 self.dev.send_command(self._last.cycle, 0.0)
         # a device in FAULT or ESTOP has closed its valve itself: nothing to disarm
         latched = self.dev.state in (DeviceState.FAULT, DeviceState.ESTOP)
