@@ -665,8 +665,10 @@ class StsiDevice(Device):
             cycle=self._ref_cycle,
             detail=st.bad_run,
             message=(
-                f"link fault: {st.bad_run} bad frames in a row (lost {st.lost}, "
-                f"repeated {st.repeated}, late {st.late}, corrupted {st.corrupted} in total)"
+                f"link fault: {max(st.bad_run, st.longest_bad_run)} bad frames in a row (lost "
+                f"{st.lost}, repeated {st.repeated}, late {st.late}, corrupted {st.corrupted} "
+                "since the device was opened); the driver disarmed the device. Check the cable "
+                "and the bus termination, then reset the device"
             ),
             received=time.monotonic(),
         )
