@@ -784,7 +784,8 @@ class CanopenDevice(Device):
                 st.bad_run,
                 (
                     f"link fault: {st.bad_run} bad PDOs in a row (lost {st.lost}, late {st.late}, "
-                    f"stale {st.stale} in total)"
+                    f"stale {st.stale} since the device was opened); the valves were set to "
+                    "zero. Check the cable and the bus termination, then reset the device"
                 ),
                 time.monotonic(),
             )

@@ -10,9 +10,12 @@ Layout (one file per run)::
                          full opening), table_displacement (m), table_acceleration (m/s²),
                          load_pressure (Pa), spool (measured spool position, fraction),
                          state (enum code)
-    /events              fixed-length JSON rows {time, kind, message}
+    /events              fixed-length JSON rows {time, kind, message, …} (1024 bytes)
 
-The loop thread only appends a tuple to a list (≈ 0.3 µs); a writer thread swaps the list
+The writer is one of the run engine's listeners (:mod:`stsi_hil.run.listeners`): the
+engine hands it each cycle (:meth:`RunLogWriter.on_cycle`) and each event
+(:meth:`RunLogWriter.on_event`) and closes it when the run ends. The loop thread only
+appends a tuple to a list (≈ 0.3 µs); a writer thread swaps the list
 out every ``flush_interval`` (default 25 ms) and appends it in SWMR mode, flushing each
 time, so a run killed with SIGKILL leaves a readable file that lacks at most the last
 interval or so. One 2-D dataset (not one per channel) keeps each flush to three HDF5 calls:
@@ -20,12 +23,29 @@ a busy loop thread hands the writer the GIL only every few milliseconds, so the 
 calls per flush, not the bytes, bounds how far the file can lag. Files are pinned to the HDF5 1.10 format so MATLAB and older h5py
 read them. A finished run sets ``complete = True``. Logs written before the spool channel
 got its name call it ``valve``; :func:`read_run` hands it out as ``spool``.
+
+A failed write (a full disk: ENOSPC, a failing one: EIO) stops the writer at once: the
+HDF5 file is closed with its descriptor pointed at ``/dev/null``, so the library frees
+its state without writing again (a retried flush on a full disk is what crashed the
+process). What is on disk is what the last successful flush left — a SWMR-consistent file
+with ``complete = False``, like one cut short by SIGKILL; :attr:`RunLogWriter.failed`
+holds the error and the engine trips the run (tapered) and reports it.
+
+Reading a run back: :func:`read_run` gives a :class:`RunRecord` — channels, attributes,
+events, and what every reader of a run needs: :meth:`RunRecord.running` (the cycles the
+program ran in), :meth:`RunRecord.running_part` (those cycles about where the program
+started, as a compensation or certification step compares them with its drive),
+:attr:`RunRecord.gains`, :attr:`RunRecord.frf_settings`, :attr:`RunRecord.reference_meta`
+and :attr:`RunRecord.final_state`.
 """
 
 from __future__ import annotations
 
 import collections
+import contextlib
+import errno
 import json
+import os
 import threading
 import time
 import warnings
@@ -36,8 +56,17 @@ import h5py
 import numpy as np
 
 from stsi_hil.errors import InputDataError, StsiError
+from stsi_hil.safety import State
 
-__all__ = ["CHANNELS", "RunLogWriter", "RunRecord", "read_run", "free_run_path", "default_run_path"]
+__all__ = [
+    "CHANNELS",
+    "RunLogWriter",
+    "RunRecord",
+    "RunningPart",
+    "read_run",
+    "free_run_path",
+    "default_run_path",
+]
 
 CHANNELS = (
     "time",
@@ -69,17 +98,31 @@ class RunLogError(StsiError, OSError):
     """A run log cannot be created or written."""
 
 
+#: bytes of one event row: an operator message (what happened, what the table did, what to
+#: do) is a few hundred characters
+EVENT_BYTES = 1024
+
+
+def _reason(err: BaseException) -> str:
+    """A write error in one line: the OS's words when it has them (HDF5 wraps them)."""
+    text = " ".join(str(err).split())
+    for code in (errno.ENOSPC, errno.EIO, errno.EFBIG, errno.EDQUOT):
+        name = os.strerror(code)
+        if getattr(err, "errno", None) == code or f"errno = {code}," in text:
+            return f"{name} (errno {code})"
+    return text or type(err).__name__
+
+
 def _event_row(event: dict) -> bytes:
-    """One event as a valid JSON row of at most 256 bytes (a long message is shortened)."""
+    """One event as a valid JSON row of at most :data:`EVENT_BYTES` (a long message is
+    shortened)."""
     row = json.dumps(event).encode()
-    if len(row) <= 256:
+    if len(row) <= EVENT_BYTES:
         return row
-    short = dict(
-        event,
-        message=event["message"][: max(0, len(event["message"]) - (len(row) - 256) - 3)] + "...",
-    )
+    cut = len(event["message"]) - (len(row) - EVENT_BYTES) - 3
+    short = dict(event, message=event["message"][: max(0, cut)] + "...")
     row = json.dumps(short).encode()
-    while len(row) > 256:  # multi-byte characters: trim until it fits
+    while len(row) > EVENT_BYTES:  # multi-byte characters: trim until it fits
         short["message"] = short["message"][:-4] + "..."
         row = json.dumps(short).encode()
     return row
@@ -117,7 +160,12 @@ class RunLogWriter:
         self.path = Path(path)
         if self.path.exists():
             raise RunLogError(f"{self.path}: run log exists already; not overwriting it")
-        self.path.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as err:
+            raise RunLogError(
+                f"{self.path}: cannot make its folder {self.path.parent}: {err.strerror or err}"
+            ) from None
         self.channels = tuple(channels)
         # deque: append (loop thread) and popleft (writer) are atomic, no row can fall
         # between a swap and an append
@@ -128,16 +176,33 @@ class RunLogWriter:
         self._error: BaseException | None = None
         self._closed = False
         self.flush_interval = float(flush_interval)
+        self._abandoned = False
         try:
             self._file = h5py.File(self.path, "w-", libver=("v110", "v110"))
         except OSError as err:
-            raise RunLogError(f"{self.path}: cannot create run log: {err}") from err
+            if not isinstance(err, FileExistsError):  # a full disk: no 0-byte file stays
+                with contextlib.suppress(OSError):
+                    self.path.unlink()
+            raise RunLogError(f"{self.path}: cannot create run log: {_reason(err)}") from None
+        try:
+            self._create(attrs, chunk)
+        except Exception as err:
+            # a full disk fails here, at the first flush: nothing half-written stays behind
+            self._abandon()
+            with contextlib.suppress(OSError):
+                self.path.unlink()
+            self._closed = True
+            raise RunLogError(f"{self.path}: cannot create run log: {_reason(err)}") from None
+        self._thread = threading.Thread(target=self._run, name="runlog-writer", daemon=True)
+        self._thread.start()
+
+    def _create(self, attrs: dict | None, chunk: int) -> None:
         for k, v in (attrs or {}).items():
             self._file.attrs[k] = json.dumps(v) if isinstance(v, (dict, list, tuple)) else v
         self._file.attrs["complete"] = False
         # fixed-length rows: SWMR can append to a dataset but not grow variable-length data
         self._ev_ds = self._file.create_dataset(
-            "events", shape=(0,), maxshape=(None,), dtype="S256", chunks=(64,)
+            "events", shape=(0,), maxshape=(None,), dtype=f"S{EVENT_BYTES}", chunks=(64,)
         )
         self._ev_written = 0
         g = self._file.create_group("cycles")
@@ -155,8 +220,6 @@ class RunLogWriter:
         self._ds.attrs["units"] = json.dumps([UNITS.get(c, "") for c in self.channels])
         self._file.swmr_mode = True
         self._n = 0
-        self._thread = threading.Thread(target=self._run, name="runlog-writer", daemon=True)
-        self._thread.start()
 
     # -- loop-thread side: cheap
     def append(self, row: tuple) -> None:
@@ -167,6 +230,19 @@ class RunLogWriter:
         """Record an event (state change, trip, overrun …)."""
         with self._lock:
             self._events.append({"time": float(t), "kind": kind, "message": message})
+
+    # -- as a run listener (stsi_hil.run.listeners.Listener)
+    on_cycle = append
+
+    def on_event(self, event: dict) -> None:
+        """Record an event dict ``{time, kind, message, …}`` (extra keys are kept)."""
+        with self._lock:
+            self._events.append(dict(event, time=float(event["time"])))
+
+    def on_finish(self, final_state: str) -> None:
+        """The run ended: flush, mark it complete with ``final_state``, close; a failed
+        write stays in :attr:`failure` (never raised into the engine's disarm)."""
+        self.finish(final_state=final_state)
 
     @property
     def events(self) -> list[dict]:
@@ -202,11 +278,35 @@ class RunLogWriter:
             self._drain()
         except BaseException as err:  # reported by close(); never kills the loop thread
             self._error = err
+            self._abandon()
+
+    def _abandon(self) -> None:
+        """Close the HDF5 file without writing to the disk again: its descriptor is
+        pointed at ``/dev/null`` first, so the library's last flushes go nowhere and it
+        frees its state (retrying them on a full disk crashed the process)."""
+        if self._abandoned:
+            return
+        self._abandoned = True
+        with contextlib.suppress(Exception):
+            fd = self._file.id.get_vfd_handle()
+            if isinstance(fd, int) and fd >= 0:
+                null = os.open(os.devnull, os.O_RDWR)
+                try:
+                    os.dup2(null, fd)
+                finally:
+                    os.close(null)
+        with contextlib.suppress(Exception):
+            self._file.close()
 
     @property
     def failed(self) -> BaseException | None:
         """The writer thread's error, if writing has failed (the loop checks it)."""
         return self._error
+
+    @property
+    def failure(self) -> str | None:
+        """Why writing failed, in one line (None while it has not)."""
+        return None if self._error is None else _reason(self._error)
 
     @property
     def samples(self) -> int:
@@ -221,18 +321,27 @@ class RunLogWriter:
         self._stop.set()
         self._thread.join()
         try:
-            self._file.close()
             if self._error is None:
+                self._file.close()
                 # attributes cannot be written in SWMR mode: reopen to mark completion
                 with h5py.File(self.path, "r+", libver=("v110", "v110")) as fh:
                     fh.attrs["complete"] = True
                     if final_state is not None:
                         fh.attrs["final_state"] = final_state
-        finally:
-            if self._error is not None:
-                raise RunLogError(
-                    f"{self.path}: writing the run log failed: {self._error}"
-                ) from self._error
+        except Exception as err:  # the last flush or the marking failed: same as mid-run
+            self._error = err
+            self._abandon()
+        if self._error is not None:
+            raise RunLogError(f"{self.path}: writing the run log failed: {self.failure}")
+
+    def finish(self, *, final_state: str | None = None) -> str | None:
+        """:meth:`close`, but a failed write is returned (one line), not raised: the run
+        engine reports it in the run's summary."""
+        try:
+            self.close(final_state=final_state)
+        except RunLogError:
+            return self.failure
+        return None
 
     def __enter__(self) -> RunLogWriter:
         return self
@@ -245,9 +354,66 @@ class RunLogWriter:
             warnings.warn(f"run log {self.path} was not closed", ResourceWarning, stacklevel=1)
 
 
+#: state code of the cycles in which the program ran
+_RUNNING = float(State.RUNNING)
+
+
+def _json_attr(attrs: dict, key: str) -> dict:
+    v = attrs.get(key)
+    if isinstance(v, str):
+        try:
+            v = json.loads(v)
+        except ValueError:
+            return {}
+    return dict(v) if isinstance(v, dict) else {}
+
+
+@dataclass
+class RunningPart:
+    """The cycles a program ran in, about where it started on the table.
+
+    Attributes
+    ----------
+    time : numpy.ndarray
+        s from the program's first cycle.
+    reference, table_displacement : numpy.ndarray
+        m, about :attr:`origin` (the program's own frame: its first sample is the drive's).
+    table_acceleration : numpy.ndarray
+        m/s².
+    command, spool : numpy.ndarray
+        Fractions of full opening.
+    load_pressure : numpy.ndarray
+        Pa.
+    origin : float
+        Where the table stood when the program started (m).
+    fs : float
+        Loop rate (Hz).
+    cycles : slice
+        The cycles of the run log.
+    """
+
+    time: np.ndarray
+    reference: np.ndarray
+    table_displacement: np.ndarray
+    table_acceleration: np.ndarray
+    command: np.ndarray
+    spool: np.ndarray
+    load_pressure: np.ndarray
+    origin: float
+    fs: float
+    cycles: slice
+
+    def __len__(self) -> int:
+        return int(self.time.size)
+
+
 @dataclass
 class RunRecord:
-    """A run log read back: channels in SI, root attributes, events."""
+    """A run log read back: channels in SI, root attributes, events, and the running part.
+
+    The one reader of a run for everything that uses one (``stsi run``'s summary, the FRF
+    measurement, compensation, certification, calibration).
+    """
 
     path: Path
     channels: dict[str, np.ndarray]
@@ -266,8 +432,96 @@ class RunRecord:
     def complete(self) -> bool:
         return bool(self.attrs.get("complete", False))
 
+    @property
+    def final_state(self) -> str | None:
+        """How the run ended (COMPLETE, ABORTED, TRIPPED, ESTOPPED), None if cut short."""
+        v = self.attrs.get("final_state")
+        return None if v is None else str(v)
+
+    @property
+    def gains(self) -> dict:
+        """The controller gains the run used (``Gp``, ``CF``, ``Ki`` …)."""
+        return _json_attr(self.attrs, "gains")
+
+    @property
+    def frf_settings(self) -> dict:
+        """The test profile's ``[frf]`` settings (SI)."""
+        return _json_attr(self.attrs, "frf")
+
+    @property
+    def reference_meta(self) -> dict:
+        """Facts about the reference (multisine ``period_samples``, ``lines`` …)."""
+        return _json_attr(self.attrs, "reference_meta")
+
     def __len__(self) -> int:
         return len(self.channels.get("time", ()))
+
+    def running(self, *, min_cycles: int = 1, purpose: str = "for this") -> slice:
+        """The cycles the program ran in (state RUNNING), first to last; the whole record
+        when it has no ``state`` channel.
+
+        Raises
+        ------
+        InputDataError
+            Fewer than ``min_cycles`` such cycles (``purpose`` says for what).
+        """
+        ch = self.channels
+        if "state" not in ch:
+            idx = np.arange(len(self))
+        else:
+            idx = np.flatnonzero(ch["state"] == _RUNNING)
+        if idx.size < min_cycles:
+            raise InputDataError(
+                f"{self.path}: the run holds {idx.size} running cycles; too few {purpose}"
+            )
+        return slice(int(idx[0]), int(idx[-1]) + 1)
+
+    @property
+    def origin(self) -> float:
+        """Where the table stood when the program started (m): recorded with the RUNNING
+        event, else the reference at the first running cycle (a program starts at rest)."""
+        for e in self.events:
+            if e.get("kind") == "state" and e.get("message") == "RUNNING" and "origin_m" in e:
+                return float(e["origin_m"])
+        sl = self.running()
+        return float(self.channels["reference"][sl.start])
+
+    def running_part(self, length: int | None = None, *, purpose: str = "for this") -> RunningPart:
+        """The running cycles about :attr:`origin`, the first ``length`` of them (the
+        drive's length) when given.
+
+        Raises
+        ------
+        InputDataError
+            No running cycle, or fewer than ``length``.
+        """
+        sl = self.running(purpose=purpose)
+        n = sl.stop - sl.start if length is None else int(length)
+        if sl.stop - sl.start < n:
+            raise InputDataError(
+                f"{self.path}: the run holds {sl.stop - sl.start} running cycles, not the "
+                f"{n} of its drive (stopped early?)"
+            )
+        sl = slice(sl.start, sl.start + n)
+        ch = self.channels
+        x0 = self.origin
+        zeros = np.zeros(n)
+
+        def get(name):
+            return np.asarray(ch[name][sl], dtype=float) if name in ch else zeros.copy()
+
+        return RunningPart(
+            time=np.arange(n) / self.fs,
+            reference=get("reference") - x0,
+            table_displacement=get("table_displacement") - x0,
+            table_acceleration=get("table_acceleration"),
+            command=get("command"),
+            spool=get("spool"),
+            load_pressure=get("load_pressure"),
+            origin=x0,
+            fs=self.fs,
+            cycles=sl,
+        )
 
 
 def read_run(path: str | Path) -> RunRecord:
@@ -295,6 +549,11 @@ def read_run(path: str | Path) -> RunRecord:
             raise InputDataError(f"{path}: not a run log: no /cycles/data with channel names")
         names = json.loads(g["data"].attrs["channels"])
         data = np.asarray(g["data"][()])
+        if not fh.attrs.get("complete", False) and data.ndim == 2 and len(data) > 1:
+            # a write cut short (SIGKILL, a full disk) can leave the extent ahead of the
+            # rows: trailing all-zero rows were never written (a cycle's time is > 0)
+            written = np.flatnonzero(np.any(data != 0.0, axis=1))
+            data = data[: max(1, int(written[-1]) + 1 if written.size else 1)]
         ch = {_RENAMED.get(k, k): data[:, j] for j, k in enumerate(names)}
         missing = [c for c in ("time", "reference", "table_displacement") if c not in ch]
         if missing:
