@@ -199,6 +199,7 @@ class StsiDevice(Device):
         self._partial: dict[int, list] = {}
         self._ready: list[Feedback] = []
         self._delivered = -(1 << 62)
+        self._last_delivered: Feedback | None = None
         self._last_command: tuple[int, float] | None = None
         self._command_time = 0.0
         self._seq = int.from_bytes(os.urandom(1), "little")
@@ -349,6 +350,12 @@ class StsiDevice(Device):
             # samples up to the arming tick still say DISARMED: the loop starts after them
             self._delivered = max(self._delivered, hb.cycle)
             self._ready = [fb for fb in self._ready if fb.cycle > hb.cycle]
+        elif self._last_delivered is not None and not self._ready:
+            # a lockstep device ticks only on a command: the feedback a previous run on
+            # this driver took last is where the next run starts (the device answers
+            # nothing new until it is commanded)
+            self._ready = [self._last_delivered]
+            self._delivered = self._last_delivered.cycle - 1
         if self.monitor is not None:
             self.monitor.reset()
 
@@ -596,11 +603,13 @@ class StsiDevice(Device):
                 self.stats.feedback_skipped += i
                 del ready[: i + 1]
                 self._delivered = fb.cycle
+                self._last_delivered = fb
                 return fb
         # real time: the newest one, so that a loop that fell behind catches up
         self.stats.feedback_skipped += len(ready) - 1
         ready.clear()
         self._delivered = newest.cycle
+        self._last_delivered = newest
         return newest
 
     def _drain(self) -> None:

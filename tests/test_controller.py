@@ -218,3 +218,20 @@ def test_trip_ramp_does_not_step_the_valve_command(tmp_path):
     du = np.abs(np.diff(u))
     # the switch to the ramp is no bigger a change than the run's own cycle-to-cycle steps
     assert du[k_trip - 1 : k_trip + 2].max() <= 1.5 * du[k_trip - 200 : k_trip - 1].max()
+
+
+def test_two_runs_in_a_row_on_one_lockstep_device(tmp_path):
+    """A lockstep device ticks only when commanded: a second run on the same open device
+    (as compensation does for every drive) starts from where the first left it and
+    completes, its table following the second sine."""
+    p = load_system("nbut", "nbut-sdof")
+    tp = _profile(tmp_path, _sine(2.0, 0.5, duration_s=1.5))
+    with open_device(URL) as dev:
+        results = []
+        for i in range(2):
+            c = Controller(dev, p, tp, run_path=tmp_path / f"run{i}.h5")
+            results.append(c.run())
+    assert [r.state for r in results] == ["COMPLETE", "COMPLETE"], [r.trips for r in results]
+    rec = read_run(tmp_path / "run1.h5")
+    x = rec.channels["table_displacement"]
+    assert np.ptp(x) > 0.5e-3, np.ptp(x)  # it moved (a 0.5 mm sine, peak to peak 1 mm)
