@@ -4,7 +4,7 @@ Layout (one file per run)::
 
     /                    attrs: table, specimen, device, profile (TOML text), software_version,
                                 loop_rate_hz, started_utc, complete (bool), final_state, gains…
-    /cycles/data         float64 (cycles × channels), chunked and gzip'd; attribute
+    /cycles/data         float64 (cycles × channels), chunked, uncompressed; attribute
                          ``channels`` (JSON list) names the columns, ``units`` their units:
                          time (s), reference (m), command (valve command u, fraction of
                          full opening), table_displacement (m), table_acceleration (m/s²),
@@ -147,9 +147,10 @@ class RunLogWriter:
             shape=(0, nc),
             maxshape=(None, nc),
             dtype="f8",
+            # uncompressed: a SWMR writer never reuses freed file space, so a compressed
+            # chunk rewritten at every flush leaves each old copy behind (12-20x the data,
+            # benchmarks/bench_runlog.py); an unfiltered chunk is rewritten in place
             chunks=(chunk, nc),
-            compression="gzip",
-            compression_opts=1,
         )
         self._ds.attrs["channels"] = json.dumps(list(self.channels))
         self._ds.attrs["units"] = json.dumps([UNITS.get(c, "") for c in self.channels])

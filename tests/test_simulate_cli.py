@@ -43,15 +43,19 @@ def test_sweep_to_hdf5_with_summary(tmp_path, capsys):
     )
     assert code == 0
     s = json.loads(stdout)
-    with h5py.File(out, "r") as f:
-        assert f["table_displacement"].attrs["unit"] == "m"
-        t = f["time"][:]
-        x = f["table_displacement"][:]
-        r = f["reference"][:]
-        rel = f["specimen_relative"][:]
-        ground = f["specimen_relative_fixed_base"][:]
-        sat = f["saturated"][:]
+    with h5py.File(out, "r") as f:  # the run-log layout of stsi run (stsi_hil.runlog)
+        ds = f["cycles/data"]
+        names = json.loads(ds.attrs["channels"])
+        col = {n: ds[:, j] for j, n in enumerate(names)}
+        assert dict(zip(names, json.loads(ds.attrs["units"])))["table_displacement"] == "m"
+        t = col["time"]
+        x = col["table_displacement"]
+        r = col["reference"]
+        rel = col["specimen_relative"]
+        ground = col["specimen_relative_fixed_base"]
+        sat = col["saturated"]
         assert json.loads(f.attrs["summary"])["peaks"] == s["peaks"]
+        assert f.attrs["complete"] and f.attrs["loop_rate_hz"] == 1000.0
     assert t.size == 20_000 and t[1] - t[0] == pytest.approx(1e-3)
     assert s["peaks"]["table_displacement_m"] == pytest.approx(np.max(np.abs(x)))
     assert s["peaks"]["reference_displacement_m"] == pytest.approx(2e-3, rel=1e-3)
@@ -81,10 +85,11 @@ def test_valve_saturation_time_is_reported(tmp_path, capsys):
     assert code == 0
     s = json.loads(stdout)
     lines = out.read_text().splitlines()
-    header = lines[0].split(",")
-    assert header[0] == "time (s)" and "saturated (1)" in header
-    data = np.loadtxt(out, delimiter=",", skiprows=1)
-    sat = data[:, header.index("saturated (1)")]
+    h = next(i for i, ln in enumerate(lines) if not ln.startswith("#"))  # after # key: value
+    header = lines[h].split(",")
+    assert header[0] == "time [s]" and "saturated [1]" in header  # name [unit]
+    data = np.loadtxt(out, delimiter=",", skiprows=h + 1)
+    sat = data[:, header.index("saturated [1]")]
     assert s["valve_saturation"]["time_s"] == pytest.approx(np.count_nonzero(sat) * 1e-3)
     assert s["valve_saturation"]["time_s"] > 0.1
     assert s["peaks"]["spool"] == pytest.approx(1.0, abs=1e-3)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -11,18 +12,26 @@ import numpy as np
 from stsi_hil import model
 from stsi_hil.commands import add_command, print_json
 from stsi_hil.commands.model import print_indicators, system_title
+from stsi_hil.datafiles import csvtable
+from stsi_hil.datafiles.timehistory import read_time_history_csv
 from stsi_hil.errors import InputDataError, ProfileError
 from stsi_hil.indicators import indicators
 from stsi_hil.io import atomic_write
 from stsi_hil.measure import run_frf
 from stsi_hil.plots import bode, bode_compare, quantity_label
-from stsi_hil.runlog import read_run
+from stsi_hil.runlog import RunRecord, read_run
 from stsi_physics.profiles import load_system
+from stsi_physics.units import DIMENSIONS
 
 
 def register(sub) -> None:
     p = add_command(sub, "frf")
-    p.add_argument("run", type=Path, help="HDF5 run log (stsi run --out)")
+    p.add_argument(
+        "run",
+        type=Path,
+        help="run log: HDF5 (stsi run, stsi simulate, compensation and certification runs) "
+        "or a CSV time history (stsi simulate --out x.csv, docs/data-formats.md)",
+    )
     p.add_argument(
         "--method", choices=("welch", "multisine"), help="default: the test profile's [frf] method"
     )
@@ -40,6 +49,38 @@ def register(sub) -> None:
     p.set_defaults(func=cmd_frf)
 
 
+def read_any_run(path: Path) -> RunRecord:
+    """An HDF5 run log, or a CSV time history as the run record it describes (its
+    ``# table:``, ``# specimen:``, ``# Gp:`` lines; a ``# period:`` line asks for the
+    multisine estimate, as a periodic reference in a run log does)."""
+    if path.suffix.lower() not in (".csv", ".txt"):
+        return read_run(path)
+    th = read_time_history_csv(path)
+    cfg, si = th.config, th.config.si
+    attrs = {
+        "table": cfg.table or "",
+        "specimen": cfg.specimen or "bare",
+        "loop_rate_hz": th.fs,
+        "gains": json.dumps({k: si[k] for k in ("Gp", "CF") if k in si}),
+    }
+    if "period" in th.meta:
+        period = csvtable.quantity(
+            str(path), "# period", th.meta["period"], DIMENSIONS["time"], default_unit="s"
+        )
+        per = int(round(period * th.fs))
+        attrs["frf"] = json.dumps({"method": "multisine"})
+        attrs["reference_meta"] = json.dumps({"period_samples": per})
+    return RunRecord(path=path, channels=th.channels, attrs=attrs)
+
+
+def _periodless_multisine(rec) -> bool:
+    def js(key):
+        v = rec.attrs.get(key, "{}")
+        return json.loads(v) if isinstance(v, str) else dict(v)
+
+    return js("frf").get("method") == "multisine" and "period_samples" not in js("reference_meta")
+
+
 def _model_for_run(rec):
     table, specimen = rec.attrs.get("table"), rec.attrs.get("specimen")
     if not table:
@@ -55,8 +96,17 @@ def _model_for_run(rec):
 def cmd_frf(args) -> int:
     if args.resolution is not None and not args.resolution > 0:
         raise InputDataError(f"--resolution must be positive, got {args.resolution}")
-    rec = read_run(args.run)
-    m = run_frf(rec, method=args.method, resolution=args.resolution)
+    rec = read_any_run(args.run)
+    method = args.method
+    if method is None and _periodless_multisine(rec):
+        # a compensation run keeps its profile's [frf] but drives a computed, aperiodic drive
+        method = "welch"
+        print(
+            f"{args.run}: the run asks for a multisine FRF but records no reference period "
+            "(a compensation drive?): estimating with Welch",
+            file=sys.stderr,
+        )
+    m = run_frf(rec, method=method, resolution=args.resolution)
     ind = indicators(m.frequency_hz, m.response)
     summary = {
         "run": str(args.run),

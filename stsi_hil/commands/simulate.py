@@ -28,14 +28,17 @@ from rich.table import Table
 from sim_backend.plant import PlantEffects, fixed_base_response, simulate_closed_loop
 from stsi_hil import __version__
 from stsi_hil.commands import add_choice, add_command, add_table_arguments, show
+from stsi_hil.datafiles.timehistory import write_time_history_csv
 from stsi_hil.errors import InputDataError, ProfileError
 from stsi_hil.excitation import load_excitation
 from stsi_hil.guards import EXIT_LIMITS, check_run, supply_pressure
-from stsi_hil.io import atomic_path, atomic_write
+from stsi_hil.io import atomic_path
 from stsi_hil.plots import pyplot, save
+from stsi_hil.runlog import RunLogWriter
 from stsi_hil.signals import parse_quantity
 from stsi_physics.constants import STANDARD_GRAVITY
 from stsi_physics.profiles import load_system
+from stsi_physics.units import SI_UNITS
 
 #: output columns: name -> (unit, description)
 COLUMNS = {
@@ -244,10 +247,11 @@ def cmd_simulate(args) -> int:
         scale=args.scale,
         meta=ex.meta,
     )
+    periodic = {k: ex.meta[k] for k in ("period_samples", "lines") if k in ex.meta}
     if out_kind == "hdf5":
-        write_hdf5(args.out, res, summary)
+        write_hdf5(args.out, res, summary, p, rate=rate, periodic=periodic)
     elif out_kind == "csv":
-        write_csv(args.out, res)
+        write_csv(args.out, res, p, rate=rate, periodic=periodic)
     if args.plot:
         plot_run(args.plot, res, summary)
     summary["files"] = {k: str(v) for k, v in (("out", args.out), ("plot", args.plot)) if v}
@@ -433,34 +437,68 @@ def _print_summary(s: dict) -> None:
         c.print(f"{k}: {v}")
 
 
-def write_hdf5(path: Path, res: dict, summary: dict) -> None:
-    """Time histories as one dataset each (with ``unit`` attributes), summary as JSON
-    attribute; written atomically, HDF5 1.10 format so older readers open it."""
-
-    with atomic_path(path) as tmp, h5py.File(tmp, "w", libver=("v110", "v110")) as f:
-        f.attrs["format"] = "stsi-hil simulate"
-        f.attrs["version"] = __version__
-        f.attrs["summary"] = json.dumps(summary)
-        for k, (unit, desc) in COLUMNS.items():
-            if k not in res:
-                continue
-            data = np.asarray(res[k])
-            data = data.astype(np.uint8) if data.dtype == bool else data.astype(np.float64)
-            ds = f.create_dataset(
-                k, data=data, compression="gzip", compression_opts=4, shuffle=True
-            )
-            ds.attrs["unit"] = unit
-            ds.attrs["description"] = desc
-
-
-def write_csv(path: Path, res: dict) -> None:
-    """Time histories as CSV columns ``name (unit)``, written atomically."""
+def write_hdf5(
+    path: Path, res: dict, summary: dict, p, *, rate: float, periodic: dict | None = None
+) -> None:
+    """Time histories as a run log (:class:`~stsi_hil.runlog.RunLogWriter`, the layout
+    ``stsi run`` writes, so ``stsi frf`` and ``stsi calibrate`` read it), the summary as a
+    JSON attribute; written to a temporary name and renamed on success. ``periodic``
+    (``period_samples``, ``lines`` of a multisine reference) asks for the multisine
+    FRF estimate, as a test profile's ``[frf]`` does."""
 
     cols = [k for k in COLUMNS if k in res]
     data = np.column_stack([np.asarray(res[k], dtype=float) for k in cols])
-    with atomic_write(path, newline="") as fh:
-        fh.write(",".join(f"{k} ({COLUMNS[k][0]})" for k in cols) + "\n")
-        np.savetxt(fh, data, delimiter=",", fmt="%.9g")
+    attrs = {
+        "source": "stsi simulate",
+        "table": p.table_name,
+        "specimen": p.specimen_name,
+        "software_version": __version__,
+        "loop_rate_hz": float(rate),
+        "gains": {"Gp": float(p.Gp), "CF": float(p.CF)},
+        "volts_per_full_opening": float(p.volts_per_full_opening),
+        "input": summary["input"],
+        "summary": summary,
+    }
+    if periodic and "period_samples" in periodic:
+        attrs["frf"] = {"method": "multisine"}
+        attrs["reference_meta"] = {
+            k: (np.asarray(v).tolist() if k == "lines" else int(v)) for k, v in periodic.items()
+        }
+    with atomic_path(path) as tmp:
+        tmp.unlink()  # the writer creates its file and refuses an existing one
+        log = RunLogWriter(tmp, attrs=attrs, channels=tuple(cols))
+        try:
+            for row in data.tolist():
+                log.append(row)
+        finally:
+            log.close(final_state="COMPLETE")
+        with h5py.File(tmp, "r+", libver=("v110", "v110")) as f:
+            # the writer knows the controller's channels; these are the simulator's
+            f["cycles/data"].attrs["units"] = json.dumps([COLUMNS[k][0] for k in cols])
+
+
+def write_csv(path: Path, res: dict, p, *, rate: float, periodic: dict | None = None) -> None:
+    """Time histories as a CSV time history (``name [unit]`` columns and ``# table:``,
+    ``# loop_rate:``, ``# Gp:`` lines, ``# period:`` for a multisine reference: the layout
+    :func:`~stsi_hil.datafiles.timehistory.read_time_history_csv` reads), atomically."""
+
+    cols = [k for k in COLUMNS if k in res]
+    meta = {"source": "stsi simulate", "table": p.table_name}
+    if p.n_dof:
+        meta["specimen"] = p.specimen_name
+    meta |= {
+        "loop_rate": f"{rate!r} Hz",
+        "Gp": repr(float(p.Gp)),
+        "CF": f"{float(p.CF)!r} {SI_UNITS['conversion']}",
+    }
+    if periodic and "period_samples" in periodic:
+        meta["period"] = f"{int(periodic['period_samples']) / rate!r} s"
+    write_time_history_csv(
+        path,
+        {k: np.asarray(res[k], dtype=float) for k in cols},
+        units={k: COLUMNS[k][0] for k in cols},
+        meta=meta,
+    )
 
 
 def plot_run(path: Path, res: dict, summary: dict) -> None:

@@ -41,6 +41,11 @@ CHANNELS: dict[str, tuple[tuple[int, int, int, int], str]] = {
     "load_pressure": (DIMENSIONS["pressure"], "actuator load pressure P_L"),
     "specimen_relative": (DIMENSIONS["length"], "specimen top displacement relative to the table"),
     "specimen_acceleration": (DIMENSIONS["acceleration"], "specimen top absolute acceleration"),
+    # the further histories `stsi simulate` writes
+    "table_velocity": (DIMENSIONS["velocity"], "table velocity"),
+    "saturated": (DIMENSIONS["dimensionless"], "1 while the valve flow is limited"),
+    "specimen_relative_fixed_base": (DIMENSIONS["length"], "specimen_relative on rigid ground"),
+    "foundation_displacement": (DIMENSIONS["length"], "reaction-mass displacement"),
 }
 _REQUIRED = ("reference", "table_displacement")
 
