@@ -26,6 +26,10 @@ demo: setup
 	$(BIN)/stsi frf out/nbut-random-frf.h5 --plot out/nbut-frf-measured-vs-model.png --csv out/nbut-frf-measured.csv
 	$(BIN)/stsi model frf --table nbut --specimen nbut-sdof --plot out/nbut-sdof-model-bode.png
 	$(BIN)/stsi model sweep --out out/sweeps
+	@echo "make demo wrote:"
+	@ls -1 out/nbut-random-frf.h5 out/nbut-frf-measured-vs-model.png out/nbut-frf-measured.csv \
+		out/nbut-sdof-model-bode.png out/sweeps/* | sed 's/^/  /'
+	@echo "call stsi as $(BIN)/stsi, or '. $(BIN)/activate' first to call it as stsi"
 
 test: setup
 	$(BIN)/ruff check .
