@@ -21,7 +21,7 @@ from stsi_hil import model
 from stsi_hil.certification.sequence import load_certification, run_certification
 from stsi_physics.profiles import load_system
 
-from clisupport import run_cli
+from clisupport import assert_one_line_error, run_cli
 
 # a loaded CI machine can stall the loop for over a second: not what these tests are about
 URL = "sim:nbut?specimen=nbut-sdof&clock=lockstep&lockstep_timeout=30"
@@ -221,3 +221,18 @@ def test_controller_runs_share_the_layout(written, writer):
         "state",
     ]
     assert np.all(np.diff(ch["time"]) > 0)
+
+
+def test_frf_refuses_the_old_csv_header_in_one_line(tmp_path):
+    """The header simulate wrote before (``time (s)``) is a one-line error naming the
+    file and the column, exit 2."""
+    bad = tmp_path / "old.csv"
+    t = np.arange(100) / 1000
+    bad.write_text(
+        "time (s),reference (m),table_displacement (m)\n"
+        + "\n".join(f"{x},{np.sin(x)},{np.sin(x)}" for x in t)
+        + "\n"
+    )
+    proc = run_cli("frf", str(bad), "--json")
+    assert_one_line_error(proc, str(bad), "time")
+    assert proc.stdout == ""

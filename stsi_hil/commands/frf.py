@@ -99,7 +99,7 @@ def cmd_frf(args) -> int:
     rec = read_any_run(args.run)
     method = args.method
     if method is None and _periodless_multisine(rec):
-        # a compensation run keeps its profile's [frf] but drives a computed, aperiodic drive
+        # a compensation run keeps its profile's [frf] but runs a computed drive, no period
         method = "welch"
         print(
             f"{args.run}: the run asks for a multisine FRF but records no reference period "
