@@ -226,9 +226,9 @@ def main() -> int:
                 "s",
                 [max(lost)],
                 target=0.1,
-                baseline=[0.025],
-                baseline_name="flush interval",
-                note="per kill: " + ", ".join(f"{x:.3f}" for x in lost) + " s",
+                note="flush interval 0.025 s; per kill: "
+                + ", ".join(f"{x:.3f}" for x in lost)
+                + " s",
                 extra={"lost_s": lost},
                 quick=args.quick,
             )
