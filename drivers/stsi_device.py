@@ -7,30 +7,34 @@ for any :class:`~drivers.link.FrameLink`.
 The identifiers are node-based (:class:`~drivers.protocol.ProtocolIds`): node ``n`` uses
 the DBC's identifiers plus ``8·(n − 1)``, all inside a window the CANopen predefined
 connection set leaves free, so the device can share a bus with CANopen nodes.
+
+One owner per device (docs/protocol.md, "Ownership"): every request carries this
+controller's owner id, an ARM also a fresh nonce; the device answers with an OWNER frame
+naming the owner it accepted, and tags nothing but that session's commands as its own. A
+second controller's ARM is refused (:class:`~drivers.errors.DriverOwnedError`, naming the
+owner and since when).
 """
 
 from __future__ import annotations
 
 import abc
 import bisect
-import collections
 import math
 import os
 import threading
 import time
 from dataclasses import dataclass
+from datetime import UTC, datetime
 
 from drivers.device import Device, DeviceState, FaultReport, Feedback
 from drivers.errors import (
     DriverConnectionError,
     DriverError,
-    DriverFaultError,
+    DriverOwnedError,
     DriverStateError,
     DriverTimeoutError,
-    DriverValueError,
 )
 from drivers.link import FrameLink, RawFrame
-from drivers.monitor import FeedbackMonitor
 from drivers.protocol import (
     COMMAND,
     CONTROL,
@@ -38,18 +42,18 @@ from drivers.protocol import (
     FEEDBACK_HYDRAULIC,
     FEEDBACK_MOTION,
     HEARTBEAT,
+    OWNER,
+    SESSION_MASK,
     AckResult,
     FaultCode,
     FrameAccounting,
     ProtocolIds,
     Request,
-    Verdict,
-    check_frame,
     unwrap,
 )
 from drivers.stats import DeviceStats
 
-__all__ = ["Heartbeat", "StsiDevice", "LinkDevice"]
+__all__ = ["Heartbeat", "Ownership", "StsiDevice", "LinkDevice", "new_owner_id"]
 
 _VALVE_LIMIT = COMMAND.signals["valve_command"].maximum
 _DISPLACEMENT_RESOLUTION = FEEDBACK_MOTION.signals["table_displacement"].scale
@@ -92,6 +96,50 @@ class Heartbeat:
     received: float
 
 
+@dataclass(frozen=True, slots=True)
+class Ownership:
+    """The last OWNER frame of the device: who armed it.
+
+    Attributes
+    ----------
+    owner : int
+        Owner id of the controller whose ARM the device accepted (0 = not owned).
+    nonce : int
+        Nonce of that ARM.
+    owned_for : int
+        s since that ARM (saturates at 4095).
+    foreign : int
+        Commands of other controllers the device discarded since (saturates at 255).
+    received : float
+        Host monotonic time of reception (s).
+    wall : float
+        Host wall-clock time of reception (s since the epoch), for "since when".
+    """
+
+    owner: int
+    nonce: int
+    owned_for: int
+    foreign: int
+    received: float
+    wall: float
+
+    def since(self) -> str:
+        """When the owner armed, as UTC wall-clock time (to the owned_for's second)."""
+        t = datetime.fromtimestamp(self.wall - self.owned_for, UTC)
+        more = "more than " if self.owned_for >= 4095 else ""
+        return f"{t:%Y-%m-%d %H:%M:%S} UTC ({more}{self.owned_for} s ago)"
+
+
+def new_owner_id() -> int:
+    """A random owner id, 1 to 65535: one per driver instance, so that two controllers
+    (two processes, or two devices in one) never share one by chance of configuration."""
+    return int.from_bytes(os.urandom(2), "little") or 1
+
+
+def _nonce() -> int:
+    return int.from_bytes(os.urandom(2), "little") or 1
+
+
 def _fmt_s(seconds: float) -> str:
     return f"{seconds:g} s"
 
@@ -106,50 +154,22 @@ class StsiDevice(Device):
         The device URL (for messages and ``repr``).
     ids : ProtocolIds, optional
         The device's identifiers (default node 1, the DBC's).
-    open_timeout : float
-        s to wait for the device's first answer when opening.
-    feedback_timeout : float
-        Default s :meth:`recv_feedback` waits.
-    ack_timeout : float
-        Default s a request (arm, disarm, reset, ping) waits for its acknowledgement.
-    retry_interval : float
-        s after which an unanswered request, or (lockstep) a command whose feedback does
-        not come, is sent again.
-    heartbeat_timeout : float
-        s without a heartbeat after which :attr:`online` is False.
-    max_bad_run : int
-        Consecutive bad frames (lost, repeated, late, corrupted) that latch a link fault;
-        0 disables.
-    monitor : FeedbackMonitor, True or None
-        Plausibility checks: True (default) for a :class:`FeedbackMonitor` with its
-        defaults, None or False to switch them off.
+    owner : int, optional
+        This controller's owner id, 1 to 65535 (default :func:`new_owner_id`).
+    **options
+        The timeouts, ``max_bad_run`` and ``monitor`` of :class:`~drivers.device.Device`.
     """
 
     def __init__(
-        self,
-        url: str,
-        *,
-        open_timeout: float = 2.0,
-        feedback_timeout: float = 1.0,
-        ack_timeout: float = 1.0,
-        retry_interval: float = 0.01,
-        heartbeat_timeout: float = 1.0,
-        max_bad_run: int = 5,
-        monitor: FeedbackMonitor | bool | None = True,
-        ids: ProtocolIds | None = None,
+        self, url: str, *, ids: ProtocolIds | None = None, owner: int | None = None, **options
     ):
-        super().__init__(url)
-        for name, v in (
-            ("open_timeout", open_timeout),
-            ("feedback_timeout", feedback_timeout),
-            ("ack_timeout", ack_timeout),
-            ("retry_interval", retry_interval),
-            ("heartbeat_timeout", heartbeat_timeout),
-        ):
-            if not (v > 0 and math.isfinite(v)):
-                raise DriverValueError(f"{url}: {name} must be a positive number of seconds")
-        if int(max_bad_run) != max_bad_run or max_bad_run < 0:
-            raise DriverValueError(f"{url}: max_bad_run must be a whole number >= 0")
+        super().__init__(url, **options)
+        if owner is None:
+            owner = new_owner_id()
+        if isinstance(owner, bool) or not isinstance(owner, int) or not 1 <= owner <= 0xFFFF:
+            raise DriverStateError(f"{url}: owner id {owner!r}: must be a whole number 1-65535")
+        #: this controller's owner id (in every request; the device names its owner by it)
+        self.owner_id = owner
         self.ids = ids or ProtocolIds()
         self._layouts = self.ids.by_id
         self._device_ids = self.ids.device
@@ -159,27 +179,17 @@ class StsiDevice(Device):
         self._fault_id = self.ids["FAULT"]
         self._command_id = self.ids["COMMAND"]
         self._control_id = self.ids["CONTROL"]
-        self.open_timeout = float(open_timeout)
-        self.feedback_timeout = float(feedback_timeout)
-        self.ack_timeout = float(ack_timeout)
-        self.retry_interval = float(retry_interval)
-        self.heartbeat_timeout = float(heartbeat_timeout)
-        if monitor is True:
-            monitor = FeedbackMonitor()
-        self.monitor: FeedbackMonitor | None = monitor or None
+        self._owner_frame_id = self.ids["OWNER"]
         if self.monitor is not None and self.monitor.resolution is None:
             self.monitor.resolution = _DISPLACEMENT_RESOLUTION
-        self._acct = FrameAccounting(max_bad_run=int(max_bad_run))
+        self._acct = FrameAccounting(max_bad_run=self.max_bad_run)
         self._acct.stats = DeviceStats()
         self._tx_lock = threading.Lock()
         self._tx_counter: dict[int, int] = {}
-        self._owner = threading.get_ident()
         self._reset_session()
 
     def _reset_session(self) -> None:
         self._heartbeat: Heartbeat | None = None
-        self._faults: collections.deque[FaultReport] = collections.deque(maxlen=256)
-        self._link_fault: FaultReport | None = None
         self._device_fault_seen: FaultCode = FaultCode.NONE
         self._period = 0.0
         self._lockstep = False
@@ -197,6 +207,11 @@ class StsiDevice(Device):
         self._draining = False
         self._last_look = time.monotonic()
         self._newest = -(1 << 62)
+        self._nonce = 0  # of this controller's ARM (0 before one)
+        self._session = 0
+        self._ownership: Ownership | None = None
+        self._owns = False  # the device accepted our ARM and has not ended it since
+        self._foreign_seen = 0
 
     # ------------------------------------------------------------------ backend hooks
     @abc.abstractmethod
@@ -220,61 +235,43 @@ class StsiDevice(Device):
         raise NotImplementedError
 
     # ------------------------------------------------------------------ lifecycle
-    def open(self) -> StsiDevice:
-        """Open the transport and wait for the device to answer a ping.
-
-        Raises
-        ------
-        DriverConnectionError
-            If the transport cannot be opened or no device answers within
-            ``open_timeout``.
-        """
-        if self._closed:
-            raise DriverStateError(f"{self.url}: device is closed; open a new one")
-        if self._opened:
-            return self
+    def _connect(self) -> None:
         self._open_transport()
-        self._opened = True
-        self._owner = threading.get_ident()
+
+    def _greet(self) -> None:
+        """The device must answer a ping within ``open_timeout``."""
         try:
             self._request(Request.PING, timeout=self.open_timeout)
         except DriverTimeoutError as err:
-            self.close()
             raise DriverConnectionError(
                 f"{self.url}: no device answered within {_fmt_s(self.open_timeout)}"
             ) from err
-        except BaseException:
-            self.close()
-            raise
-        return self
 
-    def close(self) -> None:
-        """Disarm (best effort, when armed) and release the transport; idempotent."""
-        if self._closed:
-            return
-        self._closed = True
-        try:
-            if self._opened:
-                if self._state == DeviceState.ARMED:
-                    try:
-                        self._send_control(Request.DISARM, self._next_seq())
-                    except DriverError:
-                        pass
-                self._close_transport()
-        finally:
-            self._close_owned()
-
-    def _check_open(self) -> None:
-        if self._closed:
-            raise DriverStateError(f"{self.url}: device is closed")
-        if not self._opened:
-            raise DriverStateError(f"{self.url}: device is not open (use open() or a with-block)")
+    def _disconnect(self) -> None:
+        """Disarm (best effort, when armed by us) and release the transport."""
+        if self._state == DeviceState.ARMED and self._owns:
+            try:
+                self._send_control(Request.DISARM, self._next_seq())
+            except DriverError:
+                pass
+        self._close_transport()
 
     # ------------------------------------------------------------------ status
     @property
     def stats(self) -> DeviceStats:
         """Frame and loop counters since open (or :meth:`reset`)."""
         return self._acct.stats  # type: ignore[return-value]
+
+    @property
+    def ownership(self) -> Ownership | None:
+        """The last OWNER frame (None before the first)."""
+        return self._ownership
+
+    @property
+    def owns(self) -> bool:
+        """True while the device is armed by this controller (its ARM accepted, not ended
+        since by a DISARM, an e-stop, a fault or another owner)."""
+        return self._owns
 
     @property
     def heartbeat(self) -> Heartbeat | None:
@@ -314,16 +311,6 @@ class StsiDevice(Device):
         """True if the device runs a lockstep clock."""
         return self._lockstep
 
-    @property
-    def faults(self) -> tuple[FaultReport, ...]:
-        """Every fault reported since open (device and driver), oldest first (last 256)."""
-        return tuple(self._faults)
-
-    @property
-    def link_fault(self) -> FaultReport | None:
-        """The latched link fault, if any (cleared by :meth:`reset`)."""
-        return self._link_fault
-
     def poll(self, timeout: float = 0.0) -> int:
         """Process frames that have arrived (waiting up to ``timeout`` s for the first);
         returns how many."""
@@ -344,19 +331,20 @@ class StsiDevice(Device):
 
     # ------------------------------------------------------------------ requests
     def arm(self, *, timeout: float | None = None) -> None:
-        """Ask the device to follow valve commands.
+        """Arm the device as its owner.
 
         Raises
         ------
-        DriverFaultError
-            If a link fault is latched (call :meth:`reset`).
-        DriverStateError
-            If the device refuses (fault or e-stop latched, interlock active).
-        DriverTimeoutError
-            If the device does not answer.
+        DriverOwnedError
+            Another controller owns the device (the message names it and since when).
         """
         self._raise_if_link_fault()
+        if not self._owns:
+            self._nonce = _nonce()
+            self._session = self._nonce & SESSION_MASK
         hb = self._request(Request.ARM, timeout=timeout, expect=DeviceState.ARMED)
+        self._owns = True
+        self._foreign_seen = 0
         if not self._lockstep:
             # samples up to the arming tick still say DISARMED: the loop starts after them
             self._delivered = max(self._delivered, hb.cycle)
@@ -365,8 +353,12 @@ class StsiDevice(Device):
             self.monitor.reset()
 
     def disarm(self, *, timeout: float | None = None) -> None:
-        """Ask the device to close the valve and ignore commands."""
+        """Ask the device to close the valve and ignore commands. A device another
+        controller owns is left alone (this one holds nothing to disarm)."""
+        if self._owned_by_other():
+            return
         self._request(Request.DISARM, timeout=timeout, expect=DeviceState.DISARMED)
+        self._owns = False
 
     def reset(self, *, timeout: float | None = None) -> None:
         """Clear a latched device fault or e-stop (device goes DISARMED) and the driver's
@@ -392,6 +384,7 @@ class StsiDevice(Device):
         seq = self._next_seq()
         self._send_control(Request.ESTOP, seq)
         self._send_control(Request.ESTOP, seq)
+        self._owns = False
         deadline = time.monotonic() + timeout
         owner = threading.get_ident() == self._owner
         while True:
@@ -420,7 +413,37 @@ class StsiDevice(Device):
         return self._seq
 
     def _send_control(self, request: Request, seq: int) -> None:
-        self._send(self._control_id, CONTROL, (int(request), seq))
+        nonce = self._nonce if request == Request.ARM else 0
+        self._send(self._control_id, CONTROL, (int(request), seq, self.owner_id, nonce))
+
+    def _owned_by_other(self) -> bool:
+        own = self._ownership
+        return (
+            not self._owns
+            and own is not None
+            and own.owner not in (0, self.owner_id)
+            and self._state == DeviceState.ARMED
+        )
+
+    def _owned_message(self, what: str) -> str:
+        own = self._ownership
+        if own is None or own.owner in (0, self.owner_id):
+            who = "another controller"
+        else:
+            who = f"controller 0x{own.owner:04X} since {own.since()}"
+        return (
+            f"{self.url}: device node {self.ids.node} is owned by {who}; it refused {what} "
+            f"from this controller (0x{self.owner_id:04X}): stop the other controller or "
+            "wait until it disarms"
+        )
+
+    def _is_ours(self, since: float) -> bool | None:
+        """Whether the device took our ARM, by the OWNER frame received since ``since``:
+        True (owner and nonce ours), False (another owner), None (no word yet)."""
+        own = self._ownership
+        if own is None or own.received < since or own.owner == 0:
+            return None
+        return own.owner == self.owner_id and own.nonce == self._nonce
 
     def _request(
         self,
@@ -440,6 +463,8 @@ class StsiDevice(Device):
         while True:
             hb = self._heartbeat
             if hb is not None and hb.ack_sequence == seq and hb.received >= sent:
+                if hb.ack_result == AckResult.REFUSED_OWNED:
+                    raise DriverOwnedError(self._owned_message(request.name))
                 if hb.ack_result != AckResult.OK:
                     why = (
                         f" (fault {hb.fault_code.name})" if hb.fault_code != FaultCode.NONE else ""
@@ -448,10 +473,16 @@ class StsiDevice(Device):
                         f"{self.url}: device refused {request.name}: {hb.ack_result.name} "
                         f"in state {hb.state.name}{why}"
                     )
-                if expect is None or hb.state == expect:
+                # an ARM is ours only if the device names us its owner: another
+                # controller's request may have had the same sequence number
+                if request == Request.ARM and not self._is_ours(sent):
+                    pass
+                elif expect is None or hb.state == expect:
                     return hb
             now = time.monotonic()
             if now >= deadline:
+                if request == Request.ARM and self._is_ours(sent) is False:
+                    raise DriverOwnedError(self._owned_message(request.name))
                 raise DriverTimeoutError(
                     f"{self.url}: no answer to {request.name} within {_fmt_s(timeout)}"
                 )
@@ -465,41 +496,20 @@ class StsiDevice(Device):
 
     # ------------------------------------------------------------------ the loop
     def send_command(self, cycle: int, u: float) -> None:
-        """Send the valve command that answers feedback ``cycle``.
-
-        Parameters
-        ----------
-        cycle : int
-            The cycle of the feedback this command was computed from.
-        u : float
-            Normalized valve opening (±1 = full opening); values beyond ±1 are saturated
-            (counted in ``stats.commands_clamped``).
+        """Send the valve command answering feedback ``cycle``, tagged with this
+        controller's session.
 
         Raises
         ------
-        DriverValueError
-            If ``u`` is not a finite number.
-        DriverFaultError
-            If a link fault is latched.
+        DriverOwnedError
+            Another controller owns the device: nothing is sent.
         """
-        if self._closed or not self._opened:
-            self._check_open()
-        if self._link_fault is not None:
-            self._raise_if_link_fault()
-        try:
-            u = float(u)
-        except (TypeError, ValueError) as err:
-            raise DriverValueError(
-                f"{self.url}: valve command for cycle {cycle} is not a number: {u!r}"
-            ) from err
-        if not math.isfinite(u):
-            raise DriverValueError(f"{self.url}: valve command for cycle {cycle} is {u!r}")
-        if u > _VALVE_LIMIT or u < -_VALVE_LIMIT:
-            u = math.copysign(_VALVE_LIMIT, u)
-            self.stats.commands_clamped += 1
+        u = self._command_value(cycle, u, _VALVE_LIMIT)
+        if self._owned_by_other():
+            raise DriverOwnedError(self._owned_message("commands"))
         self._last_command = (int(cycle), u)
         self._command_time = time.monotonic()
-        self._send(self._command_id, COMMAND, (cycle & 0xFFFF, u))
+        self._send(self._command_id, COMMAND, (cycle & 0xFFFF, u, self._session))
 
     def recv_feedback(self, cycle: int | None = None, *, timeout: float | None = None) -> Feedback:
         """The feedback of ``cycle``, or the newest one.
@@ -550,7 +560,7 @@ class StsiDevice(Device):
                 raise DriverTimeoutError(self._timeout_message(cycle, timeout))
             if now >= retry_at and last is not None:
                 self.stats.retransmissions += 1
-                self._send(self._command_id, COMMAND, (last[0] & 0xFFFF, last[1]))
+                self._send(self._command_id, COMMAND, (last[0] & 0xFFFF, last[1], self._session))
                 retry_at = now + self.retry_interval
             frame = self._recv_frame(min(deadline, retry_at) - now)
             if frame is not None:
@@ -647,11 +657,6 @@ class StsiDevice(Device):
         if not ok:
             st.tx_dropped += 1
 
-    def _raise_if_link_fault(self) -> None:
-        f = self._link_fault
-        if f is not None:
-            raise DriverFaultError(f"{self.url}: {f.message}; call reset()")
-
     def _latch_link_fault(self) -> None:
         st = self.stats
         report = FaultReport(
@@ -665,8 +670,7 @@ class StsiDevice(Device):
             ),
             received=time.monotonic(),
         )
-        self._link_fault = report
-        self._faults.append(report)
+        self._link_fault = self._report(report)
         # a loop that cannot trust its feedback must not keep the valve open
         try:
             self._send_control(Request.DISARM, self._next_seq())
@@ -675,31 +679,19 @@ class StsiDevice(Device):
 
     def _handle(self, frame: RawFrame) -> None:
         acct = self._acct
-        if not frame.ok:
-            acct.corrupted()
-        else:
-            cid = frame.can_id
-            if cid not in self._device_ids:
-                acct.foreign()
-                return
-            data = frame.data
-            if not check_frame(cid, data):
-                acct.corrupted()
-            else:
-                if self._draining:
-                    acct.stats.rx_frames += 1  # a backlog: its gaps are not the link's
-                    verdict = Verdict.OK
-                else:
-                    verdict = acct.counter(cid, data[6] >> 4)
-                if verdict != Verdict.REPEATED:
-                    if cid == self._motion_id:
-                        self._on_feedback(0, FEEDBACK_MOTION.unpack(data), frame.timestamp)
-                    elif cid == self._hydraulic_id:
-                        self._on_feedback(1, FEEDBACK_HYDRAULIC.unpack(data), frame.timestamp)
-                    elif cid == self._heartbeat_id:
-                        self._on_heartbeat(HEARTBEAT.unpack(data), frame.timestamp)
-                    elif cid == self._fault_id:
-                        self._on_fault(FAULT.unpack(data), frame.timestamp)
+        # a backlog (draining): its gaps are not the link's, the counters are not judged
+        if acct.accept(frame, self._device_ids, judge=not self._draining):
+            cid, data, t = frame.can_id, frame.data, frame.timestamp
+            if cid == self._motion_id:
+                self._on_feedback(0, FEEDBACK_MOTION.unpack(data), t)
+            elif cid == self._hydraulic_id:
+                self._on_feedback(1, FEEDBACK_HYDRAULIC.unpack(data), t)
+            elif cid == self._heartbeat_id:
+                self._on_heartbeat(HEARTBEAT.unpack(data), t)
+            elif cid == self._fault_id:
+                self._on_fault(FAULT.unpack(data), t)
+            elif cid == self._owner_frame_id:
+                self._on_owner(OWNER.unpack(data), t)
         if acct.fault and self._link_fault is None and not self._draining:
             self._latch_link_fault()
 
@@ -770,13 +762,7 @@ class StsiDevice(Device):
         if len(ready) > 256:
             st.feedback_skipped += len(ready) - 256
             del ready[:-256]
-        if self.monitor is not None:
-            for code, message in self.monitor.check(fb, self._period):
-                if code == "STUCK_SENSOR":
-                    st.stuck += 1
-                else:
-                    st.implausible += 1
-                self._faults.append(FaultReport("driver", code, cycle, 0, message, t))
+        self._check_plausibility(fb, self._period)
 
     def _on_heartbeat(self, values: tuple, t: float) -> None:
         state, lockstep, result, fault, ack_seq, cycle16, period = values
@@ -793,14 +779,37 @@ class StsiDevice(Device):
             return
         self._heartbeat = Heartbeat(st, fc, cycle, period, bool(lockstep), ack_seq, ar, t)
         self._state = st
+        if st != DeviceState.ARMED:
+            self._owns = False  # disarm, e-stop, a fault: the ownership ended with it
         if fc != FaultCode.NONE and fc != self._device_fault_seen:
             # the FAULT frame may have been lost: the heartbeat still tells
             self._device_fault_seen = fc
-            self._faults.append(
-                FaultReport("device", fc.name, cycle, 0, f"device reports {fc.name}", t)
-            )
+            self._report(FaultReport("device", fc.name, cycle, 0, f"device reports {fc.name}", t))
         elif fc == FaultCode.NONE:
             self._device_fault_seen = FaultCode.NONE
+
+    def _on_owner(self, values: tuple, t: float) -> None:
+        owner, nonce, owned_for, foreign = values
+        self._ownership = own = Ownership(owner, nonce, owned_for, foreign, t, time.time())
+        if not self._owns:
+            return
+        if owner != self.owner_id or nonce != self._nonce:
+            self._owns = False  # ended (a fault, an e-stop) and perhaps taken since
+        elif foreign > self._foreign_seen:
+            n, self._foreign_seen = foreign - self._foreign_seen, foreign
+            more = "+" if foreign >= 255 else ""
+            self._report(
+                FaultReport(
+                    "device",
+                    "FOREIGN_COMMANDS",
+                    self._ref_cycle,
+                    foreign,
+                    f"device node {self.ids.node} discarded {n} command(s) of another "
+                    f"controller ({foreign}{more} since this one (0x{self.owner_id:04X}) "
+                    f"armed {own.owned_for} s ago): another controller is on the bus",
+                    t,
+                )
+            )
 
     def _on_fault(self, values: tuple, t: float) -> None:
         code, cycle16, detail, state = values
@@ -823,7 +832,7 @@ class StsiDevice(Device):
             state_name = self._state.name
         except ValueError:
             state_name = str(state)
-        self._faults.append(
+        self._report(
             FaultReport(
                 "device",
                 name,
