@@ -148,7 +148,7 @@ class RunLogWriter:
             maxshape=(None, nc),
             dtype="f8",
             # uncompressed: a SWMR writer never reuses freed file space, so a compressed
-            # chunk rewritten at every flush leaves each old copy behind (12-20x the data,
+            # chunk rewritten at every flush leaves each old copy behind (12-24x the data,
             # benchmarks/bench_runlog.py); an unfiltered chunk is rewritten in place
             chunks=(chunk, nc),
         )
