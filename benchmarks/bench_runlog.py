@@ -226,7 +226,8 @@ def main() -> int:
                 "s",
                 [max(lost)],
                 target=0.1,
-                note="flush interval 0.025 s; per kill: "
+                note="flush interval 0.025 s, < 32 ms held back short of a whole chunk; "
+                + "per kill: "
                 + ", ".join(f"{x:.3f}" for x in lost)
                 + " s",
                 extra={"lost_s": lost},

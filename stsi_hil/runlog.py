@@ -4,7 +4,8 @@ Layout (one file per run)::
 
     /                    attrs: table, specimen, device, profile (TOML text), software_version,
                                 loop_rate_hz, started_utc, complete (bool), final_state, gains…
-    /cycles/data         float64 (cycles × channels), chunked, uncompressed; attribute
+    /cycles/data         float64 (cycles × channels), chunks of ≈ 32 ms of cycles,
+                         shuffled and gzip-compressed (:func:`chunk_rows`); attribute
                          ``channels`` (JSON list) names the columns, ``units`` their units:
                          time (s), reference (m), command (valve command u, fraction of
                          full opening), table_displacement (m), table_acceleration (m/s²),
@@ -16,9 +17,14 @@ The writer is one of the run engine's listeners (:mod:`stsi_hil.run.listeners`):
 engine hands it each cycle (:meth:`RunLogWriter.on_cycle`) and each event
 (:meth:`RunLogWriter.on_event`) and closes it when the run ends. The loop thread only
 appends a tuple to a list (≈ 0.3 µs); a writer thread swaps the list
-out every ``flush_interval`` (default 25 ms) and appends it in SWMR mode, flushing each
-time, so a run killed with SIGKILL leaves a readable file that lacks at most the last
-interval or so. One 2-D dataset (not one per channel) keeps each flush to three HDF5 calls:
+out every ``flush_interval`` (default 25 ms) and appends, in SWMR mode, every *whole*
+chunk it holds, compressed, flushing each time; the last, partial chunk stays in memory
+until it fills or the log is closed (then it is written once, partial). A SWMR writer
+never reuses freed file space, so a compressed chunk rewritten at every flush would leave
+each old copy behind; written once, whole, it stays near the size of a compact copy
+(benchmarks/bench_runlog.py). A run killed with SIGKILL therefore leaves a readable file
+that lacks at most the held-back chunk (< 32 ms of cycles at any loop rate) plus the last
+flush interval. One 2-D dataset (not one per channel) keeps each flush to three HDF5 calls:
 a busy loop thread hands the writer the GIL only every few milliseconds, so the number of
 calls per flush, not the bytes, bounds how far the file can lag. Files are pinned to the HDF5 1.10 format so MATLAB and older h5py
 read them. A finished run sets ``complete = True``. Logs written before the spool channel
@@ -27,7 +33,8 @@ got its name call it ``valve``; :func:`read_run` hands it out as ``spool``.
 A failed write (a full disk: ENOSPC, a failing one: EIO) stops the writer at once: the
 HDF5 file is closed with its descriptor pointed at ``/dev/null``, so the library frees
 its state without writing again (a retried flush on a full disk is what crashed the
-process). What is on disk is what the last successful flush left — a SWMR-consistent file
+process). What is on disk is what the last successful flush left (whole chunks; the held-back
+rows are lost with the disk) — a SWMR-consistent file
 with ``complete = False``, like one cut short by SIGKILL; :attr:`RunLogWriter.failed`
 holds the error and the engine trips the run (tapered) and reports it.
 
@@ -61,6 +68,7 @@ from stsi_hil.safety import State
 __all__ = [
     "CHANNELS",
     "RunLogWriter",
+    "chunk_rows",
     "RunRecord",
     "RunningPart",
     "read_run",
@@ -96,6 +104,30 @@ UNITS = {
 
 class RunLogError(StsiError, OSError):
     """A run log cannot be created or written."""
+
+
+#: the most time (s) of cycles held back in memory, short of a whole chunk: a SIGKILL
+#: loses at most this plus one flush interval
+HOLD_S = 0.032
+
+#: loop rate (Hz) assumed for the chunk size when the attributes do not give one
+DEFAULT_RATE_HZ = 1000.0
+
+#: gzip level of the cycle chunks: on 2 KB chunks 1..9 differ by < 1 % in size
+GZIP_LEVEL = 6
+
+
+def chunk_rows(loop_rate_hz: float) -> int:
+    """Rows of one cycle chunk: as many as fit in :data:`HOLD_S` at ``loop_rate_hz``
+    (32 at 1 kHz, 3 at 100 Hz), at least 1.
+
+    The writer appends only whole chunks while a run goes on, so the rows it holds back
+    are at most one chunk less one row: ``(rows - 1) / loop_rate_hz`` < :data:`HOLD_S`.
+    """
+    rate = float(loop_rate_hz)
+    if not np.isfinite(rate) or rate <= 0.0:
+        raise ValueError(f"loop rate must be a positive number of Hz, not {loop_rate_hz!r}")
+    return max(1, int(HOLD_S * rate + 1e-9))
 
 
 #: bytes of one event row: an operator message (what happened, what the table did, what to
@@ -140,7 +172,13 @@ class RunLogWriter:
     channels : sequence of str
         Column names, in the order :meth:`append` receives them.
     flush_interval : float
-        Seconds between writes to disk (bounds what a SIGKILL can lose).
+        Seconds between writes to disk (with the held-back chunk, bounds what a SIGKILL
+        can lose).
+    loop_rate_hz : float, optional
+        Cycles per second, which sets the chunk rows (:func:`chunk_rows`); default the
+        ``loop_rate_hz`` attribute, else :data:`DEFAULT_RATE_HZ`.
+    chunk : int, optional
+        Rows per chunk, instead of the loop rate's.
 
     Examples
     --------
@@ -155,7 +193,8 @@ class RunLogWriter:
         attrs: dict | None = None,
         channels: tuple[str, ...] = CHANNELS,
         flush_interval: float = 0.025,
-        chunk: int = 1024,
+        loop_rate_hz: float | None = None,
+        chunk: int | None = None,
     ) -> None:
         self.path = Path(path)
         if self.path.exists():
@@ -167,6 +206,16 @@ class RunLogWriter:
                 f"{self.path}: cannot make its folder {self.path.parent}: {err.strerror or err}"
             ) from None
         self.channels = tuple(channels)
+        if chunk is None:
+            if loop_rate_hz is None:
+                loop_rate_hz = (attrs or {}).get("loop_rate_hz", DEFAULT_RATE_HZ)
+            chunk = chunk_rows(loop_rate_hz)
+        elif int(chunk) < 1:
+            raise ValueError(f"chunk must be at least 1 row, not {chunk!r}")
+        #: rows per chunk of /cycles/data
+        self.chunk = int(chunk)
+        # rows the writer thread took from the queue, short of a whole chunk
+        self._held: list = []
         # deque: append (loop thread) and popleft (writer) are atomic, no row can fall
         # between a swap and an append
         self._pending: collections.deque = collections.deque()
@@ -185,7 +234,7 @@ class RunLogWriter:
                     self.path.unlink()
             raise RunLogError(f"{self.path}: cannot create run log: {_reason(err)}") from None
         try:
-            self._create(attrs, chunk)
+            self._create(attrs, self.chunk)
         except Exception as err:
             # a full disk fails here, at the first flush: nothing half-written stays behind
             self._abandon()
@@ -212,10 +261,13 @@ class RunLogWriter:
             shape=(0, nc),
             maxshape=(None, nc),
             dtype="f8",
-            # uncompressed: a SWMR writer never reuses freed file space, so a compressed
-            # chunk rewritten at every flush leaves each old copy behind (12-24x the data,
-            # benchmarks/bench_runlog.py); an unfiltered chunk is rewritten in place
+            # compressed, and written only whole (or once, partial, at the end): a SWMR
+            # writer never reuses freed file space, so a compressed chunk rewritten at
+            # every flush leaves each old copy behind (benchmarks/bench_runlog.py)
             chunks=(chunk, nc),
+            compression="gzip",
+            compression_opts=GZIP_LEVEL,
+            shuffle=True,
         )
         self._ds.attrs["channels"] = json.dumps(list(self.channels))
         self._ds.attrs["units"] = json.dumps([UNITS.get(c, "") for c in self.channels])
@@ -252,15 +304,20 @@ class RunLogWriter:
             return list(self._events)
 
     # -- writer thread
-    def _drain(self) -> None:
+    def _drain(self, *, last: bool = False) -> None:
+        """Append the whole chunks taken from the queue (every row when ``last``) and
+        the new events, then flush."""
         q = self._pending
-        rows = [q.popleft() for _ in range(len(q))]
-        if rows:
-            block = np.asarray(rows, dtype=float).reshape(len(rows), len(self.channels))
-            n0, n1 = self._n, self._n + block.shape[0]
+        held = self._held
+        held.extend(q.popleft() for _ in range(len(q)))
+        k = len(held) if last else len(held) - len(held) % self.chunk
+        if k:
+            block = np.asarray(held[:k], dtype=float).reshape(k, len(self.channels))
+            n0, n1 = self._n, self._n + k
             self._ds.resize((n1, block.shape[1]))
             self._ds[n0:n1] = block
             self._ds.flush()
+            del held[:k]
             self._n = n1
         with self._lock:
             new = self._events[self._ev_written :]
@@ -276,7 +333,7 @@ class RunLogWriter:
         try:
             while not self._stop.wait(self.flush_interval):
                 self._drain()
-            self._drain()
+            self._drain(last=True)
         except BaseException as err:  # reported by close(); never kills the loop thread
             self._error = err
             self._abandon()

@@ -106,3 +106,75 @@ def test_a_long_event_message_stays_readable(tmp_path):
         and ev[0]["message"].startswith("xxx")
         and ev[0]["message"].endswith("...")
     )
+
+
+#: a plain h5py reader in its own process (the way the console or ``stsi frf`` follows a
+#: live run): prints the rows it sees and whether they are the writer's, in order
+_LIVE_READER = """
+import sys, h5py, numpy as np
+with h5py.File(sys.argv[1], "r", swmr=True) as fh:
+    ds = fh["cycles/data"]
+    ds.refresh()
+    data = ds[()]
+print(len(data), bool(np.array_equal(data[:, 3], np.arange(len(data), dtype=float))))
+"""
+
+
+def _live_rows(path) -> tuple[int, bool]:
+    out = subprocess.run(
+        [sys.executable, "-c", _LIVE_READER, str(path)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=True,
+    ).stdout.split()
+    return int(out[0]), out[1] == "True"
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_a_live_reader_lags_at_most_0_05_s_and_the_close_writes_the_last_rows(tmp_path, seed):
+    # seeded loop rates over the range a table runs at, row counts that rarely fill the
+    # last chunk
+    rng = np.random.default_rng(seed)
+    rate = float(rng.uniform(50.0, 5000.0))
+    n = int(rng.integers(int(2 * rate), int(3 * rate)))
+    path = tmp_path / "live.h5"
+    log = RunLogWriter(path, attrs={"loop_rate_hz": rate}, flush_interval=0.01)
+    try:
+        for k in range(n):
+            log.append((k / rate, 0.0, 0.0, float(k), 0.0, 0.0, 0.0, 2.0))
+        time.sleep(0.3)  # many flush intervals: what the writer holds back stays held
+        seen, in_order = _live_rows(path)
+    finally:
+        log.close()
+    print(f"{rate:.0f} Hz: {n} rows handed over, a live reader saw {seen}")
+    assert in_order and seen <= n
+    assert (n - seen) / rate <= 0.05, (rate, n, seen)
+    rec = read_run(path)  # closed: every row, the partial last chunk too
+    assert rec.complete and len(rec) == n
+    np.testing.assert_array_equal(rec.channels["table_displacement"], np.arange(n, dtype=float))
+
+
+def test_a_log_flushed_often_stays_within_1_5_times_a_compact_copy(tmp_path):
+    # SWMR never reuses freed space: a compressed chunk rewritten at every flush would
+    # leave each old copy behind. Sensor-like rows: smooth signals on 16-bit ADC steps
+    # with a seeded noise of a few steps; the compact copy is numpy's zip of the same rows
+    rng = np.random.default_rng(7)
+    rate, n = 1000.0, 20_000
+    t = np.arange(n) / rate
+    smooth = np.sin(2 * np.pi * np.outer(t, [0.0, 1.3, 2.1, 3.7, 0.4, 5.2, 1.9, 0.0]))
+    lsb = 2.0 / 2**16
+    rows = np.round((smooth + rng.normal(0.0, 3 * lsb, smooth.shape)) / lsb) * lsb
+    rows[:, 0] = t
+    rows[:, 7] = 2.0
+    path = tmp_path / "run.h5"
+    with RunLogWriter(path, attrs={"loop_rate_hz": rate}, flush_interval=0.001) as log:
+        for k, row in enumerate(rows.tolist()):
+            log.append(tuple(row))
+            if k % 20 == 0:
+                time.sleep(0.001)  # a flush every few dozen rows, as at 1 kHz in real time
+    np.savez_compressed(tmp_path / "compact.npz", data=rows)
+    size, compact = path.stat().st_size, (tmp_path / "compact.npz").stat().st_size
+    print(f"run log {size} B, compact copy {compact} B: {size / compact:.2f}x")
+    np.testing.assert_array_equal(np.column_stack(list(read_run(path).channels.values())), rows)
+    assert size <= 1.5 * compact

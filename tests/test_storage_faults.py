@@ -26,8 +26,11 @@ from stsi_hil.runlog import RunLogError, RunLogWriter
 from clisupport import assert_one_line_error, run_cli
 
 DEVICE = "sim:nbut?specimen=nbut-sdof"
-#: nbut-sine-7hz logs about 1.5 MB in its 10 s: a 768 KiB disk fills half-way through
-HALF_RUN_DISK = "768k"
+#: nbut-sine-7hz logs about 0.6 MB in its 10 s (compressed chunks): a 384 KiB disk fills
+#: about half-way through
+HALF_RUN_DISK = "384k"
+#: and a 300 kB file-size limit stops it about half-way
+HALF_RUN_LOG_BYTES = 300_000
 
 
 def _mount_reason() -> str | None:
@@ -119,7 +122,7 @@ def test_a_disk_that_fills_mid_run_trips_the_run_and_keeps_what_was_written(tmp_
 def test_a_file_size_limit_mid_run_trips_the_run_and_keeps_what_was_written(tmp_path):
     # EFBIG from the kernel, no privilege needed (Python ignores SIGXFSZ)
     def limit():
-        resource.setrlimit(resource.RLIMIT_FSIZE, (600_000, 600_000))
+        resource.setrlimit(resource.RLIMIT_FSIZE, (HALF_RUN_LOG_BYTES, HALF_RUN_LOG_BYTES))
 
     out = tmp_path / "run.h5"
     proc = subprocess.run(
