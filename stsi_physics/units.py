@@ -7,6 +7,11 @@ Grammar: factors joined by ``*`` or ``/`` (left to right, so ``in^3/s/%`` is
 in³·s⁻¹·%⁻¹), each factor a unit symbol with an optional integer exponent ``^n``;
 parentheses group, e.g. ``in^3/(ksi*s)``. ``1`` is dimensionless.
 
+A unit is text from a file or a flag, so the parser is bounded: at most
+:data:`MAX_UNIT_LENGTH` characters, exponents within ±:data:`MAX_EXPONENT`, parentheses
+at most :data:`MAX_PARENTHESES` deep, and every partial product's scale a normal float
+(``mm^200/mm^200`` would under- then overflow): anything else is a :class:`UnitError`.
+
 Dimensions are vectors over (m, kg, s, V). The volt stands as its own base because the
 controller's conversion factor (V per unit of displacement) and the valve gain (% per V)
 carry it; only their product enters the physics. ``%`` is the dimensionless 0.01 (the valve
@@ -33,6 +38,9 @@ __all__ = [
     "dimension_name",
     "NUMBER",
     "split_quantity",
+    "MAX_UNIT_LENGTH",
+    "MAX_EXPONENT",
+    "MAX_PARENTHESES",
 ]
 
 
@@ -150,7 +158,17 @@ SI_UNITS: dict[str, str] = {name: unit for name, (_, unit) in _DIMENSION_TABLE.i
 NUMBER = r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?"
 _QUANTITY_TEXT = re.compile(rf"^\s*({NUMBER})\s*(.*?)\s*$")
 
-_TOKEN = re.compile(r"\s*(\(|\)|\*|/|\^-?\d+|[A-Za-z%]+|1)")
+_TOKEN = re.compile(r"\s*(\(|\)|\*|/|\^[-+]?\d+|[A-Za-z%]+|1)")
+
+#: The longest unit text read (the longest a profile needs is about 15 characters).
+MAX_UNIT_LENGTH = 80
+#: The largest exponent of one factor (``m^4`` is the largest a table needs).
+MAX_EXPONENT = 12
+#: The deepest parentheses.
+MAX_PARENTHESES = 4
+# the scale of a unit (and of every partial product) must lie inside this: far from the
+# float range, so a value times its unit's scale stays finite
+_SCALE_RANGE = (1e-60, 1e60)
 
 
 def _tokens(text: str) -> list[str]:
@@ -186,27 +204,46 @@ def parse_unit(text: str) -> Unit:
         If a symbol is unknown or the expression is malformed.
     """
     if not isinstance(text, str) or not text.strip():
-        raise UnitError(f"unit must be a non-empty string, got {text!r}")
+        raise UnitError(f"unit must be a non-empty string, got {_short(text)}")
+    if len(text) > MAX_UNIT_LENGTH:
+        raise UnitError(
+            f"unit {_short(text)} is {len(text)} characters long (at most {MAX_UNIT_LENGTH})"
+        )
     toks = _tokens(text)
     pos = 0
+    depth = 0
+
+    def checked(u: Unit) -> Unit:
+        if not _SCALE_RANGE[0] <= u.scale <= _SCALE_RANGE[1]:
+            raise UnitError(f"unit {text!r} is out of range (scale beyond 1e±60)")
+        return u
 
     def factor() -> Unit:
-        nonlocal pos
+        nonlocal pos, depth
         if pos >= len(toks):
             raise UnitError(f"unit {text!r} ends early")
         tok = toks[pos]
         pos += 1
         if tok == "(":
+            depth += 1
+            if depth > MAX_PARENTHESES:
+                raise UnitError(f"unit {text!r} nests parentheses deeper than {MAX_PARENTHESES}")
             u = expr()
             if pos >= len(toks) or toks[pos] != ")":
                 raise UnitError(f"unit {text!r} has an unclosed parenthesis")
             pos += 1
+            depth -= 1
         elif tok in _SYMBOLS:
             u = _SYMBOLS[tok]
         else:
             raise UnitError(f"unknown unit symbol {tok!r} in {text!r}")
         if pos < len(toks) and toks[pos].startswith("^"):
-            u = u ** int(toks[pos][1:])
+            digits = toks[pos][1:]
+            if len(digits.lstrip("+-")) > 2 or abs(int(digits)) > MAX_EXPONENT:
+                raise UnitError(
+                    f"unit {text!r}: exponent ^{digits} is out of range (at most ±{MAX_EXPONENT})"
+                )
+            u = checked(u ** int(digits))
             pos += 1
         return u
 
@@ -216,13 +253,19 @@ def parse_unit(text: str) -> Unit:
         while pos < len(toks) and toks[pos] in "*/":
             op = toks[pos]
             pos += 1
-            u = u * factor() if op == "*" else u / factor()
+            u = checked(u * factor() if op == "*" else u / factor())
         return u
 
     u = expr()
     if pos != len(toks):
         raise UnitError(f"unit {text!r} has trailing {''.join(toks[pos:])!r}")
     return u
+
+
+def _short(value, n: int = 40) -> str:
+    """``repr(value)`` cut to ``n`` characters (a message stays one readable line)."""
+    r = repr(value)
+    return r if len(r) <= n else r[: n - 1] + "…"
 
 
 def dimension_name(dim: tuple) -> str:
@@ -260,9 +303,12 @@ def to_si(value, unit: str, dimension: str):
     want = DIMENSIONS[dimension]
     if tuple(u.dim) != tuple(want):
         raise UnitError(f"unit {unit!r} is a {dimension_name(u.dim)}, expected a {dimension}")
-    if isinstance(value, (int, float)):
-        return float(value) * u.scale
-    return np.asarray(value, dtype=float) * u.scale
+    try:
+        if isinstance(value, (int, float)):
+            return float(value) * u.scale
+        return np.asarray(value, dtype=float) * u.scale
+    except OverflowError:
+        raise UnitError(f"value {_short(value)} is beyond the range of a float") from None
 
 
 def split_quantity(text: str) -> tuple[float, str] | None:
