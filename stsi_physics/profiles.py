@@ -25,6 +25,7 @@ from stsi_physics.parameters import SCALARS, SystemParameters
 from stsi_physics.schema import (
     Quantity,
     Section,
+    check_range,
     check_sections,
     check_sign,
     declare,
@@ -104,12 +105,12 @@ SPECIMEN_KEYS: dict[str, Section] = {
 
 #: the profile head ([table], [specimen]): text about the profile
 _HEAD = declare("""
-    name         text  optional  profile name (default: the file stem)
+    name         name  optional  profile name (default: the file stem)
     description  text  optional  what it is
     source       text  optional  where the values come from
     notes        text  optional  anything else
 """)
-_TABLE_HEAD = {**_HEAD, **declare("extends text optional table profile to start from")}
+_TABLE_HEAD = {**_HEAD, **declare("extends path optional table profile to start from")}
 _SPECIMEN_HEAD = {**_HEAD, **declare(f"kind {'|'.join(SPECIMEN_KEYS)} required specimen model")}
 
 #: keys that must be positive (every other value must not be negative)
@@ -153,9 +154,7 @@ def load_table(name_or_path: str | Path, _seen: tuple = ()) -> Profile:
     meta = read_section(path, "[table]", data.get("table", {}), _TABLE_HEAD)
     values = None
     if "extends" in meta:
-        parent = meta["extends"]
-        ppath = path.parent / f"{parent}.toml" if "/" not in parent else Path(parent)
-        values = load_table(ppath if ppath.is_file() else parent, _seen + (path.resolve(),)).values
+        values = _parent(path, meta["extends"], _seen + (path.resolve(),)).values
     for section, keys in TABLE_KEYS.items():
         values = read_section(
             path,
@@ -169,6 +168,21 @@ def load_table(name_or_path: str | Path, _seen: tuple = ()) -> Profile:
     return Profile(
         name=meta.get("name", path.stem), path=path, kind="table", values=values, meta=meta
     )
+
+
+def _parent(path: Path, parent: str, seen: tuple) -> Profile:
+    """The table a profile ``extends``: a file next to it (``NAME.toml`` or a relative
+    path), else a path or a shipped name; any error names the profile and the key."""
+    if parent.endswith(".toml") or "/" in parent:
+        near = path.parent / parent
+        cand = near if near.is_file() else Path(parent)
+    else:
+        near = path.parent / f"{parent}.toml"
+        cand = near if near.is_file() else parent
+    try:
+        return load_table(cand, seen)
+    except ProfileError as err:
+        raise ProfileError(f"{path}: [table] extends {parent!r}: {err}") from None
 
 
 def _check_matrices(path: Path, values: dict[str, Quantity]) -> None:
@@ -215,7 +229,9 @@ def load_specimen(name_or_path: str | Path | None) -> Profile:
     return Profile(name=meta.get("name", path.stem), path=path, kind=kind, values=values, meta=meta)
 
 
-def _symbol_owner(table: Profile, specimen: Profile, symbol: str) -> tuple[Profile, str]:
+def _symbol_owner(
+    table: Profile, specimen: Profile, symbol: str, where: str = "--set"
+) -> tuple[Profile, str]:
     for prof, sections in (
         (table, TABLE_KEYS.values()),
         (specimen, [SPECIMEN_KEYS.get(specimen.kind, {})]),
@@ -224,7 +240,8 @@ def _symbol_owner(table: Profile, specimen: Profile, symbol: str) -> tuple[Profi
             if symbol in keys:
                 return prof, keys[symbol][0]
     raise ProfileError(
-        f"--set: unknown parameter {symbol!r} for table {table.name!r} and specimen {specimen.name!r}"
+        f"{where}: unknown parameter {symbol!r} for table {table.name!r} and specimen "
+        f"{specimen.name!r}"
     )
 
 
@@ -236,27 +253,38 @@ def _split(item: str) -> tuple[str, str]:
 
 
 def apply_overrides(
-    table: Profile, specimen: Profile, overrides: dict[str, str] | list[str]
+    table: Profile,
+    specimen: Profile,
+    overrides: dict[str, str] | list[str],
+    *,
+    where: str = "--set",
 ) -> None:
     """Apply ``NAME=VALUE`` overrides in place; VALUE is read in the declared unit.
 
-    A symbol the profile does not declare yet takes the SI unit of its dimension.
+    A symbol the profile does not declare yet takes the SI unit of its dimension. Values
+    are checked as a profile's are (finite, sign, :data:`~stsi_physics.schema.SI_RANGE`);
+    messages start with ``where`` (the flag, or the data file's line that gave them).
     """
     items = overrides.items() if isinstance(overrides, dict) else (_split(o) for o in overrides)
-    for symbol, text in items:
-        prof, dim = _symbol_owner(table, specimen, symbol)
+    for symbol, value_text in items:
+        text = str(value_text)
+        shown = f"{symbol}={text}" if len(text) <= 40 else f"{symbol}={text[:39]}…"
+        prof, dim = _symbol_owner(table, specimen, symbol, where)
         if symbol in _MATRICES:
-            raise ProfileError(f"--set {symbol}: matrices cannot be overridden on the command line")
+            raise ProfileError(
+                f"{where} {symbol}: matrices cannot be overridden on the command line"
+            )
         try:
             value = float(text)
         except ValueError:
-            raise ProfileError(f"--set {symbol}={text}: value is not a number") from None
+            raise ProfileError(f"{where} {shown}: value is not a number") from None
         if not math.isfinite(value):
-            raise ProfileError(f"--set {symbol}={text}: value must be finite")
+            raise ProfileError(f"{where} {shown}: value must be finite")
         old = prof.values.get(symbol)
         unit = old.unit if old else SI_UNITS[dim]
-        q = Quantity(si=to_si(value, unit, dim), unit=unit, source="--set")
-        check_sign("--set", symbol, q, positive=symbol in _POSITIVE)
+        q = Quantity(si=to_si(value, unit, dim), unit=unit, source=where)
+        check_sign(where, symbol, q, positive=symbol in _POSITIVE)
+        check_range(where, symbol, q.si, f"{value:g} {unit}")
         prof.values[symbol] = q
 
 
@@ -283,7 +311,16 @@ def system_from_profiles(table: Profile, specimen: Profile) -> SystemParameters:
     """Combine a table and a specimen profile into SI :class:`SystemParameters`.
 
     Every field the table declares comes from it by name; the others keep their defaults.
+
+    Raises
+    ------
+    ProfileError
+        A reaction mass without a foundation stiffness.
     """
+    if table.get("Mf") > 0 and table.get("Kf") <= 0:
+        raise ProfileError(
+            f"{table.path}: [options] Mf > 0 needs a positive Kf (foundation stiffness)"
+        )
     Ms, Cs, Ks, added = _specimen(specimen)
     limits = {k: table.values[k].si for k in TABLE_KEYS["limits"] if k in table.values}
     limits.setdefault("max_opening", 1.0)
@@ -315,7 +352,4 @@ def load_system(
     s = load_specimen(specimen)
     if overrides:
         apply_overrides(t, s, overrides)
-    sysp = system_from_profiles(t, s)
-    if sysp.Mf > 0 and sysp.Kf <= 0:
-        raise ProfileError(f"{t.path}: [options] Mf > 0 needs a positive Kf (foundation stiffness)")
-    return sysp
+    return system_from_profiles(t, s)

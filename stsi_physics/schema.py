@@ -13,7 +13,21 @@ a key is
   (``in:dB``) and accelerations in g (``in:g``) may be written as bare numbers;
 * ``"text"``, ``"integer"``, ``"number"``, ``"flag"``, ``"table"``: a plain TOML value
   (numbers finite and not negative; a table is read later against its own declaration);
+* ``"name"``: text that becomes part of a file name (a test's run logs, a step's):
+  letters, digits, spaces and ``. , + = @ ( ) - _``, not starting with a dot or a space
+  (:func:`name_problem`);
+* ``"path"``: text naming a profile, record or data file (a shipped name or a path): no
+  NUL, at most 4,096 characters, no part longer than 255 bytes (:func:`path_problem`);
 * a tuple of words: one of them.
+
+Every number, in whatever unit, must lie within :data:`SI_RANGE` in SI (or be 0): no
+quantity of a shake table, its specimen or a test comes near either end, and inside it the
+models' products of several values stay finite in double precision.
+
+Profiles are files a user hands over, so :func:`read_toml` reads them within bounds before
+the TOML parser sees them: a regular file of at most :data:`MAX_PROFILE_BYTES`, UTF-8 text,
+arrays and tables nested at most :data:`MAX_NESTING` deep, numbers of at most
+:data:`MAX_DIGITS` digits, integers within TOML's 64 bits.
 
 Sections are written as text tables (:func:`declare`), one key a line::
 
@@ -28,6 +42,9 @@ key (``path: [parameters] Ka: unit 'kip/in' is a stiffness, expected a compressi
 from __future__ import annotations
 
 import math
+import os
+import re
+import stat
 import tomllib
 from collections.abc import Collection, Iterable
 from dataclasses import dataclass
@@ -46,6 +63,14 @@ __all__ = [
     "profile_dir",
     "resolve",
     "read_toml",
+    "read_tables",
+    "name_problem",
+    "path_problem",
+    "MAX_PROFILE_BYTES",
+    "MAX_NESTING",
+    "MAX_DIGITS",
+    "SI_RANGE",
+    "check_range",
     "check_sections",
     "check_keys",
     "read_quantity",
@@ -123,15 +148,211 @@ def resolve(name_or_path: str | Path, folder: str, what: str) -> Path:
     return cand
 
 
-def read_toml(path: Path) -> tuple[dict, str]:
-    """The parsed TOML of a profile and its text."""
+#: The largest profile file read (bytes). Profiles are a few kilobytes; a larger file is no
+#: profile and is not read into memory.
+MAX_PROFILE_BYTES = 1 << 20
+#: The deepest nesting of arrays and tables (a profile needs three: a section, a quantity,
+#: a matrix row); beyond it the TOML parser would recurse without bound.
+MAX_NESTING = 16
+#: The most digits of one number (17 carry a double; an integer of 4,300 digits and more
+#: cannot even be converted).
+MAX_DIGITS = 100
+#: TOML integers are 64-bit signed ("an error must be thrown" beyond, TOML 1.0).
+_INT_RANGE = (-(2**63), 2**63 - 1)
+#: The magnitudes a profile value may have in SI, 0 aside (module docstring).
+SI_RANGE = (1e-30, 1e30)
+#: The longest name (:func:`name_problem`).
+MAX_NAME_LENGTH = 100
+_NAME_CHAR = re.compile(r"[\w .,+=@()-]")
+
+
+def _show(value, n: int = 60) -> str:
+    """``repr(value)`` cut to ``n`` characters: a message stays one readable line."""
+    r = repr(value)
+    return r if len(r) <= n else r[: n - 1] + "…"
+
+
+def _line(text: str, pos: int) -> int:
+    return text.count("\n", 0, pos) + 1
+
+
+_KEY_AT_START = re.compile(r"\s*([A-Za-z0-9_.-]{1,40})\s*=")
+
+
+def _at(text: str, pos: int) -> str:
+    """``line N`` of ``pos``, and ``key K`` when that line starts with one."""
+    start = text.rfind("\n", 0, pos) + 1
+    m = _KEY_AT_START.match(text, start, min(pos, start + 80))
+    key = f", key {m.group(1)}" if m else ""
+    return f"line {_line(text, pos)}{key}"
+
+
+def _read_bounded(path: Path) -> str:
+    """The UTF-8 text of a regular file of at most :data:`MAX_PROFILE_BYTES`."""
     try:
-        text = Path(path).read_text()
-        return tomllib.loads(text), text
+        st = os.stat(path)
+        if not stat.S_ISREG(st.st_mode):
+            raise ProfileError(f"{path}: not a regular file")
+        size = st.st_size
+        if size <= MAX_PROFILE_BYTES:
+            # O_NONBLOCK: a file swapped for a pipe meanwhile must not block the open
+            fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))
+            with os.fdopen(fd, "rb") as fh:
+                raw = fh.read(MAX_PROFILE_BYTES + 1)
+            size = len(raw)
+    except OSError as err:
+        raise ProfileError(f"{path}: cannot read: {err.strerror or err}") from None
+    if size > MAX_PROFILE_BYTES:
+        raise ProfileError(
+            f"{path}: {size / 2**20:.1f} MB is larger than a profile may be "
+            f"({MAX_PROFILE_BYTES / 2**20:g} MB)"
+        )
+    try:
+        return raw.decode("utf-8")
+    except UnicodeDecodeError as err:
+        line = raw.count(b"\n", 0, err.start) + 1
+        raise ProfileError(
+            f"{path}: line {line}: not UTF-8 text "
+            f"(byte 0x{raw[err.start]:02x}); a profile is a UTF-8 TOML file"
+        ) from None
+
+
+# what the bounds scan skips (strings, comments) and what it counts (brackets, digits)
+_LEX = re.compile(
+    r'"""(?:\\.|[^\\])*?"""'  # multi-line basic string
+    r"|'''.*?'''"  # multi-line literal string
+    r'|"(?:\\.|[^"\\\n])*"'  # basic string
+    r"|'[^'\n]*'"  # literal string
+    r"|#[^\n]*"  # comment
+    r"|(?P<open>[\[{])|(?P<close>[\]}])"
+    rf"|(?P<digits>[0-9][0-9_]{{{MAX_DIGITS},}})",
+    re.S,
+)
+
+
+def _scan(path: Path, text: str) -> None:
+    """Refuse nesting deeper than :data:`MAX_NESTING` and numbers longer than
+    :data:`MAX_DIGITS` digits, with the line, before the parser sees them."""
+    depth = 0
+    for m in _LEX.finditer(text):
+        kind = m.lastgroup
+        if kind == "open":
+            depth += 1
+            if depth > MAX_NESTING:
+                raise ProfileError(
+                    f"{path}: {_at(text, m.start())}: arrays or tables nested deeper "
+                    f"than {MAX_NESTING}"
+                )
+        elif kind == "close":
+            depth = max(depth - 1, 0)
+        elif kind == "digits":
+            raise ProfileError(
+                f"{path}: {_at(text, m.start())}: a number of {len(m.group())} digits "
+                f"(at most {MAX_DIGITS})"
+            )
+
+
+def _where(keys: tuple) -> str:
+    """``[section] key sub-key`` of a path of keys (list positions as ``#n``)."""
+    words = [f"#{k + 1}" if isinstance(k, int) else str(k) for k in keys]
+    head = f"[{words[0]}]" if len(keys) > 1 else words[0]
+    text = " ".join([head, *words[1:]])
+    return text if len(text) <= 80 else text[:79] + "…"
+
+
+def _check_tree(path: Path, text: str, data: dict) -> None:
+    """Refuse nesting deeper than :data:`MAX_NESTING` (dotted keys nest without brackets)
+    and integers beyond 64 bits, naming the key."""
+    stack: list[tuple[object, tuple, int]] = [(data, (), 0)]
+    while stack:
+        obj, keys, depth = stack.pop()
+        if depth > MAX_NESTING:
+            raise ProfileError(f"{path}: {_where(keys)}: keys nested deeper than {MAX_NESTING}")
+        items = obj.items() if isinstance(obj, dict) else enumerate(obj)
+        for k, v in items:
+            if isinstance(v, dict | list):
+                stack.append((v, (*keys, k), depth + 1))
+            elif isinstance(v, int) and not isinstance(v, bool):
+                if not _INT_RANGE[0] <= v <= _INT_RANGE[1]:
+                    pos = text.find(str(abs(v)))
+                    line = f"line {_line(text, pos)}: " if pos >= 0 else ""
+                    raise ProfileError(
+                        f"{path}: {line}{_where((*keys, k))}: integer beyond the 64-bit "
+                        "range of TOML"
+                    )
+
+
+def read_toml(path: Path) -> tuple[dict, str]:
+    """The parsed TOML of a profile and its text, read within the bounds of the module
+    docstring.
+
+    Raises
+    ------
+    ProfileError
+        One line naming the file and the line or key: not a regular file, too large, not
+        UTF-8, not TOML, nested too deep, a number too long or an integer beyond 64 bits.
+    """
+    path = Path(path)
+    text = _read_bounded(path)
+    _scan(path, text)
+    try:
+        data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as err:
         raise ProfileError(f"{path}: not valid TOML: {err}") from None
-    except (OSError, UnicodeDecodeError) as err:
-        raise ProfileError(f"{path}: cannot read: {getattr(err, 'strerror', err)}") from None
+    except (RecursionError, ValueError) as err:  # the scan bounds both; kept as a last guard
+        raise ProfileError(f"{path}: cannot read: {type(err).__name__}") from None
+    _check_tree(path, text, data)
+    return data, text
+
+
+def read_tables(path: Path, where: str, raw) -> list[dict]:
+    """An array of tables (``[[step]]``): the list, each entry a table (read later against
+    its declaration); none when absent (``raw`` None)."""
+    if raw is None:
+        return []
+    if not isinstance(raw, list) or not all(isinstance(t, dict) for t in raw):
+        raise ProfileError(f"{path}: {where} must be an array of tables, got {_show(raw)}")
+    return raw
+
+
+def name_problem(text: str) -> str | None:
+    """What keeps ``text`` from being a name (module docstring), or None if it is one."""
+    if not isinstance(text, str) or not text:
+        return "must not be empty"
+    if len(text) > MAX_NAME_LENGTH:
+        return f"is longer than {MAX_NAME_LENGTH} characters"
+    if "/" in text or "\\" in text:
+        return "is a path, not a name (no / or \\)"
+    if text[0] in ". " or text[-1] == " ":
+        return "must not start with a dot or a space, nor end with a space"
+    for ch in text:
+        if not _NAME_CHAR.match(ch):
+            return (
+                f"holds {ch!r}: a name (part of file names) is letters, digits, spaces and "
+                ". , + = @ ( ) - _"
+            )
+    return None
+
+
+def path_problem(text: str) -> str | None:
+    """What keeps ``text`` from naming a file (module docstring), or None."""
+    if not isinstance(text, str) or not text:
+        return "must not be empty"
+    if "\x00" in text:
+        return "holds a NUL character"
+    if len(text) > 4096 or any(len(part.encode()) > 255 for part in re.split(r"[/\\]", text)):
+        return "is too long to name a file (at most 4,096 characters, 255 bytes a part)"
+    return None
+
+
+def check_range(path, where: str, si, shown: str) -> None:
+    """SI values must lie within :data:`SI_RANGE` or be 0."""
+    mag = np.abs(np.asarray(si, dtype=float))
+    if np.any((mag > SI_RANGE[1]) | ((mag < SI_RANGE[0]) & (mag > 0))):
+        raise ProfileError(
+            f"{path}: {where}: {shown} is out of range (in SI, 0 or between "
+            f"{SI_RANGE[0]:g} and {SI_RANGE[1]:g} in magnitude)"
+        )
 
 
 def check_sections(path: Path, data: dict, allowed: Iterable[str]) -> None:
@@ -149,7 +370,7 @@ def check_keys(path: Path, where: str, raw: dict, allowed: Collection[str], cont
     for key in raw:
         if key not in allowed:
             raise ProfileError(
-                f"{path}: {where} unknown key {key!r}{context} (allowed: {', '.join(allowed)})"
+                f"{path}: {where} unknown key {_show(key)}{context} (allowed: {', '.join(allowed)})"
             )
 
 
@@ -157,10 +378,12 @@ def read_quantity(path: Path, where: str, raw, dimension: str, *, matrix: bool =
     """Read ``{ value = ..., unit = "..." }`` of ``dimension`` as SI (finite)."""
     if not isinstance(raw, dict) or set(raw) - _QUANTITY_KEYS or "value" not in raw:
         raise ProfileError(
-            f'{path}: {where}: expected {{ value = ..., unit = "..." }}, got {raw!r}'
+            f'{path}: {where}: expected {{ value = ..., unit = "..." }}, got {_show(raw)}'
         )
     if "unit" not in raw:
         raise ProfileError(f"{path}: {where}: value has no unit")
+    if not isinstance(raw.get("note", ""), str):
+        raise ProfileError(f"{path}: {where}: note must be text, got {_show(raw['note'])}")
     value = raw["value"]
     try:
         if matrix:
@@ -168,16 +391,17 @@ def read_quantity(path: Path, where: str, raw, dimension: str, *, matrix: bool =
             if arr.ndim != 2 or arr.shape[0] != arr.shape[1] or arr.shape[0] == 0:
                 raise ProfileError(f"{path}: {where}: must be a non-empty square matrix")
         elif isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ProfileError(f"{path}: {where}: value must be a number, got {value!r}")
+            raise ProfileError(f"{path}: {where}: value must be a number, got {_show(value)}")
         si = to_si(value, raw["unit"], dimension)
     except UnitError as err:
         raise UnitError(f"{path}: {where}: {err}") from None
     except (TypeError, ValueError) as err:
         if isinstance(err, ProfileError):
             raise
-        raise ProfileError(f"{path}: {where}: value is not numeric: {value!r}") from None
+        raise ProfileError(f"{path}: {where}: value is not numeric: {_show(value)}") from None
     if not np.all(np.isfinite(si)):
-        raise ProfileError(f"{path}: {where}: value must be finite, got {value!r}")
+        raise ProfileError(f"{path}: {where}: value must be finite, got {_show(value)}")
+    check_range(path, where, si, f"{_show(value)} {raw['unit']}")
     return Quantity(si=si, unit=raw["unit"], source=str(path))
 
 
@@ -200,7 +424,9 @@ def _in_unit(path: Path, where: str, raw, unit: str) -> float:
             raw = {**raw, "unit": unit}
     if unit == "dB":  # a level is no multiple of another unit
         if isinstance(raw, dict) and raw.get("unit") != "dB":
-            raise ProfileError(f"{path}: {where}: unit {raw.get('unit')!r} does not fit (use dB)")
+            raise ProfileError(
+                f"{path}: {where}: unit {_show(raw.get('unit'))} does not fit (use dB)"
+            )
         raw = {**raw, "unit": "1"} if isinstance(raw, dict) else raw
     target = parse_unit("1" if unit == "dB" else unit)
     q = read_quantity(path, where, raw, dimension_name(target.dim))
@@ -208,16 +434,25 @@ def _in_unit(path: Path, where: str, raw, unit: str) -> float:
 
 
 def _plain(path: Path, where: str, raw, kind: str):
+    if kind in ("name", "path"):
+        if not isinstance(raw, str):
+            raise ProfileError(f"{path}: {where}: must be a str, got {_show(raw)}")
+        problem = name_problem(raw) if kind == "name" else path_problem(raw)
+        if problem:
+            raise ProfileError(f"{path}: {where}: {_show(raw)} {problem}")
+        return raw
     typ = _PLAIN[kind]
     if typ is float and isinstance(raw, int) and not isinstance(raw, bool):
         raw = float(raw)
     if not isinstance(raw, typ) or (typ is not bool and isinstance(raw, bool)):
-        raise ProfileError(f"{path}: {where}: must be a {typ.__name__}, got {raw!r}")
+        raise ProfileError(f"{path}: {where}: must be a {typ.__name__}, got {_show(raw)}")
     if typ in (int, float):
         if not math.isfinite(raw):
             raise ProfileError(f"{path}: {where}: must be finite, got {raw!r}")
         if raw < 0:
-            raise ProfileError(f"{path}: {where}: must not be negative, got {raw!r}")
+            raise ProfileError(f"{path}: {where}: must not be negative, got {_show(raw)}")
+        if typ is float:
+            check_range(path, where, raw, _show(raw))
     return raw
 
 
@@ -240,10 +475,12 @@ def read_value(
         the named unit for ``in:UNIT``, the TOML value otherwise.
     """
     if isinstance(kind, tuple):
-        if raw not in kind:
-            raise ProfileError(f"{path}: {where} must be one of {', '.join(kind)}, got {raw!r}")
+        if not isinstance(raw, str) or raw not in kind:
+            raise ProfileError(
+                f"{path}: {where} must be one of {', '.join(kind)}, got {_show(raw)}"
+            )
         return raw
-    if kind in _PLAIN:
+    if kind in _PLAIN or kind in ("name", "path"):
         return _plain(path, where, raw, kind)
     if kind.startswith("in:"):
         return _in_unit(path, where, raw, kind[3:])
