@@ -2,7 +2,9 @@
 random, random-phase multisine, smooth ramps, and the tapers that start and end them at rest.
 
 Every signal is a reference table displacement (m) sampled at ``fs`` (Hz) from t = 0; the
-random ones take a ``seed`` and are reproducible. :mod:`stsi_hil.excitation` builds them by
+random ones take a ``seed`` and are reproducible. A signal holds at most
+:data:`MAX_SAMPLES` samples and no frequency above :data:`NYQUIST_FRACTION` of the
+Nyquist frequency ``fs/2`` (:func:`check_frequency`). :mod:`stsi_hil.excitation` builds them by
 kind from a test profile or from the compact text form the CLI's ``--input`` accepts.
 """
 
@@ -18,6 +20,10 @@ from stsi_hil.errors import InputDataError, UnitError
 from stsi_physics.units import DIMENSIONS, NUMBER, parse_unit, split_quantity
 
 __all__ = [
+    "NYQUIST_FRACTION",
+    "MAX_SAMPLES",
+    "frequency_limit",
+    "check_frequency",
     "Excitation",
     "Multisine",
     "time_vector",
@@ -31,6 +37,38 @@ __all__ = [
     "parse_quantity",
     "parse_range",
 ]
+
+
+#: The highest frequency a signal may hold, as a fraction of the Nyquist frequency fs/2:
+#: 1/1.28, i.e. fs = 2.56·f_max, the convention of dynamic signal analysers (their
+#: anti-alias filters pass up to 0.39·fs). Nearer fs/2 a sine has fewer than 2.56 samples a
+#: period; at and above fs/2 it aliases: 500 Hz sampled at 1 kHz is all zeros, 999 Hz is a
+#: 1 Hz sine.
+NYQUIST_FRACTION = 1 / 1.28
+#: The most samples a signal may hold (800 MB of float64).
+MAX_SAMPLES = 100_000_000
+
+
+def frequency_limit(fs: float) -> float:
+    """The highest frequency (Hz) a signal sampled at ``fs`` may hold."""
+    return NYQUIST_FRACTION * fs / 2
+
+
+def check_frequency(name: str, f: float, fs: float) -> None:
+    """Refuse a frequency ``f`` (Hz) a signal at ``fs`` cannot carry without aliasing.
+
+    Raises
+    ------
+    InputDataError
+        Naming ``name``, the limit and why.
+    """
+    lim = frequency_limit(fs)
+    if f > lim:
+        raise InputDataError(
+            f"{name} {f:g} Hz is above {lim:g} Hz, {NYQUIST_FRACTION:g} of the Nyquist "
+            f"frequency ({fs / 2:g} Hz) of a {fs:g} Hz loop: the reference would alias "
+            "(fs = 2.56 f_max)"
+        )
 
 
 def time_vector(duration: float, fs: float) -> np.ndarray:
@@ -47,8 +85,10 @@ def _n_samples(duration: float, fs: float) -> int:
     n = int(round(duration * fs))
     if n < 2:
         raise InputDataError(f"duration {duration:g} s gives fewer than 2 samples at {fs:g} Hz")
-    if n > 100_000_000:
-        raise InputDataError(f"duration {duration:g} s at {fs:g} Hz is too many samples ({n})")
+    if n > MAX_SAMPLES:
+        raise InputDataError(
+            f"duration {duration:g} s at {fs:g} Hz is too many samples ({n}; at most {MAX_SAMPLES})"
+        )
     return n
 
 
@@ -101,6 +141,7 @@ def sine(
         rad.
     """
     _positive("frequency", frequency)
+    check_frequency("frequency", frequency, fs)
     t = time_vector(duration, fs)
     if ramp is None:
         ramp = _default_ramp(duration, 1.0 / frequency)
@@ -141,6 +182,8 @@ def sweep(
     """
     _positive("f_start", f_start)
     _positive("f_stop", f_stop)
+    check_frequency("f_start", f_start, fs)
+    check_frequency("f_stop", f_stop, fs)
     if law not in ("log", "linear"):
         raise InputDataError(f"sweep law must be 'log' or 'linear', got {law!r}")
     if constant not in ("displacement", "acceleration"):
@@ -253,6 +296,10 @@ def multisine(
         )
     if not isinstance(periods, int | np.integer) or periods < 1:
         raise InputDataError(f"multisine periods must be a positive integer, got {periods!r}")
+    if n * periods > MAX_SAMPLES:
+        raise InputDataError(
+            f"multisine {periods} periods of {n} samples are too many samples (at most {MAX_SAMPLES})"
+        )
     df = fs / n
     lines = np.arange(int(math.ceil(f_low / df - 1e-9)), int(math.floor(f_high / df + 1e-9)) + 1)
     lines = lines[(lines > 0) & (lines < n / 2)]
@@ -274,6 +321,8 @@ def smooth_ramp(
     """Raised-cosine move from 0 to ``displacement`` (m) over ``duration`` s, then ``hold`` s
     at it: zero velocity at both ends."""
     t = time_vector(duration, fs)
+    if not (math.isfinite(hold) and t.size + hold * fs <= MAX_SAMPLES):
+        raise InputDataError(f"hold {hold:g} s at {fs:g} Hz is too many samples")
     x = displacement * 0.5 * (1 - np.cos(np.pi * t / duration))
     if hold > 0:
         x = np.concatenate([x, np.full(int(round(hold * fs)), float(displacement))])
@@ -292,10 +341,7 @@ def _band(f_low: float, f_high: float, fs: float) -> None:
         raise InputDataError(
             f"band {f_low:g}-{f_high:g} Hz: the upper frequency must exceed the lower"
         )
-    if f_high >= fs / 2:
-        raise InputDataError(
-            f"band upper frequency {f_high:g} Hz is at or above Nyquist ({fs / 2:g} Hz)"
-        )
+    check_frequency("band upper frequency", f_high, fs)
 
 
 # ---------------------------------------------------------------------------- spec strings

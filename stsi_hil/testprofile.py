@@ -45,6 +45,14 @@ duration, seed; ``multisine`` f_low, f_high, period, periods, rms, seed; ``earth
 record (a file path relative to the profile, a shipped record name, or a
 ``kanai-tajimi:…`` spec), scale (1), and optionally pga or peak_displacement. The signal
 itself is made by :func:`stsi_hil.excitation.build`.
+
+:func:`check_test` refuses what each key allows but the keys together do not, before any
+device is opened: a frequency above :data:`~stsi_hil.signals.NYQUIST_FRACTION` of the
+loop's Nyquist frequency (it would alias), ramps longer than the signal, more samples than
+:data:`~stsi_hil.signals.MAX_SAMPLES`, a multisine period that is no whole number of
+samples, ``[frf] f_min`` not below ``f_max``, a limit of 0, fewer than one feedback cycle.
+The profile's ``name`` becomes part of run-log names: it is a
+:func:`~stsi_physics.schema.name_problem`-free name.
 """
 
 from __future__ import annotations
@@ -55,7 +63,7 @@ from pathlib import Path
 from stsi_hil import excitation
 from stsi_hil.errors import ERRORS, ProfileError
 from stsi_hil.pid import PIDGains
-from stsi_hil.signals import Excitation
+from stsi_hil.signals import MAX_SAMPLES, NYQUIST_FRACTION, Excitation, frequency_limit
 from stsi_physics.parameters import SystemParameters
 from stsi_physics.schema import (
     Section,
@@ -74,10 +82,12 @@ __all__ = [
     "RAMP_KEYS",
     "SIGNAL_POSITIVE",
     "FRF_KEYS",
+    "LIMIT_POSITIVE",
+    "check_test",
 ]
 
 _HEAD = declare("""
-    name         text                                              optional  profile name (default: the file stem)
+    name         name                                              optional  profile name (default: the file stem)
     kind         sine_dwell|sine_sweep|random|multisine|earthquake  required  the signal
     description  text                                              optional  what the test is for
 """)
@@ -115,7 +125,7 @@ KINDS: dict[str, Section] = {
         seed     integer    optional  random seed of the phases
     """),
     "earthquake": declare("""
-        record             text          required  record file, shipped record name or kanai-tajimi spec
+        record             path          required  record file, shipped record name or kanai-tajimi spec
         scale              number        optional  factor on the displacement
         pga                acceleration  optional  scale the record to this peak ground acceleration
         peak_displacement  length        optional  scale the displacement to this peak
@@ -150,6 +160,15 @@ _LIMITS = declare("""
     feedback_timeout_cycles  integer       optional  cycles without feedback before a trip
 """)
 _SECTIONS = ("test", "signal", "controller", "frf", "limits")
+#: limits that must be positive (0 would trip at once or refuse every reference)
+LIMIT_POSITIVE = ("following_error", "stroke", "velocity", "acceleration")
+#: the [signal] keys holding the highest frequency of each kind
+_TOP_FREQUENCY = {
+    "sine_dwell": ("frequency",),
+    "sine_sweep": ("f_start", "f_stop"),
+    "random": ("f_high",),
+    "multisine": ("f_high",),
+}
 
 
 @dataclass
@@ -225,24 +244,117 @@ def load_test_profile(name_or_path: str | Path) -> TestProfile:
     head = read_section(path, "[test]", data.get("test", {}), _HEAD)
     kind = head["kind"]
     signal = read_signal(path, "[signal]", data.get("signal", {}), kind)
-    ctl = read_section(path, "[controller]", data.get("controller", {}), _CONTROLLER)
+    ctl = read_section(
+        path, "[controller]", data.get("controller", {}), _CONTROLLER, positive=("Gp",)
+    )
     if "loop_rate" in ctl and not 50 <= ctl["loop_rate"] <= 10_000:
         raise ProfileError(
             f"{path}: [controller] loop_rate must be 50 Hz … 10 kHz, got {ctl['loop_rate']:g} Hz"
         )
-    frf = read_section(path, "[frf]", data.get("frf", {}), FRF_KEYS)
+    frf = read_section(path, "[frf]", data.get("frf", {}), FRF_KEYS, positive=("resolution",))
     if not 0 <= frf.get("overlap", 0.0) < 1:
         raise ProfileError(
             f"{path}: [frf] overlap must be a number in [0, 1), got {frf['overlap']!r}"
         )
-    return TestProfile(
+    limits = read_section(
+        path, "[limits]", data.get("limits", {}), _LIMITS, positive=LIMIT_POSITIVE
+    )
+    tp = TestProfile(
         name=head.get("name", path.stem),
         path=path,
         kind=kind,
         signal=signal,
         controller=ctl,
         frf=frf,
-        limits=read_section(path, "[limits]", data.get("limits", {}), _LIMITS),
+        limits=limits,
         text=text,
         description=head.get("description", ""),
     )
+    check_test(tp)
+    return tp
+
+
+def _signal_length(kind: str, sig: dict) -> tuple[float, str] | None:
+    """The signal's length (s) and the key that sets it, where the profile fixes it."""
+    if kind in ("sine_dwell", "sine_sweep", "random"):
+        return sig["duration"], "duration"
+    if kind == "multisine":
+        return sig["period"] * sig.get("periods", 10), "periods"
+    return None  # an earthquake's length is its record's
+
+
+def check_test(tp: TestProfile, path: Path | str | None = None, where: str = "") -> None:
+    """Refuse a test profile whose keys do not fit together (module docstring).
+
+    Parameters
+    ----------
+    tp : TestProfile
+        The profile (a certification step's, with its overrides merged).
+    path, where : optional
+        The file and the prefix the messages name (default: the profile's own file).
+
+    Raises
+    ------
+    ProfileError
+        ``path: [section] key: what is wrong`` on one line.
+    """
+    path = tp.path if path is None else path
+    fs = tp.loop_rate()
+    sig = tp.signal
+
+    def fail(section: str, key: str, message: str):
+        raise ProfileError(f"{path}: {where}[{section}] {key}: {message}")
+
+    lim = frequency_limit(fs)
+    for key in _TOP_FREQUENCY.get(tp.kind, ()):
+        if sig[key] > lim:
+            fail(
+                "signal",
+                key,
+                f"{sig[key]:g} Hz is above {lim:g} Hz, {NYQUIST_FRACTION:g} of the Nyquist "
+                f"frequency ({fs / 2:g} Hz) of the {fs:g} Hz loop: the reference would alias "
+                "(fs = 2.56 f_max)",
+            )
+    if tp.kind in ("random", "multisine") and sig["f_low"] >= sig["f_high"]:
+        fail("signal", "f_low", f"{sig['f_low']:g} Hz is not below f_high ({sig['f_high']:g} Hz)")
+    if tp.kind == "multisine":
+        n = sig["period"] * fs
+        if n < 4 or abs(n - round(n)) > 1e-6 * n:
+            fail(
+                "signal",
+                "period",
+                f"{sig['period']:g} s is no whole number of samples at {fs:g} Hz",
+            )
+        if sig.get("periods", 10) < 1:
+            fail("signal", "periods", "must be at least 1")
+    if tp.kind == "earthquake" and "pga" in sig and "peak_displacement" in sig:
+        fail("signal", "pga", "give at most one of pga and peak_displacement")
+    length = _signal_length(tp.kind, sig)
+    if length is not None:
+        seconds, key = length
+        if seconds * fs > MAX_SAMPLES:
+            fail(
+                "signal",
+                key,
+                f"{seconds:g} s at {fs:g} Hz is {seconds * fs:.3g} samples (at most {MAX_SAMPLES:.3g})",
+            )
+        if seconds * fs < 2:
+            fail("signal", key, f"{seconds:g} s at {fs:g} Hz is fewer than 2 samples")
+        ramp_in = sig.get("ramp_in", 0.0)
+        ramp_out = sig.get("ramp_out", ramp_in)  # the reference ramps out over ramp_in too
+        if ramp_in + ramp_out > seconds:
+            which = "ramp_in" if "ramp_in" in sig else "ramp_out"
+            fail(
+                "signal",
+                which,
+                f"ramps of {ramp_in:g} s in and {ramp_out:g} s out are longer than the "
+                f"{seconds:g} s signal",
+            )
+    f_min, f_max = tp.frf.get("f_min"), tp.frf.get("f_max")
+    if f_min is not None and f_max is not None and f_min >= f_max:
+        fail("frf", "f_min", f"{f_min:g} Hz is not below f_max ({f_max:g} Hz)")
+    for key in ("f_min", "f_max", "resolution"):
+        if tp.frf.get(key, 0.0) > fs / 2:
+            fail("frf", key, f"{tp.frf[key]:g} Hz is above the Nyquist frequency ({fs / 2:g} Hz)")
+    if tp.limits.get("feedback_timeout_cycles", 1) < 1:
+        fail("limits", "feedback_timeout_cycles", "must be at least 1 (a cycle without feedback)")

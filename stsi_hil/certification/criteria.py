@@ -97,7 +97,7 @@ PARAMETERS = declare("""
     harmonics  integer                    optional  harmonics counted by the THD
     channel    displacement|acceleration  optional  the channel measured
     rule       srp_371|envelope           optional  spectrum-match rule
-    rrs        text                       optional  target, ac156, ieee693 or an RRS CSV file
+    rrs        path                       optional  target, ac156, ieee693 or an RRS CSV file
     level      text                       optional  IEEE 693 qualification level
     align      flag                       optional  remove the delay before the NRMS
 """)

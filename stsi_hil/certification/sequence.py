@@ -53,8 +53,21 @@ from stsi_hil.errors import ERRORS, ProfileError
 from stsi_hil.measure import run_frf
 from stsi_hil.runlog import free_run_path, read_run
 from stsi_hil.safety import State
-from stsi_hil.testprofile import FRF_KEYS, TestProfile, load_test_profile, read_signal
-from stsi_physics.schema import check_sections, declare, read_section, read_toml, resolve
+from stsi_hil.testprofile import (
+    FRF_KEYS,
+    TestProfile,
+    check_test,
+    load_test_profile,
+    read_signal,
+)
+from stsi_physics.schema import (
+    check_sections,
+    declare,
+    read_section,
+    read_tables,
+    read_toml,
+    resolve,
+)
 
 __all__ = [
     "CertificationProfile",
@@ -169,18 +182,18 @@ class CertificationResult:
 
 # ------------------------------------------------------------------ loading
 _HEAD = declare("""
-    name         text             optional  profile name (default: the file stem)
+    name         name             optional  profile name (default: the file stem)
     description  text             optional  what it certifies
-    table        text             optional  the table the device must run
-    specimen     text             optional  the specimen mounted
+    table        path             optional  the table the device must run
+    specimen     path             optional  the specimen mounted
     device       text             optional  default --device
     on_error     continue|stop    optional  after a step error: continue or stop (every step's default)
-    extends      text             optional  certification profile to inherit steps and criteria from
+    extends      path             optional  certification profile to inherit steps and criteria from
 """)
 STEP_KEYS = declare("""
-    name         text           required  unique step name
-    test         text           required  test profile name, or a path relative to this file
-    specimen     text           optional  specimen to mount (simulated devices only)
+    name         name           required  unique step name (part of its run log's name)
+    test         path           required  test profile name, or a path relative to this file
+    specimen     path           optional  specimen to mount (simulated devices only)
     on_error     continue|stop  optional  after an error in this step: continue or stop
     signal       table          optional  overrides of the test profile's [signal]
     frf          table          optional  overrides of the test profile's [frf] resolution, f_min, f_max
@@ -194,12 +207,15 @@ def _parent(path: Path, head: dict, seen: tuple) -> CertificationProfile | None:
         return None
     ref = head["extends"]
     cand = path.parent / f"{ref}.toml"
-    return load_certification(cand if cand.is_file() else ref, seen + (path.resolve(),))
+    try:
+        return load_certification(cand if cand.is_file() else ref, seen + (path.resolve(),))
+    except ProfileError as err:
+        raise ProfileError(f"{path}: [certification] extends {ref!r}: {err}") from None
 
 
 def _steps(path: Path, data: dict, on_error: str) -> list[Step]:
     steps = []
-    for i, raw in enumerate(data.get("step", [])):
+    for i, raw in enumerate(read_tables(path, "[[step]]", data.get("step"))):
         where = f"[[step]] #{i + 1}"
         v = read_section(path, where, raw, STEP_KEYS)
         test = v["test"]
@@ -242,7 +258,10 @@ def load_certification(name_or_path: str | Path, _seen: tuple = ()) -> Certifica
         raise ProfileError(f"{path}: step names must be unique, got {names}")
     if not steps:
         raise ProfileError(f"{path}: no [[step]] entries")
-    crits = [read_criterion(path, i, raw, names) for i, raw in enumerate(data.get("criterion", []))]
+    crits = [
+        read_criterion(path, i, raw, names)
+        for i, raw in enumerate(read_tables(path, "[[criterion]]", data.get("criterion")))
+    ]
     if parent is not None and not crits:
         crits = parent.criteria
     cn = [c.name for c in crits]
@@ -277,7 +296,9 @@ def _test_profile(cp: CertificationProfile, step: Step) -> TestProfile:
         cand = cp.path.parent / sig["record"]
         sig["record"] = str(cand) if cand.is_file() else sig["record"]
     frf = read_section(cp.path, f"{where} [frf]", step.frf, _STEP_FRF)
-    return dataclasses.replace(tp, signal={**tp.signal, **sig}, frf={**tp.frf, **frf})
+    merged = dataclasses.replace(tp, signal={**tp.signal, **sig}, frf={**tp.frf, **frf})
+    check_test(merged, cp.path, f"{where} ")
+    return merged
 
 
 # ------------------------------------------------------------------ running
