@@ -26,6 +26,8 @@ from __future__ import annotations
 
 import collections
 import json
+import os
+import re
 import threading
 import time
 import warnings
@@ -310,18 +312,52 @@ def read_run(path: str | Path) -> RunRecord:
     return RunRecord(path=path, channels=ch, attrs=attrs, events=events)
 
 
+# what a run-log name may hold as it is; anything else becomes "_"
+_UNSAFE = re.compile(r"[^\w.,+=@()-]")
+
+
 def free_run_path(folder: str | Path, stem: str) -> Path:
     """The first unused run-log name ``folder/stem.h5``, ``folder/stem-1.h5``, …: runs never
-    overwrite a log."""
+    overwrite a log, and the log lands in ``folder``.
+
+    ``stem`` (a test's or a step's name) is one file name, not a path: a stem holding a
+    path separator, a control character or NUL, or one that is empty or starts with a
+    dot is refused; any other character but letters, digits and ``. , + = @ ( ) - _``
+    (spaces, ``%``, ``:``, quotes…) is written as ``_``.
+
+    Raises
+    ------
+    RunLogError
+        The stem is path-like.
+    """
+    problem = _path_like(stem)
+    if problem:
+        raise RunLogError(f"run-log name {stem[:60]!r}: {problem}; give the log a plain name")
+    safe = _UNSAFE.sub("_", stem)
     folder = Path(folder)
-    p = folder / f"{stem}.h5"
+    p = folder / f"{safe}.h5"
     k = 1
     while p.exists():
-        p = folder / f"{stem}-{k}.h5"
+        p = folder / f"{safe}-{k}.h5"
         k += 1
     return p
 
 
+def _path_like(stem: str) -> str | None:
+    if not stem:
+        return "is empty"
+    if stem.startswith("."):
+        return "starts with a dot"
+    if "/" in stem or "\\" in stem or os.sep in stem or (os.altsep and os.altsep in stem):
+        return "holds a path separator"
+    if any(ord(c) < 32 or ord(c) == 127 for c in stem):
+        return "holds a control character"
+    if len(stem) > 200:
+        return "is longer than 200 characters"
+    return None
+
+
 def default_run_path(folder: str | Path = "runs", stem: str = "run") -> Path:
-    """A new, unused file name ``runs/run-YYYYmmdd-HHMMSS[-n].h5``."""
-    return free_run_path(folder, time.strftime(f"{stem}-%Y%m%d-%H%M%S"))
+    """A new, unused file name ``runs/run-YYYYmmdd-HHMMSS[-n].h5`` (the stem is not a
+    time format: a ``%`` in it stays text)."""
+    return free_run_path(folder, f"{stem}-{time.strftime('%Y%m%d-%H%M%S')}")

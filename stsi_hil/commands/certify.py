@@ -10,6 +10,7 @@ from stsi_hil.certification.export import write_frf_csv
 from stsi_hil.certification.report import write_report
 from stsi_hil.certification.sequence import load_certification, run_certification
 from stsi_hil.commands import add_command, add_device_arguments, add_folder, print_json
+from stsi_hil.commands._args import reference
 from stsi_hil.datafiles.uff58 import write_uff58
 from stsi_hil.errors import ProfileError
 
@@ -25,7 +26,7 @@ def register(sub) -> None:
             "a step could not be run)."
         ),
     )
-    p.add_argument("profile", help="certification profile name or .toml path")
+    p.add_argument("profile", type=reference, help="certification profile name or .toml path")
     add_device_arguments(
         p,
         device_required=False,
@@ -55,7 +56,7 @@ def cmd_certify(args) -> int:
     runs = args.runs or (
         args.report / "runs"
         if args.report
-        else Path("runs") / time.strftime(f"certify-{cp.name}-%Y%m%d-%H%M%S")
+        else Path("runs") / f"certify-{cp.name}-{time.strftime('%Y%m%d-%H%M%S')}"
     )
     result = run_certification(
         cp,
