@@ -34,7 +34,7 @@ from stsi_hil.errors import InputDataError, UnitError
 from stsi_hil.io import atomic_write, read_text_lines
 from stsi_hil.signals import parse_quantity
 from stsi_physics.constants import STANDARD_GRAVITY
-from stsi_physics.schema import profile_dir
+from stsi_physics.schema import SI_RANGE, profile_dir
 from stsi_physics.units import DIMENSIONS, dimension_name, parse_unit
 
 __all__ = [
@@ -195,6 +195,8 @@ def read_at2(path: str | Path) -> Record:
     v = np.asarray(values, dtype=float)
     if not np.all(np.isfinite(v)):
         raise InputDataError(f"{path}: values must be finite")
+    if np.any(np.abs(v) > SI_RANGE[1]):
+        raise InputDataError(f"{path}: values must be at most {SI_RANGE[1]:g} in magnitude")
     return Record(
         v * scale,
         dt,
@@ -336,6 +338,9 @@ def _table_rows(path: Path):
     if not np.all(np.isfinite(data)):
         bad = row_lines[int(np.argwhere(~np.isfinite(data))[0, 0])]
         raise InputDataError(f"{path}: line {bad}: values must be finite")
+    if np.any(np.abs(data) > SI_RANGE[1]):  # a value times its unit must stay finite
+        bad = row_lines[int(np.argwhere(np.abs(data) > SI_RANGE[1])[0, 0])]
+        raise InputDataError(f"{path}: line {bad}: values must be at most {SI_RANGE[1]:g}")
     return data, row_lines, head_units, head_dt
 
 

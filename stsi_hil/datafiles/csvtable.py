@@ -3,8 +3,13 @@
 ``# key: value`` lines before the header carry the nominal configuration (:data:`META_KEYS`,
 read into a :class:`DataConfig`; ``# set: NAME=VALUE`` lines repeat); the first line that
 is neither a comment nor blank is the header, every column named ``name [unit]``; numbers
-follow, comma separated. Every problem is an :class:`~stsi_hil.errors.InputDataError` of one
-line naming the file, the line and the column.
+follow, comma separated. Every problem is an :class:`~stsi_hil.errors.InputDataError` (or,
+for the profiles the metadata names, a :class:`~stsi_hil.errors.ProfileError`) of one line
+naming the file, the line and the column or key.
+
+A data file is no trusted input: its ``# table:`` and ``# specimen:`` lines name a shipped
+profile or a ``.toml`` file (relative to the data file), nothing else, and every number
+must be finite and at most :data:`~stsi_physics.schema.SI_RANGE`'s upper end in magnitude.
 """
 
 from __future__ import annotations
@@ -16,9 +21,15 @@ from pathlib import Path
 
 import numpy as np
 
-from stsi_hil.errors import InputDataError, UnitError
+from stsi_hil.errors import InputDataError, ProfileError, UnitError
 from stsi_physics.parameters import SystemParameters
-from stsi_physics.profiles import load_system
+from stsi_physics.profiles import (
+    apply_overrides,
+    load_specimen,
+    load_table,
+    system_from_profiles,
+)
+from stsi_physics.schema import SI_RANGE, path_problem
 from stsi_physics.units import DIMENSIONS, dimension_name, parse_unit, split_quantity
 
 __all__ = [
@@ -32,6 +43,7 @@ __all__ = [
     "numbers",
     "integer",
     "data_config",
+    "Metadata",
 ]
 
 #: Metadata keys read from ``# key: value`` lines (other keys are kept as notes).
@@ -56,6 +68,16 @@ _HEADER_COL = re.compile(r"^\s*([A-Za-z_][A-Za-z0-9_]*)\s*(?:\[\s*([^\]]*?)\s*\]
 _META_LINE = re.compile(r"^#\s*([A-Za-z_][A-Za-z0-9_]*)\s*[:=]\s*(.*?)\s*$")
 
 
+class Metadata(dict):
+    """The ``# key: value`` lines of a data file (key -> text), with the line of each in
+    :attr:`lines` and of each ``# set:`` line in :attr:`set_lines`."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.lines: dict[str, int] = {}
+        self.set_lines: list[int] = []
+
+
 @dataclass
 class DataConfig:
     """The nominal configuration a data file names.
@@ -69,18 +91,35 @@ class DataConfig:
     si : dict
         Values given with their own unit, converted to SI: ``Gp``, ``CF`` (V/m),
         ``loop_rate`` (Hz), ``computation_delay`` (s).
+    source : str
+        The data file (messages about the profiles it names start with it).
+    where : dict
+        Where each metadata key stands in it (``"line 3: # table"``), for the messages;
+        ``where["set"]`` is the list of the ``# set:`` lines' places.
     """
 
     table: str | None = None
     specimen: str | None = None
     overrides: list[str] = field(default_factory=list)
     si: dict[str, float] = field(default_factory=dict)
+    source: str = ""
+    where: dict = field(default_factory=dict)
+
+    def _named(self, key: str, load):
+        """``load()``, its profile error prefixed with the data file and ``key``'s line."""
+        if not self.source:
+            return load()
+        try:
+            return load()
+        except ProfileError as err:
+            place = self.where.get(key, f"# {key}")
+            raise ProfileError(f"{self.source}: {place}: {err}") from None
 
     def system(
         self, *, table: str | None = None, specimen: str | None = None, overrides=()
     ) -> SystemParameters:
         """The nominal :class:`~stsi_physics.parameters.SystemParameters`; arguments win over
-        the file.
+        the file. A profile error from what the file names names the file and its line.
 
         Raises
         ------
@@ -93,7 +132,19 @@ class DataConfig:
                 "no table profile: give --table or a '# table: NAME' line in the data file"
             )
         s = specimen if specimen is not None else self.specimen
-        p = load_system(t, s, list(self.overrides) + list(overrides or ()))
+        tp = load_table(t) if table else self._named("table", lambda: load_table(t))
+        sp = (
+            load_specimen(s)
+            if specimen is not None
+            else self._named("specimen", lambda: load_specimen(s))
+        )
+        places = self.where.get("set") or ["# set"] * len(self.overrides)
+        for item, place in zip(self.overrides, places):
+            label = f"{self.source}: {place}" if self.source else "# set"
+            apply_overrides(tp, sp, [item], where=label)
+        if overrides:
+            apply_overrides(tp, sp, list(overrides))
+        p = system_from_profiles(tp, sp)
         changes = {
             k: v for k, v in self.si.items() if k in ("Gp", "CF", "loop_rate", "computation_delay")
         }
@@ -137,8 +188,9 @@ def dimension_text(dim) -> str:
 
 
 def split_csv(lines: list[str], src: str):
-    """Metadata, header (line number, cells) and data rows (line numbers, text)."""
-    meta: dict[str, str] = {}
+    """Metadata (a :class:`Metadata`), ``# set:`` values, header (line number, cells) and
+    data rows (line numbers, text)."""
+    meta = Metadata()
     sets: list[str] = []
     header = None
     rows: list[str] = []
@@ -155,8 +207,10 @@ def split_csv(lines: list[str], src: str):
                 key = _META_LOWER.get(m.group(1).lower(), m.group(1))
                 if key == "set":
                     sets.append(m.group(2))
+                    meta.set_lines.append(i)
                 else:
                     meta[key] = m.group(2)
+                    meta.lines[key] = i
             continue
         if header is None:
             header = (i, [c.strip() for c in s.split(",")])
@@ -214,47 +268,84 @@ def numbers(src: str, rows: list[str], rownum: list[int], names: list[str]) -> n
         raise InputDataError(
             f"{src}: line {rownum[i]}, column {j + 1} ({names[j]}): value is NaN or infinite"
         )
+    big = np.abs(data) > SI_RANGE[1]
+    if big.any():
+        i, j = np.argwhere(big)[0]
+        raise InputDataError(
+            f"{src}: line {rownum[i]}, column {j + 1} ({names[j]}): {data[i, j]:g} is out of "
+            f"range (at most {SI_RANGE[1]:g} in magnitude)"
+        )
     return data
 
 
 def integer(where: str, text: str) -> int:
-    """A whole number given as text (``where`` leads the message)."""
+    """A whole number given as text, at most 18 digits (``where`` leads the message)."""
+    if len(text.strip().lstrip("+-")) > 18:
+        raise InputDataError(f"{where}{text[:30]!r}: too many digits (at most 18)")
     try:
         return int(text)
     except ValueError:
-        raise InputDataError(f"{where}{text!r} is not an integer") from None
+        raise InputDataError(f"{where}{text[:30]!r} is not an integer") from None
 
 
 def data_config(src: Path, meta: dict[str, str], sets: list[str]) -> DataConfig:
     """The nominal configuration the metadata lines name (profile paths resolved against
     the file's folder)."""
     s = str(src)
+    where = meta_places(meta)
+    if len(where["set"]) != len(sets):  # metadata without line numbers (a UFF file's)
+        where["set"] = ["# set"] * len(sets)
 
     def profile(key):
         v = meta.get(key)
         if not v:
             return None
-        if v.endswith(".toml") or "/" in v:
+        problem = path_problem(v)
+        if problem:
+            raise InputDataError(f"{s}: {where[key]}: {v[:40]!r} {problem}")
+        if v.endswith(".toml") or "/" in v or "\\" in v:
+            if not v.endswith(".toml"):
+                raise InputDataError(
+                    f"{s}: {where[key]}: {v[:60]!r} is neither a shipped {key} profile name "
+                    "nor a .toml file"
+                )
             p = Path(v)
             return str(p if p.is_absolute() else src.parent / p)
         return v
 
     si: dict[str, float] = {}
-    if "Gp" in meta:
-        si["Gp"] = quantity(s, "# Gp", meta["Gp"], (0, 0, 0, 0))
-        if si["Gp"] <= 0:
-            raise InputDataError(f"{s}: # Gp: must be positive")
-    if "CF" in meta:
-        si["CF"] = quantity(s, "# CF", meta["CF"], DIMENSIONS["conversion"])
-        if si["CF"] <= 0:
-            raise InputDataError(f"{s}: # CF: must be positive")
-    if "loop_rate" in meta:
-        si["loop_rate"] = quantity(s, "# loop_rate", meta["loop_rate"], DIMENSIONS["frequency"])
-    if "computation_delay" in meta:
-        si["computation_delay"] = quantity(
-            s, "# computation_delay", meta["computation_delay"], DIMENSIONS["time"]
-        )
-    for o in sets:
+    for key, dim in (
+        ("Gp", (0, 0, 0, 0)),
+        ("CF", DIMENSIONS["conversion"]),
+        ("loop_rate", DIMENSIONS["frequency"]),
+        ("computation_delay", DIMENSIONS["time"]),
+    ):
+        if key not in meta:
+            continue
+        si[key] = quantity(s, where[key], meta[key], dim)
+        if key in ("Gp", "CF", "loop_rate") and si[key] <= 0:
+            raise InputDataError(f"{s}: {where[key]}: must be positive")
+        if key == "computation_delay" and si[key] < 0:
+            raise InputDataError(f"{s}: {where[key]}: must not be negative")
+    for o, place in zip(sets, where["set"]):
         if "=" not in o:
-            raise InputDataError(f"{s}: # set: expected NAME=VALUE, got {o!r}")
-    return DataConfig(table=profile("table"), specimen=profile("specimen"), overrides=sets, si=si)
+            raise InputDataError(f"{s}: {place}: expected NAME=VALUE, got {o!r}")
+    return DataConfig(
+        table=profile("table"),
+        specimen=profile("specimen"),
+        overrides=sets,
+        si=si,
+        source=s,
+        where=where,
+    )
+
+
+def meta_places(meta: dict) -> dict:
+    """``key -> "line N: # key"`` for the messages (``"# key"`` where the line is not known;
+    ``"set"`` -> the list for the ``# set:`` lines)."""
+    lines = getattr(meta, "lines", {})
+    places = {k: (f"line {lines[k]}: # {k}" if k in lines else f"# {k}") for k in META_KEYS}
+    places.update({k: f"line {n}: # {k}" for k, n in lines.items()})
+    set_lines = getattr(meta, "set_lines", [])
+    places["set"] = [f"line {n}: # set" for n in set_lines]
+    return places

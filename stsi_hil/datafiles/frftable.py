@@ -114,19 +114,20 @@ def _response(t: _Table, cart: bool) -> np.ndarray:
 
 def _noise(t: _Table, meta: dict[str, str]):
     """Coherence, random error and independent averages of the table."""
-    coh = t.col.get("coherence")
+    coh = t.scaled("coherence", DIMENSIONS["dimensionless"]) if "coherence" in t.col else None
     if coh is not None and np.any((coh < 0) | (coh > 1)):
         i = int(np.nonzero((coh < 0) | (coh > 1))[0][0])
         raise InputDataError(
             f"{t.src}: line {t.rownum[i]}, column {t.names.index('coherence') + 1} (coherence): {coh[i]:g} is outside 0..1"
         )
     n_avg = 0
+    place = csvtable.meta_places(meta)["n_averages"]
     if "n_averages" in meta:
-        n_avg = csvtable.integer(f"{t.src}: # n_averages: ", meta["n_averages"])
+        n_avg = csvtable.integer(f"{t.src}: {place}: ", meta["n_averages"])
         if n_avg < 1:
-            raise InputDataError(f"{t.src}: # n_averages: must be at least 1")
+            raise InputDataError(f"{t.src}: {place}: must be at least 1")
     if "random_error" in t.col:
-        eps = t.col["random_error"]
+        eps = t.scaled("random_error", DIMENSIONS["dimensionless"])
         if np.any(eps <= 0):
             raise InputDataError(
                 f"{t.src}: line {t.first_line(eps <= 0)}: random_error must be positive"
@@ -158,10 +159,11 @@ def read_frf_csv(path: str | Path) -> FRF:
     cols = csvtable.parse_header(src, hline, cells)
     names = [c[0] for c in cols]
     cart = _check_columns(src, hline, names)
+    where = csvtable.meta_places(meta)
     output = meta.get("output", "table_displacement")
     if output not in OUTPUTS:
         raise InputDataError(
-            f"{src}: # output: unknown output {output!r} (known: {', '.join(OUTPUTS)})"
+            f"{src}: {where['output']}: unknown output {output!r} (known: {', '.join(OUTPUTS)})"
         )
     if len(rows) < 3:
         raise InputDataError(f"{src}: only {len(rows)} lines; an FRF table needs at least 3")
@@ -172,8 +174,12 @@ def read_frf_csv(path: str | Path) -> FRF:
     ref_rms = None
     if "reference_rms" in meta:
         ref_rms = csvtable.quantity(
-            src, "# reference_rms", meta["reference_rms"], DIMENSIONS["length"]
+            src, where["reference_rms"], meta["reference_rms"], DIMENSIONS["length"]
         )
+    try:
+        kappa = line_correlation(meta.get("window", "hann").strip().lower())
+    except InputDataError as err:
+        raise InputDataError(f"{src}: {where['window']}: {err}") from None
     return FRF(
         f,
         H,
@@ -182,7 +188,7 @@ def read_frf_csv(path: str | Path) -> FRF:
         eps,
         n_avg,
         meta.get("estimator", "table"),
-        kappa=line_correlation(meta.get("window", "hann").strip().lower()),
+        kappa=kappa,
         source=src,
         config=csvtable.data_config(path, meta, sets),
         meta=meta,

@@ -101,13 +101,12 @@ def read_time_history_csv(path: str | Path) -> TimeHistory:
     if "time" not in channels:
         channels["time"] = np.arange(len(rows)) / fs
     if "period" in meta:
-        per = csvtable.quantity(
-            src, "# period", meta["period"], DIMENSIONS["time"], default_unit="s"
-        )
+        where = csvtable.meta_places(meta)["period"]
+        per = csvtable.quantity(src, where, meta["period"], DIMENSIONS["time"], default_unit="s")
         n = per * fs
         if per <= 0 or abs(n - round(n)) > 1e-6 * n:
             raise InputDataError(
-                f"{src}: # period: {meta['period']} is not a whole number of samples"
+                f"{src}: {where}: {meta['period']} is not a whole number of samples"
             )
     return TimeHistory(src, float(fs), channels, csvtable.data_config(path, meta, sets), meta)
 
@@ -156,12 +155,13 @@ def _channels(src: str, hline: int, cols, data: np.ndarray) -> dict[str, np.ndar
 def _sample_rate(src: str, meta: dict, channels: dict, rownum: list[int]) -> float:
     """The sample rate from the time column and/or the ``# fs:`` line (they must agree)."""
     fs_meta = None
+    where = csvtable.meta_places(meta)["fs"]
     if "fs" in meta:
         fs_meta = csvtable.quantity(
-            src, "# fs", meta["fs"], DIMENSIONS["frequency"], default_unit="Hz"
+            src, where, meta["fs"], DIMENSIONS["frequency"], default_unit="Hz"
         )
         if fs_meta <= 0:
-            raise InputDataError(f"{src}: # fs: sample rate must be positive")
+            raise InputDataError(f"{src}: {where}: sample rate must be positive")
     if "time" not in channels:
         if fs_meta is None:
             raise InputDataError(
@@ -183,7 +183,7 @@ def _sample_rate(src: str, meta: dict, channels: dict, rownum: list[int]) -> flo
     fs = 1.0 / step
     if fs_meta is not None and abs(fs - fs_meta) > 1e-4 * fs_meta:
         raise InputDataError(
-            f"{src}: # fs: {fs_meta:g} Hz disagrees with the time column ({fs:.6g} Hz)"
+            f"{src}: {where}: {fs_meta:g} Hz disagrees with the time column ({fs:.6g} Hz)"
         )
     return fs if fs_meta is None else fs_meta
 
@@ -275,6 +275,8 @@ def read_run_log(path: str | Path) -> TimeHistory:
         table=attrs.get("table") or None,
         specimen=None if spec in ("bare", "none") else spec,
         si=si,
+        source=str(path),
+        where={"table": "attribute table", "specimen": "attribute specimen"},
     )
     meta = {k: str(v) for k, v in attrs.items() if k != "profile"}
     rmeta = js("reference_meta")

@@ -105,7 +105,9 @@ def read_uff58(path: str | Path) -> list[FRF]:
     if not path.is_file():
         raise InputDataError(f"{src}: no such file")
     try:
-        sets = pyuff.UFF(src).read_sets()
+        # a value pyuff cannot combine (inf * 1j) warns there; the check below names it
+        with np.errstate(invalid="ignore", over="ignore"):
+            sets = pyuff.UFF(src).read_sets()
     except Exception as err:  # pyuff raises bare Exceptions of many kinds
         raise InputDataError(
             f"{src}: not a readable UFF file ({type(err).__name__}: {err})"
