@@ -48,8 +48,12 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point; returns the exit status."""
-    args = build_parser(argv).parse_args(argv)
+    """Entry point; returns the exit status (2 for a usage error or a bad flag value, which
+    the parser has printed in one line)."""
+    try:
+        args = build_parser(argv).parse_args(argv)
+    except SystemExit as done:  # argparse: a usage error (2), or --help / --version (0)
+        return done.code if isinstance(done.code, int) else 0
     try:
         return int(args.func(args) or 0)
     except (*ERRORS, DriverError) as err:

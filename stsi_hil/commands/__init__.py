@@ -10,7 +10,8 @@ from __future__ import annotations
 
 import json
 import sys
-from pathlib import Path
+
+from stsi_hil.commands._args import output_folder, reference
 
 #: Subcommands: name -> (its module under :mod:`stsi_hil.commands`, one-line help), in help
 #: order.
@@ -44,8 +45,8 @@ def add_choice(parser, flag: str, choices: tuple[str, ...], help_text: str) -> N
 
 
 def add_folder(parser, flag: str, help_text: str) -> None:
-    """An option naming a folder (``DIR``)."""
-    parser.add_argument(flag, type=Path, metavar="DIR", help=help_text)
+    """An option naming a folder to write into (``DIR``; not an existing file)."""
+    parser.add_argument(flag, type=output_folder, metavar="DIR", help=help_text)
 
 
 def print_json(obj, **options) -> None:
@@ -73,8 +74,8 @@ def add_table_arguments(
     ),
 ) -> None:
     """``--table``, ``--specimen`` and (unless ``set_help`` is None) ``--set NAME=VALUE``."""
-    parser.add_argument("--table", required=table_required, help=table_help)
-    parser.add_argument("--specimen", default=None, help=specimen_help)
+    parser.add_argument("--table", type=reference, required=table_required, help=table_help)
+    parser.add_argument("--specimen", type=reference, default=None, help=specimen_help)
     if set_help is not None:
         parser.add_argument(
             "--set",

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 from rich.console import Console
 from rich.table import Table
@@ -11,6 +10,7 @@ from rich.table import Table
 from stsi_hil.calibration import calibrate, prepare_runs
 from stsi_hil.calibration.report import overview_plot, write_report
 from stsi_hil.commands import add_choice, add_command, add_folder, add_table_arguments, show
+from stsi_hil.commands._args import input_file, integer, number, output_file, positive_number
 from stsi_hil.datafiles import read_data
 from stsi_hil.errors import ProfileError
 from stsi_hil.io import json_default
@@ -24,7 +24,7 @@ def register(sub) -> None:
         "UFF58) or run logs; report the residual against the noise floor and the missing "
         "effect, if the data show one (docs/calibration.md).",
     )
-    p.add_argument("data", nargs="+", type=Path, metavar="DATA", help="measured data files")
+    p.add_argument("data", nargs="+", type=input_file, metavar="DATA", help="measured data files")
     add_table_arguments(
         p,
         table_required=False,
@@ -44,7 +44,10 @@ def register(sub) -> None:
         "--candidates", help="effects to try, comma separated (default: the whole library)"
     )
     p.add_argument(
-        "--max-effects", type=int, default=1, help="name at most this many effects (iterating)"
+        "--max-effects",
+        type=integer(0, 5),
+        default=1,
+        help="name at most this many effects (iterating; 0-5)",
     )
     add_choice(p, "--fit", ("frf", "time"), "fit the measured FRF (default) or the time histories")
     add_choice(
@@ -53,14 +56,23 @@ def register(sub) -> None:
         ("complex", "log"),
         "FRF residual: complex (default) or log-magnitude and phase",
     )
-    p.add_argument("--resolution", type=float, help="FRF line spacing from time histories (Hz)")
-    p.add_argument("--fmin", type=float, help="lowest frequency fitted (Hz)")
-    p.add_argument("--fmax", type=float, help="highest frequency fitted (Hz)")
+    p.add_argument(
+        "--resolution", type=positive_number(), help="FRF line spacing from time histories (Hz)"
+    )
+    p.add_argument("--fmin", type=positive_number(), help="lowest frequency fitted (Hz)")
+    p.add_argument("--fmax", type=positive_number(), help="highest frequency fitted (Hz)")
     p.add_argument("--no-spool", action="store_true", help="do not fit a logged spool position")
-    p.add_argument("--alpha", type=float, default=1e-3, help="significance level (default 0.001)")
+    p.add_argument(
+        "--alpha",
+        type=number(above=0, below=0.5),
+        default=1e-3,
+        help="significance level (default 0.001)",
+    )
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.add_argument(
-        "--plot", type=Path, help="write an overview figure (Bode, residual, time overlay)"
+        "--plot",
+        type=output_file(".png", ".svg", ".pdf"),
+        help="write an overview figure (Bode, residual, time overlay)",
     )
     add_folder(p, "--report", "write report.md, calibration.json, residual.csv and plots")
     p.set_defaults(func=cmd_calibrate)

@@ -13,6 +13,16 @@ import numpy as np
 
 from drivers.registry import open_device
 from stsi_hil.commands import add_choice, add_command, add_device_arguments, print_json
+from stsi_hil.commands._args import (
+    input_file,
+    integer,
+    nonnegative_number,
+    number,
+    output_file,
+    output_folder,
+    positive_number,
+    reference,
+)
 from stsi_hil.compensation import CompensationFilter, DriveWarning, device_runner, iterate
 from stsi_hil.controller import system_for_device
 from stsi_hil.datafiles.timehistory import write_time_history_csv
@@ -27,24 +37,40 @@ from stsi_hil.testprofile import load_test_profile
 
 def register(sub) -> None:
     p = add_command(sub, "compensate")
-    p.add_argument("profile", help="test profile name (profiles/tests) or .toml path")
-    add_device_arguments(p)
-    p.add_argument("--iterations", type=int, default=5, help="most drive updates (default 5)")
-    p.add_argument("--alpha", type=float, default=0.5, help="iteration gain α (default 0.5)")
-    p.add_argument("--gain-limit", type=float, default=4.0, help="largest |L| (default 4)")
     p.add_argument(
-        "--lambda", dest="lam", type=float, default=1e-3, help="regularization λ (default 1e-3)"
+        "profile", type=reference, help="test profile name (profiles/tests) or .toml path"
     )
-    p.add_argument("--f-min", type=float, default=0.0, help="band start (Hz, default 0)")
-    p.add_argument("--f-max", type=float, default=30.0, help="band end (Hz, default 30)")
+    add_device_arguments(p)
+    p.add_argument(
+        "--iterations", type=integer(0, 1000), default=5, help="most drive updates (default 5)"
+    )
+    p.add_argument(
+        "--alpha", type=positive_number(), default=0.5, help="iteration gain α (default 0.5)"
+    )
+    p.add_argument(
+        "--gain-limit", type=number(minimum=1), default=4.0, help="largest |L| (default 4)"
+    )
+    p.add_argument(
+        "--lambda",
+        dest="lam",
+        type=nonnegative_number(),
+        default=1e-3,
+        help="regularization λ (default 1e-3)",
+    )
+    p.add_argument(
+        "--f-min", type=nonnegative_number(), default=0.0, help="band start (Hz, default 0)"
+    )
+    p.add_argument(
+        "--f-max", type=positive_number(), default=30.0, help="band end (Hz, default 30)"
+    )
     p.add_argument(
         "--frf-run",
-        type=Path,
+        type=input_file,
         help="run log whose measured FRF is inverted (default: the model's FRF)",
     )
     p.add_argument(
         "--target-error",
-        type=float,
+        type=nonnegative_number(),
         default=0.02,
         help="stop at this displacement NRMS error (default 0.02)",
     )
@@ -59,10 +85,14 @@ def register(sub) -> None:
         "--clip", action="store_true", help="clip over-limit drives (warning) instead of refusing"
     )
     p.add_argument(
-        "--out", type=Path, help="final drive file, .csv or .h5 (default <profile>-drive.csv)"
+        "--out",
+        type=output_file(".csv", ".h5", ".hdf5"),
+        help="final drive file, .csv or .h5 (default <profile>-drive.csv)",
     )
-    p.add_argument("--plots", type=Path, help="folder for the plots (default <out>-plots)")
-    p.add_argument("--runs", type=Path, help="folder for the run logs (default <out>-runs)")
+    p.add_argument("--plots", type=output_folder, help="folder for the plots (default <out>-plots)")
+    p.add_argument(
+        "--runs", type=output_folder, help="folder for the run logs (default <out>-runs)"
+    )
     p.add_argument("--json", action="store_true", help="print the per-iteration metrics as JSON")
     p.set_defaults(func=cmd_compensate)
 

@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import csv
 import json
-from pathlib import Path
 
 import numpy as np
 
 from stsi_hil import model
 from stsi_hil.commands import add_command, print_json
+from stsi_hil.commands._args import input_file, output_file, positive_number
 from stsi_hil.commands.model import print_indicators
 from stsi_hil.errors import InputDataError, ProfileError
 from stsi_hil.indicators import indicators
@@ -22,16 +22,20 @@ from stsi_physics.profiles import load_system
 
 def register(sub) -> None:
     p = add_command(sub, "frf")
-    p.add_argument("run", type=Path, help="HDF5 run log (stsi run --out)")
+    p.add_argument("run", type=input_file, help="HDF5 run log (stsi run --out)")
     p.add_argument(
         "--method", choices=("welch", "multisine"), help="default: the test profile's [frf] method"
     )
-    p.add_argument("--resolution", type=float, help="Welch frequency resolution (Hz)")
+    p.add_argument("--resolution", type=positive_number(), help="Welch frequency resolution (Hz)")
     p.add_argument("--json", action="store_true", help="print a JSON object")
-    p.add_argument("--plot", type=Path, help="write measured vs model Bode diagram with coherence")
+    p.add_argument(
+        "--plot",
+        type=output_file(".png", ".svg", ".pdf"),
+        help="write measured vs model Bode diagram with coherence",
+    )
     p.add_argument(
         "--csv",
-        type=Path,
+        type=output_file(),
         help="write frequency_hz,magnitude,phase_deg,coherence,random_error rows",
     )
     p.add_argument(

@@ -11,6 +11,7 @@ from rich.table import Table
 
 from stsi_hil import model
 from stsi_hil.commands import add_command, add_table_arguments, print_json, show
+from stsi_hil.commands._args import output_file, output_folder
 from stsi_hil.errors import ProfileError
 from stsi_hil.indicators import model_indicators
 from stsi_hil.io import atomic_write
@@ -36,8 +37,12 @@ def register(sub) -> None:
     f.add_argument("--fmax", type=float, default=50.0, help="highest frequency (Hz)")
     f.add_argument("--points", type=int, default=2000, help="number of log-spaced lines")
     f.add_argument("--json", action="store_true", help="print a JSON object")
-    f.add_argument("--plot", type=Path, help="write a Bode diagram (PNG/SVG/PDF)")
-    f.add_argument("--csv", type=Path, help="write frequency_hz,magnitude,phase_deg rows")
+    f.add_argument(
+        "--plot",
+        type=output_file(".png", ".svg", ".pdf"),
+        help="write a Bode diagram (PNG/SVG/PDF)",
+    )
+    f.add_argument("--csv", type=output_file(), help="write frequency_hz,magnitude,phase_deg rows")
     f.set_defaults(func=cmd_frf)
 
     s = msub.add_parser("sweep", help="the thesis' parametric studies (Figs 4.4-4.9, 5.15-5.30)")
@@ -47,7 +52,7 @@ def register(sub) -> None:
         default=[],
         help="study name (repeatable; default: all). 'list' prints the names",
     )
-    s.add_argument("--out", type=Path, default=Path("out/sweeps"), help="output folder")
+    s.add_argument("--out", type=output_folder, default=Path("out/sweeps"), help="output folder")
     s.add_argument("--points", type=int, default=60, help="values in each ratio sweep")
     s.add_argument("--json", action="store_true", help="print the files written as JSON")
     s.set_defaults(func=cmd_sweep)

@@ -8,6 +8,7 @@ import sys
 import warnings
 
 from stsi_hil.commands import add_command
+from stsi_hil.commands._args import integer, positive_integer, positive_number
 from stsi_hil.rtcheck import RtHelperWarning, histogram, host_latency, without_samples
 
 
@@ -44,20 +45,24 @@ def register(sub) -> None:
         "does, in compiled code without the GIL, and report how late the wake-ups came and "
         "what the OS granted. Measure the host before judging the controller's loop.",
     )
-    p.add_argument("--period-us", type=float, default=1000.0, help="deadline period, µs (1000)")
     p.add_argument(
-        "--duration", type=float, help="seconds to measure (10, unless --loops alone is given)"
+        "--period-us", type=positive_number(), default=1000.0, help="deadline period, µs (1000)"
+    )
+    p.add_argument(
+        "--duration",
+        type=positive_number(),
+        help="seconds to measure (10, unless --loops alone is given)",
     )
     p.add_argument(
         "--loops", type=_positive_int, help="stop after this many wake-ups (with --duration: first)"
     )
     p.add_argument(
         "--threshold-us",
-        type=float,
+        type=positive_number(),
         default=100.0,
         help="lateness below which a wake-up is on time, µs (100)",
     )
-    p.add_argument("--priority", type=int, help="ask SCHED_FIFO at this priority (1-99)")
+    p.add_argument("--priority", type=integer(0, 99), help="ask SCHED_FIFO at this priority (1-99)")
     p.add_argument("--affinity", type=_cpus, metavar="CPUS", help="pin to CPUs, e.g. 1 or 0,2-3")
     p.add_argument("--mlockall", action="store_true", help="lock the process' memory")
     p.add_argument(
@@ -74,7 +79,7 @@ def register(sub) -> None:
     )
     p.add_argument(
         "--histogram",
-        type=_positive_int,
+        type=positive_integer(1_000_000),
         metavar="MAX_US",
         help="also print the latency histogram, 1 µs bins up to MAX_US",
     )

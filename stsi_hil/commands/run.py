@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import sys
-from pathlib import Path
 
 from drivers.registry import open_device
 from stsi_hil.commands import add_command, add_device_arguments, print_json
+from stsi_hil.commands._args import integer, output_file, reference
 from stsi_hil.console import run_with_console
 from stsi_hil.controller import Controller, abort_on_signals, system_for_device
 from stsi_hil.errors import ProfileError
@@ -16,9 +16,13 @@ from stsi_hil.testprofile import load_test_profile
 
 def register(sub) -> None:
     p = add_command(sub, "run")
-    p.add_argument("profile", help="test profile name (profiles/tests) or .toml path")
+    p.add_argument(
+        "profile", type=reference, help="test profile name (profiles/tests) or .toml path"
+    )
     add_device_arguments(p)
-    p.add_argument("--out", type=Path, help="run log file (default runs/<profile>-<time>.h5)")
+    p.add_argument(
+        "--out", type=output_file(), help="run log file (default runs/<profile>-<time>.h5)"
+    )
     p.add_argument("--yes", action="store_true", help="arm and start without asking")
     p.add_argument("--no-console", action="store_true", help="no live console (unattended)")
     p.add_argument("--json", action="store_true", help="print the run summary as JSON")
@@ -28,7 +32,9 @@ def register(sub) -> None:
         help="pace the loop in real time (default: lockstep devices run as fast as they answer)",
     )
     p.add_argument(
-        "--rt-priority", type=int, help="ask for SCHED_FIFO at this priority (real time)"
+        "--rt-priority",
+        type=integer(1, 99),
+        help="ask for SCHED_FIFO at this priority, 1-99 (real time)",
     )
     p.set_defaults(func=cmd_run)
 

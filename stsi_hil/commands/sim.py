@@ -22,6 +22,7 @@ from drivers.errors import DriverUrlError
 from drivers.registry import DeviceUrl, open_link, parse_url
 from sim_backend.server import simulator_from_options
 from stsi_hil.commands import add_choice, add_command, add_table_arguments
+from stsi_hil.commands._args import nonnegative_integer, positive_integer, positive_number
 
 
 def register(sub) -> None:
@@ -43,17 +44,19 @@ def register(sub) -> None:
         ("lockstep", "realtime"),
         "lockstep: one plant period per command (default); realtime: own clock",
     )
-    p.add_argument("--rate", type=float, default=None, help="loop rate, Hz (default 1000)")
+    p.add_argument(
+        "--rate", type=positive_number(), default=None, help="loop rate, Hz (default 1000)"
+    )
     p.add_argument(
         "--watchdog",
-        type=int,
+        type=positive_integer(),
         default=None,
         metavar="PERIODS",
         help="real-time watchdog: armed periods without a command (default 20)",
     )
     p.add_argument(
         "--lockstep-timeout",
-        type=float,
+        type=positive_number(),
         default=None,
         metavar="S",
         help="lockstep watchdog: armed seconds without a command (default 1)",
@@ -61,7 +64,9 @@ def register(sub) -> None:
     add_choice(
         p, "--effects", ("none", "typical"), "plant effects (default none: the linear thesis model)"
     )
-    p.add_argument("--seed", type=int, default=None, help="seed of noise and injected faults")
+    p.add_argument(
+        "--seed", type=nonnegative_integer(), default=None, help="seed of noise and injected faults"
+    )
     p.add_argument(
         "--inject",
         action="append",
@@ -73,7 +78,7 @@ def register(sub) -> None:
     )
     p.add_argument(
         "--duration",
-        type=float,
+        type=positive_number(),
         default=None,
         metavar="S",
         help="stop after this many seconds (default: until interrupted)",

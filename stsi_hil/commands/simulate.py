@@ -23,6 +23,13 @@ from rich.table import Table
 from sim_backend.plant import PlantEffects, fixed_base_response, simulate_closed_loop
 from stsi_hil import __version__
 from stsi_hil.commands import add_choice, add_command, add_table_arguments, show
+from stsi_hil.commands._args import (
+    nonnegative_integer,
+    number,
+    output_file,
+    positive_number,
+    reference,
+)
 from stsi_hil.errors import InputDataError, ProfileError
 from stsi_hil.excitation import load_excitation
 from stsi_hil.io import atomic_path, atomic_write
@@ -73,6 +80,7 @@ def register(sub) -> None:
     )
     p.add_argument(
         "--input",
+        type=reference,
         required=True,
         metavar="SIGNAL_OR_RECORD",
         help="record file (.AT2, .csv, .txt), a shipped record name, kanai-tajimi:seed=1:pga=0.3g:20s, "
@@ -80,7 +88,10 @@ def register(sub) -> None:
         "random:0.5-40Hz:30s:1mm[:seed=N], multisine:0.5-40Hz:2s:1mm:periods=10, ramp:2s:10mm",
     )
     p.add_argument(
-        "--scale", type=float, default=1.0, help="multiply the reference by X (after --pga)"
+        "--scale",
+        type=number(-1e6, 1e6),
+        default=1.0,
+        help="multiply the reference by X (after --pga; |X| <= 1e6)",
     )
     p.add_argument("--pga", default=None, help="scale a record to this PGA, e.g. 0.3g")
     p.add_argument(
@@ -108,22 +119,30 @@ def register(sub) -> None:
     )
     p.add_argument(
         "--rate",
-        type=float,
+        type=positive_number(),
         default=None,
         help="control rate in Hz (default: the profile's loop_rate, or 1000)",
     )
     p.add_argument(
         "--internal-rate",
-        type=float,
+        type=positive_number(),
         default=10_000.0,
         help="minimum internal integration rate in Hz (default 10000)",
     )
-    p.add_argument("--seed", type=int, default=0, help="sensor-noise seed")
+    p.add_argument("--seed", type=nonnegative_integer(), default=0, help="sensor-noise seed")
     p.add_argument(
-        "--out", type=Path, default=None, help="time histories: .h5/.hdf5 (HDF5) or .csv"
+        "--out",
+        type=output_file(".h5", ".hdf5", ".csv"),
+        default=None,
+        help="time histories: .h5/.hdf5 (HDF5) or .csv",
     )
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
-    p.add_argument("--plot", type=Path, default=None, help="plot of the run (PNG/SVG/PDF)")
+    p.add_argument(
+        "--plot",
+        type=output_file(".png", ".svg", ".pdf"),
+        default=None,
+        help="plot of the run (PNG/SVG/PDF)",
+    )
     p.set_defaults(func=cmd_simulate)
 
 
