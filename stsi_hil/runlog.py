@@ -37,6 +37,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from stsi_hil import h5safe
 from stsi_hil.errors import InputDataError, StsiError
 
 __all__ = ["CHANNELS", "RunLogWriter", "RunRecord", "read_run", "free_run_path", "default_run_path"]
@@ -285,31 +286,103 @@ def read_run(path: str | Path) -> RunRecord:
         raise InputDataError(f"{path}: is a folder, not a run log file")
     if not path.is_file():
         raise InputDataError(f"{path}: no such run log file")
-    try:
-        fh = h5py.File(path, "r", libver=("v110", "v110"), swmr=True)
-    except (OSError, ValueError) as err:
-        raise InputDataError(f"{path}: not a readable HDF5 run log ({err})") from None
-    with fh:
-        if "cycles" not in fh:
+    h5safe.precheck(path, "HDF5 run log")
+    names, data, attrs, events = h5safe.guarded(path, _read_log)
+    _check_attrs(path, attrs)
+    ch = {_RENAMED.get(k, k): data[:, j] for j, k in enumerate(names)}
+    missing = [c for c in ("time", "reference", "table_displacement") if c not in ch]
+    if missing:
+        raise InputDataError(f"{path}: /cycles lacks {', '.join(missing)}")
+    return RunRecord(path=path, channels=ch, attrs=attrs, events=events)
+
+
+def _read_log(path: Path) -> tuple[list[str], np.ndarray, dict, list[dict]]:
+    """The channel names, the cycles, the root attributes and the events of a run log,
+    each checked for its shape and type (run by :func:`stsi_hil.h5safe.guarded`)."""
+    with h5safe.open_file(path) as fh:
+        g = fh.get("cycles")
+        if not isinstance(g, h5py.Group):
             raise InputDataError(f"{path}: not a run log: no /cycles group")
-        g = fh["cycles"]
-        if "data" not in g or "channels" not in g["data"].attrs:
+        d = g.get("data")
+        if not isinstance(d, h5py.Dataset) or "channels" not in d.attrs:
             raise InputDataError(f"{path}: not a run log: no /cycles/data with channel names")
-        names = json.loads(g["data"].attrs["channels"])
-        data = np.asarray(g["data"][()])
-        ch = {_RENAMED.get(k, k): data[:, j] for j, k in enumerate(names)}
-        missing = [c for c in ("time", "reference", "table_displacement") if c not in ch]
-        if missing:
-            raise InputDataError(f"{path}: /cycles lacks {', '.join(missing)}")
+        names = _channel_names(path, d.attrs["channels"])
+        if d.ndim != 2 or d.shape[1] != len(names) or d.dtype.kind not in "fiu":
+            raise InputDataError(
+                f"{path}: /cycles/data is {d.dtype} of shape {d.shape}; a run log holds "
+                f"numbers, one column per channel ({len(names)} channels named)"
+            )
+        data = np.asarray(d[()], dtype=float)
         attrs = {}
         for k, v in fh.attrs.items():
             if isinstance(v, bytes):
-                v = v.decode()
+                v = v.decode("utf-8", errors="replace")
             if isinstance(v, np.generic):
                 v = v.item()
             attrs[k] = v
-        events = [json.loads(e.decode()) for e in fh["events"][()]] if "events" in fh else []
-    return RunRecord(path=path, channels=ch, attrs=attrs, events=events)
+        events = _events(path, fh["events"]) if "events" in fh else []
+    return names, data, attrs, events
+
+
+#: root attributes holding a JSON object, and those whose values are all numbers
+_JSON_ATTRS = ("gains", "frf", "reference_meta")
+_NUMERIC_JSON = ("gains",)
+
+
+def _check_attrs(path: Path, attrs: dict) -> None:
+    """Refuse root attributes the readers interpret when they do not hold what the writer
+    writes (one line naming the attribute)."""
+    if "loop_rate_hz" in attrs:
+        v = attrs["loop_rate_hz"]
+        ok = isinstance(v, int | float) and not isinstance(v, bool) and np.isfinite(v) and v > 0
+        if not ok:
+            raise InputDataError(f"{path}: attribute loop_rate_hz is {v!r}, not a rate in Hz")
+    for key in ("table", "specimen"):
+        if key in attrs and not isinstance(attrs[key], str):
+            raise InputDataError(f"{path}: attribute {key} is {attrs[key]!r}, not a name")
+    for key in _JSON_ATTRS:
+        if key not in attrs:
+            continue
+        try:
+            obj = json.loads(attrs[key]) if isinstance(attrs[key], str) else None
+        except ValueError:
+            obj = None
+        if not isinstance(obj, dict):
+            raise InputDataError(f"{path}: attribute {key} is not a JSON object")
+        if key in _NUMERIC_JSON:
+            for k, v in obj.items():
+                if isinstance(v, bool) or not isinstance(v, int | float) or not np.isfinite(v):
+                    raise InputDataError(f"{path}: attribute {key}: {k} is {v!r}, not a number")
+
+
+def _channel_names(path: Path, raw) -> list[str]:
+    where = f"{path}: /cycles/data attribute channels"
+    if isinstance(raw, bytes):
+        raw = raw.decode("utf-8", errors="replace")
+    try:
+        names = json.loads(raw) if isinstance(raw, str) else None
+    except ValueError:
+        names = None
+    if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
+        raise InputDataError(f"{where} is not a JSON list of channel names")
+    if len(set(names)) != len(names):
+        raise InputDataError(f"{where} names a channel twice")
+    return names
+
+
+def _events(path: Path, ds) -> list[dict]:
+    if not isinstance(ds, h5py.Dataset) or ds.ndim != 1 or ds.dtype.kind != "S":
+        raise InputDataError(f"{path}: /events is not a list of JSON rows")
+    out = []
+    for i, row in enumerate(ds[()]):
+        try:
+            ev = json.loads(row.decode("utf-8"))
+        except ValueError:
+            ev = None
+        if not isinstance(ev, dict):
+            raise InputDataError(f"{path}: /events row {i} is not a JSON object")
+        out.append(ev)
+    return out
 
 
 # what a run-log name may hold as it is; anything else becomes "_"
