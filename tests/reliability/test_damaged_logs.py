@@ -1,0 +1,130 @@
+"""Damaged HDF5 run logs: the guards of the one run-log reader, and a seeded bit-flip matrix.
+
+The corpus (make_corpus.damaged_logs) runs hand-made damage through ``stsi frf`` and
+``stsi calibrate``; here the watchdog is checked against reads that hang or crash (a
+sleeping and a self-killing child, not a damaged file, so the test does not depend on
+what the HDF5 library happens to do), the superblock pre-check on both superblock
+versions, and every reader against seeded random bit flips and cuts of a real run log:
+each must give a record or one :class:`InputDataError` line, nothing else, no hang.
+"""
+
+from __future__ import annotations
+
+import os
+import random
+import signal
+import time
+
+import h5py
+import numpy as np
+import pytest
+
+from stsi_hil import h5safe
+from stsi_hil.datafiles import read_run_log
+from stsi_hil.errors import InputDataError
+from stsi_hil.runlog import read_run
+
+from .make_corpus import REPO, RUN_LOG
+
+
+def _sleep_forever(path):
+    while True:
+        time.sleep(1)
+
+
+def _crash(path):
+    os.kill(os.getpid(), signal.SIGKILL)
+
+
+def _raise_oserror(path):
+    raise OSError("Can't synchronously read data (filter returned failure during read)")
+
+
+def test_watchdog_turns_a_hung_read_into_one_line(tmp_path):
+    p = tmp_path / "x.h5"
+    p.write_bytes(b"x")
+    t0 = time.monotonic()
+    with pytest.raises(InputDataError, match=r"x\.h5: reading the HDF5 file did not finish in 2 s"):
+        h5safe.guarded(p, _sleep_forever, deadline=2.0)
+    assert time.monotonic() - t0 < 20
+
+
+def test_watchdog_turns_a_crashed_read_into_one_line(tmp_path):
+    p = tmp_path / "x.h5"
+    p.write_bytes(b"x")
+    with pytest.raises(InputDataError, match=r"x\.h5: the HDF5 library failed .*signal 9"):
+        h5safe.guarded(p, _crash, deadline=20.0)
+    with pytest.raises(InputDataError, match=r"x\.h5: HDF5 file is damaged \(Can't synch"):
+        h5safe.guarded(p, _raise_oserror, deadline=20.0)
+
+
+def test_guarded_read_returns_what_the_child_read():
+    rec = read_run(REPO / RUN_LOG)
+    with h5py.File(REPO / RUN_LOG, "r") as fh:  # h5py directly, no guard: the referee
+        data = fh["cycles/data"][()]
+    assert np.array_equal(rec.channels["time"], data[:, 0])
+    assert np.array_equal(rec.channels["spool"], data[:, 6])  # 'valve' in this old log
+
+
+@pytest.mark.parametrize("libver", ["earliest", "v110"])
+def test_precheck_refuses_truncation_on_both_superblock_versions(tmp_path, libver):
+    p = tmp_path / "log.h5"
+    with h5py.File(p, "w", libver=(libver, "v110" if libver == "v110" else "latest")) as fh:
+        fh["d"] = np.arange(100_000.0)
+    h5safe.precheck(p)  # whole: passes
+    size = p.stat().st_size
+    p.write_bytes(p.read_bytes()[: size - 1])
+    with pytest.raises(InputDataError, match=rf"truncated: {size - 1} bytes of the {size}"):
+        h5safe.precheck(p)
+
+
+def _flip_cases(n: int, seed: int, size: int) -> list[tuple[str, list[int] | int]]:
+    rng = random.Random(seed)
+    out: list[tuple[str, list[int] | int]] = []
+    for _ in range(n):
+        r = rng.random()
+        if r < 0.6:
+            out.append(("flip", [rng.randrange(size) for _ in range(rng.choice((1, 1, 2, 8)))]))
+        elif r < 0.8:  # the first 8 KiB: superblock, object headers, B-tree (metadata)
+            out.append(("flip", [rng.randrange(min(size, 8192)) for _ in range(1)]))
+        else:
+            out.append(("cut", rng.randrange(size)))
+    return out
+
+
+def test_seeded_bit_flips_and_cuts_give_a_record_or_one_line(tmp_path):
+    """200 seeded damages of the example run log (random bit flips anywhere, in the
+    metadata, and cuts), each read by read_run and read_run_log."""
+    raw = (REPO / RUN_LOG).read_bytes()
+    cases = _flip_cases(200, seed=14, size=len(raw))
+    outcome = {"read": 0, "refused": 0}
+    failures = []
+    for i, (kind, where) in enumerate(cases):
+        buf = bytearray(raw)
+        if kind == "flip":
+            for at in where:
+                buf[at] ^= 1 << (at % 8)
+        else:
+            buf = buf[:where]
+        p = tmp_path / f"d{i}.h5"
+        p.write_bytes(bytes(buf))
+        for reader in (read_run, read_run_log):
+            t0 = time.monotonic()
+            try:
+                reader(p)
+                outcome["read"] += 1
+            except InputDataError as err:
+                outcome["refused"] += 1
+                msg = str(err)
+                if "\n" in msg or str(p) not in msg:
+                    failures.append(f"{i} {kind} {where}: {reader.__name__}: {msg[:200]!r}")
+            except Exception as err:  # noqa: BLE001 - what the test is looking for
+                failures.append(f"{i} {kind} {where}: {reader.__name__}: {type(err).__name__}")
+            if time.monotonic() - t0 > h5safe.DEADLINE_S:
+                failures.append(f"{i} {kind} {where}: {reader.__name__}: took too long")
+    total = 2 * len(cases)
+    print(
+        f"bit flips/cuts: {total} reads, {outcome['read']} read, {outcome['refused']} refused "
+        f"in one line, {len(failures)} failed ({len(failures) / total:.1%})"
+    )
+    assert not failures, "\n".join(failures[:20])
