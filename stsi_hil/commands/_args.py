@@ -163,9 +163,7 @@ def output_file(*suffixes: str) -> Callable[[str], Path]:
         if p.is_dir():
             raise argparse.ArgumentTypeError(f"{p}: is a folder, expected a file name")
         if suffixes and p.suffix.lower() not in suffixes:
-            raise argparse.ArgumentTypeError(
-                f"{p}: unknown extension (use {', '.join(suffixes)})"
-            )
+            raise argparse.ArgumentTypeError(f"{p}: unknown extension (use {', '.join(suffixes)})")
         _writable_place(p)
         return p
 
