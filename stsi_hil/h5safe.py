@@ -92,13 +92,14 @@ def precheck(path: str | Path, what: str = "HDF5 file") -> None:
     """
     path = Path(path)
     size = path.stat().st_size
-    _, base, eof = _superblock(path, size, what)
+    _, _, eof = _superblock(path, size, what)
     if eof in (_UNDEFINED, 0) or eof > 1 << 50:
         raise InputDataError(f"{path}: HDF5 superblock is damaged (end of file at {eof})")
-    if size < base + eof:
+    # the library writes the end of file counted from the file's start, a user block
+    # included (its own truncation check compares the same two numbers)
+    if size < eof:
         raise InputDataError(
-            f"{path}: HDF5 file is truncated: {size} bytes of the {base + eof} its superblock "
-            "declares"
+            f"{path}: HDF5 file is truncated: {size} bytes of the {eof} its superblock declares"
         )
 
 

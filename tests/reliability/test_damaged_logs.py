@@ -66,10 +66,12 @@ def test_guarded_read_returns_what_the_child_read():
     assert np.array_equal(rec.channels["spool"], data[:, 6])  # 'valve' in this old log
 
 
+@pytest.mark.parametrize("userblock", [0, 512])
 @pytest.mark.parametrize("libver", ["earliest", "v110"])
-def test_precheck_refuses_truncation_on_both_superblock_versions(tmp_path, libver):
+def test_precheck_refuses_truncation_on_both_superblock_versions(tmp_path, libver, userblock):
     p = tmp_path / "log.h5"
-    with h5py.File(p, "w", libver=(libver, "v110" if libver == "v110" else "latest")) as fh:
+    high = "v110" if libver == "v110" else "latest"
+    with h5py.File(p, "w", libver=(libver, high), userblock_size=userblock) as fh:
         fh["d"] = np.arange(100_000.0)
     h5safe.precheck(p)  # whole: passes
     size = p.stat().st_size
