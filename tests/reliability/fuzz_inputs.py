@@ -35,6 +35,7 @@ Run N cases and print the counts::
 from __future__ import annotations
 
 import argparse
+import datetime
 import json
 import math
 import random
@@ -133,6 +134,8 @@ def _value(v, depth: int = 0) -> str:
         return "{ " + ", ".join(f"{_key(k)} = {_value(x, depth + 1)}" for k, x in v.items()) + " }"
     if isinstance(v, _Raw):
         return v.text
+    if isinstance(v, datetime.date | datetime.time):  # TOML dates and times, unquoted
+        return v.isoformat()
     raise TypeError(type(v))
 
 
