@@ -944,6 +944,12 @@ def read_table(
         raise InputDataError(
             f"{path}: value unit {vunit!r} is a {dim}, expected an acceleration, velocity or length"
         )
+    said = _titled_quantity(names[pick])
+    if said and said != _QUANTITIES[dim] and not units:  # 'acceleration (cm)': a typo, not
+        raise InputDataError(  # a displacement record to drive the table with
+            f"{path}: column {names[pick]!r} is titled {said} but its unit {vunit!r} is "
+            f"{'an' if dim[0] in 'aeiou' else 'a'} {dim}; fix the header or pass --record-units"
+        )
     overrides = {}
     if time_col:
         tscale = _unit_scale(_normal_unit(col_units[0] or "s"), "time", path, None)
@@ -971,6 +977,13 @@ def read_table(
         unit=vunit,
         meta=meta,
     )
+
+
+def _titled_quantity(title: str | None) -> str | None:
+    """The quantity a column title names by its first word (``acceleration``, ``velocity``,
+    ``displacement``), else None."""
+    words = re.findall(r"[a-z]+", (title or "").lower())
+    return words[0] if words and words[0] in _QUANTITIES.values() else None
 
 
 def _is_time_unit(unit: str | None) -> bool:

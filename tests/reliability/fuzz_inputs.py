@@ -52,6 +52,7 @@ if __package__ in (None, ""):  # run as a script: make the tests folder importab
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from reliability.runner import Outcome, judge, run_forked, run_subprocess  # noqa: E402
+from stsi_hil.guards import EXIT_LIMITS  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -405,6 +406,10 @@ def one_case(seed: int, i: int, scratch: Path, *, forked: bool = True, timeout: 
         and not out.changed
     ):
         out.rc = 0  # the file was accepted; the command stopped on purpose after it
+    if kind == "record" and out.rc == EXIT_LIMITS and "table limit" in out.stdout:
+        # the record was read and simulated; the physics guards flag a run beyond the
+        # table's limits with this status (stsi_hil.guards.EXIT_LIMITS)
+        out.rc = 0
     verdict = judge(out, needles=(name,), must_refuse=mut.must_refuse)
     shutil.rmtree(folder, ignore_errors=True)
     return f"{seed}:{i}", src, mut, out, verdict

@@ -663,7 +663,9 @@ def cases() -> list[Case]:
         ("--highpass", "1 furlong"),
         ("--peak-displacement", "-5mm"),
     ):
-        add(Case(f"simulate{flag}={value}", simulate(flag, value, "--out", "o.h5"), (flag,)))
+        # "--flag=value": argparse would read a value like -1s as an option
+        argv = simulate(f"{flag}={value}", "--out", "o.h5")
+        add(Case(f"simulate{flag}={value}", argv, (flag,)))
     add(
         Case(
             "simulate--out-under-file", simulate("--out", "afile/o.h5"), ("--out",), {"afile": b"x"}
@@ -767,6 +769,18 @@ def cases() -> list[Case]:
                 timeout=20,
             )
         )
+
+    # -- a record whose column title and unit disagree (a typo would drive the table by
+    # displacement instead of acceleration)
+    rec = shipped("profiles/records/kanai-tajimi-seed1.csv")
+    add(
+        Case(
+            "record-acceleration-titled-in-cm",
+            ["simulate", "--table", "nbut", "--input", "rec.csv", "--out", "o.h5"],
+            ("rec.csv", "acceleration", "'cm'"),
+            {"rec.csv": _b(sub(rec, r"acceleration \(g\)", "acceleration (cm)"))},
+        )
+    )
 
     # -- damaged run logs, through both commands that read them
     for label, maker, words in damaged_logs():
