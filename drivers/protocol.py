@@ -48,6 +48,10 @@ __all__ = [
     "FEEDBACK_MOTION",
     "FEEDBACK_HYDRAULIC",
     "HEARTBEAT",
+    "OWNER",
+    "SESSION_MASK",
+    "control_owner",
+    "command_session",
     "CONTROLLER_IDS",
     "DEVICE_IDS",
     "ID_WINDOW",
@@ -55,6 +59,7 @@ __all__ = [
     "MAX_NODE",
     "ProtocolIds",
     "crc8",
+    "CRC8_TABLE",
     "frame_crc",
     "seal",
     "check_frame",
@@ -110,6 +115,7 @@ class AckResult(enum.IntEnum):
     REFUSED_STATE = 1
     REFUSED_INTERLOCK = 2
     UNKNOWN_REQUEST = 3
+    REFUSED_OWNED = 4  #: another controller owns the device (docs/protocol.md, "Ownership")
 
 
 # ---------------------------------------------------------------------------- CRC-8
@@ -125,14 +131,15 @@ def _crc8_table(poly: int) -> tuple[int, ...]:
     return tuple(table)
 
 
-_CRC8_TABLE = _crc8_table(0x2F)
+#: CRC-8/AUTOSAR lookup table (polynomial 0x2F), for vectorized checks of whole captures
+CRC8_TABLE = _crc8_table(0x2F)
 
 
 def crc8(data: bytes | bytearray | Iterable[int], *, init: int = 0xFF) -> int:
     """CRC-8/AUTOSAR of ``data`` (poly 0x2F, init 0xFF, final XOR 0xFF; check value of
     ``b"123456789"`` is 0xDF)."""
     crc = init
-    table = _CRC8_TABLE
+    table = CRC8_TABLE
     for b in data:
         crc = table[crc ^ b]
     return crc ^ 0xFF
@@ -140,7 +147,7 @@ def crc8(data: bytes | bytearray | Iterable[int], *, init: int = 0xFF) -> int:
 
 def frame_crc(can_id: int, data: bytes | bytearray) -> int:
     """The frame CRC: CRC-8/AUTOSAR over ``can_id`` (2 bytes, big-endian) + ``data[0:7]``."""
-    table = _CRC8_TABLE
+    table = CRC8_TABLE
     crc = table[0xFF ^ ((can_id >> 8) & 0xFF)]
     crc = table[crc ^ (can_id & 0xFF)]
     for i in range(7):
@@ -159,6 +166,16 @@ def seal(can_id: int, word: int, counter: int) -> bytes:
     data = bytearray(word.to_bytes(8, "little"))
     data[7] = frame_crc(can_id, data)
     return bytes(data)
+
+
+def control_owner(data: bytes | bytearray) -> int:
+    """The owner id of a CONTROL frame (bits 16-31), without decoding the rest."""
+    return data[2] | data[3] << 8
+
+
+def command_session(data: bytes | bytearray) -> int:
+    """The session tag of a COMMAND frame (bits 40-51), without decoding the rest."""
+    return data[5] | (data[6] & 0x0F) << 8
 
 
 def check_frame(can_id: int, data: bytes | bytearray) -> bool:
@@ -370,6 +387,9 @@ COMMAND = LAYOUTS["COMMAND"]
 FEEDBACK_MOTION = LAYOUTS["FEEDBACK_MOTION"]
 FEEDBACK_HYDRAULIC = LAYOUTS["FEEDBACK_HYDRAULIC"]
 HEARTBEAT = LAYOUTS["HEARTBEAT"]
+OWNER = LAYOUTS["OWNER"]
+#: the COMMAND's session tag: the low bits of the accepted ARM's nonce
+SESSION_MASK = COMMAND.signals["session"].mask
 #: identifiers sent by each side (node 1, the DBC's)
 CONTROLLER_IDS = frozenset(m.frame_id for m in LAYOUTS.values() if m.sender == "CONTROLLER")
 DEVICE_IDS = frozenset(m.frame_id for m in LAYOUTS.values() if m.sender == "DEVICE")
@@ -382,7 +402,7 @@ DEVICE_IDS = frozenset(m.frame_id for m in LAYOUTS.values() if m.sender == "DEVI
 #: (NMT 0x000, SYNC 0x080, EMCY 0x081-0x0FF, TIME 0x100, PDOs 0x180-0x57F, SDO 0x580-0x67F,
 #: heartbeat 0x700-0x77F, LSS 0x7E4/0x7E5) falls inside it (docs/protocol.md, "Identifiers").
 ID_WINDOW = (0x680, 0x6DF)
-#: identifiers per node: the six messages and two spare
+#: identifiers per node: the seven messages and one spare
 NODE_STRIDE = 8
 MAX_NODE = (ID_WINDOW[1] - ID_WINDOW[0] + 1) // NODE_STRIDE
 
@@ -657,6 +677,28 @@ class FrameAccounting:
 
     def foreign(self) -> None:
         self.stats.foreign += 1
+
+    def accept(self, frame, ids, *, judge: bool = True) -> bool:
+        """Account for one received frame (a :class:`~drivers.link.RawFrame`): True if it
+        is to be processed, a good frame of ``ids`` that is not a repeat.
+
+        A transport error or a wrong CRC or length counts as corrupted, an identifier
+        outside ``ids`` as foreign; ``judge=False`` counts the frame without judging its
+        counter (a receiver's own backlog)."""
+        if not frame.ok:
+            self.corrupted()
+            return False
+        cid = frame.can_id
+        if cid not in ids:
+            self.foreign()
+            return False
+        if not check_frame(cid, frame.data):
+            self.corrupted()
+            return False
+        if not judge:
+            self.stats.rx_frames += 1
+            return True
+        return self.counter(cid, frame.data[6] >> 4) != Verdict.REPEATED
 
     def counter(self, can_id: int, counter: int) -> Verdict:
         """Record a frame with a good CRC and judge its rolling counter."""
