@@ -388,7 +388,7 @@ class Device(abc.ABC):
     def _raise_if_link_fault(self) -> None:
         f = self._link_fault
         if f is not None:
-            raise DriverFaultError(f"{self.url}: {f.message}; call reset()")
+            raise DriverFaultError(f"{self.url}: {f.message}")
 
     def _check_plausibility(self, fb: Feedback, period: float) -> None:
         """Run the plausibility monitor on a new feedback: its findings become driver
