@@ -62,6 +62,19 @@ _DISPLACEMENT_RESOLUTION = FEEDBACK_MOTION.signals["table_displacement"].scale
 #: feedback cycle can tell apart) it also takes a fresh cycle reference
 _QUIET_PERIODS = 4
 _RESYNC_PERIODS = 64
+#: real time: the 8-bit feedback cycle is unwrapped around the newest cycle received plus
+#: the periods since, but never more than this many ahead of it. A device that stalled
+#: resumes at the next cycle, not where the host's clock says (it does not burst the
+#: missed ticks), and a backlog read late carries the late reading's times: a lead
+#: without bound would pass the 128 cycles the 8-bit field tells apart and number
+#: everything 256 ahead, so that the device reads every command as "not yet reached".
+#: This bound leaves room both for a stall of any length and for up to 128 + 64 lost
+#: feedback periods
+_MAX_LEAD_PERIODS = 64
+#: a heartbeat (16-bit cycle, unambiguous) more than this many cycles behind the newest
+#: feedback's number means the numbering is wrong (the device sends a heartbeat after the
+#: feedback of the same cycle, in order): the driver re-anchors to the heartbeat
+_REANCHOR_PERIODS = 4
 
 
 @dataclass(frozen=True, slots=True)
@@ -698,9 +711,12 @@ class StsiDevice(Device):
             self._latch_link_fault()
 
     def _reference(self, t: float) -> int:
+        """The cycle the device most likely sends at host time ``t``: the newest one
+        received plus the periods since, at most :data:`_MAX_LEAD_PERIODS` ahead."""
         if self._lockstep or self._period <= 0:
             return self._ref_cycle
-        return self._ref_cycle + int(round((t - self._ref_time) / self._period))
+        lead = int(round((t - self._ref_time) / self._period))
+        return self._ref_cycle + min(max(lead, 0), _MAX_LEAD_PERIODS)
 
     def _set_reference(self, cycle: int, t: float) -> None:
         self._ref_cycle = cycle
@@ -774,6 +790,8 @@ class StsiDevice(Device):
         fresh = not self._syncing or ack_seq == self._seq
         if fresh and (cycle >= self._ref_cycle or not self._ref_known):
             self._set_reference(cycle, t)
+        elif fresh and not self._lockstep and cycle < self._ref_cycle - _REANCHOR_PERIODS:
+            self._reanchor(cycle, t)
         try:
             st, fc, ar = DeviceState(state), FaultCode(fault), AckResult(result)
         except ValueError:
@@ -789,6 +807,19 @@ class StsiDevice(Device):
             self._report(FaultReport("device", fc.name, cycle, 0, f"device reports {fc.name}", t))
         elif fc == FaultCode.NONE:
             self._device_fault_seen = FaultCode.NONE
+
+    def _reanchor(self, cycle: int, t: float) -> None:
+        """The device's heartbeat says ``cycle`` while the feedback was numbered further
+        ahead (a wrong 8-bit unwrap, or a device that restarted): take the device's
+        number. Feedback numbered ahead of it is dropped, and cycles after it are new
+        again, so that the next feedback and the commands answering it carry the
+        device's own cycle numbers."""
+        self.stats.resyncs += 1
+        self._set_reference(cycle, t)
+        self._delivered = min(self._delivered, cycle)
+        self._newest = min(self._newest, cycle)
+        self._ready = [fb for fb in self._ready if fb.cycle <= cycle]
+        self._partial = {c: v for c, v in self._partial.items() if c <= cycle}
 
     def _on_owner(self, values: tuple, t: float) -> None:
         owner, nonce, owned_for, foreign = values
