@@ -142,8 +142,19 @@ def test_feedback_loss_trips_within_the_configured_periods(tmp_path):
     assert res.state == "TRIPPED"
     assert res.trips[0].startswith("feedback_timeout"), res.trips
     rec = read_run(tmp_path / "run.h5")
-    # cycles logged after the device died: the in-flight one plus at most the 4 allowed
-    assert len(rec) - killed_at["cycle"] <= 4 + 2, (len(rec), killed_at)
+    # the rows logged on held feedback after the device's last answer: exactly the 4
+    # allowed (the trip is on the 4th). A held row repeats the last fresh sample; the
+    # table moves (2 Hz sine), so fresh rows never repeat. Counting from the loop's
+    # status cycle when the kill began would add the cycles the device still answered
+    # before close() took effect (a thread-scheduling race, not the trip count)
+    ch = rec.channels
+    x, a = ch["table_displacement"], ch["table_acceleration"]
+    held = 0
+    while held + 1 < len(x) and x[-1 - held] == x[-2 - held] and a[-1 - held] == a[-2 - held]:
+        held += 1
+    assert held == 4, (held, len(rec), killed_at)
+    # and the device answered until the kill began
+    assert len(rec) - held >= killed_at["cycle"], (len(rec), held, killed_at)
 
 
 def test_measured_frf_over_the_bus_matches_the_digital_loop_model(tmp_path):
