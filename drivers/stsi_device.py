@@ -73,8 +73,10 @@ _RESYNC_PERIODS = 64
 _MAX_LEAD_PERIODS = 64
 #: a heartbeat (16-bit cycle, unambiguous) more than this many cycles behind the newest
 #: feedback's number means the numbering is wrong (the device sends a heartbeat after the
-#: feedback of the same cycle, in order): the driver re-anchors to the heartbeat
-_REANCHOR_PERIODS = 4
+#: feedback of the same cycle): the driver re-anchors to the heartbeat. A wrong 8-bit
+#: unwrap is at least 128 cycles off; the margin below that lets CAN arbitration queue a
+#: heartbeat behind a few feedback frames without a false re-anchor
+_REANCHOR_PERIODS = 32
 
 
 @dataclass(frozen=True, slots=True)
