@@ -40,7 +40,7 @@ from stsi_hil.errors import InputDataError, UnitError
 from stsi_hil.io import atomic_write
 from stsi_hil.signals import parse_quantity
 from stsi_physics.constants import STANDARD_GRAVITY
-from stsi_physics.schema import known_profiles
+from stsi_physics.schema import SI_RANGE, known_profiles
 from stsi_physics.units import DIMENSIONS, dimension_name, parse_unit
 
 __all__ = [
@@ -309,6 +309,8 @@ def _finish(path: Path, s: _Series, *, units: str | None, dt: float | None) -> R
         raise InputDataError(f"{path}: needs at least two samples, found {v.size}")
     if not np.all(np.isfinite(v)):
         raise InputDataError(f"{path}: values must be finite")
+    if np.any(np.abs(v) > SI_RANGE[1]):
+        raise InputDataError(f"{path}: values must be at most {SI_RANGE[1]:g} in magnitude")
     meta = {"format": s.format, **s.meta}
     if overrides:
         meta["overrides"] = overrides
@@ -942,6 +944,12 @@ def read_table(
         raise InputDataError(
             f"{path}: value unit {vunit!r} is a {dim}, expected an acceleration, velocity or length"
         )
+    said = _titled_quantity(names[pick])
+    if said and said != _QUANTITIES[dim] and not units:  # 'acceleration (cm)': a typo, not
+        raise InputDataError(  # a displacement record to drive the table with
+            f"{path}: column {names[pick]!r} is titled {said} but its unit {vunit!r} is "
+            f"{'an' if dim[0] in 'aeiou' else 'a'} {dim}; fix the header or pass --record-units"
+        )
     overrides = {}
     if time_col:
         tscale = _unit_scale(_normal_unit(col_units[0] or "s"), "time", path, None)
@@ -969,6 +977,13 @@ def read_table(
         unit=vunit,
         meta=meta,
     )
+
+
+def _titled_quantity(title: str | None) -> str | None:
+    """The quantity a column title names by its first word (``acceleration``, ``velocity``,
+    ``displacement``), else None."""
+    words = re.findall(r"[a-z]+", (title or "").lower())
+    return words[0] if words and words[0] in _QUANTITIES.values() else None
 
 
 def _is_time_unit(unit: str | None) -> bool:
@@ -1067,6 +1082,9 @@ def _table_rows(path: Path, lines: list[str]):
     if not np.all(np.isfinite(data)):
         bad = row_lines[int(np.argwhere(~np.isfinite(data))[0, 0])]
         raise InputDataError(f"{path}: line {bad}: values must be finite")
+    if np.any(np.abs(data) > SI_RANGE[1]):  # a value times its unit must stay finite
+        bad = row_lines[int(np.argwhere(np.abs(data) > SI_RANGE[1])[0, 0])]
+        raise InputDataError(f"{path}: line {bad}: values must be at most {SI_RANGE[1]:g}")
     return data, row_lines, titles, head_units, head_dt
 
 

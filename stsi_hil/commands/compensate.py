@@ -13,6 +13,16 @@ import numpy as np
 
 from drivers.registry import open_device
 from stsi_hil.commands import add_choice, add_command, add_device_arguments, print_json
+from stsi_hil.commands._args import (
+    input_file,
+    integer,
+    nonnegative_number,
+    number,
+    output_file,
+    output_folder,
+    positive_number,
+    reference,
+)
 from stsi_hil.compensation import (
     QUANTITIES,
     CompensationFilter,
@@ -49,7 +59,9 @@ DEFAULTS = {
 
 def register(sub) -> None:
     p = add_command(sub, "compensate")
-    p.add_argument("profile", help="test profile name (profiles/tests) or .toml path")
+    p.add_argument(
+        "profile", type=reference, help="test profile name (profiles/tests) or .toml path"
+    )
     add_device_arguments(p)
     p.add_argument(
         "--quantity",
@@ -57,27 +69,33 @@ def register(sub) -> None:
         help="what to replicate and stop on (default: the profile's [compensation] "
         "quantity, else displacement)",
     )
-    p.add_argument("--weight", type=float, help="both: the acceleration's share (0 … 1)")
-    p.add_argument("--iterations", type=int, help="most drive updates (default 5)")
-    p.add_argument("--alpha", type=float, help="iteration gain α (default 0.5)")
-    p.add_argument("--gain-limit", type=float, help="largest |L| (default 4)")
-    p.add_argument("--lambda", dest="lam", type=float, help="regularization λ (default 1e-3)")
-    p.add_argument("--f-min", type=float, help="band start of the inverse (Hz, default 0)")
-    p.add_argument("--f-max", type=float, help="band end of the inverse (Hz, default 30)")
+    p.add_argument("--weight", type=number(0.0, 1.0), help="both: the acceleration's share (0 … 1)")
+    p.add_argument("--iterations", type=integer(0, 1000), help="most drive updates (default 5)")
+    p.add_argument("--alpha", type=positive_number(), help="iteration gain α (default 0.5)")
+    p.add_argument("--gain-limit", type=number(minimum=1), help="largest |L| (default 4)")
+    p.add_argument(
+        "--lambda", dest="lam", type=nonnegative_number(), help="regularization λ (default 1e-3)"
+    )
+    p.add_argument(
+        "--f-min", type=nonnegative_number(), help="band start of the inverse (Hz, default 0)"
+    )
+    p.add_argument(
+        "--f-max", type=positive_number(), help="band end of the inverse (Hz, default 30)"
+    )
     p.add_argument(
         "--crossover",
-        type=float,
+        type=positive_number(),
         help="acceleration/both: displacement error below, acceleration above (Hz; default "
         "where the sensors' noise floors cross)",
     )
     p.add_argument(
         "--frf-run",
-        type=Path,
+        type=input_file,
         help="run log whose measured FRF is inverted (default: the model's FRF)",
     )
     p.add_argument(
         "--target-error",
-        type=float,
+        type=nonnegative_number(),
         help="stop at this in-band NRMS error of the quantity (default 0.02)",
     )
     add_choice(
@@ -91,10 +109,14 @@ def register(sub) -> None:
         "--clip", action="store_true", help="clip over-limit drives (warning) instead of refusing"
     )
     p.add_argument(
-        "--out", type=Path, help="final drive file, .csv or .h5 (default <profile>-drive.csv)"
+        "--out",
+        type=output_file(".csv", ".h5", ".hdf5"),
+        help="final drive file, .csv or .h5 (default <profile>-drive.csv)",
     )
-    p.add_argument("--plots", type=Path, help="folder for the plots (default <out>-plots)")
-    p.add_argument("--runs", type=Path, help="folder for the run logs (default <out>-runs)")
+    p.add_argument("--plots", type=output_folder, help="folder for the plots (default <out>-plots)")
+    p.add_argument(
+        "--runs", type=output_folder, help="folder for the run logs (default <out>-runs)"
+    )
     p.add_argument("--json", action="store_true", help="print the per-iteration metrics as JSON")
     p.set_defaults(func=cmd_compensate)
 
