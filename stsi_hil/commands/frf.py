@@ -11,6 +11,7 @@ import numpy as np
 
 from stsi_hil import model
 from stsi_hil.commands import add_command, print_json
+from stsi_hil.commands._args import input_file, output_file, positive_number
 from stsi_hil.commands.model import print_indicators, system_title
 from stsi_hil.datafiles import csvtable
 from stsi_hil.datafiles.timehistory import read_time_history_csv
@@ -28,19 +29,23 @@ def register(sub) -> None:
     p = add_command(sub, "frf")
     p.add_argument(
         "run",
-        type=Path,
+        type=input_file,
         help="run log: HDF5 (stsi run, stsi simulate, compensation and certification runs) "
         "or a CSV time history (stsi simulate --out x.csv, docs/data-formats.md)",
     )
     p.add_argument(
         "--method", choices=("welch", "multisine"), help="default: the test profile's [frf] method"
     )
-    p.add_argument("--resolution", type=float, help="Welch frequency resolution (Hz)")
+    p.add_argument("--resolution", type=positive_number(), help="Welch frequency resolution (Hz)")
     p.add_argument("--json", action="store_true", help="print a JSON object")
-    p.add_argument("--plot", type=Path, help="write measured vs model Bode diagram with coherence")
+    p.add_argument(
+        "--plot",
+        type=output_file(".png", ".svg", ".pdf"),
+        help="write measured vs model Bode diagram with coherence",
+    )
     p.add_argument(
         "--csv",
-        type=Path,
+        type=output_file(),
         help="write frequency_hz,magnitude,phase_deg,coherence,random_error rows",
     )
     p.add_argument(
