@@ -180,7 +180,7 @@ def test_out_under_a_missing_or_non_folder_parent_is_refused_before_the_device(t
     proc = run_cli(
         "run", "nbut-sine-7hz", *device, "--yes", "--no-console", "--out", parent, cwd=tmp_path
     )
-    assert_one_line_error(proc, f"--out {parent}")
+    assert_one_line_error(proc, "--out", parent)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["afile"]
 
 
