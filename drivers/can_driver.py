@@ -50,6 +50,8 @@ class CanLink(FrameLink):
         **bus_options,
     ):
         super().__init__(name or f"can:{interface}:{channel}")
+        # python-can's interface plugins cost ~30 ms to import (-X importtime); the device
+        # registry imports this module, and only a CAN link needs them
         import can
 
         self._can = can

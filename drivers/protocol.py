@@ -28,6 +28,8 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import cantools
+
 from drivers.device import DeviceState
 from drivers.errors import ProtocolError
 from drivers.stats import LinkStats
@@ -323,8 +325,6 @@ class MessageLayout:
 
 def load_database(path: str | Path = DBC_PATH):
     """The protocol as a cantools database (``strict=True``: overlapping signals fail)."""
-    import cantools
-
     try:
         return cantools.database.load_file(str(path), strict=True)
     except Exception as err:  # cantools raises several parse error types

@@ -44,8 +44,11 @@ from dataclasses import dataclass, field
 from importlib import metadata
 from urllib.parse import parse_qsl
 
+from drivers.can_driver import CanDevice, CanLink
 from drivers.errors import DriverUrlError, ProtocolError
 from drivers.monitor import FeedbackMonitor
+from drivers.protocol import ProtocolIds
+from drivers.serial_driver import DEFAULT_BAUDRATE, SerialDevice, SerialLink
 
 __all__ = [
     "BACKENDS",
@@ -242,8 +245,6 @@ def protocol_ids(u: DeviceUrl, opts: dict):
     :class:`~drivers.protocol.ProtocolIds`, or None when not given."""
     if "node" not in opts:
         return None
-    from drivers.protocol import ProtocolIds  # the DBC read is not needed for other URLs
-
     node = as_int(u, "node", opts.pop("node"), minimum=1)
     try:
         return ProtocolIds(node)
@@ -287,8 +288,6 @@ def can_options(u: DeviceUrl, opts: dict) -> dict:
 
 def serial_options(u: DeviceUrl, opts: dict) -> tuple[int, dict]:
     """Pop the serial options: (baud rate, pyserial keywords)."""
-    from drivers.serial_driver import DEFAULT_BAUDRATE
-
     baud = DEFAULT_BAUDRATE
     for key in ("baud", "baudrate"):
         if key in opts:
@@ -313,8 +312,6 @@ def _reject_unknown(u: DeviceUrl, opts: dict, known: str) -> None:
 
 
 def _open_can(u: DeviceUrl, overrides: dict):
-    from drivers.can_driver import CanDevice
-
     interface, channel = split_can_target(u)
     opts = dict(u.options)
     kw = device_options(u, opts)
@@ -327,8 +324,6 @@ def _open_can(u: DeviceUrl, overrides: dict):
 
 
 def _open_serial(u: DeviceUrl, overrides: dict):
-    from drivers.serial_driver import SerialDevice
-
     opts = dict(u.options)
     kw = device_options(u, opts)
     kw.update(owner_option(u, opts))
@@ -378,21 +373,15 @@ def open_link(url: str):
     controller's identifiers (of the URL's ``node``, default 1), and the options it did
     not use (``{"ids": ProtocolIds}`` when ``node`` was given).
     """
-    from drivers.protocol import ProtocolIds
-
     u = parse_url(url)
     opts = dict(u.options)
     ids = protocol_ids(u, opts)
     extra = {} if ids is None else {"ids": ids}
     receive = (ids or ProtocolIds()).controller
     if u.scheme == "can":
-        from drivers.can_driver import CanLink
-
         interface, channel = split_can_target(u)
         return CanLink(interface, channel, receive=receive, name=url, **can_options(u, opts)), extra
     if u.scheme == "serial":
-        from drivers.serial_driver import SerialLink
-
         baud, ser = serial_options(u, opts)
         _reject_unknown(u, opts, ", ".join(_SERIAL_KEYS))
         return SerialLink(u.target, baudrate=baud, name=url, **ser), extra

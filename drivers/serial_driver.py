@@ -29,6 +29,8 @@ import os
 import select
 import time
 
+import serial
+
 from drivers.errors import DriverConnectionError
 from drivers.link import FrameLink, RawFrame
 from drivers.protocol import SerialDeframer, encode_serial_frame
@@ -40,6 +42,7 @@ DEFAULT_BAUDRATE = 921_600
 
 
 def _set_raw(fd: int) -> None:
+    # POSIX-only modules, for the pseudo-terminal: importing the driver stays portable
     import termios
     import tty
 
@@ -100,8 +103,6 @@ class SerialLink(FrameLink):
                 self._fd, self._pty_slave = master, slave
                 self.pty_path = os.ttyname(slave)
             else:
-                import serial
-
                 serial_options.setdefault("exclusive", True)
                 try:
                     self._serial = serial.serial_for_url(
@@ -142,8 +143,6 @@ class SerialLink(FrameLink):
     def _send(self, can_id: int, data: bytes) -> bool:
         frame = encode_serial_frame(can_id, data)
         if self._fd is None:
-            import serial
-
             try:
                 self._serial.write(frame)
             except serial.SerialTimeoutException:

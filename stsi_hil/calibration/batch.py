@@ -20,7 +20,10 @@ import time
 from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 
-from stsi_hil.errors import InputDataError, ProfileError
+from stsi_hil.calibration import calibrate, prepare_runs
+from stsi_hil.calibration.report import write_report
+from stsi_hil.datafiles import read_data
+from stsi_hil.errors import ERRORS, InputDataError, ProfileError
 
 __all__ = ["DATA_SUFFIXES", "group_files", "run_map", "calibrate_files"]
 
@@ -95,7 +98,7 @@ def run_map(
     client, cluster = _client(scheduler, workers)
     t0 = time.perf_counter()
     try:
-        from distributed import as_completed
+        from distributed import as_completed  # optional and ~1 s, as in _client
 
         futures = client.map(_guarded, [fn] * len(items), items, pure=False)
         index = {f.key: i for i, f in enumerate(futures)}
@@ -118,11 +121,6 @@ def calibrate_files(job: dict) -> dict:
     """Calibrate one test of a batch (runs on a worker): ``job`` holds ``name``, ``files``
     and the calibration options; returns the calibration's JSON dict (with ``name``,
     ``files``, and ``report`` when a report folder was asked for), or ``error``."""
-    from stsi_hil.calibration import calibrate, prepare_runs
-    from stsi_hil.calibration.report import write_report
-    from stsi_hil.datafiles import read_data
-    from stsi_hil.errors import ERRORS
-
     t0 = time.perf_counter()
     try:
         items = []

@@ -63,6 +63,7 @@ from stsi_hil.calibration.residual import (
     time_nrmse,
 )
 from stsi_hil.calibration.runs import Run
+from stsi_hil.calibration.timecheck import plant_nrmse, time_domain_check
 from stsi_hil.calibration.trace import Trace, trace
 from stsi_hil.errors import ProfileError
 from stsi_physics.units import SI_UNITS
@@ -590,8 +591,6 @@ def _time_explained(c: CandidateResult, base: _Stage) -> float | None:
     """Share of the excess time-domain error² the candidate removes, the plant running the
     effect in its own nonlinear form (equivalent linearization is an approximation, so the
     FRF χ² understates what a nonlinear effect explains)."""
-    from stsi_hil.calibration.timecheck import plant_nrmse
-
     own = {n: c.fit.values[n] for n in c.problem.effect_names(c.name)}
     before = plant_nrmse(base.problem, base.fit.theta)
     after = plant_nrmse(c.problem, c.fit.theta, [(c.name, own, c.variant)])
@@ -820,8 +819,6 @@ def calibrate(
         variants={e.name: dict(e.variant) for e in named},
     )
     if time_check:
-        from stsi_hil.calibration.timecheck import time_domain_check
-
         cal.time_domain = time_domain_check(cal)
     cal.seconds = time.perf_counter() - t_start
     return cal

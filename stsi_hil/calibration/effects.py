@@ -44,6 +44,7 @@ separate them from the linear parameters (C_t, C_l, CF·G_p) they resemble at on
 
 from __future__ import annotations
 
+import copy
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
@@ -140,8 +141,6 @@ class Effect:
             An unknown parameter, a range outside the parameter's own bounds, or a
             frequency range the measured band does not reach.
         """
-        import copy
-
         own = {ep.name: ep for ep in self.parameters(runs)}
         lo_f, hi_f = _freqs(runs)
         for name, (lo, hi) in bounds.items():

@@ -132,6 +132,7 @@ def frf_figure(step, outcomes, floor: float, band: tuple[float, float], path: Pa
     ac.set_xlabel("frequency (Hz)")
     for ax in (am, ap, ac):
         ax.grid(True, which="both", alpha=0.3)
+    # matplotlib (~0.5 s) loads on the first figure (stsi_hil.plots.pyplot), not on import
     from matplotlib.lines import Line2D
 
     handles, _ = am.get_legend_handles_labels()

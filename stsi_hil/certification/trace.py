@@ -28,6 +28,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from drivers.registry import parse_url
+from stsi_hil import __version__
 from stsi_physics.schema import profile_dir
 
 __all__ = [
@@ -96,8 +97,6 @@ def display_path(path: str | Path, base: str | Path | None) -> str:
 
 def software() -> dict:
     """Package version, and the git commit of the source tree when it is a checkout."""
-    from stsi_hil import __version__
-
     out = {"name": "stsi-hil", "version": __version__, "commit": None, "modified": None}
     here = Path(__file__).resolve().parent
     try:

@@ -9,6 +9,7 @@ from rich.console import Console
 from rich.table import Table
 
 from stsi_hil.calibration import calibrate, prepare_runs
+from stsi_hil.calibration.batch import calibrate_files, group_files, run_map
 from stsi_hil.calibration.report import overview_plot, write_report
 from stsi_hil.commands import add_choice, add_command, add_folder, add_table_arguments, show
 from stsi_hil.commands._args import input_file, integer, number, output_file, positive_number
@@ -179,8 +180,6 @@ def cmd_calibrate(args) -> int:
 
 def _batch(args) -> int:
     """Every test of the folder on dask; one JSON line (``--json``) or one row per test."""
-    from stsi_hil.calibration.batch import calibrate_files, group_files, run_map
-
     groups = group_files(args.batch)
     prepare, options = _options(args)
     jobs = [
