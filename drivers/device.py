@@ -32,9 +32,9 @@ import abc
 import collections
 import math
 import threading
-import warnings
 
 from drivers.errors import DriverFaultError, DriverStateError, DriverValueError
+from drivers.lifecycle import close_forgotten
 from drivers.monitor import FeedbackMonitor
 from drivers.reports import DeviceState, FaultReport, Feedback
 
@@ -218,12 +218,9 @@ class Device(abc.ABC):
         self.close()
 
     def __del__(self):
-        if getattr(self, "_opened", False) and not getattr(self, "_closed", True):
-            warnings.warn(f"{self!r} was not closed", ResourceWarning, stacklevel=2)
-            try:
-                self.close()
-            except Exception:  # interpreter shutdown: nothing left to report to
-                pass
+        close_forgotten(
+            self, getattr(self, "_opened", False) and not getattr(self, "_closed", True)
+        )
 
     # ------------------------------------------------------------------ requests
     @abc.abstractmethod

@@ -10,10 +10,10 @@ once drops it and counts it in :attr:`FrameLink.tx_dropped`.
 from __future__ import annotations
 
 import abc
-import warnings
 from typing import NamedTuple
 
 from drivers.errors import DriverStateError
+from drivers.lifecycle import close_forgotten
 
 __all__ = ["RawFrame", "FrameLink", "EXTENDED_FLAG"]
 
@@ -90,12 +90,7 @@ class FrameLink(abc.ABC):
         self.close()
 
     def __del__(self):
-        if not getattr(self, "_closed", True):
-            warnings.warn(f"{self!r} was not closed", ResourceWarning, stacklevel=2)
-            try:
-                self.close()
-            except Exception:  # interpreter shutdown: nothing left to report to
-                pass
+        close_forgotten(self, not getattr(self, "_closed", True))
 
     @abc.abstractmethod
     def _send(self, can_id: int, data: bytes) -> bool:

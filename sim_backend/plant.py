@@ -340,6 +340,22 @@ FLOW_LAW_OFF = 1e9
 #: A spool stop at or above this fraction of full opening is never reached.
 SATURATION_OFF = 5.0
 
+
+def _plant_effects_field(
+    name: str, meaning: str, parameter: tuple[str, str, str]
+) -> DiscoverableEffect:
+    """An effect that is one :class:`PlantEffects` field, set to its one parameter's value
+    (``parameter``: name = the field, dimension, meaning)."""
+    key = parameter[0]
+    return DiscoverableEffect(
+        name,
+        meaning,
+        (parameter,),
+        f"PlantEffects.{key}",
+        lambda p, e, v: (p, e.with_(**{key: v[key]})),
+    )
+
+
 #: The one effect vocabulary of the plant, the model and the calibration.
 DISCOVERABLE: dict[str, DiscoverableEffect] = {
     d.name: d
@@ -376,12 +392,10 @@ DISCOVERABLE: dict[str, DiscoverableEffect] = {
             "PlantEffects.flow_law, supply_pressure, spool_saturation; [limits] max_opening",
             _flow,
         ),
-        DiscoverableEffect(
+        _plant_effects_field(
             "friction",
             "Coulomb friction on the actuator",
-            (("coulomb_force", "force", "Coulomb force F_c"),),
-            "PlantEffects.coulomb_force",
-            lambda p, e, v: (p, e.with_(coulomb_force=v["coulomb_force"])),
+            ("coulomb_force", "force", "Coulomb force F_c"),
         ),
         DiscoverableEffect(
             "foundation_compliance",
@@ -407,12 +421,10 @@ DISCOVERABLE: dict[str, DiscoverableEffect] = {
             _specimen_mode,
             {"attach": ("table", "top")},
         ),
-        DiscoverableEffect(
+        _plant_effects_field(
             "sensor_filter",
             "second-order Butterworth filter on the measured channels (fed back too)",
-            (("sensor_filter_hz", "frequency", "cut-off frequency"),),
-            "PlantEffects.sensor_filter_hz",
-            lambda p, e, v: (p, e.with_(sensor_filter_hz=v["sensor_filter_hz"])),
+            ("sensor_filter_hz", "frequency", "cut-off frequency"),
         ),
         DiscoverableEffect(
             "leakage",

@@ -60,6 +60,22 @@ def quantity_label(output: str) -> str:
     return OUTPUTS[output][2] if output in OUTPUTS else output
 
 
+#: the indicator frequencies a Bode plot can mark: label -> the indicators' field (Hz)
+MARK_FIELDS = {
+    "−3 dB bandwidth": "bandwidth_3db_hz",
+    "−180° crossover": "phase_crossover_hz",
+    "oil column": "oil_column_hz",
+    "peak": "peak_hz",
+    "notch": "notch_hz",
+}
+
+
+def indicator_marks(indicators, labels: Sequence[str]) -> dict[str, float]:
+    """The ``marks`` of :func:`bode`: of ``labels`` (keys of :data:`MARK_FIELDS`), those
+    the indicators found, label -> frequency (Hz)."""
+    return {k: v for k in labels if (v := getattr(indicators, MARK_FIELDS[k]))}
+
+
 def _db(H) -> np.ndarray:
     return 20 * np.log10(np.maximum(np.abs(np.asarray(H)), 1e-300))
 

@@ -112,6 +112,15 @@ def add_table_arguments(
         )
 
 
+def add_test_arguments(parser) -> None:
+    """The test profile (positional) and :func:`add_device_arguments`: what a command that
+    runs a test on a device takes (``stsi run``, ``compensate``)."""
+    parser.add_argument(
+        "profile", type=reference, help="test profile name (profiles/tests) or .toml path"
+    )
+    add_device_arguments(parser)
+
+
 def add_device_arguments(
     parser, *, device_required: bool = True, device_help: str | None = None
 ) -> None:

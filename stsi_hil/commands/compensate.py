@@ -12,7 +12,7 @@ import h5py
 import numpy as np
 
 from drivers.registry import open_device
-from stsi_hil.commands import add_choice, add_command, add_device_arguments, print_json
+from stsi_hil.commands import add_choice, add_command, add_test_arguments, print_json
 from stsi_hil.commands._args import (
     input_file,
     integer,
@@ -21,7 +21,6 @@ from stsi_hil.commands._args import (
     output_file,
     output_folder,
     positive_number,
-    reference,
 )
 from stsi_hil.compensation import (
     QUANTITIES,
@@ -59,10 +58,7 @@ DEFAULTS = {
 
 def register(sub) -> None:
     p = add_command(sub, "compensate")
-    p.add_argument(
-        "profile", type=reference, help="test profile name (profiles/tests) or .toml path"
-    )
-    add_device_arguments(p)
+    add_test_arguments(p)
     p.add_argument(
         "--quantity",
         choices=QUANTITIES,

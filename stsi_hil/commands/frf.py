@@ -19,7 +19,7 @@ from stsi_hil.errors import InputDataError, ProfileError
 from stsi_hil.indicators import indicators
 from stsi_hil.io import atomic_write
 from stsi_hil.measure import run_frf
-from stsi_hil.plots import bode, bode_compare, quantity_label
+from stsi_hil.plots import bode, bode_compare, indicator_marks, quantity_label
 from stsi_hil.runlog import RunRecord, read_run
 from stsi_physics.profiles import load_system
 from stsi_physics.units import DIMENSIONS
@@ -142,15 +142,7 @@ def cmd_frf(args) -> int:
             for row in zip(m.frequency_hz, m.magnitude, m.phase_deg, m.coherence, m.random_error):
                 w.writerow([f"{v:.10g}" for v in row])
     if args.plot:
-        marks = {
-            k: v
-            for k, v in (
-                ("−3 dB bandwidth", ind.bandwidth_3db_hz),
-                ("−180° crossover", ind.phase_crossover_hz),
-                ("notch", ind.notch_hz),
-            )
-            if v
-        }
+        marks = indicator_marks(ind, ("−3 dB bandwidth", "−180° crossover", "notch"))
         quantity = quantity_label(m.output)
         if p is not None:
             bode_compare(

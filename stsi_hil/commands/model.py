@@ -19,7 +19,7 @@ from stsi_hil.commands._args import output_file, output_folder
 from stsi_hil.errors import ProfileError
 from stsi_hil.indicators import model_indicators
 from stsi_hil.io import atomic_write
-from stsi_hil.plots import bode, quantity_label
+from stsi_hil.plots import MARK_FIELDS, bode, indicator_marks, quantity_label
 from stsi_physics.profiles import load_system
 
 
@@ -88,17 +88,7 @@ def cmd_frf(args) -> int:
             for fi, m, ph in zip(f, H.magnitude, H.phase_deg):
                 w.writerow([f"{fi:.10g}", f"{m:.10g}", f"{ph:.6f}"])
     if args.plot:
-        marks = {
-            k: v
-            for k, v in (
-                ("−3 dB bandwidth", ind.bandwidth_3db_hz),
-                ("−180° crossover", ind.phase_crossover_hz),
-                ("oil column", ind.oil_column_hz),
-                ("peak", ind.peak_hz),
-                ("notch", ind.notch_hz),
-            )
-            if v
-        }
+        marks = indicator_marks(ind, list(MARK_FIELDS))
         quantity = quantity_label(args.output)
         bode(
             [(quantity, f, H.response)],

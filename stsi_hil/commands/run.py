@@ -8,8 +8,8 @@ import sys
 from pathlib import Path
 
 from drivers.registry import open_device
-from stsi_hil.commands import add_command, add_device_arguments, print_json
-from stsi_hil.commands._args import integer, output_file, reference
+from stsi_hil.commands import add_command, add_test_arguments, print_json
+from stsi_hil.commands._args import integer, output_file
 from stsi_hil.console import run_with_console
 from stsi_hil.controller import Controller, abort_on_signals, system_for_device
 from stsi_hil.errors import InputDataError, ProfileError
@@ -28,10 +28,7 @@ MIN_FREE_BYTES = 256 * 1024
 
 def register(sub) -> None:
     p = add_command(sub, "run")
-    p.add_argument(
-        "profile", type=reference, help="test profile name (profiles/tests) or .toml path"
-    )
-    add_device_arguments(p)
+    add_test_arguments(p)
     p.add_argument(
         "--out", type=output_file(), help="run log file (default runs/<profile>-<time>.h5)"
     )
