@@ -97,6 +97,51 @@ def _model_for_run(rec):
     return p.with_(loop_rate=rec.fs, Gp=rec.gains.get("Gp", p.Gp))
 
 
+def _against_model(m, p) -> dict:
+    """The measured FRF ``m`` against the model of system ``p``: the model's indicators and
+    the largest magnitude (dB) and phase (deg) differences where coherence > 0.95."""
+    Hm = model.frf(p, m.frequency_hz).response
+    good = m.coherence > 0.95
+    d_db = 20 * np.log10(np.abs(m.response) / np.abs(Hm))
+    d_deg = np.degrees(np.angle(m.response / Hm))
+    return {
+        "indicators": indicators(m.frequency_hz, Hm, stable=None).as_dict(),
+        "lines_coherence_above_0.95": int(good.sum()),
+        "max_abs_db_where_coherent": float(np.max(np.abs(d_db[good]))) if good.any() else None,
+        "max_abs_deg_where_coherent": float(np.max(np.abs(d_deg[good]))) if good.any() else None,
+    }
+
+
+def _plot(args, rec, m, ind, p) -> None:
+    """The Bode plot of ``--plot``: the measured FRF, against the model when there is one."""
+    marks = indicator_marks(ind, ("−3 dB bandwidth", "−180° crossover", "notch"))
+    quantity = quantity_label(m.output)
+    if p is not None:
+        bode_compare(
+            m,
+            model.frf(p, m.frequency_hz).response,
+            args.plot,
+            title=f"{system_title(p)}: {quantity}, measured vs model ({args.run.name})",
+            marks=marks,
+            model_label="model (digital loop)",
+        )
+    else:
+        bode(
+            [
+                (
+                    f"measured ({m.estimator}, {m.n_averages} averages)",
+                    m.frequency_hz,
+                    m.response,
+                )
+            ],
+            args.plot,
+            title=f"{rec.attrs.get('table')}: {quantity}, measured ({args.run.name})",
+            coherence=(m.frequency_hz, m.coherence),
+            marks=marks,
+            quantity=quantity.split(" (")[0],
+        )
+
+
 def cmd_frf(args) -> int:
     if args.resolution is not None and not args.resolution > 0:
         raise InputDataError(f"--resolution must be positive, got {args.resolution}")
@@ -123,18 +168,7 @@ def cmd_frf(args) -> int:
     }
     p = None if args.no_model else _model_for_run(rec)
     if p is not None:
-        Hm = model.frf(p, m.frequency_hz).response
-        good = m.coherence > 0.95
-        d_db = 20 * np.log10(np.abs(m.response) / np.abs(Hm))
-        d_deg = np.degrees(np.angle(m.response / Hm))
-        summary["model"] = {
-            "indicators": indicators(m.frequency_hz, Hm, stable=None).as_dict(),
-            "lines_coherence_above_0.95": int(good.sum()),
-            "max_abs_db_where_coherent": float(np.max(np.abs(d_db[good]))) if good.any() else None,
-            "max_abs_deg_where_coherent": float(np.max(np.abs(d_deg[good])))
-            if good.any()
-            else None,
-        }
+        summary["model"] = _against_model(m, p)
     if args.csv:
         with atomic_write(args.csv, newline="") as fh:
             w = csv.writer(fh)
@@ -142,32 +176,7 @@ def cmd_frf(args) -> int:
             for row in zip(m.frequency_hz, m.magnitude, m.phase_deg, m.coherence, m.random_error):
                 w.writerow([f"{v:.10g}" for v in row])
     if args.plot:
-        marks = indicator_marks(ind, ("−3 dB bandwidth", "−180° crossover", "notch"))
-        quantity = quantity_label(m.output)
-        if p is not None:
-            bode_compare(
-                m,
-                model.frf(p, m.frequency_hz).response,
-                args.plot,
-                title=f"{system_title(p)}: {quantity}, measured vs model ({args.run.name})",
-                marks=marks,
-                model_label="model (digital loop)",
-            )
-        else:
-            bode(
-                [
-                    (
-                        f"measured ({m.estimator}, {m.n_averages} averages)",
-                        m.frequency_hz,
-                        m.response,
-                    )
-                ],
-                args.plot,
-                title=f"{rec.attrs.get('table')}: {quantity}, measured ({args.run.name})",
-                coherence=(m.frequency_hz, m.coherence),
-                marks=marks,
-                quantity=quantity.split(" (")[0],
-            )
+        _plot(args, rec, m, ind, p)
         summary["plot"] = str(args.plot)
     if args.json:
         print_json(summary)

@@ -81,18 +81,9 @@ _TRUE = {"on", "true", "yes", "1"}
 _FALSE = {"off", "false", "no", "0"}
 
 
-def register(sub) -> None:
-    p = add_command(
-        sub,
-        "simulate",
-        "An offline closed-loop run of the time-domain plant (no bus): the thesis' P loop, "
-        "a reference from --input, time histories to --out, a summary on stdout.",
-    )
-    add_table_arguments(
-        p,
-        set_help="override a profile parameter (in its declared unit) or a plant effect "
-        "(value with a unit, e.g. coulomb_force=2kN, flow_law=on); repeatable",
-    )
+def _add_reference_arguments(p) -> None:
+    """``--input`` and how a record becomes the reference: scaling, units, sample interval,
+    column, integration high-pass."""
     p.add_argument(
         "--input",
         type=reference,
@@ -135,6 +126,10 @@ def register(sub) -> None:
         default="0.1Hz",
         help="high-pass corner of the record integration (default 0.1Hz)",
     )
+
+
+def _add_plant_arguments(p) -> None:
+    """The plant's effects (``--effects``, ``--effect``), its rates and noise seed."""
     add_choice(
         p,
         "--effects",
@@ -164,6 +159,22 @@ def register(sub) -> None:
         help="minimum internal integration rate in Hz (default 10000)",
     )
     p.add_argument("--seed", type=nonnegative_integer(), default=0, help="sensor-noise seed")
+
+
+def register(sub) -> None:
+    p = add_command(
+        sub,
+        "simulate",
+        "An offline closed-loop run of the time-domain plant (no bus): the thesis' P loop, "
+        "a reference from --input, time histories to --out, a summary on stdout.",
+    )
+    add_table_arguments(
+        p,
+        set_help="override a profile parameter (in its declared unit) or a plant effect "
+        "(value with a unit, e.g. coulomb_force=2kN, flow_law=on); repeatable",
+    )
+    _add_reference_arguments(p)
+    _add_plant_arguments(p)
     p.add_argument(
         "--out",
         type=output_file(".h5", ".hdf5", ".csv"),
@@ -309,6 +320,52 @@ def _peak(x) -> float:
     return float(np.max(np.abs(x))) if len(x) else 0.0
 
 
+def _peaks(res: dict) -> dict:
+    """Peak absolute values of the run's channels (SI; the acceleration also in g)."""
+    return {
+        "reference_displacement_m": _peak(res["reference"]),
+        "table_displacement_m": _peak(res["table_displacement"]),
+        "table_velocity_m_s": _peak(res["table_velocity"]),
+        "table_acceleration_m_s2": _peak(res["table_acceleration"]),
+        "table_acceleration_g": _peak(res["table_acceleration"]) / STANDARD_GRAVITY,
+        "load_pressure_pa": _peak(res["load_pressure"]),
+        "spool": _peak(res["spool"]),
+        "valve_command_v": _peak(res["valve_command"]),
+    }
+
+
+def _valve_saturation(res: dict, T: float) -> dict:
+    """Time (s) and fraction of the run the valve was saturated, and the fraction per cause
+    the plant records; ``T`` the control period, s."""
+    sat = res["saturated"]
+    return {
+        "time_s": float(np.count_nonzero(sat) * T),
+        "fraction": float(np.count_nonzero(sat) / max(len(sat), 1)),
+        **{
+            f"{cause}_fraction": float(np.count_nonzero(res[cause]) / max(len(sat), 1))
+            for cause in ("opening_saturated", "pressure_limited", "flow_limited")
+            if cause in res
+        },
+    }
+
+
+def _limits(p, peak_table_m: float, ps: float, flags) -> dict:
+    """The table's limits (stroke, supply pressure, rated flow, no-load velocity; SI) and
+    whether the run exceeded them (``flags`` of :func:`check_run`)."""
+    limits = {}
+    stroke = p.limits.get("stroke")
+    if stroke:
+        limits["stroke_m"] = float(stroke)
+        limits["stroke_exceeded"] = bool(peak_table_m > stroke)
+    limits["supply_pressure_pa"] = ps
+    limits["load_pressure_exceeded"] = any(f.limit == "load_pressure" for f in flags)
+    if p.limits.get("rated_flow"):
+        limits["rated_flow_m3_s"] = float(p.limits["rated_flow"]) * p.max_opening
+        limits["flow_exceeded"] = any(f.limit == "flow" for f in flags)
+    limits["no_load_velocity_m_s"] = p.rated_flow * float(p.limits.get("max_opening", 1.0)) / p.A
+    return limits
+
+
 def summarize(
     p,
     res: dict,
@@ -324,17 +381,7 @@ def summarize(
 
     T = 1.0 / rate
     err = res["reference"] - res["table_displacement"]
-    sat = res["saturated"]
-    peaks = {
-        "reference_displacement_m": _peak(res["reference"]),
-        "table_displacement_m": _peak(res["table_displacement"]),
-        "table_velocity_m_s": _peak(res["table_velocity"]),
-        "table_acceleration_m_s2": _peak(res["table_acceleration"]),
-        "table_acceleration_g": _peak(res["table_acceleration"]) / STANDARD_GRAVITY,
-        "load_pressure_pa": _peak(res["load_pressure"]),
-        "spool": _peak(res["spool"]),
-        "valve_command_v": _peak(res["valve_command"]),
-    }
+    peaks = _peaks(res)
     out = {
         "table": p.table_name,
         "specimen": p.specimen_name,
@@ -351,33 +398,14 @@ def summarize(
         },
         "peaks": peaks,
         "tracking_error": {"rms_m": float(np.sqrt(np.mean(err**2))), "peak_m": _peak(err)},
-        "valve_saturation": {
-            "time_s": float(np.count_nonzero(sat) * T),
-            "fraction": float(np.count_nonzero(sat) / max(len(sat), 1)),
-            **{
-                f"{cause}_fraction": float(np.count_nonzero(res[cause]) / max(len(sat), 1))
-                for cause in ("opening_saturated", "pressure_limited", "flow_limited")
-                if cause in res
-            },
-        },
+        "valve_saturation": _valve_saturation(res, T),
         "limits": {},
     }
     ps, ps_source = supply_pressure(p, effects)
     out["supply_pressure"] = {"pa": ps, "source": ps_source}
     flags = check_run(p, res, effects)
     out["flags"] = [f.as_dict() for f in flags]
-    stroke = p.limits.get("stroke")
-    if stroke:
-        out["limits"]["stroke_m"] = float(stroke)
-        out["limits"]["stroke_exceeded"] = bool(peaks["table_displacement_m"] > stroke)
-    out["limits"]["supply_pressure_pa"] = ps
-    out["limits"]["load_pressure_exceeded"] = any(f.limit == "load_pressure" for f in flags)
-    if p.limits.get("rated_flow"):
-        out["limits"]["rated_flow_m3_s"] = float(p.limits["rated_flow"]) * p.max_opening
-        out["limits"]["flow_exceeded"] = any(f.limit == "flow" for f in flags)
-    out["limits"]["no_load_velocity_m_s"] = (
-        p.rated_flow * float(p.limits.get("max_opening", 1.0)) / p.A
-    )
+    out["limits"] = _limits(p, peaks["table_displacement_m"], ps, flags)
     if "pga" in meta:
         out["record_pga_m_s2"] = float(meta["pga"]) * scale
     if meta.get("source") and meta.get("source") != "synthetic":
