@@ -702,6 +702,61 @@ def _fixed_values(path: Path, line: str, i: int, width: int) -> list[float]:
     return out
 
 
+def _cosmos_header_values(path: Path, lines: list[str], i: int):
+    """The integer and real header values of a COSMOS channel whose integer-header line is
+    ``lines[i]``: ``(ints, reals, i)``, ``i`` now the line after the real header."""
+    ints: list[float] = []
+    reals: list[float] = []
+    for want, store in (("integer", ints), ("real", reals)):
+        b = _COSMOS_BLOCK.match(lines[i]) if i < len(lines) else None
+        if not b or b.group(2).lower() != want:
+            raise InputDataError(
+                f"{path}: line {i + 1}: expected the '{want.capitalize()}-header values "
+                "follow on N lines' line"
+            )
+        count, n_lines = int(b.group(1)), int(b.group(3))
+        for k in range(i + 1, i + 1 + n_lines):
+            nums = _numbers(lines[k]) if k < len(lines) else None
+            if nums is None:
+                raise InputDataError(f"{path}: line {k + 1}: {want} header: not numbers")
+            store.extend(nums)
+        if len(store) != count:
+            raise InputDataError(
+                f"{path}: line {i + 1}: says {count} {want} values, lines {i + 2}-"
+                f"{i + 1 + n_lines} hold {len(store)}"
+            )
+        i += 1 + n_lines
+    return ints, reals, i
+
+
+def _cosmos_values(path: Path, lines: list[str], i: int, d: re.Match):
+    """The values of the COSMOS data block whose header line ``lines[i]`` matched ``d``:
+    ``(values, number of data lines)``."""
+    npts, quantity = int(d.group(1)), d.group(2).lower()
+    per_line = int(d.group(5) or 1)
+    width = int(d.group(6))
+    head_line = i + 1
+    n_lines = -(-npts // per_line)
+    values: list[float] = []
+    for k in range(i + 1, i + 1 + n_lines):
+        if (
+            k >= len(lines)
+            or _COSMOS_FIRST.search(lines[k])
+            or re.match(r"^\s*End-of-data", lines[k], re.I)
+        ):
+            raise InputDataError(
+                f"{path}: line {head_line}: declares {npts} {quantity} points, the "
+                f"data end after {len(values)} (line {k})"
+            )
+        values.extend(_fixed_values(path, lines[k], k, width))
+    if len(values) != npts:
+        raise InputDataError(
+            f"{path}: line {head_line}: declares {npts} {quantity} points, lines "
+            f"{head_line + 1}-{head_line + n_lines} hold {len(values)}"
+        )
+    return values, n_lines
+
+
 def _cosmos_channels(path: Path, lines: list[str]) -> list[dict]:
     """Every data block of a COSMOS file (channels one after another, each with its text,
     integer, real and comment headers and one or more data blocks)."""
@@ -728,27 +783,7 @@ def _cosmos_channels(path: Path, lines: list[str]) -> list[dict]:
                 f"{path}: line {i + 1}: a COSMOS V0 record (raw counts): read its V1 or V2 file"
             )
         i += n_text
-        ints: list[float] = []
-        reals: list[float] = []
-        for want, store in (("integer", ints), ("real", reals)):
-            b = _COSMOS_BLOCK.match(lines[i]) if i < len(lines) else None
-            if not b or b.group(2).lower() != want:
-                raise InputDataError(
-                    f"{path}: line {i + 1}: expected the '{want.capitalize()}-header values "
-                    "follow on N lines' line"
-                )
-            count, n_lines = int(b.group(1)), int(b.group(3))
-            for k in range(i + 1, i + 1 + n_lines):
-                nums = _numbers(lines[k]) if k < len(lines) else None
-                if nums is None:
-                    raise InputDataError(f"{path}: line {k + 1}: {want} header: not numbers")
-                store.extend(nums)
-            if len(store) != count:
-                raise InputDataError(
-                    f"{path}: line {i + 1}: says {count} {want} values, lines {i + 2}-"
-                    f"{i + 1 + n_lines} hold {len(store)}"
-                )
-            i += 1 + n_lines
+        ints, reals, i = _cosmos_header_values(path, lines, i)
         c = _COSMOS_COMMENTS.match(lines[i]) if i < len(lines) else None
         if not c:
             raise InputDataError(f"{path}: line {i + 1}: expected the 'N Comment line(s)' line")
@@ -758,28 +793,9 @@ def _cosmos_channels(path: Path, lines: list[str]) -> list[dict]:
         if nd:
             no_real = float(nd.group(2))
         while i < len(lines) and (d := _COSMOS_DATA.match(lines[i])):
-            npts, quantity, unit = int(d.group(1)), d.group(2).lower(), d.group(3)
-            per_line = int(d.group(5) or 1)
-            width = int(d.group(6))
+            quantity, unit = d.group(2).lower(), d.group(3)
             head_line = i + 1
-            n_lines = -(-npts // per_line)
-            values: list[float] = []
-            for k in range(i + 1, i + 1 + n_lines):
-                if (
-                    k >= len(lines)
-                    or _COSMOS_FIRST.search(lines[k])
-                    or re.match(r"^\s*End-of-data", lines[k], re.I)
-                ):
-                    raise InputDataError(
-                        f"{path}: line {head_line}: declares {npts} {quantity} points, the "
-                        f"data end after {len(values)} (line {k})"
-                    )
-                values.extend(_fixed_values(path, lines[k], k, width))
-            if len(values) != npts:
-                raise InputDataError(
-                    f"{path}: line {head_line}: declares {npts} {quantity} points, lines "
-                    f"{head_line + 1}-{head_line + n_lines} hold {len(values)}"
-                )
+            values, n_lines = _cosmos_values(path, lines, i, d)
             i += 1 + n_lines
             if i < len(lines) and re.match(r"^\s*End-of-data", lines[i], re.I):
                 i += 1

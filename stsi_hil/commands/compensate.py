@@ -224,6 +224,56 @@ def _plots(folder: Path, target, result, fs: float, name: str) -> list[Path]:
     return out
 
 
+def _drive_metadata(args, tp, filt, result, cfg: dict) -> dict:
+    """What the drive file records of how it was computed (profile, device, FRF, band,
+    settings, the iteration it is and why the iteration stopped)."""
+    lo, hi = result.band
+    return {
+        "profile": tp.name,
+        "device": args.device,
+        "frf": filt.source,
+        "quantity": result.quantity,
+        "band_hz": f"{lo:g}-{hi:.4g}",
+        "gain_limit": cfg["gain_limit"],
+        "lambda": cfg["lambda"],
+        "alpha": cfg["alpha"],
+        "iteration": result.best_iteration,
+        "stop": result.stop_reason,
+    }
+
+
+def _print_history(result, rows: list[dict], cfg: dict, out: Path, plots: Path) -> None:
+    """The iteration history as a table on stdout, with the noise floor and the stop."""
+    lo, hi = result.band
+    floor = result.noise_floor
+    print(
+        f"replicating {result.quantity}; NRMS errors in {lo:g}–{hi:.3g} Hz (where |H| is "
+        f"within the gain limit {cfg['gain_limit']:g})"
+        + (
+            f"; update: displacement below {result.crossover_hz:.3g} Hz, acceleration above"
+            if result.crossover_hz
+            else ""
+        )
+    )
+    print("iter  NRMS disp  NRMS acc  peak err (mm)  delay (ms)  saturated (s)")
+    for r in rows:
+        print(
+            f"{r['iteration']:4d}  {100 * r['nrms_displacement']:8.2f}%  "
+            f"{100 * r['nrms_acceleration']:7.2f}%  {1e3 * r['peak_error']:13.3f}  "
+            f"{1e3 * r['delay_s']:10.1f}  {r['saturation_s']:13.3f}"
+        )
+    if floor:
+        print(
+            f"sensor noise floor in the band: displacement {100 * floor['displacement']:.2f}"
+            f" %, acceleration {100 * floor['acceleration']:.2f} % (read above "
+            f"{floor['from_hz']:g} Hz)"
+        )
+    print(
+        f"stopped: {result.stop_reason} ({result.stop_detail}); drive of iteration "
+        f"{result.best_iteration} written to {out}; plots in {plots}"
+    )
+
+
 def cmd_compensate(args) -> int:
     _check_args(args)
     tp = load_test_profile(args.profile)
@@ -265,25 +315,12 @@ def cmd_compensate(args) -> int:
             )
     for w in caught:
         print(f"stsi: warning: {w.message}", file=sys.stderr)
-    lo, hi = result.band
-    floor = result.noise_floor
     write_drive(
         out,
         result.drive,
         target,
         fs,
-        {
-            "profile": tp.name,
-            "device": args.device,
-            "frf": filt.source,
-            "quantity": result.quantity,
-            "band_hz": f"{lo:g}-{hi:.4g}",
-            "gain_limit": cfg["gain_limit"],
-            "lambda": cfg["lambda"],
-            "alpha": cfg["alpha"],
-            "iteration": result.best_iteration,
-            "stop": result.stop_reason,
-        },
+        _drive_metadata(args, tp, filt, result, cfg),
     )
     _plots(plots, target, result, fs, tp.name)
     keys = (
@@ -303,30 +340,5 @@ def cmd_compensate(args) -> int:
     if args.json:
         print_json(rows)
     else:
-        print(
-            f"replicating {result.quantity}; NRMS errors in {lo:g}–{hi:.3g} Hz (where |H| is "
-            f"within the gain limit {cfg['gain_limit']:g})"
-            + (
-                f"; update: displacement below {result.crossover_hz:.3g} Hz, acceleration above"
-                if result.crossover_hz
-                else ""
-            )
-        )
-        print("iter  NRMS disp  NRMS acc  peak err (mm)  delay (ms)  saturated (s)")
-        for r in rows:
-            print(
-                f"{r['iteration']:4d}  {100 * r['nrms_displacement']:8.2f}%  "
-                f"{100 * r['nrms_acceleration']:7.2f}%  {1e3 * r['peak_error']:13.3f}  "
-                f"{1e3 * r['delay_s']:10.1f}  {r['saturation_s']:13.3f}"
-            )
-        if floor:
-            print(
-                f"sensor noise floor in the band: displacement {100 * floor['displacement']:.2f}"
-                f" %, acceleration {100 * floor['acceleration']:.2f} % (read above "
-                f"{floor['from_hz']:g} Hz)"
-            )
-        print(
-            f"stopped: {result.stop_reason} ({result.stop_detail}); drive of iteration "
-            f"{result.best_iteration} written to {out}; plots in {plots}"
-        )
+        _print_history(result, rows, cfg, out, plots)
     return 1 if result.stop_reason in ("diverging", "limits") else 0
