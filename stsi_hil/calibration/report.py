@@ -243,6 +243,64 @@ def _fmt(v, unit=""):
     return f"{v:.4g} {unit}".strip()
 
 
+def _trace_markdown(t: dict) -> list[str]:
+    """The report's section on what is missing: the residual poles and zeros of the
+    calibrated nominal model's trace, its phase slope and rational fit."""
+    lines = [
+        "",
+        "## What is missing (trace of the calibrated nominal model)",
+        "",
+        f"{t['summary']}.",
+        "",
+        "| | frequency (Hz) | damping ratio |",
+        "| --- | --- | --- |",
+    ]
+    lines += [f"| residual pole | {p['hz']:.4g} | {p['zeta']:.3g} |" for p in t["poles"]]
+    lines += [f"| residual zero | {z['hz']:.4g} | {z['zeta']:.3g} |" for z in t["zeros"]]
+    lines.append(
+        f"\nPhase slope {1e3 * t['delay_s']:+.4g} ms (± {1e3 * t['delay_std_s']:.2g}); "
+        f"rational fit of degree {t['rational_degree']}, misfit {t['rational_misfit']:.3g} "
+        "(1 = within noise)."
+    )
+    return lines
+
+
+def _time_domain_markdown(td: dict) -> list[str]:
+    """The report's time-domain section: the plant's NRMSE driven by the measured
+    reference, profile as given, calibrated nominal and with the effect."""
+    return [
+        "",
+        "## Time domain (the plant, driven by the measured reference)",
+        "",
+        "| profile as given | calibrated nominal | with the effect | noise floor |",
+        "| --- | --- | --- | --- |",
+        f"| {td['nrmse_profile']:.4g} | {td['nrmse_before']:.4g} | {td['nrmse_after']:.4g} | "
+        f"{_fmt(td['noise_floor'])} |",
+        "",
+        ("**The calibration worsens the time-domain fit.** " if td["worsened"] else "")
+        + ("**It ends worse than the profile as given.** " if td["worse_than_profile"] else "")
+        + f"({td['simulator']}; delays rounded by at most {1e6 * td['delay_rounding_s']:.3g} µs.)",
+    ]
+
+
+def _candidates_markdown(candidates: list[dict]) -> list[str]:
+    """The report's table of the candidate effects: status, FRF error, BIC, cost, reason."""
+    lines = [
+        "",
+        "## Candidates",
+        "",
+        "| effect | status | FRF error | BIC | ΔBIC | local solves | seconds | reason |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for c in candidates:
+        lines.append(
+            f"| {c['name']} | {c['status']} | {_fmt(c['error'])} | {_fmt(c['score'])} | "
+            f"{_fmt(c['delta_bic'])} | {c.get('local_solves', '—')} | {c['seconds']:.2f} | "
+            f"{c['reason']} |"
+        )
+    return lines
+
+
 def summary_markdown(cal: Calibration) -> str:
     """A short Markdown report of the calibration."""
     d = cal.as_dict()
@@ -268,38 +326,10 @@ def summary_markdown(cal: Calibration) -> str:
             f"Switch it on in a simulation: `stsi simulate --effect {d['simulate_with']}`.",
         ]
     if d["trace"]:
-        t = d["trace"]
-        lines += [
-            "",
-            "## What is missing (trace of the calibrated nominal model)",
-            "",
-            f"{t['summary']}.",
-            "",
-            "| | frequency (Hz) | damping ratio |",
-            "| --- | --- | --- |",
-        ]
-        lines += [f"| residual pole | {p['hz']:.4g} | {p['zeta']:.3g} |" for p in t["poles"]]
-        lines += [f"| residual zero | {z['hz']:.4g} | {z['zeta']:.3g} |" for z in t["zeros"]]
-        lines.append(
-            f"\nPhase slope {1e3 * t['delay_s']:+.4g} ms (± {1e3 * t['delay_std_s']:.2g}); "
-            f"rational fit of degree {t['rational_degree']}, misfit {t['rational_misfit']:.3g} "
-            "(1 = within noise)."
-        )
+        lines += _trace_markdown(d["trace"])
     td = d["time_domain"]
     if td and "error" not in td:
-        lines += [
-            "",
-            "## Time domain (the plant, driven by the measured reference)",
-            "",
-            "| profile as given | calibrated nominal | with the effect | noise floor |",
-            "| --- | --- | --- | --- |",
-            f"| {td['nrmse_profile']:.4g} | {td['nrmse_before']:.4g} | {td['nrmse_after']:.4g} | "
-            f"{_fmt(td['noise_floor'])} |",
-            "",
-            ("**The calibration worsens the time-domain fit.** " if td["worsened"] else "")
-            + ("**It ends worse than the profile as given.** " if td["worse_than_profile"] else "")
-            + f"({td['simulator']}; delays rounded by at most {1e6 * td['delay_rounding_s']:.3g} µs.)",
-        ]
+        lines += _time_domain_markdown(td)
     lines += [
         "",
         f"Error metric: {d['metric']}.",
@@ -322,19 +352,7 @@ def summary_markdown(cal: Calibration) -> str:
         lines.append(
             f"| {name} | {e['value']:.5g} | {_fmt(e['std'])} | {_fmt(e['nominal'])} | {e['unit']} | {'; '.join(e['flags'])} |"
         )
-    lines += [
-        "",
-        "## Candidates",
-        "",
-        "| effect | status | FRF error | BIC | ΔBIC | local solves | seconds | reason |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- |",
-    ]
-    for c in d["candidates"]:
-        lines.append(
-            f"| {c['name']} | {c['status']} | {_fmt(c['error'])} | {_fmt(c['score'])} | "
-            f"{_fmt(c['delta_bic'])} | {c.get('local_solves', '—')} | {c['seconds']:.2f} | "
-            f"{c['reason']} |"
-        )
+    lines += _candidates_markdown(d["candidates"])
     ev = d["evidence"]
     lines += [
         "",

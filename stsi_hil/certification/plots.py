@@ -51,27 +51,13 @@ def _interval(ax, m, *, vertical: bool = True):
     line(m.value, **_MEAS)
 
 
-def frf_figure(step, outcomes, floor: float, band: tuple[float, float], path: Path) -> Path:
-    """Bode + coherence of ``step``'s FRF with the step's FRF criteria drawn."""
-    plt = pyplot()
-    F = step.data.frf
-    f = np.asarray(F.frequency_hz, float)
-    H = np.asarray(F.response)
-    coh = np.asarray(F.coherence) if F.coherence is not None else np.ones(f.size)
-    band = (max(band[0], f[0]), min(band[1], f[-1]))
-    inb = (f >= band[0]) & (f <= band[1])
-    ok = inb & (coh >= floor)
-    low = inb & (coh < floor)
-    db = 20 * np.log10(np.maximum(np.abs(H), 1e-300))
-    ph = unwrapped_phase_deg(H)
-    fig, (am, ap, ac) = plt.subplots(3, 1, figsize=(7.5, 8.2), sharex=True)
-    for ax, y in ((am, db), (ap, ph)):
-        ax.plot(f[inb], np.where(ok, y, np.nan)[inb], color="k", lw=1.3, label="measured")
-        ax.plot(f[low], y[low], "o", color="0.65", ms=3.5, label=f"γ² < {floor:g}: masked")
-    ac.plot(f[inb], coh[inb], color="k", lw=1.1)
-    ac.axhline(floor, color="0.5", lw=0.8, ls=":")
-    ac.annotate(f"floor {floor:g}", (f[inb][0], floor), fontsize=7, va="bottom", color="0.4")
-    ap.axhline(-180, color="0.6", lw=0.8)
+def _draw_frf_criteria(outcomes, axes, f, db, inb, ok) -> list[str]:
+    """Draw each FRF criterion's limits and measured value on the magnitude, phase and
+    coherence axes; one note per criterion for the figure's foot.
+
+    ``f`` frequencies (Hz), ``db`` magnitude (dB), ``inb`` the lines in the excited band,
+    ``ok`` those of them above the coherence floor."""
+    am, ap, ac = axes
     notes = []
     for o in outcomes:
         m = o.measurands[0]
@@ -120,6 +106,31 @@ def frf_figure(step, outcomes, floor: float, band: tuple[float, float], path: Pa
             if ys:
                 am.hlines(ys, lo, hi, **_LIMIT)
             notes.append(f"notch {_v(m)}")
+    return notes
+
+
+def frf_figure(step, outcomes, floor: float, band: tuple[float, float], path: Path) -> Path:
+    """Bode + coherence of ``step``'s FRF with the step's FRF criteria drawn."""
+    plt = pyplot()
+    F = step.data.frf
+    f = np.asarray(F.frequency_hz, float)
+    H = np.asarray(F.response)
+    coh = np.asarray(F.coherence) if F.coherence is not None else np.ones(f.size)
+    band = (max(band[0], f[0]), min(band[1], f[-1]))
+    inb = (f >= band[0]) & (f <= band[1])
+    ok = inb & (coh >= floor)
+    low = inb & (coh < floor)
+    db = 20 * np.log10(np.maximum(np.abs(H), 1e-300))
+    ph = unwrapped_phase_deg(H)
+    fig, (am, ap, ac) = plt.subplots(3, 1, figsize=(7.5, 8.2), sharex=True)
+    for ax, y in ((am, db), (ap, ph)):
+        ax.plot(f[inb], np.where(ok, y, np.nan)[inb], color="k", lw=1.3, label="measured")
+        ax.plot(f[low], y[low], "o", color="0.65", ms=3.5, label=f"γ² < {floor:g}: masked")
+    ac.plot(f[inb], coh[inb], color="k", lw=1.1)
+    ac.axhline(floor, color="0.5", lw=0.8, ls=":")
+    ac.annotate(f"floor {floor:g}", (f[inb][0], floor), fontsize=7, va="bottom", color="0.4")
+    ap.axhline(-180, color="0.6", lw=0.8)
+    notes = _draw_frf_criteria(outcomes, (am, ap, ac), f, db, inb, ok)
     if ok.any():
         y = db[ok]
         am.set_ylim(min(y.min(), -5) - 3, max(y.max(), 3) + 3)
