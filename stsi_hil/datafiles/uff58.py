@@ -362,6 +362,53 @@ def _window(frf: FRF) -> str:
     return "none" if frf.estimator == "multisine" or frf.kappa == 1.0 else "hann"
 
 
+def _shared_fields(
+    output: str, f: np.ndarray, id_lines: tuple, *, binary: bool, load_case: int
+) -> dict:
+    """The fields the FRF and coherence records share: ID lines (4, 5, 3), load case, DOFs,
+    abscissa (frequency ``f``, Hz) and denominator (the table displacement, m)."""
+    id4, id5, id3 = id_lines
+    # even spacing (x0, dx in record 7) where the lines are and record 7's %13.5e holds
+    # x0 and dx exactly; otherwise every line's frequency is written
+    even = (
+        f.size > 2
+        and np.allclose(np.diff(f), f[1] - f[0], rtol=1e-9, atol=0)
+        and all(float(f"{v:.5e}") == v for v in (f[0], f[1] - f[0]))
+    )
+    return dict(
+        binary=1 if binary else 0,
+        id1="stsi-hil measured FRF",
+        id2=f"{OUTPUTS[output][2]}"[:80],
+        id3=id3 or "NONE",
+        id4=id4 or "NONE",
+        id5=id5 or "NONE",
+        load_case_id=int(load_case),
+        rsp_ent_name="table",
+        rsp_node=_OUTPUT_NODE.get(output, 1),
+        rsp_dir=1,
+        ref_ent_name="reference",
+        ref_node=1,
+        ref_dir=1,
+        abscissa_spacing=1 if even else 0,
+        abscissa_spec_data_type=18,
+        abscissa_len_unit_exp=0,
+        abscissa_force_unit_exp=0,
+        abscissa_temp_unit_exp=0,
+        abscissa_axis_units_lab="Hz",
+        orddenom_spec_data_type=_DISPLACEMENT,
+        orddenom_len_unit_exp=1,
+        orddenom_force_unit_exp=0,
+        orddenom_temp_unit_exp=0,
+        orddenom_axis_units_lab="m",
+        z_axis_spec_data_type=0,
+        z_axis_len_unit_exp=0,
+        z_axis_force_unit_exp=0,
+        z_axis_temp_unit_exp=0,
+        z_axis_value=0.0,
+        x=f,
+    )
+
+
 def uff58_records(
     frf: FRF,
     *,
@@ -394,45 +441,7 @@ def uff58_records(
     exps = DATA_TYPES[dtype][1] or (0, 0)
     label = DATA_TYPES[dtype][2] if dtype != 1 else OUTPUTS[output][1]
     f = np.asarray(frf.frequency_hz, dtype=float)
-    # even spacing (x0, dx in record 7) where the lines are and record 7's %13.5e holds
-    # x0 and dx exactly; otherwise every line's frequency is written
-    even = (
-        f.size > 2
-        and np.allclose(np.diff(f), f[1] - f[0], rtol=1e-9, atol=0)
-        and all(float(f"{v:.5e}") == v for v in (f[0], f[1] - f[0]))
-    )
-    common = dict(
-        binary=1 if binary else 0,
-        id1="stsi-hil measured FRF",
-        id2=f"{OUTPUTS[output][2]}"[:80],
-        id3=id3 or "NONE",
-        id4=id4 or "NONE",
-        id5=id5 or "NONE",
-        load_case_id=int(load_case),
-        rsp_ent_name="table",
-        rsp_node=_OUTPUT_NODE.get(output, 1),
-        rsp_dir=1,
-        ref_ent_name="reference",
-        ref_node=1,
-        ref_dir=1,
-        abscissa_spacing=1 if even else 0,
-        abscissa_spec_data_type=18,
-        abscissa_len_unit_exp=0,
-        abscissa_force_unit_exp=0,
-        abscissa_temp_unit_exp=0,
-        abscissa_axis_units_lab="Hz",
-        orddenom_spec_data_type=_DISPLACEMENT,
-        orddenom_len_unit_exp=1,
-        orddenom_force_unit_exp=0,
-        orddenom_temp_unit_exp=0,
-        orddenom_axis_units_lab="m",
-        z_axis_spec_data_type=0,
-        z_axis_len_unit_exp=0,
-        z_axis_force_unit_exp=0,
-        z_axis_temp_unit_exp=0,
-        z_axis_value=0.0,
-        x=f,
-    )
+    common = _shared_fields(output, f, (id4, id5, id3), binary=binary, load_case=load_case)
     recs = [
         pyuff.prepare_58(
             func_type=4,
