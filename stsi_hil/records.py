@@ -890,6 +890,60 @@ _DT_LINE = re.compile(r"^\s*#?\s*dt\s*[:=]\s*(.+)$", re.I)
 _TIME_NAMES = ("time", "t", "sec", "seconds", "secs", "s")
 
 
+def _time_column(path: Path, names: list, col_units: list, listed, step) -> tuple[bool, list]:
+    """Whether a text table's first column is time (by its title, the units given or the
+    header's, else by there being no sample interval ``step``), and every column's unit."""
+    ncol = len(names)
+    time_col = False
+    if ncol >= 2:
+        if names[0].lower() in _TIME_NAMES:
+            time_col = True
+        elif listed and len(listed) in (2, ncol):
+            time_col = _is_time_unit(listed[0])
+        elif col_units[0] is not None:
+            time_col = _is_time_unit(col_units[0])
+        else:
+            time_col = step is None
+    if listed:
+        if len(listed) == ncol:
+            col_units = list(listed)
+        elif time_col and len(listed) == 2:
+            col_units = [listed[0]] + [listed[1]] * (ncol - 1)
+        elif len(listed) == 1:
+            col_units = ([col_units[0] or "s"] if time_col else []) + [listed[0]] * (
+                ncol - int(time_col)
+            )
+        else:
+            raise InputDataError(f"{path}: {ncol} columns but units for {len(listed)}: {listed}")
+    return time_col, col_units
+
+
+def _value_unit(path: Path, vunit: str, name: str, units: str | None):
+    """The parsed unit of a text table's value column and its dimension name, checked
+    against the quantity the column's title ``name`` says (unless ``units`` were given)."""
+    if not vunit:
+        raise InputDataError(
+            f"{path}: no units: put them in the header, e.g. 'time (s), acceleration (g)' "
+            "or '# units: s, g', or pass --record-units"
+        )
+    try:
+        u = parse_unit(_normal_unit(vunit))
+    except UnitError as err:
+        raise InputDataError(f"{path}: value unit: {err}") from None
+    dim = dimension_name(u.dim)
+    if dim not in _QUANTITIES:
+        raise InputDataError(
+            f"{path}: value unit {vunit!r} is a {dim}, expected an acceleration, velocity or length"
+        )
+    said = _titled_quantity(name)
+    if said and said != _QUANTITIES[dim] and not units:  # 'acceleration (cm)': a typo, not
+        raise InputDataError(  # a displacement record to drive the table with
+            f"{path}: column {name!r} is titled {said} but its unit {vunit!r} is "
+            f"{'an' if dim[0] in 'aeiou' else 'a'} {dim}; fix the header or pass --record-units"
+        )
+    return u, dim
+
+
 def read_table(
     path: str | Path,
     *,
@@ -922,50 +976,11 @@ def read_table(
     col_units: list[str | None] = [t[1] for t in titles] if len(titles) == ncol else [None] * ncol
     listed = [u.strip() for u in units.split(",")] if units else head_units
     step = dt if dt is not None else head_dt
-    time_col = False
-    if ncol >= 2:
-        if names[0].lower() in _TIME_NAMES:
-            time_col = True
-        elif listed and len(listed) in (2, ncol):
-            time_col = _is_time_unit(listed[0])
-        elif col_units[0] is not None:
-            time_col = _is_time_unit(col_units[0])
-        else:
-            time_col = step is None
-    if listed:
-        if len(listed) == ncol:
-            col_units = list(listed)
-        elif time_col and len(listed) == 2:
-            col_units = [listed[0]] + [listed[1]] * (ncol - 1)
-        elif len(listed) == 1:
-            col_units = ([col_units[0] or "s"] if time_col else []) + [listed[0]] * (
-                ncol - int(time_col)
-            )
-        else:
-            raise InputDataError(f"{path}: {ncol} columns but units for {len(listed)}: {listed}")
+    time_col, col_units = _time_column(path, names, col_units, listed, step)
     candidates = list(range(1, ncol)) if time_col else list(range(ncol))
     pick = _pick_column(path, column, candidates, names, col_units)
     vunit = col_units[pick]
-    if not vunit:
-        raise InputDataError(
-            f"{path}: no units: put them in the header, e.g. 'time (s), acceleration (g)' "
-            "or '# units: s, g', or pass --record-units"
-        )
-    try:
-        u = parse_unit(_normal_unit(vunit))
-    except UnitError as err:
-        raise InputDataError(f"{path}: value unit: {err}") from None
-    dim = dimension_name(u.dim)
-    if dim not in _QUANTITIES:
-        raise InputDataError(
-            f"{path}: value unit {vunit!r} is a {dim}, expected an acceleration, velocity or length"
-        )
-    said = _titled_quantity(names[pick])
-    if said and said != _QUANTITIES[dim] and not units:  # 'acceleration (cm)': a typo, not
-        raise InputDataError(  # a displacement record to drive the table with
-            f"{path}: column {names[pick]!r} is titled {said} but its unit {vunit!r} is "
-            f"{'an' if dim[0] in 'aeiou' else 'a'} {dim}; fix the header or pass --record-units"
-        )
+    u, dim = _value_unit(path, vunit, names[pick], units)
     overrides = {}
     if time_col:
         tscale = _unit_scale(_normal_unit(col_units[0] or "s"), "time", path, None)
