@@ -212,11 +212,11 @@ def _meta(pairs) -> str:
     return "<dl class=meta>" + "".join(f"<dt>{e(k)}</dt><dd>{v}</dd>" for k, v in pairs) + "</dl>"
 
 
-def _html(summary: dict, embedded) -> str:
+def _traceability_rows(summary: dict) -> list[tuple[str, str]]:
+    """The report's traceability table (ISO/IEC 17025 §7.8): label, escaped HTML value;
+    what the certification profile does not state is flagged, not left blank."""
     e = html.escape
     t = summary["traceability"]
-    v = summary["verdict"]
-    c = summary["counts"]
     sim = summary["simulated"]
     dev = t["device"]
     sw = t["software"]
@@ -229,6 +229,54 @@ def _html(summary: dict, embedded) -> str:
     ident = "; ".join(f"{k} {val}" for k, val in dev["identity"].items() if k != "nodes")
     for n in dev["identity"].get("nodes", []):
         ident += "; node " + ", ".join(f"{k} {val}" for k, val in n.items())
+    return [
+        ("Laboratory", e(t.get("laboratory") or "") or missing),
+        ("Address", e(t.get("address") or "") or missing),
+        ("Location of the test", e(t.get("location") or "") or missing),
+        ("Customer", e(t.get("customer") or "") or missing),
+        (
+            "Item tested",
+            e(
+                t.get("item")
+                or f"{summary['table']} table, specimen {summary['specimen'] or 'bare table'}"
+            ),
+        ),
+        (
+            "Method",
+            e(
+                t.get("method")
+                or f"certification profile {summary['profile']} ({summary['profile_file']})"
+            ),
+        ),
+        ("Test date", e(t["test_date"])),
+        ("Run (UTC)", f"{e(summary['started_utc'])} to {e(summary['finished_utc'])}"),
+        ("Operator", e(t.get("operator") or "") or missing),
+        (
+            "Approved by",
+            e(t.get("approver") or "")
+            or "<span class=warn>not stated: this report is not authorized "
+            "(ISO/IEC 17025 §7.8.2.1 o)</span>",
+        ),
+        ("Software", f"{e(sw['name'])} {e(sw['version'])}, commit {e(commit)}"),
+        ("Device", e(dev["url"]) + (" <b class=FAIL>(SIMULATED)</b>" if sim else "")),
+        ("Device identity (as reported)", e(ident) or missing),
+        (
+            "Decision rule",
+            e(
+                f"{t['decision_rule']['text']} ({t['decision_rule']['reference']}); "
+                f"FRF lines with γ² < {t['decision_rule']['coherence_floor']:g} masked"
+            ),
+        ),
+    ]
+
+
+def _html(summary: dict, embedded) -> str:
+    e = html.escape
+    t = summary["traceability"]
+    v = summary["verdict"]
+    c = summary["counts"]
+    sim = summary["simulated"]
+    dev = t["device"]
     page = [
         "<!DOCTYPE html><html lang=en><head><meta charset=utf-8>",
         f"<title>{e(t['title'])} {e(summary['report_id'])}: {v}</title>",
@@ -252,47 +300,7 @@ def _html(summary: dict, embedded) -> str:
         )
         + ". The results relate only to the item tested.</p>",
         "<h2>Traceability</h2>",
-        _meta(
-            [
-                ("Laboratory", e(t.get("laboratory") or "") or missing),
-                ("Address", e(t.get("address") or "") or missing),
-                ("Location of the test", e(t.get("location") or "") or missing),
-                ("Customer", e(t.get("customer") or "") or missing),
-                (
-                    "Item tested",
-                    e(
-                        t.get("item")
-                        or f"{summary['table']} table, specimen {summary['specimen'] or 'bare table'}"
-                    ),
-                ),
-                (
-                    "Method",
-                    e(
-                        t.get("method")
-                        or f"certification profile {summary['profile']} ({summary['profile_file']})"
-                    ),
-                ),
-                ("Test date", e(t["test_date"])),
-                ("Run (UTC)", f"{e(summary['started_utc'])} to {e(summary['finished_utc'])}"),
-                ("Operator", e(t.get("operator") or "") or missing),
-                (
-                    "Approved by",
-                    e(t.get("approver") or "")
-                    or "<span class=warn>not stated: this report is not authorized "
-                    "(ISO/IEC 17025 §7.8.2.1 o)</span>",
-                ),
-                ("Software", f"{e(sw['name'])} {e(sw['version'])}, commit {e(commit)}"),
-                ("Device", e(dev["url"]) + (" <b class=FAIL>(SIMULATED)</b>" if sim else "")),
-                ("Device identity (as reported)", e(ident) or missing),
-                (
-                    "Decision rule",
-                    e(
-                        f"{t['decision_rule']['text']} ({t['decision_rule']['reference']}); "
-                        f"FRF lines with γ² < {t['decision_rule']['coherence_floor']:g} masked"
-                    ),
-                ),
-            ]
-        ),
+        _meta(_traceability_rows(summary)),
         "<h3>Transducers</h3>",
         _transducers(t),
         "<h3>Test conditions</h3>",
