@@ -866,22 +866,7 @@ class RunEngine:
             os_rt = _apply_os_realtime(self.rt_priority)
             self._event("os_realtime", "; ".join(f"{k}: {v}" for k, v in os_rt.items()))
         try:
-            self._phase_idle()
-            self._phase_arming()
-            if self._phase_pre_hold():
-                self._phase_run()
-                self._phase_settle()
-                if self.return_to is not None and self._state in (
-                    State.COMPLETE,
-                    State.ABORTING,
-                ):
-                    self._start_move(
-                        resolve_position(self.return_to, self.limits.stroke, start=self._start_x),
-                        self.return_to,
-                    )
-                    self._phase_hold(Phase.POST_HOLD, until_still=True)
-                if self.hold_after and self._state in (State.COMPLETE, State.ABORTING):
-                    self._phase_hold(Phase.POST_HOLD)
+            self._phases()
         except _Cancelled:
             self._event("abort", f"{self._abort_reason} before the run started; never armed")
             self._set_state(State.ABORTING)
@@ -906,6 +891,30 @@ class RunEngine:
                 if affinity is not None:
                     with contextlib.suppress(OSError):
                         os.sched_setaffinity(0, affinity)
+        return self._result(log, os_rt)
+
+    def _phases(self) -> None:
+        """The run's phases in order: idle, arming, pre-hold, the program, settle, and the
+        return move and post-hold when asked (a stop or trip leaves by exception)."""
+        self._phase_idle()
+        self._phase_arming()
+        if self._phase_pre_hold():
+            self._phase_run()
+            self._phase_settle()
+            if self.return_to is not None and self._state in (
+                State.COMPLETE,
+                State.ABORTING,
+            ):
+                self._start_move(
+                    resolve_position(self.return_to, self.limits.stroke, start=self._start_x),
+                    self.return_to,
+                )
+                self._phase_hold(Phase.POST_HOLD, until_still=True)
+            if self.hold_after and self._state in (State.COMPLETE, State.ABORTING):
+                self._phase_hold(Phase.POST_HOLD)
+
+    def _result(self, log: RunLogWriter, os_rt: dict) -> RunResult:
+        """The summary of the run that ended (``log``: its run log writer)."""
         return RunResult(
             state=self.status.final_state,
             trips=[str(t) for t in self._trips],

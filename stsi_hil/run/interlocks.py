@@ -154,16 +154,9 @@ class Check:
 COMMANDS_NOT_TAKEN_S = 0.1
 
 
-def default_checks(limits, *, period: float) -> list[Check]:
-    """The interlocks of a run: the table's and test's limits (finite ones only: a limit
-    that is not declared has no check) and the loop's own conditions.
-
-    Parameters
-    ----------
-    limits : stsi_hil.safety.Limits
-    period : float
-        Loop period (s).
-    """
+def _limit_checks(limits) -> list[Check]:
+    """The taper checks of the table's and test's finite limits (stroke, velocity,
+    acceleration, following error, valve saturation time)."""
     out = []
     for name, signal, bound, unit, scale, what in (
         ("stroke", "stroke", limits.stroke, "mm", 1e3, "displacement + braking distance"),
@@ -181,8 +174,14 @@ def default_checks(limits, *, period: float) -> list[Check]:
     ):
         if math.isfinite(bound):
             out.append(Check(name, signal, float(bound), Tier.TAPER, unit, scale, what))
+    return out
+
+
+def _loop_checks(limits, period: float) -> list[Check]:
+    """The checks of the loop's own conditions: feedback, device state, sensors, link,
+    commands taken, supply pressure (``period``: loop period, s)."""
     n = int(limits.feedback_timeout_cycles)
-    out += [
+    return [
         # trips on the n-th missing cycle in a row
         Check(
             "feedback_timeout",
@@ -235,7 +234,19 @@ def default_checks(limits, *, period: float) -> list[Check]:
         ),
         Check("supply_low", "supply_low", 0.5, Tier.INDICATE, "", 1.0, "supply pressure low"),
     ]
-    return out
+
+
+def default_checks(limits, *, period: float) -> list[Check]:
+    """The interlocks of a run: the table's and test's limits (finite ones only: a limit
+    that is not declared has no check) and the loop's own conditions.
+
+    Parameters
+    ----------
+    limits : stsi_hil.safety.Limits
+    period : float
+        Loop period (s).
+    """
+    return _limit_checks(limits) + _loop_checks(limits, period)
 
 
 class InterlockBank:

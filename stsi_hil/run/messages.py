@@ -69,6 +69,39 @@ def _state_name(state) -> str:
         return str(state)
 
 
+def _limit_trip(name: str, v, b) -> tuple[str, str] | None:
+    """What happened and what to do, of a tripped limit check (stroke, velocity,
+    acceleration, following error, valve saturation; ``v`` the value and ``b`` the limit
+    as shown); None for the other checks."""
+    if name == "stroke":
+        what = (
+            f"the table would reach {v} (its position plus the distance to brake) against "
+            f"the ±{b} stroke limit"
+        )
+        todo = "Lower the test level, or check the specimen's response, before running again."
+        return what, todo
+    if name == "velocity":
+        what = f"the table moved at {v} against the {b} velocity limit"
+        todo = "Lower the test level or its high-frequency content before running again."
+        return what, todo
+    if name == "acceleration":
+        what = f"the table accelerated at {v} against the {b} limit"
+        todo = "Lower the test level, or check for a loose specimen or a sensor fault."
+        return what, todo
+    if name == "following_error":
+        what = f"the table lagged the reference by {v} against the {b} limit"
+        todo = (
+            "The table cannot follow this test as tuned: check the gains and the supply "
+            "pressure, or lower the level."
+        )
+        return what, todo
+    if name == "valve_saturation":
+        what = f"the valve was fully open for {v} against the {b} limit"
+        todo = "The valve cannot deliver this test: lower the level or check the supply pressure."
+        return what, todo
+    return None
+
+
 def trip_message(
     check,
     value: float,
@@ -99,27 +132,9 @@ def trip_message(
     name = check.name
     at = f"t = {t:.3f} s"
     b, v = check.threshold, check.shown(value)
-    if name == "stroke":
-        what = (
-            f"the table would reach {v} (its position plus the distance to brake) against "
-            f"the ±{b} stroke limit"
-        )
-        todo = "Lower the test level, or check the specimen's response, before running again."
-    elif name == "velocity":
-        what = f"the table moved at {v} against the {b} velocity limit"
-        todo = "Lower the test level or its high-frequency content before running again."
-    elif name == "acceleration":
-        what = f"the table accelerated at {v} against the {b} limit"
-        todo = "Lower the test level, or check for a loose specimen or a sensor fault."
-    elif name == "following_error":
-        what = f"the table lagged the reference by {v} against the {b} limit"
-        todo = (
-            "The table cannot follow this test as tuned: check the gains and the supply "
-            "pressure, or lower the level."
-        )
-    elif name == "valve_saturation":
-        what = f"the valve was fully open for {v} against the {b} limit"
-        todo = "The valve cannot deliver this test: lower the level or check the supply pressure."
+    limit = _limit_trip(name, v, b)
+    if limit is not None:
+        what, todo = limit
     elif name == "feedback_timeout":
         what = f"no feedback came from the device for {int(round(value))} cycles in a row"
         todo = "Check the device, its power and its cable, then re-arm."
