@@ -370,6 +370,16 @@ def _predict(p: SystemParameters, drive: np.ndarray, fs: float, effects):
     return res, "nonlinear plant", (pd, eff, _PREDICTION_SEED)
 
 
+def _clip_to_stroke(d: np.ndarray, bound: float, fs: float, where: str) -> tuple[np.ndarray, str]:
+    """The drive ``d`` (m) clipped to ±``bound`` (m), and the note saying where it peaked."""
+    i = int(np.argmax(np.abs(d)))
+    note = (
+        f"{where}: drive clipped to the stroke ±{bound:.4g} m "
+        f"(peak {abs(d[i]):.4g} m at t = {i / fs:.3f} s)"
+    )
+    return np.clip(d, -bound, bound), note
+
+
 def check_drive(
     drive,
     p: SystemParameters,
@@ -423,12 +433,8 @@ def check_drive(
     lim = limits or Limits.for_table(p)
     msgs: list[str] = []
     if clip and math.isfinite(lim.stroke) and np.max(np.abs(d)) > margin * lim.stroke:
-        i = int(np.argmax(np.abs(d)))
-        msgs.append(
-            f"{where}: drive clipped to the stroke ±{margin * lim.stroke:.4g} m "
-            f"(peak {abs(d[i]):.4g} m at t = {i / fs:.3f} s)"
-        )
-        d = np.clip(d, -margin * lim.stroke, margin * lim.stroke)
+        d, note = _clip_to_stroke(d, margin * lim.stroke, fs, where)
+        msgs.append(note)
     res, how, setup = _predict(p, d, fs, effects)
     sig, bounds = _demands(res, d, fs, lim, p.max_opening)
     peaks, used = {}, {}
