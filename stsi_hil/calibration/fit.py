@@ -679,6 +679,48 @@ def _basins(problem: Problem, results) -> list:
     return out
 
 
+def _start_costs(problem, starts: np.ndarray) -> np.ndarray:
+    """The cost (sum of squared residuals) of every start, evaluated 64 at a time."""
+    return np.concatenate(
+        [
+            np.sum(problem.residual(starts[i : i + 64]) ** 2, axis=1)
+            for i in range(0, len(starts), 64)
+        ]
+    )
+
+
+def _seeds(problem, ls, starts, costs, order, groups, screen, n_local, baseline_cost):
+    """The starts that get a full local solve, and how many were screened first:
+    ``(seeds, n_screened)``."""
+    n_screened = 0
+    # the nominal parameters were fitted without the effect and have absorbed part of it:
+    # a few iterations from each of the best starts (of each group, and of each region of
+    # the band) before ranking them; every basin about as good as the best gets a full
+    # local solve (more of them where the landscape is multi-modal)
+    if len(order) > n_local and screen > 0:
+        picks = _picks(problem, starts, costs, order, groups, screen)
+        short = ls.screened(starts, picks)
+        n_screened = len(short)
+        basins = _basins(problem, short)
+        c0 = max(basins[0].cost, 1e-300)
+        good = [b for b in basins if b.cost <= 1.05 * c0 + EQUAL_CHI2]
+        seeds = [b.x for b in (good if len(good) > n_local else basins[:n_local])][:MAX_LOCAL]
+        if baseline_cost is not None and c0 >= baseline_cost - EQUAL_CHI2:
+            seeds = seeds[:1]  # nothing better than the model without it: one solve
+    else:
+        seeds = [starts[i] for i in order[: max(1, n_local)]]
+    return seeds, n_screened
+
+
+def _flag_beyond_start_grid(problem, theta: np.ndarray, flags: dict) -> None:
+    """Flag each frequency parameter the fit left more than 0.1 (log) beyond its start
+    grid: the optimum may lie outside what the starts covered."""
+    for j in problem.frequency_index:
+        lo_s, hi_s = problem.start_range(j)
+        if theta[j] > hi_s + 0.1 or theta[j] < lo_s - 0.1:
+            flags[problem.names[j]].append("beyond the start grid")
+
+
 def solve(
     problem: Problem,
     starts: np.ndarray | None = None,
@@ -724,31 +766,12 @@ def solve(
         return FitResult(
             np.zeros(0), [], [], {}, np.zeros(0), np.zeros((0, 0)), {}, float(r @ r), chi, neff
         )
-    costs = np.concatenate(
-        [
-            np.sum(problem.residual(starts[i : i + 64]) ** 2, axis=1)
-            for i in range(0, len(starts), 64)
-        ]
-    )
+    costs = _start_costs(problem, starts)
     order = np.argsort(np.where(np.isfinite(costs), costs, np.inf))
     ls = _LeastSquares(problem, step)
-    n_screened = 0
-    # the nominal parameters were fitted without the effect and have absorbed part of it:
-    # a few iterations from each of the best starts (of each group, and of each region of
-    # the band) before ranking them; every basin about as good as the best gets a full
-    # local solve (more of them where the landscape is multi-modal)
-    if len(order) > n_local and screen > 0:
-        picks = _picks(problem, starts, costs, order, groups, screen)
-        short = ls.screened(starts, picks)
-        n_screened = len(short)
-        basins = _basins(problem, short)
-        c0 = max(basins[0].cost, 1e-300)
-        good = [b for b in basins if b.cost <= 1.05 * c0 + EQUAL_CHI2]
-        seeds = [b.x for b in (good if len(good) > n_local else basins[:n_local])][:MAX_LOCAL]
-        if baseline_cost is not None and c0 >= baseline_cost - EQUAL_CHI2:
-            seeds = seeds[:1]  # nothing better than the model without it: one solve
-    else:
-        seeds = [starts[i] for i in order[: max(1, n_local)]]
+    seeds, n_screened = _seeds(
+        problem, ls, starts, costs, order, groups, screen, n_local, baseline_cost
+    )
     fulls = sorted((ls.local(x0, max_nfev) for x0 in seeds), key=lambda res: res.cost)
     best = fulls[0]
     fun, jac, total = ls.fun, ls.jac, ls.nfev
@@ -758,10 +781,7 @@ def solve(
     std, corr, flags, S = _uncertainty(problem, theta, r, J)
     chi, neff = problem.statistics(r)
     optima, spread = _optima(problem, fulls, chi)
-    for j in problem.frequency_index:
-        lo_s, hi_s = problem.start_range(j)
-        if theta[j] > hi_s + 0.1 or theta[j] < lo_s - 0.1:
-            flags[problem.names[j]].append("beyond the start grid")
+    _flag_beyond_start_grid(problem, theta, flags)
     return FitResult(
         theta=theta,
         names=list(problem.names),
