@@ -408,6 +408,76 @@ def _step_data(record, drive: np.ndarray, tp, fs: float) -> StepData:
     return d
 
 
+def _transducer_uncertainty(tab, *, simulated: bool) -> dict[str, float]:
+    """Each channel's Type B transducer uncertainty, relative: the table profile's
+    ``calibration_uncertainty`` (%) / 100 / 2; none for a simulator."""
+    sensitivity = {}
+    if not simulated:  # a simulator's channels are exact: no Type B transducer component
+        for t in tab.transducers:
+            if "calibration_uncertainty" in t:
+                sensitivity[t["channel"]] = t["calibration_uncertainty"] / 100 / 2
+    return sensitivity
+
+
+def _run_steps(cp, p0, device_url, run_dir, table, specimen, overrides, say) -> list:
+    """Run the profile's steps in order; a step's error is recorded in its result and the
+    sequence goes on, unless the step says stop (the rest are then not run)."""
+    results: list[StepResult] = []
+    stop = None
+    for i, step in enumerate(cp.steps):
+        sr = StepResult(
+            step.name, Path(step.test).stem, NOT_RUN, specimen=step.specimen or p0.specimen_name
+        )
+        results.append(sr)
+        if stop is not None:
+            sr.message = f"not run: step {stop!r} errored and the profile says stop"
+            continue
+        t0 = time.monotonic()
+        try:
+            _run_step(cp, i, step, sr, device_url, run_dir, table, specimen, list(overrides))
+        except (*ERRORS, DriverError) as err:
+            sr.status, sr.message = "ERROR", str(err)
+        except (OSError, RuntimeError, ValueError, ArithmeticError) as err:
+            # recorded like any step error: the sequence and its report go on
+            sr.status, sr.message = "ERROR", f"{type(err).__name__}: {err}"
+        sr.seconds = time.monotonic() - t0
+        say(
+            f"step {i + 1}/{len(cp.steps)} {step.name}: {sr.status}"
+            + (f" ({sr.message})" if sr.message else "")
+        )
+        if sr.status == "ERROR" and step.on_error == "stop":
+            stop = step.name
+    return results
+
+
+def _report_trace(cp, facts: dict, device_url: str, sim, results, tab, test_date) -> dict:
+    """The report's traceability: its id, laboratory words, software, device (simulated or
+    not, identity), transducers and their calibration status, conditions, decision rule."""
+    tds = trace.transducer_status(tab.transducers, test_date, sim[0])
+    return {
+        "report_id": trace.report_id(cp.name, facts),
+        "title": facts["report"].get("title", "Shake-table certification test report"),
+        **{k: facts["report"].get(k) for k in REPORT_KEYS if k != "title"},
+        "test_date": test_date.isoformat(),
+        "software": facts["software"],
+        "device": {
+            "url": device_url,
+            "simulated": sim[0],
+            "simulated_reason": sim[1],
+            "identity": next((s.identity for s in results if s.identity), {}),
+        },
+        "transducers": tds,
+        "transducer_source": trace.display_path(tab.path, None),
+        "conditions": _conditions(tab, results),
+        "decision_rule": {
+            "name": cp.decision_rule,
+            "text": DECISION_RULES[cp.decision_rule][0],
+            "reference": DECISION_RULES[cp.decision_rule][1],
+            "coherence_floor": cp.coherence_floor,
+        },
+    }
+
+
 def run_certification(
     cp: CertificationProfile,
     *,
@@ -454,40 +524,11 @@ def run_certification(
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     started = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
-    results: list[StepResult] = []
-    stop = None
-    for i, step in enumerate(cp.steps):
-        sr = StepResult(
-            step.name, Path(step.test).stem, NOT_RUN, specimen=step.specimen or p0.specimen_name
-        )
-        results.append(sr)
-        if stop is not None:
-            sr.message = f"not run: step {stop!r} errored and the profile says stop"
-            continue
-        t0 = time.monotonic()
-        try:
-            _run_step(cp, i, step, sr, device_url, run_dir, table, specimen, list(overrides))
-        except (*ERRORS, DriverError) as err:
-            sr.status, sr.message = "ERROR", str(err)
-        except (OSError, RuntimeError, ValueError, ArithmeticError) as err:
-            # recorded like any step error: the sequence and its report go on
-            sr.status, sr.message = "ERROR", f"{type(err).__name__}: {err}"
-        sr.seconds = time.monotonic() - t0
-        say(
-            f"step {i + 1}/{len(cp.steps)} {step.name}: {sr.status}"
-            + (f" ({sr.message})" if sr.message else "")
-        )
-        if sr.status == "ERROR" and step.on_error == "stop":
-            stop = step.name
+    results = _run_steps(cp, p0, device_url, run_dir, table, specimen, overrides, say)
     test_date = test_date or datetime.date.fromisoformat(started[:10])
     tab = load_table(_table_name(device_url, table))
     sim = next((s.simulated for s in results if s.identity), trace.simulated(device_url))
-    tds = trace.transducer_status(tab.transducers, test_date, sim[0])
-    sensitivity = {}
-    if not sim[0]:  # a simulator's channels are exact: no Type B transducer component
-        for t in tab.transducers:
-            if "calibration_uncertainty" in t:
-                sensitivity[t["channel"]] = t["calibration_uncertainty"] / 100 / 2
+    sensitivity = _transducer_uncertainty(tab, simulated=sim[0])
     judge = Judgement(cp.decision_rule, cp.coherence_floor, sensitivity)
     inputs = _inputs(cp, results, tab, device_url)
     facts = {
@@ -500,28 +541,7 @@ def run_certification(
         "test_date": test_date.isoformat(),
         "decision_rule": cp.decision_rule,
     }
-    t = {
-        "report_id": trace.report_id(cp.name, facts),
-        "title": facts["report"].get("title", "Shake-table certification test report"),
-        **{k: facts["report"].get(k) for k in REPORT_KEYS if k != "title"},
-        "test_date": test_date.isoformat(),
-        "software": facts["software"],
-        "device": {
-            "url": device_url,
-            "simulated": sim[0],
-            "simulated_reason": sim[1],
-            "identity": next((s.identity for s in results if s.identity), {}),
-        },
-        "transducers": tds,
-        "transducer_source": trace.display_path(tab.path, None),
-        "conditions": _conditions(tab, results),
-        "decision_rule": {
-            "name": cp.decision_rule,
-            "text": DECISION_RULES[cp.decision_rule][0],
-            "reference": DECISION_RULES[cp.decision_rule][1],
-            "coherence_floor": cp.coherence_floor,
-        },
-    }
+    t = _report_trace(cp, facts, device_url, sim, results, tab, test_date)
     return CertificationResult(
         profile=cp,
         device=device_url,
