@@ -362,36 +362,9 @@ class RunEngine:
         self.return_limits = ReturnLimits.for_table(params, lim)
         self.run_path = Path(run_path)
         self.device_url = device_url or device.url
-        if reference is None:
-            exc = profile.reference(self.fs)
-            self.reference, self.reference_meta = exc.displacement, exc.meta
-        else:  # a drive signal (compensation, certification steps) in place of the profile's
-            self.reference = np.asarray(reference, dtype=float)
-            self.reference_meta = dict(reference_meta or {})
-        self._ceilings: dict[float, float] = {}
-        where = str(profile.path)
-        self.preflight = preflight(self.reference, self.fs, self.limits, where=where)
-        # stop windows: declared or from the test's lowest band; refused when longer than it
-        self.stop_window, self.trip_window = profile.stop_windows(self.reference, self.fs)
-        try:
-            f_low = profile.lowest_frequency(self.reference, self.fs)
-        except ValueError:
-            f_low = 1.0
-        self.lowest_frequency = f_low
-        lv = profile.level
-        self.level_range = (lv["min"] / 100.0, lv["max"] / 100.0)
-        self.level_step = lv["step"] / 100.0
-        self.level = 1.0 if level is None else float(level)
-        self._check_level(self.level, x0=0.0, what="--level")
-        self.start_at = None
-        if start_at is not None:
-            if start_at == "start":
-                raise ProfileError("start_at 'start' is where the table stands already")
-            self.start_at = resolve_position(start_at, self.limits.stroke)
-        self.return_to = return_to
-        if return_to is not None and return_to != "start":
-            # a target outside the stroke is refused before anything moves
-            resolve_position(return_to, self.limits.stroke)
+        self._init_reference(reference, reference_meta)
+        self._init_level(level)
+        self._init_positions(start_at, return_to)
         self.hold_after = bool(hold_after)
         self.extra_listeners = list(listeners)
         self.checks = default_checks(self.limits, period=self.T)
@@ -411,6 +384,52 @@ class RunEngine:
         self.status = LoopStatus(total_cycles=self.reference.size, fs=self.fs, level=self.level)
         self.timing = LoopTiming()
         self.phase = Phase.IDLE
+        self._init_loop_state()
+
+    def _init_reference(self, reference, reference_meta) -> None:
+        """The reference (m) the run follows, the profile's or a given drive, and what is
+        read off it: preflight, stop windows, lowest frequency (Hz)."""
+        if reference is None:
+            exc = self.profile.reference(self.fs)
+            self.reference, self.reference_meta = exc.displacement, exc.meta
+        else:  # a drive signal (compensation, certification steps) in place of the profile's
+            self.reference = np.asarray(reference, dtype=float)
+            self.reference_meta = dict(reference_meta or {})
+        self._ceilings: dict[float, float] = {}
+        where = str(self.profile.path)
+        self.preflight = preflight(self.reference, self.fs, self.limits, where=where)
+        # stop windows: declared or from the test's lowest band; refused when longer than it
+        self.stop_window, self.trip_window = self.profile.stop_windows(self.reference, self.fs)
+        try:
+            f_low = self.profile.lowest_frequency(self.reference, self.fs)
+        except ValueError:
+            f_low = 1.0
+        self.lowest_frequency = f_low
+
+    def _init_level(self, level) -> None:
+        """The test level (fraction of the profile's reference) and its range and step."""
+        lv = self.profile.level
+        self.level_range = (lv["min"] / 100.0, lv["max"] / 100.0)
+        self.level_step = lv["step"] / 100.0
+        self.level = 1.0 if level is None else float(level)
+        self._check_level(self.level, x0=0.0, what="--level")
+
+    def _init_positions(self, start_at, return_to) -> None:
+        """Where the table moves before the program and returns to after it; a position
+        outside the stroke is refused before anything moves."""
+        self.start_at = None
+        if start_at is not None:
+            if start_at == "start":
+                raise ProfileError("start_at 'start' is where the table stands already")
+            self.start_at = resolve_position(start_at, self.limits.stroke)
+        self.return_to = return_to
+        if return_to is not None and return_to != "start":
+            # a target outside the stroke is refused before anything moves
+            resolve_position(return_to, self.limits.stroke)
+
+    def _init_loop_state(self) -> None:
+        """The loop's own state before a run: requests, state machine, feedback, trips,
+        listeners, timing."""
         self._requests: collections.deque = collections.deque()
         self._arm_req = threading.Event()
         self._start_req = threading.Event()
