@@ -702,6 +702,61 @@ def _fixed_values(path: Path, line: str, i: int, width: int) -> list[float]:
     return out
 
 
+def _cosmos_header_values(path: Path, lines: list[str], i: int):
+    """The integer and real header values of a COSMOS channel whose integer-header line is
+    ``lines[i]``: ``(ints, reals, i)``, ``i`` now the line after the real header."""
+    ints: list[float] = []
+    reals: list[float] = []
+    for want, store in (("integer", ints), ("real", reals)):
+        b = _COSMOS_BLOCK.match(lines[i]) if i < len(lines) else None
+        if not b or b.group(2).lower() != want:
+            raise InputDataError(
+                f"{path}: line {i + 1}: expected the '{want.capitalize()}-header values "
+                "follow on N lines' line"
+            )
+        count, n_lines = int(b.group(1)), int(b.group(3))
+        for k in range(i + 1, i + 1 + n_lines):
+            nums = _numbers(lines[k]) if k < len(lines) else None
+            if nums is None:
+                raise InputDataError(f"{path}: line {k + 1}: {want} header: not numbers")
+            store.extend(nums)
+        if len(store) != count:
+            raise InputDataError(
+                f"{path}: line {i + 1}: says {count} {want} values, lines {i + 2}-"
+                f"{i + 1 + n_lines} hold {len(store)}"
+            )
+        i += 1 + n_lines
+    return ints, reals, i
+
+
+def _cosmos_values(path: Path, lines: list[str], i: int, d: re.Match):
+    """The values of the COSMOS data block whose header line ``lines[i]`` matched ``d``:
+    ``(values, number of data lines)``."""
+    npts, quantity = int(d.group(1)), d.group(2).lower()
+    per_line = int(d.group(5) or 1)
+    width = int(d.group(6))
+    head_line = i + 1
+    n_lines = -(-npts // per_line)
+    values: list[float] = []
+    for k in range(i + 1, i + 1 + n_lines):
+        if (
+            k >= len(lines)
+            or _COSMOS_FIRST.search(lines[k])
+            or re.match(r"^\s*End-of-data", lines[k], re.I)
+        ):
+            raise InputDataError(
+                f"{path}: line {head_line}: declares {npts} {quantity} points, the "
+                f"data end after {len(values)} (line {k})"
+            )
+        values.extend(_fixed_values(path, lines[k], k, width))
+    if len(values) != npts:
+        raise InputDataError(
+            f"{path}: line {head_line}: declares {npts} {quantity} points, lines "
+            f"{head_line + 1}-{head_line + n_lines} hold {len(values)}"
+        )
+    return values, n_lines
+
+
 def _cosmos_channels(path: Path, lines: list[str]) -> list[dict]:
     """Every data block of a COSMOS file (channels one after another, each with its text,
     integer, real and comment headers and one or more data blocks)."""
@@ -728,27 +783,7 @@ def _cosmos_channels(path: Path, lines: list[str]) -> list[dict]:
                 f"{path}: line {i + 1}: a COSMOS V0 record (raw counts): read its V1 or V2 file"
             )
         i += n_text
-        ints: list[float] = []
-        reals: list[float] = []
-        for want, store in (("integer", ints), ("real", reals)):
-            b = _COSMOS_BLOCK.match(lines[i]) if i < len(lines) else None
-            if not b or b.group(2).lower() != want:
-                raise InputDataError(
-                    f"{path}: line {i + 1}: expected the '{want.capitalize()}-header values "
-                    "follow on N lines' line"
-                )
-            count, n_lines = int(b.group(1)), int(b.group(3))
-            for k in range(i + 1, i + 1 + n_lines):
-                nums = _numbers(lines[k]) if k < len(lines) else None
-                if nums is None:
-                    raise InputDataError(f"{path}: line {k + 1}: {want} header: not numbers")
-                store.extend(nums)
-            if len(store) != count:
-                raise InputDataError(
-                    f"{path}: line {i + 1}: says {count} {want} values, lines {i + 2}-"
-                    f"{i + 1 + n_lines} hold {len(store)}"
-                )
-            i += 1 + n_lines
+        ints, reals, i = _cosmos_header_values(path, lines, i)
         c = _COSMOS_COMMENTS.match(lines[i]) if i < len(lines) else None
         if not c:
             raise InputDataError(f"{path}: line {i + 1}: expected the 'N Comment line(s)' line")
@@ -758,28 +793,9 @@ def _cosmos_channels(path: Path, lines: list[str]) -> list[dict]:
         if nd:
             no_real = float(nd.group(2))
         while i < len(lines) and (d := _COSMOS_DATA.match(lines[i])):
-            npts, quantity, unit = int(d.group(1)), d.group(2).lower(), d.group(3)
-            per_line = int(d.group(5) or 1)
-            width = int(d.group(6))
+            quantity, unit = d.group(2).lower(), d.group(3)
             head_line = i + 1
-            n_lines = -(-npts // per_line)
-            values: list[float] = []
-            for k in range(i + 1, i + 1 + n_lines):
-                if (
-                    k >= len(lines)
-                    or _COSMOS_FIRST.search(lines[k])
-                    or re.match(r"^\s*End-of-data", lines[k], re.I)
-                ):
-                    raise InputDataError(
-                        f"{path}: line {head_line}: declares {npts} {quantity} points, the "
-                        f"data end after {len(values)} (line {k})"
-                    )
-                values.extend(_fixed_values(path, lines[k], k, width))
-            if len(values) != npts:
-                raise InputDataError(
-                    f"{path}: line {head_line}: declares {npts} {quantity} points, lines "
-                    f"{head_line + 1}-{head_line + n_lines} hold {len(values)}"
-                )
+            values, n_lines = _cosmos_values(path, lines, i, d)
             i += 1 + n_lines
             if i < len(lines) and re.match(r"^\s*End-of-data", lines[i], re.I):
                 i += 1
@@ -874,6 +890,60 @@ _DT_LINE = re.compile(r"^\s*#?\s*dt\s*[:=]\s*(.+)$", re.I)
 _TIME_NAMES = ("time", "t", "sec", "seconds", "secs", "s")
 
 
+def _time_column(path: Path, names: list, col_units: list, listed, step) -> tuple[bool, list]:
+    """Whether a text table's first column is time (by its title, the units given or the
+    header's, else by there being no sample interval ``step``), and every column's unit."""
+    ncol = len(names)
+    time_col = False
+    if ncol >= 2:
+        if names[0].lower() in _TIME_NAMES:
+            time_col = True
+        elif listed and len(listed) in (2, ncol):
+            time_col = _is_time_unit(listed[0])
+        elif col_units[0] is not None:
+            time_col = _is_time_unit(col_units[0])
+        else:
+            time_col = step is None
+    if listed:
+        if len(listed) == ncol:
+            col_units = list(listed)
+        elif time_col and len(listed) == 2:
+            col_units = [listed[0]] + [listed[1]] * (ncol - 1)
+        elif len(listed) == 1:
+            col_units = ([col_units[0] or "s"] if time_col else []) + [listed[0]] * (
+                ncol - int(time_col)
+            )
+        else:
+            raise InputDataError(f"{path}: {ncol} columns but units for {len(listed)}: {listed}")
+    return time_col, col_units
+
+
+def _value_unit(path: Path, vunit: str, name: str, units: str | None):
+    """The parsed unit of a text table's value column and its dimension name, checked
+    against the quantity the column's title ``name`` says (unless ``units`` were given)."""
+    if not vunit:
+        raise InputDataError(
+            f"{path}: no units: put them in the header, e.g. 'time (s), acceleration (g)' "
+            "or '# units: s, g', or pass --record-units"
+        )
+    try:
+        u = parse_unit(_normal_unit(vunit))
+    except UnitError as err:
+        raise InputDataError(f"{path}: value unit: {err}") from None
+    dim = dimension_name(u.dim)
+    if dim not in _QUANTITIES:
+        raise InputDataError(
+            f"{path}: value unit {vunit!r} is a {dim}, expected an acceleration, velocity or length"
+        )
+    said = _titled_quantity(name)
+    if said and said != _QUANTITIES[dim] and not units:  # 'acceleration (cm)': a typo, not
+        raise InputDataError(  # a displacement record to drive the table with
+            f"{path}: column {name!r} is titled {said} but its unit {vunit!r} is "
+            f"{'an' if dim[0] in 'aeiou' else 'a'} {dim}; fix the header or pass --record-units"
+        )
+    return u, dim
+
+
 def read_table(
     path: str | Path,
     *,
@@ -906,50 +976,11 @@ def read_table(
     col_units: list[str | None] = [t[1] for t in titles] if len(titles) == ncol else [None] * ncol
     listed = [u.strip() for u in units.split(",")] if units else head_units
     step = dt if dt is not None else head_dt
-    time_col = False
-    if ncol >= 2:
-        if names[0].lower() in _TIME_NAMES:
-            time_col = True
-        elif listed and len(listed) in (2, ncol):
-            time_col = _is_time_unit(listed[0])
-        elif col_units[0] is not None:
-            time_col = _is_time_unit(col_units[0])
-        else:
-            time_col = step is None
-    if listed:
-        if len(listed) == ncol:
-            col_units = list(listed)
-        elif time_col and len(listed) == 2:
-            col_units = [listed[0]] + [listed[1]] * (ncol - 1)
-        elif len(listed) == 1:
-            col_units = ([col_units[0] or "s"] if time_col else []) + [listed[0]] * (
-                ncol - int(time_col)
-            )
-        else:
-            raise InputDataError(f"{path}: {ncol} columns but units for {len(listed)}: {listed}")
+    time_col, col_units = _time_column(path, names, col_units, listed, step)
     candidates = list(range(1, ncol)) if time_col else list(range(ncol))
     pick = _pick_column(path, column, candidates, names, col_units)
     vunit = col_units[pick]
-    if not vunit:
-        raise InputDataError(
-            f"{path}: no units: put them in the header, e.g. 'time (s), acceleration (g)' "
-            "or '# units: s, g', or pass --record-units"
-        )
-    try:
-        u = parse_unit(_normal_unit(vunit))
-    except UnitError as err:
-        raise InputDataError(f"{path}: value unit: {err}") from None
-    dim = dimension_name(u.dim)
-    if dim not in _QUANTITIES:
-        raise InputDataError(
-            f"{path}: value unit {vunit!r} is a {dim}, expected an acceleration, velocity or length"
-        )
-    said = _titled_quantity(names[pick])
-    if said and said != _QUANTITIES[dim] and not units:  # 'acceleration (cm)': a typo, not
-        raise InputDataError(  # a displacement record to drive the table with
-            f"{path}: column {names[pick]!r} is titled {said} but its unit {vunit!r} is "
-            f"{'an' if dim[0] in 'aeiou' else 'a'} {dim}; fix the header or pass --record-units"
-        )
+    u, dim = _value_unit(path, vunit, names[pick], units)
     overrides = {}
     if time_col:
         tscale = _unit_scale(_normal_unit(col_units[0] or "s"), "time", path, None)
