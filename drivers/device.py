@@ -289,7 +289,9 @@ class Device(abc.ABC):
             raise DriverValueError(f"{self.url}: valve command for cycle {cycle} is {u!r}")
         if u > limit or u < -limit:
             self.stats.commands_clamped += 1
-            return math.copysign(limit, u)
+            u = math.copysign(limit, u)
+        if self.monitor is not None:
+            self.monitor.command(u)  # the spool check follows the valve's lag behind it
         return u
 
     @abc.abstractmethod
@@ -387,18 +389,22 @@ class Device(abc.ABC):
         if f is not None:
             raise DriverFaultError(f"{self.url}: {f.message}")
 
-    def _check_plausibility(self, fb: Feedback, period: float) -> None:
+    def _check_plausibility(self, fb: Feedback, period: float) -> Feedback:
         """Run the plausibility monitor on a new feedback: its findings become driver
-        faults and ``stats.stuck`` / ``stats.implausible``."""
-        if self.monitor is None:
-            return
+        faults (``detail``: the channel, :data:`drivers.monitor.CHANNELS`) and
+        ``stats.stuck`` / ``stats.implausible``. Returns the feedback to hand on (a
+        rejected displacement sample replaced by its prediction)."""
+        mon = self.monitor
+        if mon is None:
+            return fb
         st = self.stats
-        for code, message in self.monitor.check(fb, period):
+        for code, message, detail in mon.check(fb, period):
             if code == "STUCK_SENSOR":
                 st.stuck += 1
             else:
                 st.implausible += 1
-            self._report(FaultReport("driver", code, fb.cycle, 0, message, fb.received))
+            self._report(FaultReport("driver", code, fb.cycle, detail, message, fb.received))
+        return mon.accepted
 
     @property
     @abc.abstractmethod

@@ -1,40 +1,139 @@
 """Plausibility monitor of the feedback stream, independent of the device's own checks and
-of the protocol that carried the feedback (every backend feeds it :class:`Feedback`)."""
+of the protocol that carried the feedback (every backend feeds it :class:`Feedback`).
+
+Every sensor channel is judged against physics, not against a tuned number:
+
+========================  =============================================================
+channel                   judged by
+========================  =============================================================
+``table_displacement``    *spike*: the sample against the prediction
+                          x̂[k] = 2x[k−1] − x[k−2] + a[k−1]·T² (the measured
+                          acceleration integrated twice); a sample off by more than the
+                          noise of that prediction is **rejected** (the prediction is
+                          handed on instead) and reported; ``persist_samples`` rejected
+                          in a row make the channel out of use (persistent).
+                          *stuck*: bit-identical for ``stuck_cycles`` with the valve
+                          open.
+``table_acceleration``    *spike*: the same disagreement, when the acceleration sample is
+                          also an outlier against its two neighbours (the displacement is
+                          then healthy). *stuck*: bit-identical for ``stuck_cycles``
+                          while the displacement's velocity changed by more than the
+                          frozen value explains (Δv ≠ a·n·T).
+``load_pressure``         (with a :class:`SensorModel`) *spike*: a one-sample change the
+                          oil column cannot make, |Δp| > T·(Q_max(spool) + A·|v| +
+                          Cl·|p|)/Ka with twice the margin, Q_max from the orifice law
+                          at the supply pressure.
+                          *stuck*: bit-identical for ``stuck_cycles`` while the table's own
+                          inertia and damping, (Mt·a + Ct·v)/A, spanned over 0.5 MPa.
+``spool``                 (with a :class:`SensorModel` and the commands sent) *spike*: a
+                          sample outside every motion the valve lag allows from the last
+                          one, s[k−1] + α·(u − s[k−1]) for the last three commands,
+                          α = 1 − e^(−T/Td), or the last step continued.
+                          *stuck*: bit-identical for ``stuck_cycles`` while the commands
+                          would have moved a valve of that lag by over 2 % of its opening.
+========================  =============================================================
+
+Reports are ``(code, message, detail)``: ``IMPLAUSIBLE_FEEDBACK`` (a spike, one report per
+sample judged) or ``STUCK_SENSOR``; ``detail`` is the channel's index in :data:`CHANNELS`,
+plus :data:`PERSISTENT` when the channel is out of use (stuck, or a displacement rejected
+``persist_samples`` times in a row) rather than one bad sample.
+"""
 
 from __future__ import annotations
 
 import collections
+import dataclasses
 import math
 
 from drivers.reports import DeviceState, Feedback
 
-__all__ = ["FeedbackMonitor"]
+__all__ = ["FeedbackMonitor", "SensorModel", "CHANNELS", "PERSISTENT"]
+
+#: the judged sensor channels; a report's ``detail`` is the index here
+CHANNELS = ("table_displacement", "table_acceleration", "load_pressure", "spool")
+#: bit of a report's ``detail``: the channel is out of use, not one bad sample
+PERSISTENT = 0x10
+_X, _A, _P, _S = range(4)
+
+#: Pa: the smallest one-sample pressure change taken as implausible (25 × the 10 kPa noise
+#: of a typical transducer; the oil-column bound adds to it)
+PRESSURE_FLOOR = 0.25e6
+#: Pa: the pressure change the table's inertia must have caused for a frozen pressure
+#: reading to be implausible
+PRESSURE_STUCK = 0.5e6
+#: fraction of full opening: the smallest spool sample error taken as a spike
+SPOOL_TOLERANCE = 0.05
+#: fraction of full opening: the travel the commands must imply for a frozen spool
+SPOOL_STUCK_TRAVEL = 0.02
+
+
+@dataclasses.dataclass(frozen=True)
+class SensorModel:
+    """The physics the pressure and spool checks need (SI, plain numbers: the driver layer
+    does not know the application's parameter types).
+
+    Attributes
+    ----------
+    table_mass : float
+        Moving mass of the table (kg).
+    table_damping : float
+        Its viscous damping Ct (N·s/m).
+    piston_area : float
+        A (m²).
+    compliance : float
+        Oil-column compliance Ka = Vt/(4·βe) (m³/Pa).
+    leakage : float
+        Cl (m³/(s·Pa)).
+    rated_flow : float
+        Flow at full opening (m³/s).
+    valve_lag : float
+        First-order valve time constant Td (s); 0 = none.
+    supply_pressure : float
+        P_s (Pa).
+    pressure_resolution, spool_resolution : float
+        Quantization of the wire (Pa, fraction of full opening).
+    """
+
+    table_mass: float
+    table_damping: float
+    piston_area: float
+    compliance: float
+    leakage: float
+    rated_flow: float
+    valve_lag: float
+    supply_pressure: float
+    pressure_resolution: float = 0.0
+    spool_resolution: float = 0.0
 
 
 class FeedbackMonitor:
-    """Plausibility checks of the feedback stream, independent of the device's own checks.
-
-    * spike: the second difference of displacement, (x[k] − 2x[k−1] + x[k−2])/T², must
-      agree with the measured acceleration a[k−1]. The residual is pure sensor noise
-      (displacement noise amplified by 1/T²) plus any spike; it is flagged when it exceeds
-      ``spike_threshold`` and ``spike_sigma`` times its running rms, so a noisy
-      displacement transducer does not raise false alarms;
-    * stuck: displacement bit-identical for ``stuck_cycles`` cycles in a row while the
-      device is armed and the spool is open by at least ``moving_spool``.
+    """Plausibility checks of the feedback stream, independent of the device's own checks
+    (module docstring: the checks per channel).
 
     Parameters
     ----------
     spike_threshold : float
-        Smallest residual taken as a spike (m/s²). 0 disables the spike check.
+        Smallest displacement–acceleration residual taken as a spike (m/s²). 0 disables
+        the displacement and acceleration spike checks.
     spike_sigma : float
         Residual rms multiple taken as a spike.
     stuck_cycles : int
-        0 disables the stuck check.
+        0 disables the stuck checks.
     moving_spool : float
         Fraction of full opening above which the table must move.
     resolution : float, optional
         Displacement quantization of the wire (m): the floor of the spike threshold. The
         device sets it from its own scaling when None.
+    persist_samples : int
+        Displacement samples rejected in a row that put the channel out of use.
+    model : SensorModel, optional
+        Without one the pressure and spool channels are not judged (:meth:`coverage`).
+
+    Attributes
+    ----------
+    accepted : Feedback or None
+        The last feedback with a rejected displacement sample replaced by its prediction:
+        what the loop may close on.
     """
 
     def __init__(
@@ -45,76 +144,370 @@ class FeedbackMonitor:
         stuck_cycles: int = 50,
         moving_spool: float = 5e-3,
         resolution: float | None = None,
+        persist_samples: int = 3,
+        model: SensorModel | None = None,
     ):
         self.spike_threshold = float(spike_threshold)
         self.spike_sigma = float(spike_sigma)
         self.stuck_cycles = int(stuck_cycles)
         self.moving_spool = float(moving_spool)
         self.resolution = resolution
+        self.persist_samples = max(1, int(persist_samples))
+        self.model = model
+        self.accepted: Feedback | None = None
         self._noise_power = -1.0  # running mean square of the residual; < 0: not started
+        #: the last three commands sent (fraction of full opening), newest last
+        self._u: collections.deque[float] = collections.deque(maxlen=3)
         self.reset()
 
     def reset(self) -> None:
         """Forget the sample history (after a gap or on arming); keeps the noise estimate."""
-        self._hist: collections.deque[Feedback] = collections.deque(maxlen=3)
-        self._in_spike = False
-        self._same = 0
-        self._stuck_reported = False
+        self._cycle: int | None = None
+        self._x: collections.deque[float] = collections.deque(maxlen=2)  # accepted x
+        self._a: collections.deque[float] = collections.deque(maxlen=2)  # accepted a
+        self._p: float | None = None  # accepted pressure
+        self._s: collections.deque[float] = collections.deque(maxlen=2)  # accepted spool
+        self._raw: list[float] | None = None  # the previous raw sample of each channel
+        self._same = [0, 0, 0, 0]  # bit-identical samples in a row, per channel
+        self._stuck_reported = [False] * 4
+        self._episode = [False] * 4  # inside a run of implausible samples
+        self._rejected = [0] * 4  # rejected in a row
+        self._first = ""  # the first rejection's words (a persistent report repeats them)
+        self._v0 = 0.0  # velocity when the acceleration froze
+        self._a_span = [math.inf, -math.inf]  # acceleration while the pressure is frozen
+        self._u_sum = 0.0  # Σ(u − s) while the spool is frozen
+        self._u_gap = 0.0  # max |u − s| while the spool is frozen
+        self._u.clear()
+
+    def command(self, u: float) -> None:
+        """Note a command sent (fraction of full opening), for the spool checks."""
+        self._u.append(u)
 
     @property
     def residual_rms(self) -> float:
         """Running rms of the displacement–acceleration residual (m/s²)."""
         return math.sqrt(max(self._noise_power, 0.0))
 
-    def check(self, fb: Feedback, period: float) -> list[tuple[str, str]]:
-        """Feed the next feedback; returns new events as ``(code, message)``."""
-        hist = self._hist
-        if hist and fb.cycle != hist[-1].cycle + 1:
+    def coverage(self) -> dict[str, str]:
+        """Per channel: what judges it, or ``not judged`` and why (for a run's summary)."""
+        da = (
+            "spike (sample rejected, prediction used; persistent → out of use)"
+            if self.spike_threshold > 0
+            else ""
+        )
+        stuck = "stuck" if self.stuck_cycles > 0 else ""
+
+        def said(*parts, why=""):
+            got = ", ".join(p for p in parts if p)
+            return f"judged: {got}" if got else f"not judged ({why or 'checks disabled'})"
+
+        out = {
+            "table_displacement": said(da, stuck),
+            "table_acceleration": said(
+                "spike" if self.spike_threshold > 0 else "",
+                "stuck (vs displacement)" if self.stuck_cycles > 0 and da else "",
+            ),
+        }
+        no_model = "no sensor model: the table's physics was not given to the monitor"
+        if self.model is None:
+            out["load_pressure"] = said(why=no_model)
+            out["spool"] = said(why=no_model)
+        else:
+            out["load_pressure"] = said("spike (oil-column rate, supply)", stuck)
+            out["spool"] = said("spike (valve lag vs command)", stuck)
+        return out
+
+    # ------------------------------------------------------------------ per feedback
+    def check(self, fb: Feedback, period: float) -> list[tuple[str, str, int]]:
+        """Feed the next feedback; returns new reports as ``(code, message, detail)`` and
+        sets :attr:`accepted`."""
+        if self._cycle is not None and fb.cycle != self._cycle + 1:
             self.reset()
-            hist = self._hist
-        hist.append(fb)
-        events: list[tuple[str, str]] = []
-        if self.spike_threshold > 0 and len(hist) == 3 and period > 0:
-            x0, x1, x2 = (h.table_displacement for h in hist)
-            t2 = period * period
-            d2 = (x2 - 2.0 * x1 + x0) / t2
-            residual = d2 - hist[1].table_acceleration
-            q = self.resolution or 0.0
-            if self._noise_power < 0:
-                # start from the wire's own quantization of the second difference
-                self._noise_power = (q / t2) ** 2
-            limit = max(
-                self.spike_threshold + 2.0 * q / t2,
-                self.spike_sigma * math.sqrt(self._noise_power),
-            )
-            if abs(residual) > limit:
-                if not self._in_spike:
-                    events.append(
-                        (
-                            "IMPLAUSIBLE_FEEDBACK",
-                            f"cycle {hist[1].cycle}: displacement implies {d2:.4g} m/s², "
-                            f"accelerometer says {hist[1].table_acceleration:.4g} m/s²",
-                        )
-                    )
-                self._in_spike = True
-            else:
-                self._in_spike = False
-                self._noise_power += 0.01 * (residual * residual - self._noise_power)
-        if self.stuck_cycles > 0 and len(hist) >= 2:
-            if fb.table_displacement != hist[-2].table_displacement:
-                self._same = 0
-                self._stuck_reported = False
-            elif fb.state == DeviceState.ARMED and abs(fb.spool) >= self.moving_spool:
-                # an open valve must move the table; a closed one explains a still table
-                self._same += 1
-                if self._same >= self.stuck_cycles and not self._stuck_reported:
-                    self._stuck_reported = True
-                    events.append(
-                        (
-                            "STUCK_SENSOR",
-                            f"cycle {fb.cycle}: displacement frozen at "
-                            f"{fb.table_displacement:.7g} m for {self._same} open-valve "
-                            f"cycles (spool {fb.spool:.4g})",
-                        )
-                    )
+        self._cycle = fb.cycle
+        events: list[tuple[str, str, int]] = []
+        x = self._displacement(fb, period, events)
+        self.accepted = fb if x == fb.table_displacement else _with_x(fb, x)
+        if self.stuck_cycles > 0 and self._raw is not None:
+            self._stuck(fb, period, events)
+        if self.model is not None and period > 0:
+            self._pressure(fb, period, events)
+            self._spool(fb, period, events)
+        self._raw = [fb.table_displacement, fb.table_acceleration, fb.load_pressure, fb.spool]
         return events
+
+    def _displacement(self, fb: Feedback, period: float, events: list) -> float:
+        """Judge the displacement and the accelerometer against each other; returns the
+        displacement to hand on (the prediction when the sample is rejected)."""
+        xs, acc = self._x, self._a
+        x, a = fb.table_displacement, fb.table_acceleration
+        if not (self.spike_threshold > 0 and len(xs) == 2 and period > 0):
+            xs.append(x)
+            acc.append(a)
+            return x
+        t2 = period * period
+        x0, x1 = xs
+        a0, a1 = acc
+        d2 = (x - 2.0 * x1 + x0) / t2
+        residual = d2 - a1
+        q = self.resolution or 0.0
+        if self._noise_power < 0:
+            # start from the wire's own quantization of the second difference
+            self._noise_power = (q / t2) ** 2
+        limit = max(
+            self.spike_threshold + 2.0 * q / t2,
+            self.spike_sigma * math.sqrt(self._noise_power),
+        )
+        if abs(residual) <= limit:
+            self._rejected[_X] = 0
+            self._noise_power += 0.01 * (residual * residual - self._noise_power)
+            xs.append(x)
+            acc.append(a)
+            return x
+        c = fb.cycle
+        outlier = a1 - 0.5 * (a0 + a)  # the accelerometer sample against its neighbours
+        if abs(outlier) > 0.5 * limit and outlier * residual < 0:
+            # the accelerometer's sample k−1 is the odd one: the displacement is healthy
+            events.append(
+                (
+                    "IMPLAUSIBLE_FEEDBACK",
+                    f"cycle {c - 1}: accelerometer says {a1:.4g} m/s², its neighbours "
+                    f"{a0:.4g} and {a:.4g} m/s² and the displacement {d2:.4g} m/s² "
+                    "(one sample off)",
+                    _A,
+                )
+            )
+            self._rejected[_X] = 0
+            acc[-1] = d2  # the displacement's own estimate stands in for the bad sample
+            xs.append(x)
+            acc.append(a)
+            return x
+        said = (
+            f"cycle {c - 1}: displacement implies {d2:.4g} m/s², accelerometer says {a1:.4g} m/s²"
+        )
+        self._rejected[_X] += 1
+        n = self._rejected[_X]
+        if n == 1:
+            self._first = said
+        if n < self.persist_samples:
+            x_hat = 2.0 * x1 - x0 + a1 * t2
+            events.append(
+                (
+                    "IMPLAUSIBLE_FEEDBACK",
+                    f"{said}; the sample of cycle {c} ({x * 1e3:.4f} mm) was rejected and "
+                    f"its prediction {x_hat * 1e3:.4f} mm used",
+                    _X,
+                )
+            )
+            xs.append(x_hat)
+            acc.append(a)
+            return x_hat
+        events.append(
+            (
+                "IMPLAUSIBLE_FEEDBACK",
+                f"{self._first}; {n} samples in a row rejected (to cycle {c}): the "
+                "displacement transducer is out of use",
+                _X | PERSISTENT,
+            )
+        )
+        # start afresh on the raw stream (the loop closes the valve on this report)
+        self._rejected[_X] = 0
+        xs.clear()
+        acc.clear()
+        xs.append(x)
+        acc.append(a)
+        return x
+
+    def _stuck(self, fb: Feedback, period: float, events: list) -> None:
+        """Bit-identical channels that physics says must have changed."""
+        raw = self._raw
+        now = (fb.table_displacement, fb.table_acceleration, fb.load_pressure, fb.spool)
+        for ch in range(4):
+            if now[ch] != raw[ch]:
+                self._same[ch] = 0
+                self._stuck_reported[ch] = False
+            else:
+                self._same[ch] += 1
+        n = self.stuck_cycles
+        # displacement: an open valve must move the table; a closed one explains a still one
+        if self._same[_X] and not (
+            fb.state == DeviceState.ARMED and abs(fb.spool) >= self.moving_spool
+        ):
+            self._same[_X] = 0
+        if self._same[_X] >= n and not self._stuck_reported[_X]:
+            self._stuck_reported[_X] = True
+            events.append(
+                (
+                    "STUCK_SENSOR",
+                    f"cycle {fb.cycle}: displacement frozen at {fb.table_displacement:.7g} m "
+                    f"for {self._same[_X]} open-valve cycles (spool {fb.spool:.4g})",
+                    _X | PERSISTENT,
+                )
+            )
+        self._stuck_acceleration(fb, period, events)
+        if self.model is not None:
+            self._stuck_pressure(fb, period, events)
+
+    def _stuck_acceleration(self, fb: Feedback, period: float, events: list) -> None:
+        xs = self._x
+        if len(xs) < 2 or period <= 0 or self.spike_threshold <= 0:
+            return
+        v = (xs[-1] - xs[-2]) / period
+        m = self._same[_A]
+        if m <= 1:
+            self._v0 = v
+            return
+        if m < self.stuck_cycles or self._stuck_reported[_A]:
+            return
+        q = self.resolution or 0.0
+        # velocity change the displacement shows against the one the frozen value implies;
+        # both ends carry the displacement noise (≈ 0.8·rms·T) and quantization (q/T)
+        dv = (v - self._v0) - fb.table_acceleration * (m - 1) * period
+        tol = 2.0 * q / period + 6.0 * self.residual_rms * period
+        if abs(dv) > tol:
+            self._stuck_reported[_A] = True
+            events.append(
+                (
+                    "STUCK_SENSOR",
+                    f"cycle {fb.cycle}: accelerometer frozen at {fb.table_acceleration:.4g} "
+                    f"m/s² for {m} cycles while the displacement's velocity changed "
+                    f"{(v - self._v0) * 1e3:.4g} mm/s (frozen value explains "
+                    f"{fb.table_acceleration * (m - 1) * period * 1e3:.4g} mm/s)",
+                    _A | PERSISTENT,
+                )
+            )
+
+    def _stuck_pressure(self, fb: Feedback, period: float, events: list) -> None:
+        span = self._a_span
+        mod = self.model
+        xs = self._x
+        v = (xs[-1] - xs[-2]) / period if len(xs) == 2 and period > 0 else 0.0
+        # the force the table's own inertia and damping take: A·p must follow it
+        a = (mod.table_mass * fb.table_acceleration + mod.table_damping * v) / mod.piston_area
+        if self._same[_P] == 0:
+            span[0] = span[1] = a
+            return
+        span[0], span[1] = min(span[0], a), max(span[1], a)
+        if self._same[_P] < self.stuck_cycles or self._stuck_reported[_P]:
+            return
+        if abs(fb.load_pressure) > 2.0 * mod.supply_pressure:
+            return  # held at the transducer's full scale: clipped, not frozen
+        dp = span[1] - span[0]
+        if dp > max(PRESSURE_STUCK, 20.0 * mod.pressure_resolution):
+            self._stuck_reported[_P] = True
+            events.append(
+                (
+                    "STUCK_SENSOR",
+                    f"cycle {fb.cycle}: load pressure frozen at {fb.load_pressure / 1e6:.4g} "
+                    f"MPa for {self._same[_P]} cycles while the table's own inertia and "
+                    f"damping alone, (Mt·a + Ct·v)/A, spanned {dp / 1e6:.3g} MPa",
+                    _P | PERSISTENT,
+                )
+            )
+
+    def _pressure(self, fb: Feedback, period: float, events: list) -> None:
+        mod = self.model
+        p = fb.load_pressure
+        p1 = self._p
+        if p1 is None:
+            self._p = p
+            return
+        xs = self._x
+        v = (xs[-1] - xs[-2]) / period if len(xs) == 2 else 0.0
+        s = max(abs(fb.spool), abs(self._s[-1]) if self._s else 0.0)
+        # the oil column: Ka·dp/dt = Q − A·v − Cl·p, with the orifice law's most flow at
+        # that load, Q ≤ rated·|s|·√((P_s + |p|)/P_s)
+        law = math.sqrt(1.0 + abs(p1) / mod.supply_pressure)
+        rate = (
+            mod.rated_flow * min(s, 1.5) * law + mod.piston_area * abs(v) + mod.leakage * abs(p1)
+        ) / mod.compliance
+        bound = 2.0 * rate * period + max(PRESSURE_FLOOR, 20.0 * mod.pressure_resolution)
+        if abs(p - p1) <= bound:
+            self._episode[_P] = False
+            self._rejected[_P] = 0
+            self._p = p
+            return
+        if not self._episode[_P]:
+            self._episode[_P] = True
+            why = f"a step the oil column cannot make in one period (at most {bound / 1e6:.3g} MPa)"
+            events.append(
+                (
+                    "IMPLAUSIBLE_FEEDBACK",
+                    f"cycle {fb.cycle}: load pressure {p / 1e6:.4g} MPa after "
+                    f"{p1 / 1e6:.4g} MPa: {why}",
+                    _P,
+                )
+            )
+        self._rejected[_P] += 1
+        if self._rejected[_P] >= self.persist_samples:  # a new level: judge from it on
+            self._rejected[_P] = 0
+            self._p = p
+
+    def _spool(self, fb: Feedback, period: float, events: list) -> None:
+        ss, us = self._s, self._u
+        s = fb.spool
+        if fb.state != DeviceState.ARMED or not us:
+            ss.clear()
+            ss.append(s)
+            return
+        if not ss:
+            ss.append(s)
+            return
+        mod = self.model
+        s1 = ss[-1]
+        alpha = 1.0 - math.exp(-period / mod.valve_lag) if mod.valve_lag > 0 else 1.0
+        cand = [s1 + alpha * (u - s1) for u in us]
+        cand.append(s1)
+        if len(ss) == 2:
+            cand.append(2.0 * s1 - ss[0])  # a valve's own momentum carries the last step on
+        lo, hi = min(cand), max(cand)
+        off = max(lo - s, s - hi, 0.0)
+        tol = max(SPOOL_TOLERANCE, 20.0 * mod.spool_resolution)
+        if self.stuck_cycles > 0:
+            self._stuck_spool(fb, us[-1], s1, alpha, events)
+        if off <= tol:
+            self._episode[_S] = False
+            self._rejected[_S] = 0
+            ss.append(s)
+            return
+        if not self._episode[_S]:
+            self._episode[_S] = True
+            events.append(
+                (
+                    "IMPLAUSIBLE_FEEDBACK",
+                    f"cycle {fb.cycle}: spool {s:.4g} after {s1:.4g} with command "
+                    f"{us[-1]:.4g}: the valve's lag allows {lo:.4g} to {hi:.4g}",
+                    _S,
+                )
+            )
+        self._rejected[_S] += 1
+        if self._rejected[_S] >= self.persist_samples:
+            self._rejected[_S] = 0
+            ss.clear()
+            ss.append(s)
+
+    def _stuck_spool(self, fb: Feedback, u: float, s1: float, alpha: float, events) -> None:
+        if self._same[_S] == 0:
+            self._u_sum = 0.0
+            self._u_gap = 0.0
+            return
+        gap = u - fb.spool
+        self._u_sum += gap
+        self._u_gap = max(self._u_gap, abs(gap))
+        if self._same[_S] < self.stuck_cycles or self._stuck_reported[_S]:
+            return
+        travel = alpha * abs(self._u_sum)
+        if travel > SPOOL_STUCK_TRAVEL and self._u_gap > 0.5 * SPOOL_TOLERANCE:
+            self._stuck_reported[_S] = True
+            events.append(
+                (
+                    "STUCK_SENSOR",
+                    f"cycle {fb.cycle}: spool frozen at {fb.spool:.4g} for "
+                    f"{self._same[_S]} cycles while the commands (up to {self._u_gap:.3g} "
+                    f"away) would have moved it by {travel:.3g}",
+                    _S | PERSISTENT,
+                )
+            )
+
+
+def _with_x(fb: Feedback, x: float) -> Feedback:
+    return dataclasses.replace(fb, table_displacement=x)

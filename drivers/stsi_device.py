@@ -779,6 +779,7 @@ class StsiDevice(Device):
             st.commands_held += 1
         if refused:
             st.commands_refused += 1
+        fb = self._check_plausibility(fb, self._period)
         ready = self._ready
         if not ready or ready[-1].cycle < cycle:
             ready.append(fb)
@@ -791,7 +792,6 @@ class StsiDevice(Device):
         if len(ready) > 256:
             st.feedback_skipped += len(ready) - 256
             del ready[:-256]
-        self._check_plausibility(fb, self._period)
 
     def _on_heartbeat(self, values: tuple, t: float) -> None:
         state, lockstep, result, fault, ack_seq, cycle16, period = values

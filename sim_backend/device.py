@@ -127,6 +127,14 @@ class FaultInjection:
         Device cycle at which the supply pressure starts to collapse.
     supply_decay : float
         Time constant of the collapse (s).
+    frames_from : int
+        Device cycle from which the frame faults (``drop``, ``duplicate``, ``corrupt``,
+        ``delay``, ``command_drop``) act (0: from power-up; later: a link that fails
+        mid-run, commands that stop arriving).
+    estop_at : int or None
+        Device cycle at which the device's own e-stop button is pressed.
+    freeze_at : int or None
+        Device cycle from which the device hangs: it neither ticks nor answers.
     seed : int or None
         Seed of the random choices.
     """
@@ -144,6 +152,9 @@ class FaultInjection:
     spike_size: float | None = None
     supply_loss_at: int | None = None
     supply_decay: float = 0.02
+    frames_from: int = 0
+    estop_at: int | None = None
+    freeze_at: int | None = None
     seed: int | None = None
 
     def __post_init__(self):
@@ -426,6 +437,12 @@ class SimulatedServoController:
     # ------------------------------------------------------------------ the plant
     def _tick(self, *, on_time: bool = True) -> None:
         """Advance one period: step the plant, send feedback k+1, take command k."""
+        inj = self.faults
+        if inj.freeze_at is not None and self.cycle >= inj.freeze_at:
+            if self.cycle == inj.freeze_at:
+                self._count("freeze")
+                self.cycle += 1  # counted once; the device stays silent from here on
+            return
         st = self.stats
         cmd = self._command
         self._command = None
@@ -463,6 +480,9 @@ class SimulatedServoController:
                 self._fault(FaultCode.STROKE_LIMIT, detail=min(int(abs(x) * 1e3), 0xFFFF))
         if hyd.supply_low and self.state in (DeviceState.ARMED, DeviceState.DISARMED):
             self._fault(FaultCode.SUPPLY_PRESSURE, detail=min(int(hyd.pressure / 1e5), 0xFFFF))
+        if self.cycle == inj.estop_at and self.state != DeviceState.ESTOP:
+            self._count("estop")
+            self._fault(FaultCode.ESTOP)
         x, a, p, s = self._sensors(x, a, p, s)
         self._sample = (x, a, p, s, bool(m.saturated))
         self._flags = (refused, held)
@@ -497,7 +517,11 @@ class SimulatedServoController:
     # ------------------------------------------------------------------ frames in
     def _on_frame(self, frame: RawFrame) -> None:
         inj = self.faults
-        if inj.command_drop and self._rng.random() < inj.command_drop:
+        if (
+            inj.command_drop
+            and self.cycle >= inj.frames_from
+            and self._rng.random() < inj.command_drop
+        ):
             self._count("command_drop")
             return
         acct = self._acct
@@ -666,7 +690,7 @@ class SimulatedServoController:
         data = layout.pack(values, c, can_id)
         st = self.stats
         inj = self.faults
-        if inj.frame_faults:
+        if inj.frame_faults and self.cycle >= inj.frames_from:
             rnd = self._rng.random
             if inj.drop and rnd() < inj.drop:
                 self._count("drop")
@@ -682,7 +706,7 @@ class SimulatedServoController:
                 self._count("delay")
                 return
         self._transmit(can_id, data)
-        if inj.duplicate and self._rng.random() < inj.duplicate:
+        if inj.duplicate and self.cycle >= inj.frames_from and self._rng.random() < inj.duplicate:
             self._count("duplicate")
             self._transmit(can_id, data)
         st.tx_frames += 1

@@ -23,7 +23,7 @@ fault injection           every :class:`~sim_backend.device.FaultInjection` fiel
                           ``drop``, ``duplicate``, ``corrupt``, ``delay``, ``delay_frames``,
                           ``command_drop``, ``stuck``, ``stuck_at``, ``spike``,
                           ``spike_every``, ``spike_size``, ``supply_loss_at``,
-                          ``supply_decay``
+                          ``supply_decay``, ``frames_from``, ``estop_at``, ``freeze_at``
 ========================  ================================================================
 """
 
@@ -59,7 +59,15 @@ _INJECTION_FLOATS = (
     "spike_size",
     "supply_decay",
 )
-_INJECTION_INTS = ("delay_frames", "stuck_at", "spike_every", "supply_loss_at")
+_INJECTION_INTS = (
+    "delay_frames",
+    "stuck_at",
+    "spike_every",
+    "supply_loss_at",
+    "frames_from",
+    "estop_at",
+    "freeze_at",
+)
 SIM_OPTIONS = (
     (
         "specimen",

@@ -226,6 +226,10 @@ class RunLogWriter:
         self._events: list[dict] = []
         self._error: BaseException | None = None
         self._closed = False
+        #: why the run ended early (``check``, ``time_s``, ``message``), set before closing:
+        #: the log is then marked ``complete = False`` with ``end_reason``, ``end_time_s``
+        #: and ``end_message`` (a trip, a fault, an e-stop)
+        self.end_reason: dict | None = None
         self.flush_interval = float(flush_interval)
         self._abandoned = False
         try:
@@ -385,9 +389,14 @@ class RunLogWriter:
                 self._file.close()
                 # attributes cannot be written in SWMR mode: reopen to mark completion
                 with h5py.File(self.path, "r+", libver=("v110", "v110")) as fh:
-                    fh.attrs["complete"] = True
+                    why = self.end_reason
+                    fh.attrs["complete"] = why is None
                     if final_state is not None:
                         fh.attrs["final_state"] = final_state
+                    if why is not None:
+                        fh.attrs["end_reason"] = str(why.get("check", ""))
+                        fh.attrs["end_time_s"] = float(why.get("time_s", float("nan")))
+                        fh.attrs["end_message"] = str(why.get("message", ""))
         except Exception as err:  # the last flush or the marking failed: same as mid-run
             self._error = err
             self._abandon()
@@ -491,6 +500,19 @@ class RunRecord:
     @property
     def complete(self) -> bool:
         return bool(self.attrs.get("complete", False))
+
+    @property
+    def end_reason(self) -> dict | None:
+        """Why a run that tripped or was e-stopped ended: ``check`` (the check's name or
+        the fault code), ``time_s`` (run time), ``message``; None for a run that ended as
+        planned (or was cut short before it could say)."""
+        if "end_reason" not in self.attrs:
+            return None
+        return {
+            "check": str(self.attrs["end_reason"]),
+            "time_s": float(self.attrs.get("end_time_s", float("nan"))),
+            "message": str(self.attrs.get("end_message", "")),
+        }
 
     @property
     def final_state(self) -> str | None:

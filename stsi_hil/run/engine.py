@@ -75,7 +75,13 @@ from stsi_hil import __version__
 from stsi_hil.errors import ProfileError, StsiError
 from stsi_hil.pid import PID
 from stsi_hil.run import messages
-from stsi_hil.run.interlocks import BRAKE_ACCELERATION, InterlockBank, Tier, default_checks
+from stsi_hil.run.interlocks import (
+    BRAKE_ACCELERATION,
+    InterlockBank,
+    Tier,
+    default_checks,
+    sensor_model,
+)
 from stsi_hil.run.listeners import Listener, LoopTiming
 from stsi_hil.run.program import Hold, Move, Program
 from stsi_hil.runlog import RunLogWriter
@@ -196,6 +202,8 @@ class RunResult:
     #: why the run log could not be written (None when it was): the file then holds the
     #: ``samples`` cycles written before the failure, ``complete = False``
     log_error: str | None = None
+    #: per sensor channel: what judged it, or ``not judged`` and why
+    sensors: dict = field(default_factory=dict)
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -374,6 +382,7 @@ class RunEngine:
             self.T,
             brake_acceleration=brake if math.isfinite(brake) else BRAKE_ACCELERATION,
             device=device,
+            model=sensor_model(params),
         )
         self.pid = PID(
             profile.gains(params),
@@ -769,7 +778,9 @@ class RunEngine:
             c = bank.checks[bank.indicated.pop(0)]
             self._event(
                 "indicate",
-                messages.indication_message(c, bank.signal(c.signal), t),
+                messages.indication_message(
+                    c, bank.signal(c.signal), t, bank.detail.get(c.signal, "")
+                ),
                 check=c.name,
             )
 
@@ -951,6 +962,7 @@ class RunEngine:
                 "level": self.status.level,
             },
             log_error=log.failure,
+            sensors=self._bank.sensor_coverage(),
         )
 
     def _phase_idle(self) -> None:
@@ -1198,6 +1210,13 @@ class RunEngine:
         )
         self._event("state", f"{final}{where}")
         self.phase = st.phase = Phase.DONE
+        if self._trips and final in ("TRIPPED", "ESTOPPED"):
+            first = self._trips[0]  # the cause; later trips follow from it
+            self._log.end_reason = {
+                "check": first.limit,
+                "time_s": first.time,
+                "message": str(first),
+            }
         for lst in [self._log, *self.extra_listeners]:
             lst.on_finish(final)
 
@@ -1229,6 +1248,7 @@ class RunEngine:
                 {"name": c.name, "signal": c.signal, "bound": c.bound, "tier": c.tier.name}
                 for c in self.checks
             ],
+            "sensors": self._bank.sensor_coverage(),
         }
 
     def _loop_stats(self, os_rt: dict) -> dict:

@@ -22,12 +22,25 @@ station power off):
 
 Adding an interlock is adding a :class:`Check` to the list (:func:`default_checks` builds
 the table's and test's); a check on a quantity not yet monitored also adds its signal to
-:data:`SIGNALS` and one line to :meth:`InterlockBank.measure`. Per-channel sensor
-plausibility already has its signals (``sensor:<channel>``, fed by the driver's fault
-reports through :data:`SENSOR_CHANNELS`), and so have the device's ``command_held`` flag
-and the link's run of bad frames: tiering a channel the loop needs (``CLOSE_VALVE``)
-against one only a limit uses (``TAPER``), or acting on a device that does not take its
-commands, is a matter of declaring those checks.
+:data:`SIGNALS` and one line to :meth:`InterlockBank.measure`.
+
+Sensor plausibility is tiered by what the channel is for (the driver's monitor,
+:mod:`drivers.monitor`, judges every channel against physics; its reports name the channel
+in their ``detail``):
+
+* the displacement, which the loop closes on: one implausible sample is rejected by the
+  monitor (the loop gets the prediction instead) and *indicated* (``sensor_sample``); five
+  rejected samples in a run *taper* the run (``sensor_intermittent``: the loop still closes
+  on the good samples); a displacement out of use (stuck, or ``persist_samples`` rejected in
+  a row) *closes the valve* (``sensor``): no taper can be steered on a position that cannot
+  be trusted;
+* the acceleration (a limit and the displacement's cross-check), the load pressure and the
+  spool (recorded results; the loop does not close on them): any implausibility *tapers*
+  the run to the test's mean (``sensor_acceleration``, ``sensor_pressure``,
+  ``sensor_spool``): the loop is healthy, the data are not, so the test stops gently.
+
+What the monitor could not judge (no table physics given, checks disabled) is listed as
+``not judged`` in the run's summary (:meth:`InterlockBank.sensor_coverage`).
 
 The per-cycle path is two small functions on plain floats and lists allocated once.
 """
@@ -38,6 +51,12 @@ import enum
 import math
 from dataclasses import dataclass
 
+from drivers.monitor import CHANNELS, PERSISTENT, SensorModel
+
+#: Pa assumed when a table declares no ``[limits] supply_pressure`` (3000 psi, as the
+#: simulated plant assumes)
+DEFAULT_SUPPLY_PRESSURE = 21.0e6
+
 __all__ = [
     "Tier",
     "Check",
@@ -47,6 +66,8 @@ __all__ = [
     "default_checks",
     "BRAKE_ACCELERATION",
     "COMMANDS_NOT_TAKEN_S",
+    "INTERMITTENT_SAMPLES",
+    "sensor_model",
 ]
 
 #: m/s² the stroke check assumes the table can brake with when no acceleration limit is
@@ -80,20 +101,44 @@ SIGNALS = (
     "link_fault",  # 1 once the driver has latched a link fault
     "commands_held",  # cycles in a row the device held its previous command
     "supply_low",  # 1 while the device reports low supply pressure
+    "rejected:table_displacement",  # displacement samples the monitor rejected since arming
 )
 _IX = {name: i for i, name in enumerate(SIGNALS)}
 
 #: units of checks that count (cycles, frames): their bound sits half-way below the count
 #: that trips
-_COUNTS = ("cycles", "frames")
+_COUNTS = ("cycles", "frames", "samples")
 
-#: driver fault code -> the channel it indicts. The driver's checks today judge the
-#: displacement (a frozen value; a second difference that disagrees with the
-#: accelerometer is taken against the displacement, which the loop closes on).
+#: driver fault codes of the plausibility monitor; each report's ``detail`` names the
+#: channel it indicts (:data:`drivers.monitor.CHANNELS`, plus the ``PERSISTENT`` bit)
 SENSOR_CHANNELS = {
-    "STUCK_SENSOR": "table_displacement",
-    "IMPLAUSIBLE_FEEDBACK": "table_displacement",
+    "STUCK_SENSOR": "stuck",
+    "IMPLAUSIBLE_FEEDBACK": "implausible",
 }
+#: rejected displacement samples since arming that taper the run (an intermittent
+#: transducer: the loop still closes on the good samples, the test stops gently)
+INTERMITTENT_SAMPLES = 5
+
+
+def sensor_model(params) -> SensorModel | None:
+    """The physics the monitor's pressure and spool checks need, from a table's
+    :class:`~stsi_physics.parameters.SystemParameters` (None without ``rated_flow``)."""
+    rated = params.limits.get("rated_flow")
+    if not rated or not params.A > 0 or not params.Ka > 0:
+        return None
+    lag = float(params.Td)
+    if params.valve_fn > 0:  # a second-order stage: its first step is at most this quick
+        lag = min(lag, 1.0 / (2.0 * math.pi * params.valve_fn)) if lag > 0 else 0.0
+    return SensorModel(
+        table_mass=float(params.Mt),
+        table_damping=float(params.Ct),
+        piston_area=float(params.A),
+        compliance=float(params.Ka),
+        leakage=float(params.Cl),
+        rated_flow=float(rated),
+        valve_lag=lag,
+        supply_pressure=float(params.limits.get("supply_pressure") or DEFAULT_SUPPLY_PRESSURE),
+    )
 
 
 @dataclass(frozen=True)
@@ -202,6 +247,43 @@ def _loop_checks(limits, period: float) -> list[Check]:
             1.0,
             "implausible displacement",
         ),
+        Check(
+            "sensor_sample",
+            "rejected:table_displacement",
+            0.5,
+            Tier.INDICATE,
+            "samples",
+            1.0,
+            "displacement samples rejected",
+        ),
+        Check(
+            "sensor_intermittent",
+            "rejected:table_displacement",
+            INTERMITTENT_SAMPLES - 0.5,
+            Tier.TAPER,
+            "samples",
+            1.0,
+            "displacement samples rejected",
+        ),
+        Check(
+            "sensor_acceleration",
+            "sensor:table_acceleration",
+            0.5,
+            Tier.TAPER,
+            "",
+            1.0,
+            "implausible acceleration",
+        ),
+        Check(
+            "sensor_pressure",
+            "sensor:load_pressure",
+            0.5,
+            Tier.TAPER,
+            "",
+            1.0,
+            "implausible load pressure",
+        ),
+        Check("sensor_spool", "sensor:spool", 0.5, Tier.TAPER, "", 1.0, "implausible spool"),
         Check("link", "link_fault", 0.5, Tier.CLOSE_VALVE, "", 1.0, "link fault latched"),
         Check(
             "link_quality",
@@ -262,6 +344,9 @@ class InterlockBank:
     device : drivers.device.Device, optional
         Source of the link and sensor-plausibility signals (its ``stats``, ``faults`` and
         ``link_fault``); without one those signals stay 0.
+    model : drivers.monitor.SensorModel, optional
+        The table's physics, handed to the device's plausibility monitor (the pressure and
+        spool checks need it: :func:`sensor_model`).
 
     Attributes
     ----------
@@ -298,7 +383,9 @@ class InterlockBank:
         "_sensor_seen",
     )
 
-    def __init__(self, checks, period: float, *, brake_acceleration: float, device=None):
+    def __init__(
+        self, checks, period: float, *, brake_acceleration: float, device=None, model=None
+    ):
         self.checks = tuple(checks)
         self._T = float(period)
         self._fs = 1.0 / self._T
@@ -322,6 +409,9 @@ class InterlockBank:
         self._latched = [False] * len(self.checks)
         self._device = device
         self._stats = getattr(device, "stats", None)
+        mon = getattr(device, "monitor", None)
+        if mon is not None and model is not None:
+            mon.model = model
         self.reset()
 
     def reset(self) -> None:
@@ -411,12 +501,24 @@ class InterlockBank:
         for f in reversed(self._device.faults):
             if todo <= 0:
                 break
-            channel = SENSOR_CHANNELS.get(f.code)
-            if channel is not None and f.source == "driver":
+            if f.code in SENSOR_CHANNELS and f.source == "driver":
                 todo -= 1
-                sig = "sensor:" + channel
+                ch = f.detail & (PERSISTENT - 1)
+                channel = CHANNELS[ch] if 0 <= ch < len(CHANNELS) else CHANNELS[0]
+                if ch == 0 and not f.detail & PERSISTENT:
+                    sig = "rejected:" + channel  # one sample, rejected: the loop goes on
+                else:
+                    sig = "sensor:" + channel
                 self.value[_IX[sig]] += 1.0
                 self.detail.setdefault(sig, f.message)
+
+    def sensor_coverage(self) -> dict[str, str]:
+        """Per sensor channel: what judges it, or ``not judged`` and why."""
+        mon = getattr(self._device, "monitor", None)
+        if mon is None:
+            why = "not judged (the device's plausibility monitor is off)"
+            return dict.fromkeys(CHANNELS, why)
+        return mon.coverage()
 
     def signal(self, name: str) -> float:
         """The last value of a monitored signal, by name."""

@@ -150,7 +150,15 @@ def trip_message(
         what = f"the {channel.replace('_', ' ')} feedback is not plausible" + (
             f" ({detail})" if detail else ""
         )
+        if check.tier.name == "TAPER":
+            what += "; the loop does not close on it, so the run was stopped gently"
         todo = "Check that transducer and its cabling before re-arming."
+    elif name == "sensor_intermittent":
+        what = (
+            f"{int(round(value))} displacement samples were implausible and rejected since "
+            "arming: the transducer is intermittent" + (f" (first: {detail})" if detail else "")
+        )
+        todo = "Check the displacement transducer and its cabling before re-arming."
     elif name == "commands_not_taken":
         what = (
             f"the device held its previous command for {int(round(value))} cycles in a row: "
@@ -170,9 +178,16 @@ def trip_message(
     return f"{name} at {at}: {what}. {action} {todo}"
 
 
-def indication_message(check, value: float, t: float) -> str:
-    """The message of an ``INDICATE`` check that crossed its bound (the run goes on)."""
+def indication_message(check, value: float, t: float, detail: str = "") -> str:
+    """The message of an ``INDICATE`` check that crossed its bound (the run goes on;
+    ``detail``: the driver's own description, sensor checks)."""
     name = check.name
+    if name == "sensor_sample":
+        return (
+            f"sensor_sample at t = {t:.3f} s: an implausible displacement sample was "
+            "rejected" + (f" ({detail})" if detail else "") + ". The run goes on; if it "
+            "repeats (an intermittent transducer), the run is stopped gently."
+        )
     if name == "commands_held":
         return (
             f"commands_held at t = {t:.3f} s: the device held its previous command for "
