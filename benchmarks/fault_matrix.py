@@ -108,7 +108,9 @@ FAULTS = [
     Fault("stsi sim killed", special="kill"),
 ]
 #: the real-time subset of the quick mode
-QUICK_RT = ("link fails", "device frozen", "spike table_acceleration", "stuck spool", "storage EIO")
+QUICK_RT = ("device frozen", "spike table_acceleration")
+#: the faults the quick mode runs on the earthquake kind
+QUICK_EARTHQUAKE = ("stuck load_pressure", "spike table_acceleration")
 
 
 def _profile_text(kind: str, rng: np.random.Generator, duration: float) -> str:
@@ -176,30 +178,34 @@ stroke = { value = 12, unit = "mm" }
 
 
 class Watch(Listener):
-    """On the loop thread: the rows handed to the log and the first row after the
-    simulator counted an injection."""
+    """On the loop thread: the rows handed to the log and the first row at which the
+    simulator had reached the injection cycle ``at`` (or, without one, had counted an
+    injection)."""
 
-    def __init__(self, dev):
+    def __init__(self, dev, at: int | None = None):
         self.sim = getattr(dev, "simulator", None)
+        self.at = at
         self.rows = 0
         self.injected_row: int | None = None
 
     def on_cycle(self, row):
         self.rows += 1
-        if self.injected_row is None and self.sim is not None and self.sim.stats.injected:
-            self.injected_row = self.rows - 1
+        sim = self.sim
+        if self.injected_row is None and sim is not None:
+            if sim.stats.injected if self.at is None else sim.cycle >= self.at:
+                self.injected_row = self.rows - 1
 
 
 @contextlib.contextmanager
-def failing_flush(code: int, after: int):
-    """h5py's dataset flush raises ``OSError(code)`` from its ``after``-th call on (the
-    run-log writer's thread is the only h5py user during a run)."""
+def failing_flush(code: int, when):
+    """h5py's dataset flush raises ``OSError(code)`` once ``when()`` is true (the run-log
+    writer's thread is the only h5py user during a run)."""
     orig = h5py.Dataset.flush
     calls = [0]
 
     def flush(ds):
         calls[0] += 1
-        if calls[0] > after:
+        if when():
             raise OSError(code, os.strerror(code))
         return orig(ds)
 
@@ -210,7 +216,7 @@ def failing_flush(code: int, after: int):
         h5py.Dataset.flush = orig
 
 
-def _run_case(url: str, tp, path: Path, special: str = "") -> dict:
+def _run_case(url: str, tp, path: Path, special: str = "", at: int | None = None) -> dict:
     """One run; never raises (a traceback is counted), never hangs (counted)."""
     p = load_system("nbut", "nbut-sdof")
     out: dict = {"traceback": None, "hang": False}
@@ -218,11 +224,14 @@ def _run_case(url: str, tp, path: Path, special: str = "") -> dict:
         try:
             dev = stack.enter_context(open_device(url))
             c = Controller(dev, p, tp, run_path=path)
-            watch = Watch(dev)
+            watch = Watch(dev, at)
             c.extra_listeners.append(watch)
             if special in ("enospc", "eio"):
                 stack.enter_context(
-                    failing_flush(errno.ENOSPC if special == "enospc" else errno.EIO, 40)
+                    failing_flush(
+                        errno.ENOSPC if special == "enospc" else errno.EIO,
+                        lambda: watch.rows >= AT,
+                    )
                 )
             box: dict = {}
 
@@ -345,6 +354,19 @@ def judge(fault: Fault, out: dict, path: Path, own: dict | None) -> dict:
     if fault.special in ("enospc", "eio"):
         t_inj = None
     events = [e for e in (res.get("events") or rec.events) if e.get("kind") in ("trip", "indicate")]
+    trips = [e for e in events if e["kind"] == "trip"]
+    if k_inj is None and fault.special not in ("stroke", "enospc", "eio") and trips:
+        # the run stopped before the fault came (real time on a loaded machine: the
+        # device's watchdog): the fault was never injected, nothing to detect
+        row.update(
+            detected=None,
+            action=f"not reached ({trips[0].get('check')})",
+            rows_logged=len(rec),
+            rows_run=out.get("rows"),
+            complete=rec.complete,
+            end_reason=(rec.end_reason or {}).get("check"),
+        )
+        return row
     after = [e for e in events if t_inj is None or e["time"] >= t_inj - 0.01]
     counted = {k: out["bus"].get(k, 0) for k in fault.counters}
     first = after[0] if after else None
@@ -354,6 +376,8 @@ def judge(fault: Fault, out: dict, path: Path, own: dict | None) -> dict:
         action = first.get("tier") or first["kind"].upper()
         if first.get("check") == "device_state":
             action = "DEVICE STOP"
+        elif first.get("check") == "run_log":
+            action = "TAPER"
     elif any(counted.values()):
         action = "counted/retried"
     t_det = None
@@ -401,9 +425,11 @@ def main() -> int:
         if args.quick:
             if f.special == "kill":
                 continue
-            plan.append((f, KINDS[i % 4], "lockstep"))
+            # the earthquake kind (its record runs far longer) on two faults only
+            kind = "earthquake" if f.name in QUICK_EARTHQUAKE else KINDS[i % 3]
+            plan.append((f, kind, "lockstep"))
             if f.name in QUICK_RT:
-                plan.append((f, KINDS[(i + 1) % 4], "realtime"))
+                plan.append((f, "sine", "realtime"))
         else:
             for kind in KINDS:
                 for clock in ("lockstep", "realtime"):
@@ -422,9 +448,10 @@ def main() -> int:
         stroke = folder / "stroke.toml"
         stroke.write_text(STROKE_PROFILE)
         profiles["stroke"] = load_test_profile(stroke)
+        needed = {("stroke" if f.special == "stroke" else k, c) for f, k, c in plan}
         for key, tp in profiles.items():
             for clock in ("lockstep", "realtime"):
-                if args.quick and clock == "realtime" and key == "stroke":
+                if (key, clock) not in needed:
                     continue
                 path = folder / f"own-{key}-{clock}.h5"
                 url = BASE + ("&clock=realtime" if clock == "realtime" else "")
@@ -439,7 +466,8 @@ def main() -> int:
             if f.special == "kill":
                 out = _run_killed(tp, path, folder)
             else:
-                out = _run_case(url, tp, path, f.special)
+                at = AT if f"={AT}" in f.query else None
+                out = _run_case(url, tp, path, f.special, at)
             r = judge(f, out, path, owns.get((key, clock)))
             r.update(kind=kind, clock=clock)
             if out["traceback"]:
@@ -447,7 +475,7 @@ def main() -> int:
             rows.append(r)
             inside = (r.get("excursion_ratio") or 0) <= 1.0
             print(
-                f"{f.name:28s} {kind:10s} {clock:8s} detected {'y' if r['detected'] else 'n'} "
+                f"{f.name:28s} {kind:10s} {clock:8s} detected {_yn(r['detected'])} "
                 f"in {_ms(r.get('detect_ms'))} {r.get('action', '-'):15s} "
                 f"stop |x−x̄| {r.get('stop_excursion_mm', float('nan')):7.3f} mm "
                 f"(ratio {r.get('excursion_ratio', float('nan')):.2f}{'' if inside else ' OUT'}) "
@@ -460,8 +488,9 @@ def main() -> int:
             )
     wall = time.monotonic() - t_start
     _summary(rows, wall, args.quick)
-    n = len(rows)
-    det = sum(r["detected"] for r in rows)
+    reached = [r for r in rows if r["detected"] is not None]
+    n = len(reached)
+    det = sum(bool(r["detected"]) for r in reached)
     outside = sum((r.get("excursion_ratio") or 0) > 1.0 for r in rows)
     tb = sum(r["traceback"] for r in rows)
     hang = sum(r["hang"] for r in rows)
@@ -475,9 +504,9 @@ def main() -> int:
         [
             Row(
                 "fault_matrix",
-                f"faults detected ({n} cases)",
+                f"faults detected ({n} cases reached)",
                 "%",
-                [100.0 * det / n],
+                [100.0 * det / max(n, 1)],
                 target=100.0,
                 higher_is_better=True,
                 quick=args.quick,
@@ -501,12 +530,23 @@ def main() -> int:
                 target=0.0,
                 quick=args.quick,
             ),
+            Row(
+                "fault_matrix",
+                "cases the run stopped before the fault",
+                "cases",
+                [float(len(rows) - n)],
+                quick=args.quick,
+            ),
             Row("fault_matrix", "wall time", "s", [wall], quick=args.quick),
         ]
     )
     if args.json:
         args.json.write_text(json.dumps(rows, indent=1, default=str))
     return 0
+
+
+def _yn(v) -> str:
+    return "-" if v is None else ("y" if v else "n")
 
 
 def _ms(v) -> str:
@@ -533,7 +573,7 @@ def _summary(rows: list[dict], wall: float, quick: bool) -> None:
         lost = [max(0, (r.get("rows_run") or 0) - (r.get("rows_logged") or 0)) for r in rs]
         reasons = sorted({str(r.get("end_reason")) for r in rs})
         print(
-            f"{f.name:28s}{len(rs):6d}{sum(r['detected'] for r in rs):6d}"
+            f"{f.name:28s}{len(rs):6d}{sum(bool(r['detected']) for r in rs):6d}"
             f"{(max(dt) if dt else float('nan')):10.1f}ms  {'/'.join(acts):22s}"
             f"{(max(exc) if exc else float('nan')):15.2f}{(max(vel) if vel else float('nan')):13.1f}"
             f"{max(lost):10d}  {'/'.join(reasons)}"

@@ -13,7 +13,8 @@ channel                   judged by
                           handed on instead) and reported; ``persist_samples`` rejected
                           in a row make the channel out of use (persistent).
                           *stuck*: bit-identical for ``stuck_cycles`` with the valve
-                          open.
+                          open, or while the accelerometer's velocity change over them
+                          exceeds the noise and its bias.
 ``table_acceleration``    *spike*: the same disagreement, when the acceleration sample is
                           also an outlier against its two neighbours (the displacement is
                           then healthy). *stuck*: bit-identical for ``stuck_cycles``
@@ -30,7 +31,8 @@ channel                   judged by
                           one, s[k−1] + α·(u − s[k−1]) for the last three commands,
                           α = 1 − e^(−T/Td), or the last step continued.
                           *stuck*: bit-identical for ``stuck_cycles`` while the commands
-                          would have moved a valve of that lag by over 2 % of its opening.
+                          would have moved a valve of that lag over 0.5 % of its opening
+                          away from the frozen value.
 ========================  =============================================================
 
 Reports are ``(code, message, detail)``: ``IMPLAUSIBLE_FEEDBACK`` (a spike, one report per
@@ -61,10 +63,14 @@ PRESSURE_FLOOR = 0.25e6
 #: Pa: the pressure change the table's inertia must have caused for a frozen pressure
 #: reading to be implausible
 PRESSURE_STUCK = 0.5e6
+#: m/s²: the zero offset a real accelerometer may carry (0.002 g); it integrates into the
+#: velocity a frozen reading is compared with
+ACCELEROMETER_BIAS = 0.02
 #: fraction of full opening: the smallest spool sample error taken as a spike
 SPOOL_TOLERANCE = 0.05
-#: fraction of full opening: the travel the commands must imply for a frozen spool
-SPOOL_STUCK_TRAVEL = 0.02
+#: fraction of full opening: how far the commands must move a model valve (the declared
+#: lag) from a frozen reading (a servovalve's threshold is below 0.5 %)
+SPOOL_STUCK_TRAVEL = 0.005
 
 
 @dataclasses.dataclass(frozen=True)
@@ -173,10 +179,15 @@ class FeedbackMonitor:
         self._episode = [False] * 4  # inside a run of implausible samples
         self._rejected = [0] * 4  # rejected in a row
         self._first = ""  # the first rejection's words (a persistent report repeats them)
-        self._v0 = 0.0  # velocity when the acceleration froze
+        self._out = False  # the displacement was put out of use
+        self._open = 0  # cycles the displacement stayed frozen with the valve open
+        #: accelerations of the last ``stuck_cycles`` cycles
+        self._acc: collections.deque[float] = collections.deque(maxlen=max(self.stuck_cycles, 1))
+        #: accepted velocities of the last ``stuck_cycles`` + 1 cycles
+        self._v: collections.deque[float] = collections.deque(maxlen=max(self.stuck_cycles, 1) + 1)
         self._a_span = [math.inf, -math.inf]  # acceleration while the pressure is frozen
-        self._u_sum = 0.0  # Σ(u − s) while the spool is frozen
-        self._u_gap = 0.0  # max |u − s| while the spool is frozen
+        self._u_sum = 0.0  # the model valve's spool while the reading is frozen
+        self._u_gap = 0.0  # how far the model valve got from the frozen reading
         self._u.clear()
 
     def command(self, u: float) -> None:
@@ -240,7 +251,7 @@ class FeedbackMonitor:
         displacement to hand on (the prediction when the sample is rejected)."""
         xs, acc = self._x, self._a
         x, a = fb.table_displacement, fb.table_acceleration
-        if not (self.spike_threshold > 0 and len(xs) == 2 and period > 0):
+        if self._out or not (self.spike_threshold > 0 and len(xs) == 2 and period > 0):
             xs.append(x)
             acc.append(a)
             return x
@@ -309,7 +320,9 @@ class FeedbackMonitor:
                 _X | PERSISTENT,
             )
         )
-        # start afresh on the raw stream (the loop closes the valve on this report)
+        # out of use until the next arming: the raw stream is handed on unjudged (the loop
+        # closes the valve on this report; predicting on would invent a motion)
+        self._out = True
         self._rejected[_X] = 0
         xs.clear()
         acc.clear()
@@ -329,17 +342,30 @@ class FeedbackMonitor:
                 self._same[ch] += 1
         n = self.stuck_cycles
         # displacement: an open valve must move the table; a closed one explains a still one
-        if self._same[_X] and not (
-            fb.state == DeviceState.ARMED and abs(fb.spool) >= self.moving_spool
-        ):
-            self._same[_X] = 0
-        if self._same[_X] >= n and not self._stuck_reported[_X]:
+        if self._same[_X] and fb.state == DeviceState.ARMED and abs(fb.spool) >= self.moving_spool:
+            self._open += 1
+        else:
+            self._open = 0
+        self._acc.append(fb.table_acceleration)
+        said = ""
+        if self._open >= n:
+            said = f"for {self._open} open-valve cycles (spool {fb.spool:.4g})"
+        elif self._same[_X] >= n and len(self._acc) >= n and period > 0:
+            # the accelerometer's velocity change over the frozen cycles, which a frozen
+            # displacement says is nil
+            dv = sum(self._acc) * period
+            if abs(dv) > self._dv_tolerance(period):
+                said = (
+                    f"for {self._same[_X]} cycles while the accelerometer's velocity "
+                    f"changed {dv * 1e3:.4g} mm/s in the last {n}"
+                )
+        if said and not self._stuck_reported[_X]:
             self._stuck_reported[_X] = True
             events.append(
                 (
                     "STUCK_SENSOR",
                     f"cycle {fb.cycle}: displacement frozen at {fb.table_displacement:.7g} m "
-                    f"for {self._same[_X]} open-valve cycles (spool {fb.spool:.4g})",
+                    + said,
                     _X | PERSISTENT,
                 )
             )
@@ -347,31 +373,41 @@ class FeedbackMonitor:
         if self.model is not None:
             self._stuck_pressure(fb, period, events)
 
+    def _dv_tolerance(self, period: float) -> float:
+        """m/s: what a velocity change over ``stuck_cycles`` may differ between the
+        displacement and the accelerometer: 5 σ of the displacement's noise at both ends
+        (σ ≈ 0.8·rms·T of the residual) plus the accelerometer's bias over the window."""
+        return (
+            4.0 * self.residual_rms * period
+            + 0.5 * (self.resolution or 0.0) / period
+            + ACCELEROMETER_BIAS * self.stuck_cycles * period
+        )
+
     def _stuck_acceleration(self, fb: Feedback, period: float, events: list) -> None:
-        xs = self._x
+        xs, vs = self._x, self._v
         if len(xs) < 2 or period <= 0 or self.spike_threshold <= 0:
             return
         v = (xs[-1] - xs[-2]) / period
+        vs.append(v)
         m = self._same[_A]
-        if m <= 1:
-            self._v0 = v
+        w = self.stuck_cycles
+        if m < w or self._stuck_reported[_A] or len(vs) <= w:
             return
-        if m < self.stuck_cycles or self._stuck_reported[_A]:
-            return
-        q = self.resolution or 0.0
-        # velocity change the displacement shows against the one the frozen value implies;
-        # both ends carry the displacement noise (≈ 0.8·rms·T) and quantization (q/T)
-        dv = (v - self._v0) - fb.table_acceleration * (m - 1) * period
-        tol = 2.0 * q / period + 6.0 * self.residual_rms * period
-        if abs(dv) > tol:
+        # the velocity change over the last w cycles (all frozen) the displacement shows,
+        # against the one the frozen value implies; both ends carry the displacement
+        # noise (≈ 0.8·rms·T) and quantization (q/T), and a real accelerometer's bias
+        # (ACCELEROMETER_BIAS) integrates over the window
+        seen = v - vs[0]
+        dv = seen - fb.table_acceleration * w * period
+        if abs(dv) > self._dv_tolerance(period):
             self._stuck_reported[_A] = True
             events.append(
                 (
                     "STUCK_SENSOR",
                     f"cycle {fb.cycle}: accelerometer frozen at {fb.table_acceleration:.4g} "
                     f"m/s² for {m} cycles while the displacement's velocity changed "
-                    f"{(v - self._v0) * 1e3:.4g} mm/s (frozen value explains "
-                    f"{fb.table_acceleration * (m - 1) * period * 1e3:.4g} mm/s)",
+                    f"{seen * 1e3:.4g} mm/s in the last {w} (the frozen value explains "
+                    f"{fb.table_acceleration * w * period * 1e3:.4g} mm/s)",
                     _A | PERSISTENT,
                 )
             )
@@ -445,7 +481,9 @@ class FeedbackMonitor:
     def _spool(self, fb: Feedback, period: float, events: list) -> None:
         ss, us = self._s, self._u
         s = fb.spool
-        if fb.state != DeviceState.ARMED or not us:
+        if fb.state != DeviceState.ARMED or not us or fb.command_held or fb.command_refused:
+            # not armed, or the device did not take our last command: which command the
+            # valve followed is not known; judge from the next sample on
             ss.clear()
             ss.append(s)
             return
@@ -487,23 +525,24 @@ class FeedbackMonitor:
 
     def _stuck_spool(self, fb: Feedback, u: float, s1: float, alpha: float, events) -> None:
         if self._same[_S] == 0:
-            self._u_sum = 0.0
+            self._u_sum = fb.spool  # the model valve, started where the reading froze
             self._u_gap = 0.0
             return
-        gap = u - fb.spool
-        self._u_sum += gap
-        self._u_gap = max(self._u_gap, abs(gap))
+        # a valve of the declared lag driven by the commands sent, from the frozen value
+        self._u_sum += alpha * (u - self._u_sum)
+        self._u_gap = max(self._u_gap, abs(self._u_sum - fb.spool))
         if self._same[_S] < self.stuck_cycles or self._stuck_reported[_S]:
             return
-        travel = alpha * abs(self._u_sum)
-        if travel > SPOOL_STUCK_TRAVEL and self._u_gap > 0.5 * SPOOL_TOLERANCE:
+        travel = self._u_gap
+        tol = max(SPOOL_STUCK_TRAVEL, 20.0 * self.model.spool_resolution)
+        if travel > tol:
             self._stuck_reported[_S] = True
             events.append(
                 (
                     "STUCK_SENSOR",
                     f"cycle {fb.cycle}: spool frozen at {fb.spool:.4g} for "
-                    f"{self._same[_S]} cycles while the commands (up to {self._u_gap:.3g} "
-                    f"away) would have moved it by {travel:.3g}",
+                    f"{self._same[_S]} cycles while the commands would have moved a valve "
+                    f"of its lag {travel:.3g} away",
                     _S | PERSISTENT,
                 )
             )

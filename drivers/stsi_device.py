@@ -210,6 +210,8 @@ class StsiDevice(Device):
         self._lockstep = False
         self._ref_cycle = 0
         self._ref_time = time.monotonic()
+        #: a re-anchor renumbered the feedback: the next wanted cycle may be in the old one
+        self._renumbered = False
         self._ref_known = False
         self._partial: dict[int, list] = {}
         self._ready: list[Feedback] = []
@@ -606,6 +608,11 @@ class StsiDevice(Device):
         if not ready:
             return None
         newest = ready[-1]
+        if cycle is not None and self._renumbered:
+            # the caller still counts in the numbering the re-anchor replaced: the
+            # newest feedback, in the device's own numbering, is the next one
+            self._renumbered = False
+            cycle = None
         if cycle is not None:
             if newest.cycle < cycle:
                 # only older ones: the caller moved past them
@@ -826,6 +833,7 @@ class StsiDevice(Device):
         again, so that the next feedback and the commands answering it carry the
         device's own cycle numbers."""
         self.stats.resyncs += 1
+        self._renumbered = True
         self._set_reference(cycle, t)
         self._delivered = min(self._delivered, cycle)
         self._newest = min(self._newest, cycle)
