@@ -9,6 +9,7 @@ time channel is judged against the loop rate, not against the writer's own count
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import resource
@@ -21,7 +22,12 @@ import h5py
 import numpy as np
 import pytest
 
-from stsi_hil.runlog import RunLogError, RunLogWriter
+from drivers.registry import open_device
+from stsi_hil.controller import Controller
+from stsi_hil.run.listeners import Listener
+from stsi_hil.runlog import RunLogError, RunLogWriter, read_run
+from stsi_hil.testprofile import load_test_profile
+from stsi_physics.profiles import load_system
 
 from clisupport import assert_one_line_error, run_cli
 
@@ -190,3 +196,50 @@ def test_the_writer_names_a_folder_it_cannot_make(tmp_path):
         RunLogError, match=r"afile/sub/run.h5: cannot make its folder .*afile/sub: Not a directory"
     ):
         RunLogWriter(tmp_path / "afile" / "sub" / "run.h5")
+
+
+# ---------------------------------------------------------------- EIO, injected
+# A real EIO needs a failing block device: a device-mapper ``error`` target (no
+# device-mapper in this kernel: /dev/mapper/control is missing) or a loop device whose
+# backing store fails (loop devices are a host-wide resource: not created by a test). The
+# error is therefore injected where the kernel's would surface: h5py's own flush of the
+# run log's datasets raises OSError(EIO) once the run has logged ``EIO_AFTER_ROWS`` rows.
+EIO_AFTER_ROWS = 3000
+
+
+@pytest.mark.parametrize("code", [errno.EIO, errno.ENOSPC])
+def test_an_injected_write_error_mid_run_trips_the_run_and_keeps_what_was_written(
+    tmp_path, monkeypatch, code
+):
+    class Rows(Listener):
+        n = 0
+
+        def on_cycle(self, row):
+            Rows.n += 1
+
+    orig = h5py.Dataset.flush
+
+    def flush(ds):
+        if Rows.n >= EIO_AFTER_ROWS:
+            raise OSError(code, os.strerror(code))
+        return orig(ds)
+
+    monkeypatch.setattr(h5py.Dataset, "flush", flush)
+    p = load_system("nbut", "nbut-sdof")
+    tp = load_test_profile("nbut-sine-7hz")
+    out = tmp_path / "run.h5"
+    with open_device(DEVICE) as dev:
+        c = Controller(dev, p, tp, run_path=out)
+        c.extra_listeners.append(Rows())
+        res = c.run()
+    monkeypatch.undo()
+    assert res.state == "TRIPPED" and res.trips[0].startswith("run_log"), res.trips
+    assert os.strerror(code) in res.log_error, res.log_error
+    assert "tapering to the test's mean" in res.trips[0]
+    assert abs(res.final_position_m) <= 0.1e-3  # the taper reached the mean, the table rests
+    # the file holds whole flushed chunks up to the failure: readable, complete = False,
+    # 1 ms apart, no unwritten rows
+    rec = read_run(out)
+    assert not rec.complete and 0 < len(rec) == res.samples <= EIO_AFTER_ROWS + 200
+    np.testing.assert_allclose(np.diff(rec.channels["time"]), 1e-3, atol=1e-9)
+    _check_the_log_left_behind(out, {"samples": res.samples})
