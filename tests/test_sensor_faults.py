@@ -50,7 +50,9 @@ seed = {int(rng.integers(1, 10_000))}
 ramp_in = {{ value = 0.5, unit = "s" }}
 """
     elif kind == "sine":
-        f = float(np.exp(rng.uniform(np.log(0.5), np.log(30.0))))
+        # up to 10 Hz: above it this loop's tuning barely moves the table (a stuck channel
+        # on a table that does not move is neither detectable nor harmful)
+        f = float(np.exp(rng.uniform(np.log(0.5), np.log(10.0))))
         w = 2 * np.pi * f
         amp = min(10e-3, 0.15 / w, 3.0 / w**2) * rng.uniform(0.3, 1.0)
         body = f"""
@@ -165,7 +167,10 @@ def test_each_sensor_fault_is_detected_reported_and_tiered(tmp_path, kind, query
     # the run log says why it ended
     assert not rec.complete and rec.end_reason["check"] == check
     inside, rest = _stop_inside_envelope(rec, own)
-    assert inside and rest
+    assert inside
+    # a taper ends at rest in the log; a closed valve ends the log at the trip (the table
+    # stops where the valve holds it)
+    assert rest or tier != "TAPER"
     k_trip = int(np.argmax(rec.channels["state"] == TRIPPED))
     u_after = rec.channels["command"][k_trip : k_trip + 50]
     if tier == "TAPER":  # tapered, not closed at speed: the loop still drove the valve
