@@ -326,7 +326,7 @@ def own_envelope(path: Path) -> dict:
     run = np.flatnonzero(ch["state"] == RUNNING)
     x = ch["table_displacement"][run]
     mean = float(np.mean(ch["reference"][run]))
-    v = np.diff(ch["table_displacement"]) * rec.fs
+    v = np.diff(ch["table_displacement"]) / np.maximum(np.diff(ch["time"]), 1.0 / rec.fs)
     return {
         "mean": mean,
         "excursion": float(np.max(np.abs(x - mean))),
@@ -400,7 +400,9 @@ def judge(fault: Fault, out: dict, path: Path, own: dict | None) -> dict:
         k0 = int(first["time"] * fs) if first is not None else int((t_inj or 0) * fs)
         k0 = min(max(k0, 0), len(x) - 2)
         seg = x[k0:]
-        v = np.abs(np.diff(seg)) * fs
+        t = rec.channels["time"][k0:]
+        # Δx/Δt: a real-time loop that overran skips cycles, the rows then lie further apart
+        v = np.abs(np.diff(seg)) / np.maximum(np.diff(t), 1.0 / fs)
         exc_bound = max(1.1 * own["excursion"], 0.5e-3)
         v_bound = max(1.1 * own["velocity"], 5e-3)
         row.update(
@@ -448,16 +450,17 @@ def main() -> int:
         stroke = folder / "stroke.toml"
         stroke.write_text(STROKE_PROFILE)
         profiles["stroke"] = load_test_profile(stroke)
-        needed = {("stroke" if f.special == "stroke" else k, c) for f, k, c in plan}
+        # the test's own envelope: a clean lockstep run of the profile (deterministic; a
+        # real-time run on a loaded machine may stop early), for both clocks
+        needed = {"stroke" if f.special == "stroke" else k for f, k, _ in plan}
         for key, tp in profiles.items():
-            for clock in ("lockstep", "realtime"):
-                if (key, clock) not in needed:
-                    continue
-                path = folder / f"own-{key}-{clock}.h5"
-                url = BASE + ("&clock=realtime" if clock == "realtime" else "")
-                out = _run_case(url, tp, path)
-                ok = (out.get("res") or {}).get("state") in ("COMPLETE", "TRIPPED")
-                owns[key, clock] = own_envelope(path) if ok and path.exists() else None
+            if key not in needed:
+                continue
+            path = folder / f"own-{key}.h5"
+            out = _run_case(BASE, tp, path)
+            ok = (out.get("res") or {}).get("state") in ("COMPLETE", "TRIPPED")
+            own = own_envelope(path) if ok and path.exists() else None
+            owns[key, "lockstep"] = owns[key, "realtime"] = own
         for n, (f, kind, clock) in enumerate(plan):
             key = "stroke" if f.special == "stroke" else kind
             tp = profiles[key]
