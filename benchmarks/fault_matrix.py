@@ -353,7 +353,11 @@ def judge(fault: Fault, out: dict, path: Path, own: dict | None) -> dict:
         t_inj = 0.0
     if fault.special in ("enospc", "eio"):
         t_inj = None
-    events = [e for e in (res.get("events") or rec.events) if e.get("kind") in ("trip", "indicate")]
+    events = [
+        e
+        for e in (res.get("events") or rec.events)
+        if e.get("kind") in ("trip", "indicate", "error")
+    ]
     trips = [e for e in events if e["kind"] == "trip"]
     if k_inj is None and fault.special not in ("stroke", "enospc", "eio") and trips:
         # the run stopped before the fault came (real time on a loaded machine: the
@@ -378,6 +382,8 @@ def judge(fault: Fault, out: dict, path: Path, own: dict | None) -> dict:
             action = "DEVICE STOP"
         elif first.get("check") == "run_log":
             action = "TAPER"
+        elif first["kind"] == "error":
+            action = "DEVICE LOST"
     elif any(counted.values()):
         action = "counted/retried"
     t_det = None

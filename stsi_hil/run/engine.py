@@ -1217,6 +1217,12 @@ class RunEngine:
                 "time_s": first.time,
                 "message": str(first),
             }
+        elif self._errors and final in ("TRIPPED", "ESTOPPED"):  # the device or link failed
+            self._log.end_reason = {
+                "check": "error",
+                "time_s": self._k * self.T,
+                "message": self._errors[0],
+            }
         for lst in [self._log, *self.extra_listeners]:
             lst.on_finish(final)
 
