@@ -508,6 +508,18 @@ def main() -> int:
         and r["fault"] not in ("storage ENOSPC", "storage EIO")
         for r in rows
     )
+    # a sensor check that tripped on a case whose fault is not on that channel
+    false = sum(
+        str(r.get("end_reason") or "").startswith("sensor")
+        and not r["fault"].startswith(("stuck", "spike"))
+        or (
+            r["fault"].startswith(("stuck", "spike"))
+            and str(r.get("end_reason") or "").startswith("sensor")
+            and _channel_check(r["fault"]) not in ("", r.get("end_reason"))
+        )
+        for r in rows
+    )
+    print(f"sensor false alarms: {false}")
     load = os.getloadavg()[0]
     emit(
         [
@@ -530,6 +542,14 @@ def main() -> int:
                 quick=args.quick,
             ),
             Row("fault_matrix", "tracebacks", "cases", [float(tb)], target=0.0, quick=args.quick),
+            Row(
+                "fault_matrix",
+                "sensor false alarms",
+                "cases",
+                [float(false)],
+                target=0.0,
+                quick=args.quick,
+            ),
             Row("fault_matrix", "hangs", "cases", [float(hang)], target=0.0, quick=args.quick),
             Row(
                 "fault_matrix",
@@ -552,6 +572,17 @@ def main() -> int:
     if args.json:
         args.json.write_text(json.dumps(rows, indent=1, default=str))
     return 0
+
+
+def _channel_check(fault: str) -> str:
+    """The sensor check a stuck/spike fault on a channel must trip ("" when several may:
+    the displacement spikes indicate, then taper as intermittent)."""
+    ch = fault.split()[-1]
+    return {
+        "table_acceleration": "sensor_acceleration",
+        "load_pressure": "sensor_pressure",
+        "spool": "sensor_spool",
+    }.get(ch, "")
 
 
 def _yn(v) -> str:

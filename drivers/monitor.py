@@ -28,7 +28,7 @@ channel                   judged by
                           inertia and damping, (Mt·a + Ct·v)/A, spanned over 0.5 MPa.
 ``spool``                 (with a :class:`SensorModel` and the commands sent) *spike*: a
                           sample outside every motion the valve lag allows from the last
-                          one, s[k−1] + α·(u − s[k−1]) for the last three commands,
+                          one, s[k−1] + α·(u − s[k−1]) for the last eight commands,
                           α = 1 − e^(−T/Td), or the last step continued.
                           *stuck*: bit-identical for ``stuck_cycles`` while the commands
                           would have moved a valve of that lag over 0.5 % of its opening
@@ -162,8 +162,9 @@ class FeedbackMonitor:
         self.model = model
         self.accepted: Feedback | None = None
         self._noise_power = -1.0  # running mean square of the residual; < 0: not started
-        #: the last three commands sent (fraction of full opening), newest last
-        self._u: collections.deque[float] = collections.deque(maxlen=3)
+        #: the last commands sent (fraction of full opening), newest last: a real-time
+        #: device holds the last one it took, which a burst of late ones may push back
+        self._u: collections.deque[float] = collections.deque(maxlen=8)
         self.reset()
 
     def reset(self) -> None:
