@@ -49,7 +49,7 @@ from sim_backend.plant import PlantEffects, simulate_closed_loop
 from stsi_hil import model
 from stsi_hil.controller import Controller, abort_on_signals
 from stsi_hil.errors import StsiError
-from stsi_hil.measure import delay, nrms, welch_frf
+from stsi_hil.measure import delay, nrms
 from stsi_hil.runlog import free_run_path, read_run
 from stsi_hil.safety import Limits
 from stsi_physics.parameters import SystemParameters, same_configuration
@@ -737,7 +737,7 @@ def iterate(
     limits=None,
     effects=None,
     clip: bool = False,
-    reidentify: bool = False,
+    reidentify: bool | None = None,
     min_coherence: float = 0.9,
     keep_responses: bool = True,
     quantity: str = "displacement",
@@ -775,9 +775,13 @@ def iterate(
         run); the check refuses above 1.
     clip : bool
         Clip over-limit drives instead of stopping (warning).
-    reidentify : bool
-        After each run, re-estimate H from (drive, response) by Welch's H1 and use it on
-        the lines whose coherence is ≥ ``min_coherence``.
+    reidentify : bool or None
+        After each run, re-estimate H by Welch's H1 from the (drive, response) spectra
+        summed over all runs so far, and use it on the lines whose coherence is
+        ≥ ``min_coherence``. None (default): on when ``quantity`` is ``acceleration`` or
+        ``both`` — their judged error lies mostly in the upper band, where |H| is small
+        and a model's error there (a K_a 30 % off: |H·L| ≈ 0.7) is what the iteration
+        otherwise spends its updates on — off for ``displacement``.
     quantity : {"displacement", "acceleration", "both"}
         What is replicated: the error e_k the update filters (displacement: the
         displacement transducer's; acceleration and both: displacement below
@@ -815,7 +819,7 @@ def iterate(
         divergence_factor,
         limit_use,
         dict(limits=limits, effects=effects, clip=clip),
-        reidentify,
+        (quantity != "displacement") if reidentify is None else bool(reidentify),
         min_coherence,
         keep_responses,
         quantity,
@@ -906,6 +910,7 @@ class _Iteration:
         history, responses, drives = [], [], []
         best = (math.inf, 0, d)  # judged error, iteration, drive
         floor, fc = {}, self.crossover_hz
+        frf_update = _FrfUpdate(fs, self.min_coherence) if self.reidentify else None
         k = 0
         while True:
             resp = self._run(d, chk)
@@ -925,8 +930,8 @@ class _Iteration:
             stop = self._stop(e, k, best)
             if stop is not None:
                 break
-            if self.reidentify:
-                filt = _reidentify(filt, d, resp, fs, self.min_coherence)
+            if frf_update is not None and frf_update.add(d, resp):
+                filt = frf_update.update(filt)
             err = _error_for_update(t, resp, fs, self.quantity, fc)
             try:
                 d, chk = self._checked(
@@ -954,26 +959,69 @@ class _Iteration:
         )
 
 
-def _reidentify(filt: CompensationFilter, d, resp, fs: float, min_coherence: float):
-    """Replace H by the run's own estimate where its coherence is good."""
-    y = np.asarray(resp["table_displacement"], dtype=float)[: len(d)]
-    nper = int(min(len(d) // 2, 8 * fs))  # long segments: H varies fast near resonances
-    if nper < 64:
-        return filt
-    est = welch_frf(d, y, fs, nperseg=nper, fmin=0.05, fmax=filt.band[1])
-    good = est.coherence >= min_coherence
-    if np.count_nonzero(good) < 4:
-        return filt
-    H = filt.frf_at(filt.frequency_hz)
-    Hn = np.interp(
-        filt.frequency_hz, est.frequency_hz[good], est.response[good].real
-    ) + 1j * np.interp(filt.frequency_hz, est.frequency_hz[good], est.response[good].imag)
-    inside = (filt.frequency_hz >= est.frequency_hz[good][0]) & (
-        filt.frequency_hz <= est.frequency_hz[good][-1]
-    )
-    H = np.where(inside, Hn, H)
-    src = filt.source if filt.source.endswith("re-identified") else filt.source + ", re-identified"
-    return filt.with_(response=H, source=src)
+class _FrfUpdate:
+    """Re-identification of H from the runs so far: Welch's H1 on the cross- and
+    auto-spectra of (drive, table displacement) summed over every run, so each run adds
+    averages instead of replacing the last estimate (the drives of successive iterations
+    differ little: one run's estimate alone carries its noise and distortion into the next
+    update).
+
+    Parameters
+    ----------
+    fs : float
+        Sample rate, Hz.
+    min_coherence : float
+        Lines whose coherence over the runs so far is below it keep the filter's H.
+    """
+
+    def __init__(self, fs: float, min_coherence: float):
+        self.fs = float(fs)
+        self.min_coherence = float(min_coherence)
+        self._sums: list | None = None  # [f, Sxx, Syy, Sxy]
+        self.runs = 0
+
+    def add(self, d, resp) -> bool:
+        """Add one run's spectra; False when the record is too short to estimate from."""
+        d = np.asarray(d, dtype=float)
+        y = np.asarray(resp["table_displacement"], dtype=float)[: d.size]
+        nper = int(min(d.size // 2, 8 * self.fs))  # long segments: H varies fast near resonances
+        if nper < 64:
+            return False
+        kw = dict(fs=self.fs, nperseg=nper, detrend="constant")
+        f, sxy = signal.csd(d, y, **kw)
+        sxx, syy = signal.welch(d, **kw)[1], signal.welch(y, **kw)[1]
+        if self._sums is None or self._sums[0].size != f.size:
+            self._sums = [f, sxx, syy, sxy]
+        else:
+            for i, v in ((1, sxx), (2, syy), (3, sxy)):
+                self._sums[i] = self._sums[i] + v
+        self.runs += 1
+        return True
+
+    def update(self, filt: CompensationFilter) -> CompensationFilter:
+        """``filt`` with H replaced by the runs' estimate where its coherence is good
+        (between the first and the last good line, from 0.05 Hz to the filter's band top)."""
+        if self._sums is None:
+            return filt
+        f, sxx, syy, sxy = self._sums
+        with np.errstate(divide="ignore", invalid="ignore"):
+            H = sxy / sxx  # H1 = S_dy / S_dd
+            coh = np.abs(sxy) ** 2 / (sxx * syy)
+        sel = (f >= 0.05) & (f <= filt.band[1]) & np.isfinite(H) & np.isfinite(coh)
+        good = sel & (coh >= self.min_coherence)
+        if np.count_nonzero(good) < 4:
+            return filt
+        fg, Hg = f[good], H[good]
+        fl = filt.frequency_hz
+        Hn = np.interp(fl, fg, Hg.real) + 1j * np.interp(fl, fg, Hg.imag)
+        inside = (fl >= fg[0]) & (fl <= fg[-1])
+        Hf = np.where(inside, Hn, filt.frf_at(fl))
+        src = (
+            filt.source
+            if filt.source.endswith("re-identified")
+            else filt.source + ", re-identified"
+        )
+        return filt.with_(response=Hf, source=src)
 
 
 # ------------------------------------------------------------------ runners

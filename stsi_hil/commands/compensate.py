@@ -3,6 +3,7 @@ device until the table reproduces it (time waveform replication)."""
 
 from __future__ import annotations
 
+import argparse
 import math
 import sys
 import warnings
@@ -100,7 +101,13 @@ def register(sub) -> None:
         ("inverse", "reference"),
         "first drive: L·target (default) or the target itself",
     )
-    p.add_argument("--reidentify", action="store_true", help="re-estimate the FRF each run")
+    p.add_argument(
+        "--reidentify",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="re-estimate the FRF from the runs so far after each run (default: on when "
+        "acceleration is replicated)",
+    )
     p.add_argument(
         "--clip", action="store_true", help="clip over-limit drives (warning) instead of refusing"
     )
