@@ -19,6 +19,8 @@ Run: python benchmarks/bench_controller.py [--quick] [--lockstep-only] [--second
 from __future__ import annotations
 
 import argparse
+import os
+import statistics
 import sys
 import tempfile
 import time
@@ -132,6 +134,7 @@ def controller_run(
     folder: Path,
     url: str = "sim:nbut?specimen=nbut-sdof",
     baseline: bool = False,
+    pacing=None,
 ) -> dict:
     """One run of the engine (or, with ``baseline``, of today's loop); its loop figures."""
     from drivers.registry import open_device
@@ -152,6 +155,7 @@ def controller_run(
             run_path=folder / f"{prof.stem}.h5",
             realtime=realtime,
             rt_priority=rt_priority,
+            **({"pacing": pacing} if pacing is not None else {}),
         )
         t0 = time.perf_counter()
         res = c.run()
@@ -215,43 +219,181 @@ def lockstep_part(folder: Path, seconds: float, repeats: int) -> list[Row]:
     ]
 
 
-def realtime_part(folder: Path, seconds: float, rt_priority: int | None) -> list[Row]:
-    base = sleep_paced_loop(seconds, 1e-3)
-    rt_in = controller_run(seconds, realtime=True, rt_priority=rt_priority, folder=folder)
-    dev = DeviceProcess()
-    try:
-        rt = controller_run(
-            seconds, realtime=True, rt_priority=rt_priority, folder=folder, url=dev.url
-        )
-    finally:
-        dev.close()
-    print(f"\nreal time, 1 kHz, {seconds:g} s each ({rt['state']}, {rt_in['state']}):")
-    print(f"  {'':24s}{'device process':>16s}{'device in-process':>19s}{'bare sleep loop':>17s}")
+#: the steps of the real-time loop, each measured in the same run (the last but one is the
+#: engine's default; the last shows what freezing the garbage collector is worth)
+def _steps():
+    from stsi_hil.run.pacing import DEFAULT, LEGACY
 
-    def stall(d):
-        return d["late_max_us"] / 1e3 if "late_max_us" in d else d["worst_stall_ms"]
-
-    rows = [
-        ("cycles within 100 µs", *(f"{100 * d['within_100us']:.2f} %" for d in (rt, rt_in, base))),
-        ("lateness p50", *(f"{d['late_p50_us']:.0f} µs" for d in (rt, rt_in, base))),
-        ("lateness p99 (jitter)", *(f"{d['late_p99_us']:.0f} µs" for d in (rt, rt_in, base))),
-        ("worst stall", *(f"{stall(d):.2f} ms" for d in (rt, rt_in, base))),
-        ("overruns (> 1 period)", *(f"{d['overruns']}" for d in (rt, rt_in, base))),
+    skip = LEGACY.with_(skip_missed=True)
+    host = skip.with_(timer_slack_ns=1, switch_interval=100e-6, pin_cpu=False)
+    return [
+        ("before (sleep to -400 µs, Python spin, catch-up, pinned)", LEGACY),
+        ("+ missed deadlines skipped (cyclictest's grid)", skip),
+        ("+ timer slack 1 ns, switch interval 100 µs, not pinned", host),
+        ("+ compiled wait, GIL released, adaptive margin (default)", DEFAULT),
+        ("default without the GC frozen", DEFAULT.with_(freeze_gc=False)),
     ]
-    for name, a, b, c in rows:
-        print(f"  {name:24s}{a:>16s}{b:>19s}{c:>17s}")
-    print(f"  OS: {rt.get('scheduler')}; affinity {rt.get('cpu_affinity')}; gc {rt.get('gc')}")
+
+
+def host_floor(seconds: float, priority: int | None) -> dict:
+    """``stsi rt-check``'s compiled loop for ``seconds`` (SCHED_FIFO at ``priority`` when
+    given, as the loop asks): this host's floor."""
+    from stsi_hil.rtcheck import host_latency
+
+    r = host_latency(1e-3, seconds, threshold_s=100e-6, stalls=0, priority=priority)
+    return {
+        "within_100us": r["deadlines_within_threshold"],
+        "late_p50_us": r["latency_us"]["p50"],
+        "late_p99_us": r["latency_us"]["p99"],
+        "late_max_us": r["latency_us"]["max"],
+        "overruns": r["overruns"] + r["skipped_deadlines"],
+    }
+
+
+def _set_fifo(pid: int, priority: int | None) -> str:
+    """SCHED_FIFO at ``priority`` (None: back to SCHED_OTHER) for every thread of ``pid``."""
+    policy = os.SCHED_FIFO if priority else os.SCHED_OTHER
+    try:
+        for tid in os.listdir(f"/proc/{pid}/task"):
+            os.sched_setscheduler(int(tid), policy, os.sched_param(priority or 0))
+    except (AttributeError, OSError) as err:
+        return f"refused ({err})"
+    return f"SCHED_FIFO {priority}" if priority else "SCHED_OTHER"
+
+
+def realtime_part(folder: Path, seconds: float, rt_priority: int, repeats: int) -> list[Row]:
+    """Per repeat: the host floor (rt-check; also at SCHED_FIFO), a bare time.sleep loop,
+    the engine at each step against the device process given SCHED_FIFO (as a hardware
+    controller, which does not wait for the host's CPU), the default against the device
+    process at default scheduling, with the loop at SCHED_FIFO, and in-process;
+    min/median/max over the repeats with the load average."""
+    steps = _steps()
+    default = steps[3][1]
+    extra = [
+        ("default, device process at default scheduling", "dev-other"),
+        (f"default, loop at SCHED_FIFO {rt_priority}", "loop-fifo"),
+        ("default, device in-process (one interpreter)", "in-process"),
+    ]
+    keys = ["floor", "floor-fifo", "sleep", *(n for n, _ in steps), *(k for _, k in extra)]
+    runs: dict[str, list[dict]] = {k: [] for k in keys}
+    loads, dev_sched = [], ""
+    for rep in range(repeats):
+        loads.append(os.getloadavg()[0])
+        runs["floor"].append(host_floor(seconds, None))
+        runs["floor-fifo"].append(host_floor(seconds, rt_priority))
+        runs["sleep"].append(sleep_paced_loop(seconds, 1e-3))
+        dev = DeviceProcess()
+
+        def run(opts, prio=None, key=None, _dev=dev):
+            return controller_run(
+                seconds,
+                realtime=True,
+                rt_priority=prio,
+                folder=folder,
+                url=_dev.url,
+                pacing=opts,
+            )
+
+        try:
+            dev_sched = _set_fifo(dev.proc.pid, max(1, rt_priority - 10))
+            for name, opts in steps:
+                runs[name].append(run(opts))
+            runs["loop-fifo"].append(run(default, rt_priority))
+            _set_fifo(dev.proc.pid, None)
+            runs["dev-other"].append(run(default))
+        finally:
+            dev.close()
+        runs["in-process"].append(
+            controller_run(seconds, realtime=True, rt_priority=None, folder=folder, pacing=default)
+        )
+        loads.append(os.getloadavg()[0])
+        print(
+            f"  repeat {rep + 1}/{repeats}: floor {100 * runs['floor'][-1]['within_100us']:.2f} %"
+            f", loop {100 * runs[steps[3][0]][-1]['within_100us']:.2f} %",
+            flush=True,
+        )
+
+    def mmm(name, key, scale=1.0, fmt="{:.2f}"):
+        v = sorted(scale * r.get(key, float("nan")) for r in runs[name])
+        return " / ".join(fmt.format(x) for x in (v[0], v[len(v) // 2], v[-1]))
+
+    load = f"load average {min(loads):.1f}–{max(loads):.1f}"
+    print(
+        f"\nreal time, 1 kHz, {seconds:g} s per run, {repeats} repeats (min / median / max), "
+        f"{load}; the device as its own process on a pty, at {dev_sched} unless said:"
+    )
+    print(f"  {'':58s}{'within 100 µs, %':>24s}{'lateness p99, µs':>22s}  spin CPU  fb late")
+    labels = [
+        ("host floor: stsi rt-check (C, no GIL), SCHED_OTHER", "floor"),
+        (f"host floor: stsi rt-check, SCHED_FIFO {rt_priority}", "floor-fifo"),
+        ("bare time.sleep loop", "sleep"),
+        *((n, n) for n, _ in steps),
+        *extra,
+    ]
+    for name, key in labels:
+        more = ""
+        if "spin_cpu_share" in runs[key][0]:
+            spin = statistics.median(r["spin_cpu_share"] for r in runs[key])
+            fbw = statistics.median(r["feedback_waits_over_100us"] for r in runs[key])
+            more = f"  {100 * spin:6.1f} %  {fbw:7.0f}"
+        share = mmm(key, "within_100us", 100.0)
+        print(f"  {name:58s}{share:>24s}{mmm(key, 'late_p99_us', fmt='{:.0f}'):>22s}{more}")
+    d = runs[steps[3][0]][0]
+    f = runs["loop-fifo"][0]
+    print(
+        f"  OS: {d.get('scheduler')}; with rt_priority: {f.get('scheduler')}; affinity "
+        f"{d.get('cpu_affinity')}; gc {d.get('gc')}; wait {d.get('wait')}; timer slack "
+        f"{d.get('timer_slack_ns')} ns; switch interval {d.get('switch_interval_us', 0):.0f} µs;"
+        f" margin mean {d.get('margin_mean_us', 0):.0f} µs; 'fb late': cycles whose feedback "
+        "came > 100 µs after the deadline"
+    )
+
+    def share(key):
+        return [100 * r["within_100us"] for r in runs[key]]
+
+    loop, floor = share(steps[3][0]), share("floor")
     return [
         Row(
             "bench_controller",
-            "real-time 1 kHz: cycles within 100 µs (device process)",
+            "real-time 1 kHz: cycles within 100 µs (device process as hardware)",
             "%",
-            [100 * rt["within_100us"]],
+            loop,
             target=99.5,
             higher_is_better=True,
-            baseline=[100 * base["within_100us"]],
-            baseline_name="bare sleep loop",
-        )
+            baseline=floor,
+            baseline_name="host floor (stsi rt-check)",
+            note=load,
+        ),
+        Row(
+            "bench_controller",
+            "real-time 1 kHz: loop's share / host floor's share, same repeat",
+            "×",
+            [a / b for a, b in zip(loop, floor)],
+            target=0.9,
+            higher_is_better=True,
+            baseline=[a / b for a, b in zip(share("sleep"), floor)],
+            baseline_name="bare sleep loop / floor",
+            note=load,
+        ),
+        Row(
+            "bench_controller",
+            f"real-time 1 kHz: loop at SCHED_FIFO {rt_priority} / floor at SCHED_FIFO",
+            "×",
+            [a / b for a, b in zip(share("loop-fifo"), share("floor-fifo"))],
+            target=0.9,
+            higher_is_better=True,
+            note=f"{load}; {runs['loop-fifo'][0].get('scheduler')}",
+        ),
+        Row(
+            "bench_controller",
+            "real-time 1 kHz: cycles within 100 µs, the loop before these steps",
+            "%",
+            share(steps[0][0]),
+            higher_is_better=True,
+            baseline=loop,
+            baseline_name="the loop now",
+            note=load,
+        ),
     ]
 
 
@@ -262,16 +404,21 @@ def main() -> int:
     ap.add_argument("--lockstep-seconds", type=float, default=None)
     ap.add_argument("--repeats", type=int, default=None)
     ap.add_argument("--lockstep-only", action="store_true", help="skip the real-time part")
-    ap.add_argument("--rt-priority", type=int, default=None)
+    ap.add_argument(
+        "--rt-priority",
+        type=int,
+        default=80,
+        help="SCHED_FIFO priority of the runs that ask for it (80)",
+    )
     args = ap.parse_args()
-    rt_seconds = args.seconds or (2.0 if args.quick else 30.0)
+    rt_seconds = args.seconds or (2.0 if args.quick else 10.0)
     ls_seconds = args.lockstep_seconds or (2.0 if args.quick else 10.0)
     repeats = args.repeats or (1 if args.quick else 3)
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
         rows = lockstep_part(folder, ls_seconds, repeats)
         if not args.lockstep_only:
-            rows += realtime_part(folder, rt_seconds, args.rt_priority)
+            rows += realtime_part(folder, rt_seconds, args.rt_priority, repeats)
     for r in rows:
         r.quick = args.quick
     emit(rows)

@@ -11,6 +11,9 @@
  * CLOCK_MONOTONIC, k = 1, 2, ...; the thread sleeps with clock_nanosleep(TIMER_ABSTIME) to
  * each deadline and records how late it woke. After a wake-up later than one period, the
  * deadlines already past are skipped (counted, not slept to), so one stall is one sample.
+ *
+ * rtc_wait_until is the controller's own wait (stsi_hil/run/pacing.py): the same sleep,
+ * ending `margin` before the deadline, then a spin on the clock to it, all without the GIL.
  */
 #define _GNU_SOURCE
 #include <errno.h>
@@ -20,7 +23,7 @@
 #include <time.h>
 #include <unistd.h>
 
-#define RTC_ABI 1
+#define RTC_ABI 2
 #define RTC_STACK_PREFAULT (64 * 1024)
 
 int rtc_abi(void) { return RTC_ABI; }
@@ -100,4 +103,38 @@ int64_t rtc_measure(int64_t period_ns, int64_t max_wakeups, int64_t last_deadlin
         }
     }
     return n;
+}
+
+/*
+ * The real-time loop's wait: sleep with clock_nanosleep(TIMER_ABSTIME) to
+ * deadline_ns - margin_ns (when that is still ahead), then spin on CLOCK_MONOTONIC to
+ * deadline_ns. Called through ctypes, so the GIL is released for the whole wait.
+ *
+ * *woke_ns  CLOCK_MONOTONIC when the sleep returned (0: no sleep, the moment had passed)
+ *
+ * Returns CLOCK_MONOTONIC at the end of the wait, ns, or -errno if a clock call failed.
+ */
+int64_t rtc_wait_until(int64_t deadline_ns, int64_t margin_ns, int64_t *woke_ns) {
+    struct timespec now, wake;
+    int64_t t;
+    int ret;
+
+    if (clock_gettime(CLOCK_MONOTONIC, &now) != 0) return -errno;
+    t = ts_ns(&now);
+    *woke_ns = 0;
+    if (deadline_ns - margin_ns > t) {
+        wake = ns_ts(deadline_ns - margin_ns);
+        do {
+            ret = clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, &wake, NULL);
+        } while (ret == EINTR);
+        if (ret != 0) return -ret;
+        if (clock_gettime(CLOCK_MONOTONIC, &now) != 0) return -errno;
+        t = ts_ns(&now);
+        *woke_ns = t;
+    }
+    while (t < deadline_ns) {
+        if (clock_gettime(CLOCK_MONOTONIC, &now) != 0) return -errno;
+        t = ts_ns(&now);
+    }
+    return t;
 }

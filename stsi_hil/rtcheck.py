@@ -57,6 +57,7 @@ __all__ = [
     "histogram",
     "host_info",
     "load_helper",
+    "timer_slack",
     "without_samples",
     "MAX_WAKEUPS",
 ]
@@ -68,7 +69,7 @@ MIN_PERIOD_S = 10e-6
 #: Longest period accepted, s.
 MAX_PERIOD_S = 10.0
 
-_ABI = 1  # must match RTC_ABI in rtcheck.c
+_ABI = 2  # must match RTC_ABI in rtcheck.c
 _CFLAGS = ("-O2", "-fPIC", "-shared", "-Wall")
 _PR_SET_TIMERSLACK, _PR_GET_TIMERSLACK = 29, 30  # <linux/prctl.h>, the same on every arch
 _POLICIES = {
@@ -124,7 +125,8 @@ def load_helper() -> ctypes.CDLL:
     Returns
     -------
     ctypes.CDLL
-        The library with ``rtc_measure`` and ``rtc_mlockall`` typed.
+        The library with ``rtc_measure``, ``rtc_wait_until`` (the real-time loop's wait,
+        :mod:`stsi_hil.run.pacing`) and ``rtc_mlockall`` typed.
 
     Raises
     ------
@@ -164,6 +166,8 @@ def load_helper() -> ctypes.CDLL:
                 p64,
                 ctypes.POINTER(ctypes.c_int32),
             ]
+            lib.rtc_wait_until.restype = i64
+            lib.rtc_wait_until.argtypes = [i64, i64, p64]
             lib.rtc_mlockall.restype = ctypes.c_int
             lib.rtc_mlockall.argtypes = [ctypes.c_int]
             _helper[lib_path] = lib
@@ -253,7 +257,7 @@ def host_info() -> dict:
 _libc = ctypes.CDLL(None, use_errno=True)
 
 
-def _timer_slack(set_ns: int | None) -> int | None:
+def timer_slack(set_ns: int | None) -> int | None:
     """Set (if asked) and read the calling thread's timer slack, ns (None: not Linux)."""
     prctl = getattr(_libc, "prctl", None)
     if prctl is None or not sys.platform.startswith("linux"):
@@ -289,7 +293,7 @@ def _apply_thread_settings(priority: int | None, cpus: list[int] | None, slack: 
     got["scheduler"] = _POLICIES.get(policy, str(policy))
     got["priority"] = os.sched_getparam(0).sched_priority
     got["affinity"] = sorted(os.sched_getaffinity(0))
-    got["timer_slack_ns"] = _timer_slack(slack)
+    got["timer_slack_ns"] = timer_slack(slack)
     return got
 
 

@@ -42,10 +42,13 @@ finished (the run log closed).
 
 Clocks: with a lockstep device the loop runs as fast as the device answers (CI); with
 ``realtime=True`` the host paces itself with a deadline scheduler on the monotonic clock
-(sleep to just before the deadline, then spin), deadlines t0 + k·T (no drift), and counts
-late cycles. Python on a general-purpose kernel is soft real time: the loop asks for CPU
-affinity, a frozen garbage collector and (``rt_priority``) SCHED_FIFO, and the run log
-records what the OS granted. The device-side watchdog is the safety net.
+(:mod:`stsi_hil.run.pacing`: sleep to just before the deadline, then spin, in compiled
+code with the GIL released; deadlines t0 + j·T, no drift; a stall longer than a period
+skips the deadlines it missed, as cyclictest does) and counts late and missed deadlines.
+Python on a general-purpose kernel is soft real time: the loop asks for a frozen garbage
+collector, 1 ns timer slack, a short interpreter switch interval and (``rt_priority``)
+SCHED_FIFO, and the run log records what the OS granted. The device-side watchdog is the
+safety net.
 
 Thread model: one loop thread runs :meth:`RunEngine.run`; any other thread (console,
 signal handler) calls the ``request_*`` methods, which answer at once with the reason a
@@ -77,6 +80,8 @@ from stsi_hil.pid import PID
 from stsi_hil.run import messages
 from stsi_hil.run.interlocks import BRAKE_ACCELERATION, InterlockBank, Tier, default_checks
 from stsi_hil.run.listeners import Listener, LoopTiming
+from stsi_hil.run.pacing import DEFAULT as DEFAULT_PACING
+from stsi_hil.run.pacing import DeadlinePacer, PacingOptions
 from stsi_hil.run.program import Hold, Move, Program
 from stsi_hil.runlog import RunLogWriter
 from stsi_hil.safety import Limits, ReturnLimits, State, Trip, level_ceiling, preflight
@@ -210,12 +215,12 @@ def _final_name(state: State) -> str:
     return state.name
 
 
-def _apply_os_realtime(rt_priority: int | None) -> dict:
+def _apply_os_realtime(rt_priority: int | None, pacing: PacingOptions = DEFAULT_PACING) -> dict:
     """Ask for what soft real time this OS allows; report what was granted."""
     got = {}
     try:
         cpus = sorted(os.sched_getaffinity(0))
-        if len(cpus) > 1:
+        if len(cpus) > 1 and pacing.pin_cpu:
             os.sched_setaffinity(0, {cpus[-1]})
         got["cpu_affinity"] = str(sorted(os.sched_getaffinity(0)))
     except (AttributeError, OSError) as err:
@@ -228,10 +233,13 @@ def _apply_os_realtime(rt_priority: int | None) -> dict:
             got["scheduler"] = f"SCHED_FIFO not granted: {err}"
     else:
         got["scheduler"] = "default (SCHED_OTHER); pass rt_priority for SCHED_FIFO"
-    gc.collect()
-    gc.freeze()
-    gc.disable()
-    got["gc"] = "frozen and disabled during the run"
+    if pacing.freeze_gc:
+        gc.collect()
+        gc.freeze()
+        gc.disable()
+        got["gc"] = "frozen and disabled during the run"
+    else:
+        got["gc"] = "left running"
     return got
 
 
@@ -280,6 +288,9 @@ class RunEngine:
         Pace with the deadline scheduler; default: only when the device is not lockstep.
     rt_priority : int, optional
         Ask for SCHED_FIFO at this priority (realtime only).
+    pacing : PacingOptions, optional
+        How the host paces a real-time run (:mod:`stsi_hil.run.pacing`; default
+        :data:`stsi_hil.run.pacing.DEFAULT`).
     settle_time : float
         s the table must stay at rest (|velocity| < ``rest_velocity``) after a stop, or
         after a return, before the engine goes on.
@@ -320,6 +331,7 @@ class RunEngine:
         run_path: str | Path,
         realtime: bool | None = None,
         rt_priority: int | None = None,
+        pacing: PacingOptions | None = None,
         settle_time: float = 0.1,
         rest_velocity: float = 1e-3,
         settle_timeout: float = 5.0,
@@ -351,6 +363,7 @@ class RunEngine:
         # repeat); a real-time device's next tick is one period away
         self._fb_timeout = 0.5 if device.lockstep else max(2 * self.T, 0.05)
         self.rt_priority = rt_priority
+        self.pacing = pacing or DEFAULT_PACING
         self.settle_cycles = int(round(settle_time * self.fs))
         self.rest_velocity = float(rest_velocity)
         self.settle_timeout_cycles = int(round(settle_timeout * self.fs))
@@ -458,6 +471,7 @@ class RunEngine:
         self._cycle_fns: tuple = ()
         self._event_fns: tuple = ()
         self._pace_rt = False
+        self._pacer: DeadlinePacer | None = None
         self._t0 = 0.0
         self._record_work = False
         self._gated = False
@@ -664,17 +678,14 @@ class RunEngine:
 
     def _receive(self) -> Feedback:
         """The next cycle's feedback (the last one held when it does not come)."""
-        if self._pace_rt:
-            deadline = self._t0 + self._k * self.T
-            now = time.monotonic()
-            if deadline - now > 5e-4:
-                time.sleep(deadline - now - 4e-4)
-            while time.monotonic() < deadline:
-                pass
-            self.timing.add("late", time.monotonic() - deadline)
         last = self._last
+        pacer = self._pacer if self._pace_rt else None
+        if pacer is not None:
+            pacer.wait()
         try:
             fb = self.dev.recv_feedback(last.cycle + 1, timeout=self._fb_timeout)
+            if pacer is not None:
+                pacer.feedback_received()
         except DriverTimeoutError:
             self._bank.missing += 1  # the feedback_timeout check trips on the n-th
             self._skipped = 0
@@ -881,11 +892,19 @@ class RunEngine:
         os_rt = {}
         gc_was = gc.isenabled()
         affinity = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
+        pacing = contextlib.nullcontext()
         if self.realtime:
-            os_rt = _apply_os_realtime(self.rt_priority)
-            self._event("os_realtime", "; ".join(f"{k}: {v}" for k, v in os_rt.items()))
+            os_rt = _apply_os_realtime(self.rt_priority, self.pacing)
+            if self.dev.lockstep:  # host-paced: the deadline scheduler and its settings
+                self._pacer = DeadlinePacer(self.T, self.pacing)
+                pacing = self._pacer.session()
         try:
-            self._phases()
+            with pacing:
+                if self._pacer is not None:
+                    os_rt.update(self._pacer.granted)
+                if self.realtime:
+                    self._event("os_realtime", "; ".join(f"{k}: {v}" for k, v in os_rt.items()))
+                self._phases()
         except _Cancelled:
             self._event("abort", f"{self._abort_reason} before the run started; never armed")
             self._set_state(State.ABORTING)
@@ -994,6 +1013,8 @@ class RunEngine:
         self._bank.reset()
         self._t0 = time.monotonic()
         self._pace_rt = self.realtime and self.dev.lockstep
+        if self._pace_rt:
+            self._pacer.start(self._t0)
 
     def _phase_pre_hold(self) -> bool:
         """Hold where the table stands (or move to ``start_at`` first) until the start;
@@ -1252,14 +1273,11 @@ class RunEngine:
                 response_max_us=tm.maximum("response"),
                 missed_ticks=tm.count_above("response", self.T * 1e6),
             )
-        if tm.count("late"):  # host-paced: how late each cycle started against its deadline
-            out.update(
-                late_p50_us=tm.percentile("late", 50),
-                late_p99_us=tm.percentile("late", 99),
-                late_max_us=tm.maximum("late"),
-                within_100us=tm.fraction_below("late", 100.0),
-                overruns=tm.count_above("late", self.T * 1e6) + self.status.overruns,
-            )
+        pacer = self._pacer
+        if pacer is not None and pacer.wakeups:  # host-paced: lateness against the deadlines
+            st = pacer.stats()
+            st["overruns"] += self.status.overruns
+            out.update(st)
         return out
 
     def _bus_stats(self) -> dict:
