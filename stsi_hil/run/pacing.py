@@ -280,6 +280,7 @@ class DeadlinePacer:
         out = {
             "within_100us": self.fraction_within(100e-6),
             "wakeups_within_100us": sum(self.hist[:100]) / n,
+            "wakeups": n,
             "deadlines": n + self.skipped,
             "skipped_deadlines": self.skipped,
             "late_p50_us": self._percentile(50),
