@@ -226,11 +226,13 @@ def _steps():
 
     skip = LEGACY.with_(skip_missed=True)
     host = skip.with_(timer_slack_ns=1, switch_interval=100e-6, pin_cpu=False)
+    compiled = DEFAULT.with_(feedback_first=False)
     return [
         ("before (sleep to -400 µs, Python spin, catch-up, pinned)", LEGACY),
         ("+ missed deadlines skipped (cyclictest's grid)", skip),
         ("+ timer slack 1 ns, switch interval 100 µs, not pinned", host),
-        ("+ compiled wait, GIL released, adaptive margin (default)", DEFAULT),
+        ("+ compiled wait, GIL released, adaptive margin", compiled),
+        ("+ feedback read before the wait (default)", DEFAULT),
         ("default without the GC frozen", DEFAULT.with_(freeze_gc=False)),
     ]
 
@@ -268,7 +270,7 @@ def realtime_part(folder: Path, seconds: float, rt_priority: int, repeats: int) 
     process at default scheduling, with the loop at SCHED_FIFO, and in-process;
     min/median/max over the repeats with the load average."""
     steps = _steps()
-    default = steps[3][1]
+    default = steps[4][1]
     extra = [
         ("default, device process at default scheduling", "dev-other"),
         (f"default, loop at SCHED_FIFO {rt_priority}", "loop-fifo"),
@@ -309,7 +311,7 @@ def realtime_part(folder: Path, seconds: float, rt_priority: int, repeats: int) 
         loads.append(os.getloadavg()[0])
         print(
             f"  repeat {rep + 1}/{repeats}: floor {100 * runs['floor'][-1]['within_100us']:.2f} %"
-            f", loop {100 * runs[steps[3][0]][-1]['within_100us']:.2f} %",
+            f", loop {100 * runs[steps[4][0]][-1]['within_100us']:.2f} %",
             flush=True,
         )
 
@@ -338,20 +340,20 @@ def realtime_part(folder: Path, seconds: float, rt_priority: int, repeats: int) 
             more = f"  {100 * spin:6.1f} %  {fbw:7.0f}"
         share = mmm(key, "within_100us", 100.0)
         print(f"  {name:58s}{share:>24s}{mmm(key, 'late_p99_us', fmt='{:.0f}'):>22s}{more}")
-    d = runs[steps[3][0]][0]
+    d = runs[steps[4][0]][0]
     f = runs["loop-fifo"][0]
     print(
         f"  OS: {d.get('scheduler')}; with rt_priority: {f.get('scheduler')}; affinity "
         f"{d.get('cpu_affinity')}; gc {d.get('gc')}; wait {d.get('wait')}; timer slack "
         f"{d.get('timer_slack_ns')} ns; switch interval {d.get('switch_interval_us', 0):.0f} µs;"
         f" margin mean {d.get('margin_mean_us', 0):.0f} µs; 'fb late': cycles whose feedback "
-        "came > 100 µs after the deadline"
+        "came > 100 µs after its deadline"
     )
 
     def share(key):
         return [100 * r["within_100us"] for r in runs[key]]
 
-    loop, floor = share(steps[3][0]), share("floor")
+    loop, floor = share(steps[4][0]), share("floor")
     return [
         Row(
             "bench_controller",

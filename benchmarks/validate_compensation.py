@@ -8,8 +8,9 @@ spool saturation, square-root flow law, friction, sensor noise and quantization)
    ``nbut-earthquake`` profile, iterated on acceleration as its ``[compensation]`` asks:
    in-band acceleration NRMS per iteration (target ≤ 10 % within 5 iterations with the
    displacement NRMS ≤ 1 %), the sensor noise floor, the inverse from the exact model and
-   from models with K_a 30 % off; against the uncompensated table and against the same
-   iteration judged on displacement (same run);
+   from models with K_a 30 % off; against the uncompensated table, the same updates on
+   the model's FRF throughout (no FRF update) and the same iteration judged on
+   displacement (same run);
 2. simulations per compensation: each drive simulated once (its drive check's prediction
    is the run) against a runner the iteration cannot recognise (simulated twice), and
    the wall time of both;
@@ -126,6 +127,16 @@ def acceleration_case(p, target, eff, settings, *, model_p=None, iterations=5, l
         target_error=0.0,  # every update, to show the whole convergence
         **kw,
     )
+    # the same iteration on the model's FRF throughout (no FRF update): what the update is worth
+    fixed = iterate(
+        target,
+        filt,
+        plant_runner(p, effects=eff),
+        quantity="acceleration",
+        target_error=0.0,
+        reidentify=False,
+        **kw,
+    )
     plain = simulate_closed_loop(p, target, effects=eff, seed=0)
     unc = metrics(target, plain, FS, band=res.band, quantity="acceleration")
     disp = iterate(
@@ -156,6 +167,7 @@ def acceleration_case(p, target, eff, settings, *, model_p=None, iterations=5, l
         "uncompensated": unc,
         "plain": plain,
         "displacement_judged": disp,
+        "model_frf": fixed,
         "defaults": defaults,
     }
 
@@ -508,7 +520,9 @@ def main(argv=None) -> int:
             f"{100 * res.noise_floor['displacement']:.3f} % (displacement); crossover "
             f"{res.crossover_hz:.3g} Hz; judged on displacement instead: acceleration "
             f"{100 * c['displacement_judged'].history[-1]['nrms_acceleration']:.1f} % after "
-            f"{len(res.history) - 1} updates; the default settings (displacement, gain 4, "
+            f"{len(res.history) - 1} updates; on the model's FRF throughout (no FRF update): "
+            f"{100 * c['model_frf'].history[-1]['nrms_acceleration']:.1f} %; "
+            "the default settings (displacement, gain 4, "
             "alpha 0.5): "
             + ", ".join(f"{100 * m['nrms_acceleration']:.1f}" for m in c["defaults"])
             + " %"
@@ -566,6 +580,16 @@ def main(argv=None) -> int:
         ),
         Row(
             BENCH,
+            "acceleration NRMS, same updates on the model's FRF (no FRF update)",
+            "%",
+            [100 * a0["model_frf"].history[-1]["nrms_acceleration"]],
+            baseline=[100 * last["nrms_acceleration"]],
+            baseline_name="FRF re-identified",
+            note=how,
+            quick=quick,
+        ),
+        Row(
+            BENCH,
             "acceleration NRMS with the default settings",
             "%",
             [100 * a0["defaults"][-1]["nrms_acceleration"]],
@@ -592,9 +616,10 @@ def main(argv=None) -> int:
                 "%",
                 [100 * h["nrms_acceleration"]],
                 target=10.0,
-                baseline=[100 * c["uncompensated"]["nrms_acceleration"]],
-                baseline_name="uncompensated table",
-                note=f"iteration {h['iteration']}",
+                baseline=[100 * c["model_frf"].history[-1]["nrms_acceleration"]],
+                baseline_name="same updates on the model's FRF",
+                note=f"iteration {h['iteration']}; uncompensated "
+                f"{100 * c['uncompensated']['nrms_acceleration']:.0f} %",
                 quick=quick,
             )
         )

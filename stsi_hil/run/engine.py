@@ -677,15 +677,27 @@ class RunEngine:
         self._fb = self._receive()
 
     def _receive(self) -> Feedback:
-        """The next cycle's feedback (the last one held when it does not come)."""
-        last = self._last
+        """The next cycle's feedback (the last one held when it does not come); host-paced,
+        also the wait for the next deadline."""
         pacer = self._pacer if self._pace_rt else None
-        if pacer is not None:
+        if pacer is None:
+            return self._next_feedback()
+        if pacer.opt.feedback_first:
+            # a lockstep device answers the command just sent: take its answer in the
+            # slack before the deadline, so the cycle's work starts at the deadline
+            fb = self._next_feedback()
+            pacer.feedback_received()
             pacer.wait()
+            return fb
+        pacer.wait()
+        fb = self._next_feedback()
+        pacer.feedback_received()
+        return fb
+
+    def _next_feedback(self) -> Feedback:
+        last = self._last
         try:
             fb = self.dev.recv_feedback(last.cycle + 1, timeout=self._fb_timeout)
-            if pacer is not None:
-                pacer.feedback_received()
         except DriverTimeoutError:
             self._bank.missing += 1  # the feedback_timeout check trips on the n-th
             self._skipped = 0

@@ -17,6 +17,8 @@ a real-time engineer would on a general-purpose kernel:
   of slack by default: each wake-up could come that late by design) and the interpreter's
   **switch interval** is shortened for the run, so another thread holding the GIL hands
   it back within ``switch_interval`` instead of 5 ms;
+* the lockstep device's answer to the command just sent is read **before** the wait, in
+  the cycle's slack, so the cycle's work starts at the deadline with its feedback in hand;
 * **missed deadlines are skipped**, as cyclictest and ``stsi rt-check`` do: after a stall
   longer than a period the next cycle starts at the next grid point ahead, not in a burst
   of catch-up cycles that would each start late. Skipped deadlines count as missed in
@@ -69,6 +71,10 @@ class PacingOptions:
     freeze_gc : bool
         Freeze and disable the garbage collector while the loop runs (a collection is a
         pause of milliseconds); collected at the end.
+    feedback_first : bool
+        Take the lockstep device's answer to the command just sent *before* waiting for
+        the next deadline (in the cycle's slack), so the work starts at the deadline; False:
+        wait, then read it (its transport's cost then lands after the deadline).
     """
 
     margin: float | None = None
@@ -80,6 +86,7 @@ class PacingOptions:
     switch_interval: float | None = 100e-6
     pin_cpu: bool = False
     freeze_gc: bool = True
+    feedback_first: bool = True
 
     def with_(self, **changes) -> PacingOptions:
         return PacingOptions(**{**self.__dict__, **changes})
@@ -94,6 +101,7 @@ LEGACY = PacingOptions(
     timer_slack_ns=None,
     switch_interval=None,
     pin_cpu=True,
+    feedback_first=False,
 )
 DEFAULT = PacingOptions()
 
@@ -219,9 +227,10 @@ class DeadlinePacer:
         return late
 
     def feedback_received(self) -> None:
-        """The cycle's feedback is in: count it when it kept the cycle waiting more than
-        100 µs after the wait (the device, not the host, was late)."""
-        if time.monotonic() - self._woke_at > 100e-6:
+        """The cycle's feedback is in: count it when it came more than 100 µs after the
+        deadline of the cycle it serves (the device or its link, not the host, was late)."""
+        due = self._next if self.opt.feedback_first else self._woke_at
+        if time.monotonic() - due > 100e-6:
             self.feedback_waits += 1
 
     def _adapt(self, oversleep: float) -> None:
