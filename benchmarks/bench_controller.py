@@ -219,20 +219,25 @@ def lockstep_part(folder: Path, seconds: float, repeats: int) -> list[Row]:
     ]
 
 
-#: the steps of the real-time loop, each measured in the same run (the last but one is the
-#: engine's default; the last shows what freezing the garbage collector is worth)
+#: the steps of the real-time loop, each measured in the same run: the default (index
+#: DEFAULT_STEP) and, after it, what did not pay here
+DEFAULT_STEP = 4
+
+
 def _steps():
     from stsi_hil.run.pacing import DEFAULT, LEGACY
 
     skip = LEGACY.with_(skip_missed=True)
-    host = skip.with_(timer_slack_ns=1, switch_interval=100e-6, pin_cpu=False)
-    compiled = DEFAULT.with_(feedback_first=False)
+    first = skip.with_(feedback_first=True)
+    slack = first.with_(timer_slack_ns=1, margin=None)
     return [
         ("before (sleep to -400 µs, Python spin, catch-up, pinned)", LEGACY),
         ("+ missed deadlines skipped (cyclictest's grid)", skip),
-        ("+ timer slack 1 ns, switch interval 100 µs, not pinned", host),
-        ("+ compiled wait, GIL released, adaptive margin", compiled),
-        ("+ feedback read before the wait (default)", DEFAULT),
+        ("+ feedback read before the wait", first),
+        ("+ timer slack 1 ns, adaptive margin", slack),
+        ("+ not pinned (the default)", DEFAULT),
+        ("default + compiled wait (GIL released in the spin)", DEFAULT.with_(compiled_wait=True)),
+        ("default + switch interval 100 µs", DEFAULT.with_(switch_interval=100e-6)),
         ("default without the GC frozen", DEFAULT.with_(freeze_gc=False)),
     ]
 
@@ -270,7 +275,7 @@ def realtime_part(folder: Path, seconds: float, rt_priority: int, repeats: int) 
     process at default scheduling, with the loop at SCHED_FIFO, and in-process;
     min/median/max over the repeats with the load average."""
     steps = _steps()
-    default = steps[4][1]
+    default = steps[DEFAULT_STEP][1]
     extra = [
         ("default, device process at default scheduling", "dev-other"),
         (f"default, loop at SCHED_FIFO {rt_priority}", "loop-fifo"),
@@ -300,18 +305,30 @@ def realtime_part(folder: Path, seconds: float, rt_priority: int, repeats: int) 
             dev_sched = _set_fifo(dev.proc.pid, max(1, rt_priority - 10))
             for name, opts in steps:
                 runs[name].append(run(opts))
-            runs["loop-fifo"].append(run(default, rt_priority))
+        finally:
+            dev.close()
+        dev = DeviceProcess()  # a fresh one: a long stall may have faulted the first
+        try:
+            _set_fifo(dev.proc.pid, max(1, rt_priority - 10))
+            runs["loop-fifo"].append(run(default, rt_priority, _dev=dev))
             _set_fifo(dev.proc.pid, None)
-            runs["dev-other"].append(run(default))
+            runs["dev-other"].append(run(default, _dev=dev))
         finally:
             dev.close()
         runs["in-process"].append(
             controller_run(seconds, realtime=True, rt_priority=None, folder=folder, pacing=default)
         )
         loads.append(os.getloadavg()[0])
+        bad = [
+            f"{k}: {v[-1]['state']}"
+            for k, v in runs.items()
+            if v and v[-1].get("state") not in (None, "COMPLETE")
+        ]
+        if bad:
+            print("  runs that did not complete: " + ", ".join(bad))
         print(
             f"  repeat {rep + 1}/{repeats}: floor {100 * runs['floor'][-1]['within_100us']:.2f} %"
-            f", loop {100 * runs[steps[4][0]][-1]['within_100us']:.2f} %",
+            f", loop {100 * runs[steps[DEFAULT_STEP][0]][-1]['within_100us']:.2f} %",
             flush=True,
         )
 
@@ -340,12 +357,12 @@ def realtime_part(folder: Path, seconds: float, rt_priority: int, repeats: int) 
             more = f"  {100 * spin:6.1f} %  {fbw:7.0f}"
         share = mmm(key, "within_100us", 100.0)
         print(f"  {name:58s}{share:>24s}{mmm(key, 'late_p99_us', fmt='{:.0f}'):>22s}{more}")
-    d = runs[steps[4][0]][0]
+    d = runs[steps[DEFAULT_STEP][0]][0]
     f = runs["loop-fifo"][0]
     print(
         f"  OS: {d.get('scheduler')}; with rt_priority: {f.get('scheduler')}; affinity "
         f"{d.get('cpu_affinity')}; gc {d.get('gc')}; wait {d.get('wait')}; timer slack "
-        f"{d.get('timer_slack_ns')} ns; switch interval {d.get('switch_interval_us', 0):.0f} µs;"
+        f"{d.get('timer_slack_ns')} ns; switch interval {1e3 * sys.getswitchinterval():.0f} ms;"
         f" margin mean {d.get('margin_mean_us', 0):.0f} µs; 'fb late': cycles whose feedback "
         "came > 100 µs after its deadline"
     )
@@ -353,7 +370,7 @@ def realtime_part(folder: Path, seconds: float, rt_priority: int, repeats: int) 
     def share(key):
         return [100 * r["within_100us"] for r in runs[key]]
 
-    loop, floor = share(steps[4][0]), share("floor")
+    loop, floor = share(steps[DEFAULT_STEP][0]), share("floor")
     return [
         Row(
             "bench_controller",

@@ -42,13 +42,12 @@ finished (the run log closed).
 
 Clocks: with a lockstep device the loop runs as fast as the device answers (CI); with
 ``realtime=True`` the host paces itself with a deadline scheduler on the monotonic clock
-(:mod:`stsi_hil.run.pacing`: sleep to just before the deadline, then spin, in compiled
-code with the GIL released; deadlines t0 + j·T, no drift; a stall longer than a period
-skips the deadlines it missed, as cyclictest does) and counts late and missed deadlines.
-Python on a general-purpose kernel is soft real time: the loop asks for a frozen garbage
-collector, 1 ns timer slack, a short interpreter switch interval and (``rt_priority``)
-SCHED_FIFO, and the run log records what the OS granted. The device-side watchdog is the
-safety net.
+(:mod:`stsi_hil.run.pacing`: the lockstep device's answer read in the slack, then a sleep
+to just before the deadline and a spin holding the GIL; deadlines t0 + j·T, no drift; a
+stall longer than a period skips the deadlines it missed, as cyclictest does) and counts
+late and missed deadlines. Python on a general-purpose kernel is soft real time: the loop
+asks for a frozen garbage collector, 1 ns timer slack and (``rt_priority``) SCHED_FIFO,
+and the run log records what the OS granted. The device-side watchdog is the safety net.
 
 Thread model: one loop thread runs :meth:`RunEngine.run`; any other thread (console,
 signal handler) calls the ``request_*`` methods, which answer at once with the reason a

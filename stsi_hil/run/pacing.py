@@ -4,19 +4,18 @@ When the host paces the loop (``realtime=True`` with a lockstep device), each cy
 starts at a deadline of the grid ``t0 + j·T``. :class:`DeadlinePacer` waits for it the way
 a real-time engineer would on a general-purpose kernel:
 
-* **hybrid wait**: sleep with ``clock_nanosleep(TIMER_ABSTIME)`` to ``deadline − margin``,
-  then spin on the clock to the deadline. The margin adapts to the oversleep the host
+* **hybrid wait**: sleep with ``time.sleep`` (``clock_nanosleep``, GIL released) to
+  ``deadline − margin``, then spin on the clock to the deadline holding the GIL, so the
+  GIL is the loop's when the deadline comes. The margin adapts to the oversleep the host
   shows (mean + 4 mean deviations of the sleep's own lateness, exponentially weighted),
   bounded by ``max_margin`` so the spin costs at most ``max_margin / T`` of a CPU; what it
   cost is reported (``spin_cpu_share``);
-* the wait runs in the compiled helper of ``stsi rt-check`` (:mod:`stsi_hil.rtcheck`,
-  called through :mod:`ctypes`, so the GIL is free for the run log's writer and an
-  in-process device while the loop waits); without a C compiler it falls back to
-  ``time.sleep`` plus a Python spin;
 * the thread's **timer slack** is set to 1 ns (Linux gives every SCHED_OTHER thread 50 µs
-  of slack by default: each wake-up could come that late by design) and the interpreter's
-  **switch interval** is shortened for the run, so another thread holding the GIL hands
-  it back within ``switch_interval`` instead of 5 ms;
+  of slack by default: each wake-up could come that late by design);
+* measured and kept as options, off by default because they did not pay here: the whole
+  wait in the compiled helper of ``stsi rt-check`` with the GIL released (another thread
+  then holds the GIL at the deadline), a short interpreter switch interval, pinning to a
+  CPU;
 * the lockstep device's answer to the command just sent is read **before** the wait, in
   the cycle's slack, so the cycle's work starts at the deadline with its feedback in hand;
 * **missed deadlines are skipped**, as cyclictest and ``stsi rt-check`` do: after a stall
@@ -59,12 +58,17 @@ class PacingOptions:
         After a stall longer than a period, start at the next grid point ahead (the
         skipped deadlines count as missed); False: run the late cycles back to back.
     compiled_wait : bool
-        Wait in the compiled helper (GIL released); False, or no C compiler: time.sleep
-        and a Python spin.
+        Sleep *and spin* in the compiled helper with the GIL released; False (default), or
+        no C compiler: time.sleep (the same clock_nanosleep, GIL released) and a Python
+        spin that holds the GIL — which keeps another thread (the run log's writer inside
+        an HDF5 call, which holds the GIL for milliseconds) from taking it just before the
+        deadline. Measured: the compiled spin loses more deadlines than it saves.
     timer_slack_ns : int or None
         The loop thread's timer slack for the run (None: leave it).
     switch_interval : float or None
-        ``sys.setswitchinterval`` for the run, s (None: leave it; Python's default 5 ms).
+        ``sys.setswitchinterval`` for the run, s (None, default: leave it; Python's 5 ms,
+        longer than the spin, so a thread that asks for the GIL during the spin gets it only
+        after the deadline; a short one hands it over mid-spin).
     pin_cpu : bool
         Pin the loop thread to the last CPU (on a shared machine this keeps it off an idle
         CPU when its own one is busy: off by default).
@@ -81,9 +85,9 @@ class PacingOptions:
     min_margin: float = 30e-6
     max_margin: float = 300e-6
     skip_missed: bool = True
-    compiled_wait: bool = True
+    compiled_wait: bool = False
     timer_slack_ns: int | None = 1
-    switch_interval: float | None = 100e-6
+    switch_interval: float | None = None
     pin_cpu: bool = False
     freeze_gc: bool = True
     feedback_first: bool = True
