@@ -6,14 +6,19 @@
    (``benchmarks/_baseline_loop.py``, the inline ``Controller.run`` the engine replaced)
    measured in the same process, interleaved repeat by repeat on the same profile. Target:
    engine p99 ≤ 160 µs. Also the feedback decode (two frames: CRC check + unpack).
-2. Real time (skipped with ``--lockstep-only``): a 1 kHz run against the simulated device
-   (host-paced deadline scheduler): share of cycles that start within 100 µs of their
-   deadline (target ≥ 99.5 %), lateness p99, overruns, worst stall — with the device as its
-   own process on a pty (as hardware: no shared interpreter) and in-process on the virtual
-   bus, beside the same figures for a bare ``time.sleep``-paced loop in the same run.
+2. Real time (skipped with ``--lockstep-only``): per repeat, the host floor (``stsi
+   rt-check``'s compiled loop, at SCHED_OTHER and at SCHED_FIFO ``--rt-priority``), a bare
+   ``time.sleep``-paced loop, and 1 kHz runs of the engine against ``stsi sim`` as its own
+   process on a pty given SCHED_FIFO (as a hardware controller, which does not wait for
+   the host's CPU), once per step of :class:`stsi_hil.run.pacing.PacingOptions`; then the
+   default against the device at default scheduling, with the loop at SCHED_FIFO, and
+   in-process. Share of all deadlines met within 100 µs (skipped ones missed), lateness
+   p99, the spin's CPU share, cycles whose feedback came > 100 µs after the deadline;
+   min / median / max over the repeats with the load average. Targets: the loop's share
+   ≥ 0.9× the floor's in the same repeat, and ≥ 99.5 %.
 
 Run: python benchmarks/bench_controller.py [--quick] [--lockstep-only] [--seconds 30]
-[--repeats 3] [--rt-priority N]
+[--repeats 3] [--rt-priority 80]
 """
 
 from __future__ import annotations
