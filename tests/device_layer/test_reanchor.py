@@ -28,6 +28,9 @@ from sim_backend.device import SimulatedServoController
 from stsi_physics.profiles import load_system
 
 RATE = 1000.0
+#: loop cycles after the re-anchor before the device's counters are taken: the commands
+#: sent in the old numbering before it may still be on their way
+SETTLE = 20
 
 
 @pytest.mark.parametrize("back", [300, 700, 1500])
@@ -43,7 +46,7 @@ def test_a_device_cycle_that_goes_back_is_re_anchored_and_commands_are_taken(bac
         with open_device(f"can:virtual:{channel}") as dev:
             dev.arm()
             fb = dev.recv_feedback()
-            n, jumped, after = 0, False, None
+            n, jumped, after, seen = 0, False, None, None
             deadline = time.monotonic() + 15.0
             resyncs0 = dev.stats.resyncs
             while time.monotonic() < deadline and n < 1500:
@@ -56,7 +59,10 @@ def test_a_device_cycle_that_goes_back_is_re_anchored_and_commands_are_taken(bac
                 if n == 300 and not jumped:
                     sim.cycle -= back  # the device's clock restarts further back
                     jumped = True
-                if jumped and after is None and dev.stats.resyncs > resyncs0:
+                if jumped and seen is None and dev.stats.resyncs > resyncs0:
+                    seen = n
+                if seen is not None and after is None and n >= seen + SETTLE:
+                    # the commands in flight when the driver re-anchored have arrived
                     after = (sim.stats.commands, sim.stats.commands_future, n)
             state = sim.state
             st = sim.stats
