@@ -16,15 +16,21 @@ import importlib
 import sys
 
 from stsi_hil import __version__
-from stsi_hil.commands import COMMANDS, PROFILES_HELP
+from stsi_hil.commands import COMMAND_ALIASES, COMMANDS, PROFILES_HELP
+from stsi_hil.commands._args import NOTICES
 from stsi_hil.errors import ERRORS
+
+
+def _noted() -> str:
+    """The deprecation notices of this command line, to end an error line with."""
+    return f" (note: {'; '.join(NOTICES)})" if NOTICES else ""
 
 
 class _OneLineParser(argparse.ArgumentParser):
     """Usage errors as one line and exit status 2 (argparse prints the usage too)."""
 
     def error(self, message: str):  # noqa: D401 - argparse API
-        self.exit(2, f"{self.prog}: error: {message}\n")
+        self.exit(2, f"{self.prog}: error: {message}{_noted()}\n")
 
 
 def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
@@ -46,7 +52,10 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
         for i, a in enumerate(given)
         if not a.startswith("-") and not (i > 0 and given[i - 1] == "--profiles")
     ]
-    chosen = words[0] if words and words[0] in COMMANDS else None
+    chosen = words[0] if words else None
+    if chosen in COMMAND_ALIASES:  # an old name: works (its parser takes it), and says so
+        NOTICES.append(f"'stsi {chosen}' is the old name of 'stsi {COMMAND_ALIASES[chosen]}'")
+        chosen = COMMAND_ALIASES[chosen]
     for name, (module, help_text) in COMMANDS.items():
         if name == chosen:
             importlib.import_module(f"stsi_hil.commands.{module}").register(sub)
@@ -66,28 +75,43 @@ def _reported() -> tuple[type[Exception], ...]:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point; returns the exit status (2 for a usage error or a bad flag value, which
-    the parser has printed in one line)."""
+    the parser has printed in one line).
+
+    Every error is one line ``stsi CMD: error: ...`` on stderr, whether argparse found it
+    or the command did; an old spelling of an option used is noted once, after the
+    command (or at the end of its error line).
+    """
+    NOTICES.clear()
     try:
         args = build_parser(argv).parse_args(argv)
     except SystemExit as done:  # argparse: a usage error (2), or --help / --version (0)
         return done.code if isinstance(done.code, int) else 0
+    prog = getattr(args, "prog", None) or "stsi"
     try:
-        dirs = [*args.profiles, *getattr(args, "command_profiles", [])]
-        if dirs:
-            # stsi_physics.schema pulls in numpy (0.2 s); --help and one-line errors need not
-            from stsi_physics.schema import add_profile_dirs
-
-            add_profile_dirs(dirs)
-        return int(args.func(args) or 0)
+        status = _run(args)
     except Exception as err:
         if not isinstance(err, _reported()):
             raise
         # one line, whatever a library's message held (h5py messages carry newlines)
-        print(f"stsi: error: {' '.join(str(err).split())}", file=sys.stderr)
+        print(f"{prog}: error: {' '.join(str(err).split())}{_noted()}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print("stsi: interrupted", file=sys.stderr)
+        print(f"{prog}: interrupted", file=sys.stderr)
         return 130
+    for note in NOTICES:
+        print(f"{prog}: warning: {note}", file=sys.stderr)
+    return status
+
+
+def _run(args) -> int:
+    """Run the command parsed into ``args`` (after adding its profile folders)."""
+    dirs = [*args.profiles, *getattr(args, "command_profiles", [])]
+    if dirs:
+        # stsi_physics.schema pulls in numpy (0.2 s); --help and one-line errors need not
+        from stsi_physics.schema import add_profile_dirs
+
+        add_profile_dirs(dirs)
+    return int(args.func(args) or 0)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from stsi_physics.constants import STANDARD_GRAVITY
-from stsi_physics.errors import ProfileError
+from stsi_physics.errors import ProfileError, UnitError
 from stsi_physics.parameters import SCALARS, SystemParameters
 from stsi_physics.schema import (
     Quantity,
@@ -33,7 +33,7 @@ from stsi_physics.schema import (
     read_toml,
     resolve,
 )
-from stsi_physics.units import SI_UNITS, to_si
+from stsi_physics.units import SI_UNITS, split_quantity, to_si
 
 __all__ = [
     "Profile",
@@ -329,15 +329,24 @@ def apply_overrides(
             raise ProfileError(
                 f"{where} {symbol}: matrices cannot be overridden on the command line"
             )
+        # a value with its unit (Ka=1.2e-12m^5/N, as stsi calibrate prints it), or a bare
+        # number in the unit the profile declares
         try:
-            value = float(text)
+            value, given = float(text), ""
         except ValueError:
-            raise ProfileError(f"{where} {shown}: value is not a number") from None
+            q = split_quantity(text)
+            if q is None:
+                raise ProfileError(f"{where} {shown}: value is not a number") from None
+            value, given = q
         if not math.isfinite(value):
             raise ProfileError(f"{where} {shown}: value must be finite")
         old = prof.values.get(symbol)
-        unit = old.unit if old else SI_UNITS[dim]
-        q = Quantity(si=to_si(value, unit, dim), unit=unit, source=where)
+        unit = given or (old.unit if old else SI_UNITS[dim])
+        try:
+            si = to_si(value, unit, dim)
+        except UnitError as err:
+            raise ProfileError(f"{where} {shown}: {err}") from None
+        q = Quantity(si=si, unit=unit, source=where)
         check_sign(where, symbol, q, positive=symbol in _POSITIVE)
         check_range(where, symbol, q.si, f"{value:g} {unit}")
         prof.values[symbol] = q

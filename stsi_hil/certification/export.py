@@ -20,23 +20,39 @@ __all__ = ["write_frf_csv"]
 
 
 def write_frf_csv(path: str | Path, name: str, F) -> Path:
-    """CSV: ``frequency_hz, magnitude, phase_deg, real, imag, coherence`` per line."""
+    """CSV with ``name [unit]`` headers: ``frequency [Hz], magnitude [m/m], phase [deg],
+    real [m/m], imag [m/m], coherence [1], random_error [1]`` per line (both forms of H, for
+    spreadsheets; :func:`stsi_hil.datafiles.frftable.read_frf_csv` reads it back and checks
+    that they agree). One comment line, then the header: the rows start on line 3."""
     path = Path(path)
-    coh = F.coherence if F.coherence is not None else np.full(len(F.frequency_hz), np.nan)
+    n = len(F.frequency_hz)
+    coh = F.coherence if F.coherence is not None else np.full(n, np.nan)
+    eps = F.random_error if F.random_error is not None else np.full(n, np.nan)
     with atomic_write(path, newline="") as fh:
-        fh.write(f"# stsi-hil measured FRF, step {name}: demanded -> table displacement (m/m)\n")
+        fh.write(f"# stsi-hil measured FRF of certification step {name}, demanded -> table\n")
         w = csv.writer(fh)
-        w.writerow(["frequency_hz", "magnitude", "phase_deg", "real", "imag", "coherence"])
+        w.writerow(
+            [
+                "frequency [Hz]",
+                "magnitude [m/m]",
+                "phase [deg]",
+                "real [m/m]",
+                "imag [m/m]",
+                "coherence [1]",
+                "random_error [1]",
+            ]
+        )
         ph = np.degrees(np.angle(F.response))
-        for f, H, p, c in zip(F.frequency_hz, F.response, ph, coh):
+        for f, H, p, c, e in zip(F.frequency_hz, F.response, ph, coh, eps):
             w.writerow(
                 [
-                    f"{f:.6g}",
-                    f"{abs(H):.8g}",
-                    f"{p:.6g}",
-                    f"{H.real:.8g}",
-                    f"{H.imag:.8g}",
-                    f"{c:.6g}",
+                    f"{f:.10g}",
+                    f"{abs(H):.10g}",
+                    f"{p:.10g}",
+                    f"{H.real:.10g}",
+                    f"{H.imag:.10g}",
+                    f"{c:.10g}",
+                    f"{e:.10g}",
                 ]
             )
     return path

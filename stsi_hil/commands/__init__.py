@@ -12,14 +12,22 @@ import argparse
 import json
 import sys
 
-from stsi_hil.commands._args import output_folder, reference
+from stsi_hil.commands._args import alias, frequency, output_folder, reference
+from stsi_hil.commands._output import add_quiet
 
 #: Subcommands: name -> (its module under :mod:`stsi_hil.commands`, one-line help), in help
 #: order.
 COMMANDS = {
     "model": ("model", "analytical table-structure model"),
-    "simulate": ("simulate", "offline closed-loop time-domain run of the plant"),
-    "sim": ("sim", "run the simulated servo controller on a CAN channel or serial port"),
+    "simulate": (
+        "simulate",
+        "offline run: the closed loop and the plant in this process, no device, no bus",
+    ),
+    "serve-sim": (
+        "sim",
+        "serve a simulated device on a CAN channel or serial port, for another process's "
+        "stsi run/compensate/certify --device",
+    ),
     "run": ("run", "run a test profile on a device (operator console)"),
     "frf": ("frf", "measured FRF, coherence and indicators of a run log"),
     "import": ("importcap", "turn a bus capture of a run (ASC, BLF, candump log) into a run log"),
@@ -36,6 +44,9 @@ COMMANDS = {
     "profiles": ("profiles", "list the profile folders searched and the profiles they hold"),
 }
 
+#: old command names that still work (not listed in the help): old -> new
+COMMAND_ALIASES = {"sim": "serve-sim"}
+
 #: the option that adds a lab's profile folder, on ``stsi`` and on every command
 PROFILES_HELP = (
     "also look for profiles by name in DIR (tables/, specimens/, tests/, certification/, "
@@ -46,8 +57,20 @@ PROFILES_HELP = (
 def add_command(sub, name: str, description: str | None = None):
     """The parser of command ``name``, with its one-line help from :data:`COMMANDS` and
     ``--profiles DIR`` (:func:`add_profiles_option`)."""
-    p = sub.add_parser(name, help=COMMANDS[name][1], description=description)
+    aliases = [old for old, new in COMMAND_ALIASES.items() if new == name]
+    p = sub.add_parser(name, help=COMMANDS[name][1], description=description, aliases=aliases)
     add_profiles_option(p)
+    add_quiet(p)
+    p.set_defaults(prog=p.prog)
+    return p
+
+
+def add_subcommand(sub, name: str, help_text: str):
+    """A nested command's parser (``stsi model frf``): ``--profiles DIR`` and ``--quiet``."""
+    p = sub.add_parser(name, help=help_text)
+    add_profiles_option(p)
+    add_quiet(p)
+    p.set_defaults(prog=p.prog)
     return p
 
 
@@ -64,13 +87,27 @@ def add_profiles_option(parser) -> None:
     )
 
 
+def add_band(parser, low_help: str, high_help: str, *, default=(None, None)) -> None:
+    """``--f-min``/``--f-max``: the one spelling of a frequency band's bounds (Hz, or with
+    a unit: ``0.5Hz``, ``1kHz``); ``--fmin``/``--fmax`` are kept as old spellings."""
+    lo = parser.add_argument(
+        "--f-min", type=frequency(minimum=0), default=default[0], metavar="FREQ", help=low_help
+    )
+    hi = parser.add_argument(
+        "--f-max", type=frequency(above=0), default=default[1], metavar="FREQ", help=high_help
+    )
+    alias(parser, lo, "--fmin")
+    alias(parser, hi, "--fmax")
+
+
 def add_choice(parser, flag: str, choices: tuple[str, ...], help_text: str) -> None:
     """An option that takes one of ``choices``; the first is the default."""
     parser.add_argument(flag, choices=choices, default=choices[0], help=help_text)
 
 
 def add_folder(parser, flag: str, help_text: str) -> None:
-    """An option naming a folder to write into (``DIR``; not an existing file)."""
+    """An option naming a folder to write into (``DIR``; not an existing file). Folders
+    are never ``--out``, which always names one file."""
     parser.add_argument(flag, type=output_folder, metavar="DIR", help=help_text)
 
 
@@ -95,7 +132,9 @@ def add_table_arguments(
     table_help: str = "table profile name or .toml path",
     specimen_help: str = "specimen profile name or .toml path (default: bare table)",
     set_help: str | None = (
-        "override a parameter by its thesis symbol, in the unit the profile declares (repeatable)"
+        "override a parameter by its thesis symbol: a value with a unit (Ka=1.2e-12m^5/N, "
+        "the units stsi calibrate prints) or a bare number in the unit the profile declares "
+        "(repeatable)"
     ),
 ) -> None:
     """``--table``, ``--specimen`` and (unless ``set_help`` is None) ``--set NAME=VALUE``."""
@@ -126,16 +165,24 @@ def add_device_arguments(
 ) -> None:
     """``--device``, ``--table``, ``--specimen`` and ``--set``: what every command that runs
     on a device takes (``stsi run``, ``compensate``, ``certify``)."""
-    parser.add_argument(
-        "--device",
+    add_device(
+        parser,
         required=device_required,
-        help=device_help or "device URL, e.g. sim:nbut?specimen=nbut-sdof, can:pcan:PCAN_USBBUS1",
+        help_text=device_help
+        or "device URL, e.g. sim:nbut?specimen=nbut-sdof, can:pcan:PCAN_USBBUS1",
     )
     add_table_arguments(
         parser,
         table_required=False,
         table_help="table profile (default: the sim: URL's; required for hardware)",
         specimen_help="specimen profile (default: the sim: URL's)",
-        set_help="override a table/specimen parameter by its symbol, in the profile's unit "
-        "(repeatable)",
+        set_help="override a table/specimen parameter by its symbol: a value with a unit "
+        "(Ka=1.2e-12m^5/N) or a bare number in the profile's unit (repeatable)",
     )
+
+
+def add_device(parser, *, required: bool, help_text: str, old: tuple[str, ...] = ()) -> None:
+    """``--device URL``: the one spelling of the device a command talks to (or serves)."""
+    a = parser.add_argument("--device", required=required, metavar="URL", help=help_text)
+    if old:
+        alias(parser, a, *old)

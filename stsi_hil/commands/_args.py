@@ -15,7 +15,9 @@ import math
 from collections.abc import Callable
 from pathlib import Path
 
+from stsi_physics.errors import UnitError
 from stsi_physics.schema import path_problem
+from stsi_physics.units import split_quantity, to_si
 
 __all__ = [
     "number",
@@ -28,6 +30,12 @@ __all__ = [
     "output_folder",
     "reference",
     "input_file",
+    "quantity",
+    "frequency",
+    "duration",
+    "alias",
+    "is_alias",
+    "NOTICES",
 ]
 
 #: the largest integer a flag takes (a seed, a count): numpy and the wire protocol hold
@@ -179,3 +187,123 @@ def output_folder(text: str) -> Path:
         raise argparse.ArgumentTypeError(f"{p}: exists and is not a folder")
     _writable_place(p)
     return p
+
+
+# -- quantities with units ---------------------------------------------------------------
+
+
+def quantity(
+    dimension: str,
+    unit: str,
+    *,
+    minimum: float | None = None,
+    maximum: float | None = None,
+    above: float | None = None,
+    below: float | None = None,
+) -> Callable[[str], float]:
+    """A physical quantity read through the one quantity parser (:mod:`stsi_physics.units`):
+    ``0.5Hz``, ``30 s``, ``1kHz``, ``2mm``; a bare number is in ``unit``, the flag's
+    documented unit. The value is returned in ``unit`` (what the command computes with)
+    and checked against the bounds, which are in ``unit`` too.
+
+    The parser carries ``dimension`` and ``unit`` as attributes: the CLI's own tests walk
+    every option and check that each flag whose help names a unit takes it.
+    """
+    scale = to_si(1.0, unit, dimension)
+    check = number(minimum, maximum, above=above, below=below)
+
+    def parse(text: str) -> float:
+        q = split_quantity(text)
+        if q is None:
+            raise argparse.ArgumentTypeError(
+                f"{text[:40]!r} is not a number (in {unit}) or a number with a unit"
+            )
+        value, given = q
+        if given:
+            try:
+                # 12 digits: 1ms read in us is 1000, not 1000.0000000000001
+                value = float(f"{to_si(value, given, dimension) / scale:.12g}")
+            except UnitError as err:
+                raise argparse.ArgumentTypeError(f"{text[:40]!r}: {err}") from None
+        try:
+            return check(repr(value))
+        except argparse.ArgumentTypeError:
+            raise argparse.ArgumentTypeError(
+                f"{text[:40]!r} is {value:g} {unit}: must be a number "
+                + " and ".join(_bounds(minimum, maximum, above, below))
+                + f" {unit}"
+            ) from None
+
+    parse.dimension = dimension  # type: ignore[attr-defined]
+    parse.unit = unit  # type: ignore[attr-defined]
+    return _named(parse, f"quantity in {unit}")
+
+
+def _bounds(minimum, maximum, above, below) -> list[str]:
+    out = []
+    if minimum is not None:
+        out.append(f">= {minimum:g}")
+    if above is not None:
+        out.append(f"> {above:g}")
+    if maximum is not None:
+        out.append(f"<= {maximum:g}")
+    if below is not None:
+        out.append(f"< {below:g}")
+    return out
+
+
+def frequency(**bounds) -> Callable[[str], float]:
+    """A frequency in Hz (``0.5Hz``, ``1kHz`` or a bare number of Hz)."""
+    return quantity("frequency", "Hz", **bounds)
+
+
+def duration(unit: str = "s", **bounds) -> Callable[[str], float]:
+    """A time span, returned in ``unit`` (``30s``, ``500ms``, ``2min`` or a bare number)."""
+    return quantity("time", unit, **bounds)
+
+
+# -- deprecated spellings ----------------------------------------------------------------
+
+#: deprecation notices of the command line being run: collected while it is parsed (one
+#: per old spelling used) and printed by :func:`stsi_hil.cli.main` once the command ends
+#: (folded into the error line if it fails, so that an error stays one line)
+NOTICES: list[str] = []
+
+
+class _Alias(argparse.Action):
+    """An old spelling of an option: hidden from ``--help``; does what the new spelling
+    does and leaves one notice in :data:`NOTICES`."""
+
+    def __init__(self, option_strings, dest, *, target: argparse.Action, **kwargs):
+        self.target = target
+        super().__init__(option_strings, dest, **kwargs)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        new = self.target.option_strings[-1]
+        note = f"{option_string} is an old spelling of {new}: use {new}"
+        if note not in NOTICES:
+            NOTICES.append(note)
+        self.target(parser, namespace, values, new)
+
+
+def alias(parser, action: argparse.Action, *old: str) -> argparse.Action:
+    """Keep ``old`` spellings of ``action``'s option working (hidden, with a notice)."""
+    parser.add_argument(
+        *old,
+        action=_Alias,
+        target=action,
+        dest=action.dest,
+        nargs=action.nargs,
+        const=action.const,
+        type=action.type,
+        choices=action.choices,
+        metavar=action.metavar,
+        default=argparse.SUPPRESS,
+        help=argparse.SUPPRESS,
+    )
+    return action
+
+
+def is_alias(action: argparse.Action) -> bool:
+    """Whether ``action`` is an old spelling kept by :func:`alias`."""
+    return isinstance(action, _Alias)

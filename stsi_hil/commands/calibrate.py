@@ -11,8 +11,16 @@ from rich.table import Table
 from stsi_hil.calibration import calibrate, prepare_runs
 from stsi_hil.calibration.batch import calibrate_files, group_files, run_map
 from stsi_hil.calibration.report import overview_plot, write_report
-from stsi_hil.commands import add_choice, add_command, add_folder, add_table_arguments, show
-from stsi_hil.commands._args import input_file, integer, number, output_file, positive_number
+from stsi_hil.commands import (
+    add_band,
+    add_choice,
+    add_command,
+    add_folder,
+    add_table_arguments,
+    show,
+)
+from stsi_hil.commands._args import frequency, input_file, integer, number, output_file
+from stsi_hil.commands._output import progress, wrote
 from stsi_hil.datafiles import read_data
 from stsi_hil.errors import ProfileError
 from stsi_hil.io import json_default
@@ -49,7 +57,8 @@ def register(sub) -> None:
         table_required=False,
         table_help="table profile (wins over the files' '# table:' lines)",
         specimen_help="specimen profile (wins over the files' metadata)",
-        set_help="override a nominal parameter, in the profile's unit (repeatable)",
+        set_help="override a nominal parameter: a value with a unit (Ka=1.2e-12m^5/N, as "
+        "this command prints them) or a bare number in the profile's unit (repeatable)",
     )
     p.add_argument(
         "--free",
@@ -78,21 +87,23 @@ def register(sub) -> None:
         "FRF residual: complex (default) or log-magnitude and phase",
     )
     p.add_argument(
-        "--resolution", type=positive_number(), help="FRF line spacing from time histories (Hz)"
+        "--resolution",
+        type=frequency(above=0),
+        help="FRF line spacing from time histories (Hz), e.g. 0.25Hz",
     )
-    p.add_argument("--fmin", type=positive_number(), help="lowest frequency fitted (Hz)")
-    p.add_argument("--fmax", type=positive_number(), help="highest frequency fitted (Hz)")
+    add_band(p, "lowest frequency fitted (Hz), e.g. 0.5Hz", "highest frequency fitted (Hz)")
     p.add_argument("--no-spool", action="store_true", help="do not fit a logged spool position")
     p.add_argument(
         "--alpha",
         type=number(above=0, below=0.5),
         default=1e-3,
-        help="significance level (default 0.001)",
+        help="significance level of the χ² tests (default 0.001)",
     )
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.add_argument(
         "--plot",
         type=output_file(".png", ".svg", ".pdf"),
+        metavar="FILE",
         help="write an overview figure (Bode, residual, time overlay)",
     )
     add_folder(p, "--report", "write report.md, calibration.json, residual.csv and plots")
@@ -124,12 +135,15 @@ def _check(args) -> None:
         raise ProfileError("--scheduler: only with --batch")
     if not 1 <= args.workers <= 64:
         raise ProfileError(f"--workers: must be 1..64, got {args.workers}")
-    for name in ("resolution", "fmin", "fmax"):
+    for name in ("resolution", "f_min", "f_max"):
         v = getattr(args, name)
         if v is not None and not (math.isfinite(v) and v > 0):
-            raise ProfileError(f"--{name}: must be a positive number, got {v}")
-    if args.fmin and args.fmax and args.fmin >= args.fmax:
-        raise ProfileError(f"--fmin/--fmax: need fmin < fmax, got {args.fmin}, {args.fmax}")
+            flag = "--" + name.replace("_", "-")
+            raise ProfileError(f"{flag}: must be a positive number, got {v}")
+    if args.f_min and args.f_max and args.f_min >= args.f_max:
+        raise ProfileError(
+            f"--f-min/--f-max: need f-min < f-max (fmin < fmax), got {args.f_min}, {args.f_max}"
+        )
     if not 0 < args.alpha < 0.5:
         raise ProfileError(f"--alpha: must be in (0, 0.5), got {args.alpha}")
     if not 0 <= args.max_effects <= 5:
@@ -142,8 +156,8 @@ def _options(args) -> tuple[dict, dict]:
         specimen=args.specimen,
         overrides=args.overrides,
         resolution=args.resolution,
-        fmin=args.fmin,
-        fmax=args.fmax,
+        fmin=args.f_min,
+        fmax=args.f_max,
         spool=not args.no_spool,
     )
     cal = dict(
@@ -165,13 +179,15 @@ def cmd_calibrate(args) -> int:
     for path in args.data:
         items.extend(read_data(path))
     prepare, options = _options(args)
-    runs = prepare_runs(items, **prepare)
-    cal = calibrate(runs, **options)
+    with progress(args, "calibrating") as bar:
+        runs = prepare_runs(items, **prepare)
+        cal = calibrate(runs, **options, progress=bar.say)
     files = {}
     if args.plot:
         files["plot"] = str(overview_plot(cal, args.plot))
     if args.report:
         files.update(write_report(cal, args.report))
+    wrote(*files.values())
     d = cal.as_dict()
     d["files"] = files
     show(d, args.json, _print, default=json_default)
@@ -193,10 +209,15 @@ def _batch(args) -> int:
         for name, files in groups.items()
     ]
     rows = []
-    for _i, d, _t in run_map(calibrate_files, jobs, scheduler=args.scheduler, workers=args.workers):
-        if args.json:
-            print(json.dumps(d, default=json_default), flush=True)
-        rows.append(d)
+    with progress(args, f"calibrating {len(jobs)} tests", total=len(jobs)) as bar:
+        for _i, d, _t in run_map(
+            calibrate_files, jobs, scheduler=args.scheduler, workers=args.workers
+        ):
+            if args.json:
+                print(json.dumps(d, default=json_default), flush=True)
+            rows.append(d)
+            bar.advance()
+    wrote(*(f for d in rows for f in d.get("files_written", {}).values()))
     if not args.json:
         _print_batch(sorted(rows, key=lambda d: d.get("name", "")))
     return 2 if rows and all("error" in d for d in rows) else 0

@@ -12,6 +12,7 @@ from stsi_hil.certification.report import write_report
 from stsi_hil.certification.sequence import load_certification, run_certification
 from stsi_hil.commands import add_command, add_device_arguments, add_folder, print_json
 from stsi_hil.commands._args import reference
+from stsi_hil.commands._output import progress, progress_enabled, wrote
 from stsi_hil.datafiles.uff58 import run_ids, write_uff58
 from stsi_hil.errors import ProfileError
 from stsi_hil.runlog import read_run
@@ -84,21 +85,31 @@ def cmd_certify(args) -> int:
         if args.report
         else Path("runs") / f"certify-{cp.name}-{time.strftime('%Y%m%d-%H%M%S')}"
     )
-    result = run_certification(
-        cp,
-        device_url=url,
-        run_dir=runs,
-        table=args.table,
-        specimen=args.specimen,
-        overrides=args.overrides,
-        progress=lambda line: print(line, file=sys.stderr, flush=True),
-        report={
-            k: v
-            for k in ("laboratory", "operator", "approver")
-            if (v := getattr(args, k)) is not None
-        },
-        test_date=test_date,
-    )
+    with progress(args, f"certifying {cp.name}") as bar:
+
+        def say(line: str) -> None:
+            # the steps' lines: on the bar when one is drawn, else on stderr
+            if progress_enabled(args):
+                bar.say(line)
+            elif not args.quiet:
+                print(line, file=sys.stderr, flush=True)
+
+        result = run_certification(
+            cp,
+            device_url=url,
+            run_dir=runs,
+            table=args.table,
+            specimen=args.specimen,
+            overrides=args.overrides,
+            progress=say,
+            report={
+                k: v
+                for k in ("laboratory", "operator", "approver")
+                if (v := getattr(args, k)) is not None
+            },
+            test_date=test_date,
+        )
+    wrote(*(s.run_file for s in result.steps if getattr(s, "run_file", None)))
     summary = result.as_dict(base=args.report)
     if args.report is not None:
         paths = write_report(result, args.report, pdf=False if args.no_pdf else None)
@@ -112,9 +123,11 @@ def cmd_certify(args) -> int:
             runs_read = {s.name: read_run(s.run_file) for s in result.steps if s.name in frfs}
             ids = {name: run_ids(rec) for name, rec in runs_read.items()}
             write_uff58(args.report / "frf.uff", frfs, step_ids=ids)
+            paths["uff58"] = args.report / "frf.uff"
             for name, F in frfs.items():
-                write_frf_csv(args.report / f"frf-{name}.csv", name, F)
+                paths[f"frf-{name}"] = write_frf_csv(args.report / f"frf-{name}.csv", name, F)
         summary["report"] = {k: v.name for k, v in paths.items()}
+        wrote(*paths.values())
     if args.json:
         print_json(summary)
     else:
@@ -132,11 +145,7 @@ def cmd_certify(args) -> int:
         print(
             f"{summary['verdict']}: {c['PASS']} passed, {c['FAIL']} failed, {c['NOT RUN']} not run; "
             f"run logs in {runs}"
-            + (
-                "; wrote " + ", ".join(str(p) for p in paths.values())
-                if args.report is not None
-                else ""
-            )
+            + (f"; report in {args.report}" if args.report is not None else "")
             + (" [SIMULATED DEVICE]" if summary["simulated"] else "")
         )
     return result.exit_status

@@ -12,8 +12,10 @@ import h5py
 import numpy as np
 
 from drivers.registry import open_device
-from stsi_hil.commands import add_choice, add_command, add_test_arguments, print_json
+from stsi_hil.commands import add_band, add_choice, add_command, add_test_arguments, print_json
 from stsi_hil.commands._args import (
+    alias,
+    frequency,
     input_file,
     integer,
     nonnegative_number,
@@ -22,6 +24,7 @@ from stsi_hil.commands._args import (
     output_folder,
     positive_number,
 )
+from stsi_hil.commands._output import progress, wrote
 from stsi_hil.compensation import (
     QUANTITIES,
     CompensationFilter,
@@ -67,20 +70,23 @@ def register(sub) -> None:
     )
     p.add_argument("--weight", type=number(0.0, 1.0), help="both: the acceleration's share (0 … 1)")
     p.add_argument("--iterations", type=integer(0, 1000), help="most drive updates (default 5)")
-    p.add_argument("--alpha", type=positive_number(), help="iteration gain α (default 0.5)")
+    gain = p.add_argument(
+        "--update-gain",
+        dest="alpha",
+        type=positive_number(),
+        help="drive-iteration gain α (default 0.5)",
+    )
+    alias(p, gain, "--alpha")
     p.add_argument("--gain-limit", type=number(minimum=1), help="largest |L| (default 4)")
     p.add_argument(
         "--lambda", dest="lam", type=nonnegative_number(), help="regularization λ (default 1e-3)"
     )
-    p.add_argument(
-        "--f-min", type=nonnegative_number(), help="band start of the inverse (Hz, default 0)"
-    )
-    p.add_argument(
-        "--f-max", type=positive_number(), help="band end of the inverse (Hz, default 30)"
+    add_band(
+        p, "band start of the inverse (Hz; default 0)", "band end of the inverse (Hz; default 30)"
     )
     p.add_argument(
         "--crossover",
-        type=positive_number(),
+        type=frequency(above=0),
         help="acceleration/both: displacement error below, acceleration above (Hz; default "
         "where the sensors' noise floors cross)",
     )
@@ -107,14 +113,37 @@ def register(sub) -> None:
     p.add_argument(
         "--out",
         type=output_file(".csv", ".h5", ".hdf5"),
-        help="final drive file, .csv or .h5 (default <profile>-drive.csv)",
+        metavar="FILE",
+        help="write the final drive to FILE, .csv or .h5 (default <profile>-drive.csv)",
     )
-    p.add_argument("--plots", type=output_folder, help="folder for the plots (default <out>-plots)")
     p.add_argument(
-        "--runs", type=output_folder, help="folder for the run logs (default <out>-runs)"
+        "--plots",
+        type=output_folder,
+        metavar="DIR",
+        help="folder for the plots (default <out>-plots)",
+    )
+    p.add_argument(
+        "--runs",
+        type=output_folder,
+        metavar="DIR",
+        help="folder for the run logs (default <out>-runs)",
     )
     p.add_argument("--json", action="store_true", help="print the per-iteration metrics as JSON")
     p.set_defaults(func=cmd_compensate)
+
+
+def _counted(runner, bar):
+    """``runner``, advancing the progress bar one step per run on the device."""
+
+    def run(drive):
+        bar.say(f"drive run {int(bar_count[0])}")
+        out = runner(drive)
+        bar_count[0] += 1
+        bar.advance()
+        return out
+
+    bar_count = [0]
+    return run
 
 
 def settings(args, profile) -> dict:
@@ -150,7 +179,7 @@ def settings(args, profile) -> dict:
     ):
         v = out[k]
         if not ok or (v is not None and not math.isfinite(v)):
-            flag = "--lambda" if k == "lambda" else where(k)
+            flag = {"lambda": "--lambda", "alpha": "--update-gain"}.get(k, where(k))
             raise InputDataError(f"{flag} {v:g}: {need}")
     return out
 
@@ -295,11 +324,14 @@ def cmd_compensate(args) -> int:
     limits = Limits.for_table(p, **tp.limits)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", DriveWarning)
-        with open_device(args.device) as dev:
+        with (
+            open_device(args.device) as dev,
+            progress(args, f"compensating {tp.name}", total=cfg["iterations"] + 1) as bar,
+        ):
             result = iterate(
                 target,
                 filt,
-                device_runner(dev, p, tp, run_dir=runs),
+                _counted(device_runner(dev, p, tp, run_dir=runs), bar),
                 params=p,
                 fs=fs,
                 iterations=cfg["iterations"],
@@ -314,7 +346,7 @@ def cmd_compensate(args) -> int:
                 crossover_hz=cfg["crossover"],
             )
     for w in caught:
-        print(f"stsi: warning: {w.message}", file=sys.stderr)
+        print(f"{args.prog}: warning: {w.message}", file=sys.stderr)
     write_drive(
         out,
         result.drive,
@@ -322,7 +354,8 @@ def cmd_compensate(args) -> int:
         fs,
         _drive_metadata(args, tp, filt, result, cfg),
     )
-    _plots(plots, target, result, fs, tp.name)
+    written = _plots(plots, target, result, fs, tp.name)
+    wrote(out, *written, *sorted(runs.glob("*.h5")))
     keys = (
         "iteration",
         "error",

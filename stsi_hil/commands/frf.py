@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import csv
 import json
 import sys
 from pathlib import Path
@@ -11,13 +10,14 @@ import numpy as np
 
 from stsi_hil import model
 from stsi_hil.commands import add_command, print_json
-from stsi_hil.commands._args import input_file, output_file, positive_number
+from stsi_hil.commands._args import frequency, input_file, output_file
+from stsi_hil.commands._output import progress, wrote
 from stsi_hil.commands.model import print_indicators, system_title
 from stsi_hil.datafiles import csvtable
+from stsi_hil.datafiles.frftable import write_frf_csv
 from stsi_hil.datafiles.timehistory import read_time_history_csv
 from stsi_hil.errors import InputDataError, ProfileError
 from stsi_hil.indicators import indicators
-from stsi_hil.io import atomic_write
 from stsi_hil.measure import run_frf
 from stsi_hil.plots import bode, bode_compare, indicator_marks, quantity_label
 from stsi_hil.runlog import RunRecord, read_run
@@ -36,17 +36,24 @@ def register(sub) -> None:
     p.add_argument(
         "--method", choices=("welch", "multisine"), help="default: the test profile's [frf] method"
     )
-    p.add_argument("--resolution", type=positive_number(), help="Welch frequency resolution (Hz)")
+    p.add_argument(
+        "--resolution",
+        type=frequency(above=0),
+        help="Welch frequency resolution (Hz), e.g. 0.25Hz",
+    )
     p.add_argument("--json", action="store_true", help="print a JSON object")
     p.add_argument(
         "--plot",
         type=output_file(".png", ".svg", ".pdf"),
+        metavar="FILE",
         help="write measured vs model Bode diagram with coherence",
     )
     p.add_argument(
         "--csv",
         type=output_file(),
-        help="write frequency_hz,magnitude,phase_deg,coherence,random_error rows",
+        metavar="FILE",
+        help="write the FRF table: 'frequency [Hz], magnitude [m/m], phase [deg], coherence "
+        "[1], random_error [1]' with '# table:' lines (stsi calibrate reads it back)",
     )
     p.add_argument(
         "--no-model", action="store_true", help="do not compare with the analytical model"
@@ -142,6 +149,22 @@ def _plot(args, rec, m, ind, p) -> None:
         )
 
 
+def _csv_meta(args, rec, m) -> dict[str, str]:
+    """The ``# key: value`` lines of ``--csv``: what the FRF is of, so that ``stsi
+    calibrate`` reads the table with no flags."""
+    meta = {"source": f"stsi frf {args.run.name}", "estimator": m.estimator}
+    for key in ("table", "specimen"):
+        v = rec.attrs.get(key)
+        if v and v != "bare":
+            meta[key] = str(v)
+    meta["loop_rate"] = f"{rec.fs!r} Hz"
+    gains = rec.gains
+    if "Gp" in gains:
+        meta["Gp"] = repr(float(gains["Gp"]))
+    meta["window"] = "none" if m.estimator == "multisine" else "hann"
+    return meta
+
+
 def cmd_frf(args) -> int:
     if args.resolution is not None and not args.resolution > 0:
         raise InputDataError(f"--resolution must be positive, got {args.resolution}")
@@ -155,7 +178,8 @@ def cmd_frf(args) -> int:
             "(a compensation drive?): estimating with Welch",
             file=sys.stderr,
         )
-    m = run_frf(rec, method=method, resolution=args.resolution)
+    with progress(args, f"FRF of {args.run.name}"):
+        m = run_frf(rec, method=method, resolution=args.resolution)
     ind = indicators(m.frequency_hz, m.response)
     summary = {
         "run": str(args.run),
@@ -170,14 +194,12 @@ def cmd_frf(args) -> int:
     if p is not None:
         summary["model"] = _against_model(m, p)
     if args.csv:
-        with atomic_write(args.csv, newline="") as fh:
-            w = csv.writer(fh)
-            w.writerow(["frequency_hz", "magnitude", "phase_deg", "coherence", "random_error"])
-            for row in zip(m.frequency_hz, m.magnitude, m.phase_deg, m.coherence, m.random_error):
-                w.writerow([f"{v:.10g}" for v in row])
+        write_frf_csv(args.csv, m, output=m.output, meta=_csv_meta(args, rec, m), polar=True)
+        summary["csv"] = str(args.csv)
     if args.plot:
         _plot(args, rec, m, ind, p)
         summary["plot"] = str(args.plot)
+    wrote(args.csv, args.plot)
     if args.json:
         print_json(summary)
     else:

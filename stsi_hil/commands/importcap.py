@@ -14,10 +14,10 @@ the rest. docs/data-formats.md, "Bus captures", says what comes from where.
 
 from __future__ import annotations
 
-from pathlib import Path
-
 from stsi_hil.capture import bus_setup, import_capture, read_capture
-from stsi_hil.commands import add_command, add_table_arguments, show
+from stsi_hil.commands import add_command, add_device, add_table_arguments, show
+from stsi_hil.commands._args import input_file, output_file, positive_integer
+from stsi_hil.commands._output import progress, wrote
 from stsi_hil.errors import ProfileError
 from stsi_hil.runlog import free_run_path
 from stsi_hil.testprofile import load_test_profile
@@ -33,7 +33,7 @@ def register(sub) -> None:
         "feedback and commands, or a CANopen valve's SYNC/TPDO/RPDO traffic, with the "
         "reference rebuilt from the test profile.",
     )
-    p.add_argument("capture", type=Path, help="the capture file")
+    p.add_argument("capture", type=input_file, help="the capture file")
     p.add_argument(
         "--test",
         metavar="PROFILE",
@@ -41,10 +41,10 @@ def register(sub) -> None:
         "it) and checks every command against it; without it, a proportional loop's "
         "reference is recovered from the commands",
     )
-    p.add_argument(
-        "--device",
-        metavar="URL",
-        help="what was on the bus, as the run's device URL: can:… or serial:… with "
+    add_device(
+        p,
+        required=False,
+        help_text="what was on the bus, as the run's device URL: can:… or serial:… with "
         "?node=N (own protocol), canopen:…?node=N[,M]&eds=PATH[&split=…] (CANopen valves), "
         "sim:… / sim-canopen:…; default: the own-protocol node whose feedback the capture "
         "holds",
@@ -56,12 +56,15 @@ def register(sub) -> None:
         specimen_help="specimen profile (default: a sim URL's, else bare)",
     )
     p.add_argument(
-        "--run", type=int, help="which armed run, when the capture holds several (1 = first)"
+        "--run",
+        type=positive_integer(),
+        help="which armed run, when the capture holds several (1 = first)",
     )
     p.add_argument(
         "--out",
-        type=Path,
-        help="run log to write (default: CAPTURE.h5 next to the capture, or CAPTURE-1.h5 …); "
+        type=output_file(),
+        metavar="FILE",
+        help="write the run log to FILE (default: CAPTURE.h5 next to the capture, or CAPTURE-1.h5 …); "
         "never overwritten",
     )
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
@@ -83,7 +86,9 @@ def cmd_import(args) -> int:
     if args.out is not None and args.out.exists():
         raise ProfileError(f"--out {args.out}: file exists; not overwriting a run log")
     out = args.out or free_run_path(cap.path.parent, cap.path.stem)
-    summary = import_capture(cap, out, params, profile, setup, run=args.run)
+    with progress(args, f"importing {cap.path.name}"):
+        summary = import_capture(cap, out, params, profile, setup, run=args.run)
+    wrote(summary.get("run_log", out))
     show(summary, args.json, _print)
     return 0
 

@@ -8,7 +8,7 @@ import sys
 import warnings
 
 from stsi_hil.commands import add_command
-from stsi_hil.commands._args import integer, positive_integer, positive_number
+from stsi_hil.commands._args import alias, duration, integer, positive_integer
 from stsi_hil.rtcheck import RtHelperWarning, histogram, host_latency, without_samples
 
 
@@ -46,31 +46,40 @@ def register(sub) -> None:
         "what the OS granted. Measure the host before judging the controller's loop.",
     )
     p.add_argument(
-        "--period-us", type=positive_number(), default=1000.0, help="deadline period, µs (1000)"
+        "--period-us",
+        type=duration("us", above=0),
+        default=1000.0,
+        metavar="TIME",
+        help="deadline period (µs; default 1000), e.g. 1ms or 500us",
     )
     p.add_argument(
         "--duration",
-        type=positive_number(),
-        help="seconds to measure (10, unless --loops alone is given)",
+        type=duration(above=0),
+        metavar="TIME",
+        help="how long to measure (s; default 10, unless --loops alone is given), e.g. 2min",
     )
     p.add_argument(
         "--loops", type=_positive_int, help="stop after this many wake-ups (with --duration: first)"
     )
     p.add_argument(
         "--threshold-us",
-        type=positive_number(),
+        type=duration("us", above=0),
         default=100.0,
-        help="lateness below which a wake-up is on time, µs (100)",
+        metavar="TIME",
+        help="lateness below which a wake-up is on time (µs; default 100), e.g. 50us",
     )
-    p.add_argument("--priority", type=integer(0, 99), help="ask SCHED_FIFO at this priority (1-99)")
+    prio = p.add_argument(
+        "--rt-priority", type=integer(0, 99), help="ask SCHED_FIFO at this priority (1-99)"
+    )
+    alias(p, prio, "--priority")
     p.add_argument("--affinity", type=_cpus, metavar="CPUS", help="pin to CPUs, e.g. 1 or 0,2-3")
     p.add_argument("--mlockall", action="store_true", help="lock the process' memory")
     p.add_argument(
         "--cpu-dma-latency",
-        type=int,
+        type=integer(),
         metavar="US",
-        help="hold idle CPUs within US µs of waking while measuring (0: poll; cyclictest's "
-        "--latency); default: idle states left alone, as the controller leaves them",
+        help="hold idle CPUs within US microseconds of waking while measuring (0: poll; "
+        "cyclictest's --latency); default: idle states left alone, as the controller does",
     )
     p.add_argument(
         "--keep-timer-slack",
@@ -110,7 +119,7 @@ def cmd_rtcheck(args) -> int:
             args.duration if args.duration is not None else (None if args.loops else 10.0),
             loops=args.loops,
             threshold_s=args.threshold_us * 1e-6,
-            priority=args.priority,
+            priority=args.rt_priority,
             cpus=args.affinity,
             mlockall=args.mlockall,
             cpu_dma_latency_us=args.cpu_dma_latency,
@@ -120,7 +129,7 @@ def cmd_rtcheck(args) -> int:
             baseline=args.baseline,
         )
     for w in caught:
-        print(f"stsi: warning: {w.message}", file=sys.stderr)
+        print(f"stsi rt-check: warning: {w.message}", file=sys.stderr)
     hist = histogram(r["samples"]["latency_ns"], args.histogram) if args.histogram else None
     if args.json:
         out = without_samples(r)

@@ -9,7 +9,8 @@ from pathlib import Path
 
 from drivers.registry import open_device
 from stsi_hil.commands import add_command, add_test_arguments, print_json
-from stsi_hil.commands._args import integer, output_file
+from stsi_hil.commands._args import integer, output_file, quantity
+from stsi_hil.commands._output import progress, wrote
 from stsi_hil.console import run_with_console
 from stsi_hil.controller import Controller, abort_on_signals, system_for_device
 from stsi_hil.errors import InputDataError, ProfileError
@@ -30,7 +31,10 @@ def register(sub) -> None:
     p = add_command(sub, "run")
     add_test_arguments(p)
     p.add_argument(
-        "--out", type=output_file(), help="run log file (default runs/<profile>-<time>.h5)"
+        "--out",
+        type=output_file(),
+        metavar="FILE",
+        help="write the run log to FILE (default runs/<profile>-<time>.h5)",
     )
     p.add_argument("--yes", action="store_true", help="arm and start without asking")
     p.add_argument("--no-console", action="store_true", help="no live console (unattended)")
@@ -47,9 +51,10 @@ def register(sub) -> None:
     )
     p.add_argument(
         "--level",
-        type=float,
-        metavar="PERCENT",
-        help="start at this level of the test (within its [level] range and the limits)",
+        type=quantity("dimensionless", "%"),
+        metavar="LEVEL",
+        help="start at this level of the test (%%; within its [level] range and the "
+        "limits), e.g. 50 or 50%%",
     )
     p.add_argument(
         "--start-at",
@@ -119,7 +124,7 @@ def cmd_run(args) -> int:
         if interactive:
             summary = run_with_console(c)
         else:
-            with abort_on_signals(c):
+            with abort_on_signals(c), progress(args, f"running {tp.name}", poll=_poll(c)):
                 summary = c.run().as_dict()
     if c.arm_refused is not None:
         # another controller owns the device: nothing ran; one line, no empty run log
@@ -135,6 +140,7 @@ def cmd_run(args) -> int:
             file=sys.stderr,
         )
         return EXIT_LOG_FAILED
+    wrote(summary["run_file"])
     if args.json:
         print_json(summary)
     else:
@@ -147,6 +153,17 @@ def cmd_run(args) -> int:
             f"({_running(rec)} running){where}; trips: {trips}"
         )
     return 0 if summary["state"] == "COMPLETE" else 1
+
+
+def _poll(c):
+    """How far the run is, read from the controller's status (the loop thread only
+    counts; the progress thread reads)."""
+
+    def poll(bar) -> None:
+        st = c.status
+        bar.update(completed=min(st.cycle, st.total_cycles), total=max(st.total_cycles, 1))
+
+    return poll
 
 
 def _check_out_folder(out: Path, *, explicit: bool) -> None:

@@ -1,4 +1,5 @@
-"""``stsi simulate``: an offline closed-loop run of the time-domain plant (no bus).
+"""``stsi simulate``: an offline closed-loop run of the time-domain plant (no device, no
+bus; ``stsi serve-sim`` is the simulated *device* another process talks to).
 
 The thesis' digital P loop (v = CF·Gp·(r − x_t), applied one period later) drives the
 plant of :mod:`sim_backend.plant` with a reference from ``--input``: a record file, the
@@ -35,12 +36,16 @@ from sim_backend.plant import (
 from stsi_hil import __version__
 from stsi_hil.commands import add_choice, add_command, add_table_arguments, show
 from stsi_hil.commands._args import (
+    alias,
+    duration,
+    frequency,
     nonnegative_integer,
     number,
     output_file,
-    positive_number,
+    quantity,
     reference,
 )
+from stsi_hil.commands._output import progress, wrote
 from stsi_hil.datafiles.timehistory import write_time_history_csv
 from stsi_hil.errors import InputDataError, ProfileError
 from stsi_hil.excitation import load_excitation
@@ -99,9 +104,17 @@ def _add_reference_arguments(p) -> None:
         default=1.0,
         help="multiply the reference by X (after --pga; |X| <= 1e6)",
     )
-    p.add_argument("--pga", default=None, help="scale a record to this PGA, e.g. 0.3g")
     p.add_argument(
-        "--peak-displacement", default=None, help="scale the reference to this peak, e.g. 50mm"
+        "--pga",
+        type=quantity("acceleration", "m/s^2", above=0),
+        default=None,
+        help="scale a record to this PGA (m/s^2), e.g. 0.3g",
+    )
+    p.add_argument(
+        "--peak-displacement",
+        type=quantity("length", "m", above=0),
+        default=None,
+        help="scale the reference to this peak (m), e.g. 50mm",
     )
     p.add_argument(
         "--record-units",
@@ -111,8 +124,9 @@ def _add_reference_arguments(p) -> None:
     )
     p.add_argument(
         "--record-dt",
+        type=duration(above=0),
         default=None,
-        help="sample interval of the record, any layout; wins over the file's, e.g. 0.005s",
+        help="sample interval of the record (s), any layout; wins over the file's, e.g. 5ms",
     )
     p.add_argument(
         "--record-column",
@@ -123,8 +137,9 @@ def _add_reference_arguments(p) -> None:
     )
     p.add_argument(
         "--highpass",
+        type=frequency(minimum=0),
         default="0.1Hz",
-        help="high-pass corner of the record integration (default 0.1Hz)",
+        help="high-pass corner of the record integration (Hz; default 0.1Hz)",
     )
 
 
@@ -146,17 +161,18 @@ def _add_plant_arguments(p) -> None:
         "e.g. transport_delay:tau=3ms or specimen_mode:mode_mass=2t,mode_hz=20Hz,"
         "mode_zeta=0.02,attach=top (repeatable; after --effects and --set)",
     )
-    p.add_argument(
-        "--rate",
-        type=positive_number(),
+    rate = p.add_argument(
+        "--loop-rate",
+        type=frequency(above=0),
         default=None,
-        help="control rate in Hz (default: the profile's loop_rate, or 1000)",
+        help="control loop rate (Hz; default: the profile's loop_rate, or 1000), e.g. 2kHz",
     )
+    alias(p, rate, "--rate")
     p.add_argument(
         "--internal-rate",
-        type=positive_number(),
+        type=frequency(above=0),
         default=10_000.0,
-        help="minimum internal integration rate in Hz (default 10000)",
+        help="minimum internal integration rate (Hz; default 10000), e.g. 20kHz",
     )
     p.add_argument("--seed", type=nonnegative_integer(), default=0, help="sensor-noise seed")
 
@@ -165,8 +181,9 @@ def register(sub) -> None:
     p = add_command(
         sub,
         "simulate",
-        "An offline closed-loop run of the time-domain plant (no bus): the thesis' P loop, "
-        "a reference from --input, time histories to --out, a summary on stdout.",
+        "An offline closed-loop run of the time-domain plant in this process (no device, "
+        "no bus): the thesis' P loop, a reference from --input, time histories to --out, a "
+        "summary on stdout. (stsi serve-sim is the simulated device for another process.)",
     )
     add_table_arguments(
         p,
@@ -179,14 +196,16 @@ def register(sub) -> None:
         "--out",
         type=output_file(".h5", ".hdf5", ".csv"),
         default=None,
-        help="time histories: .h5/.hdf5 (HDF5) or .csv",
+        metavar="FILE",
+        help="write the time histories: .h5/.hdf5 (the run-log layout) or .csv",
     )
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.add_argument(
         "--plot",
         type=output_file(".png", ".svg", ".pdf"),
         default=None,
-        help="plot of the run (PNG/SVG/PDF)",
+        metavar="FILE",
+        help="write a plot of the run (PNG/SVG/PDF)",
     )
     p.set_defaults(func=cmd_simulate)
 
@@ -222,15 +241,6 @@ def _rate(v: float, what: str) -> float:
     return float(v)
 
 
-def _optional_quantity(text: str | None, dim: str, what: str) -> float | None:
-    if text is None:
-        return None
-    v = parse_quantity(text, dim, where=f"{what}: ")[0]
-    if not (v > 0 and math.isfinite(v)):
-        raise InputDataError(f"{what}: must be positive, got {text!r}")
-    return v
-
-
 def _out_kind(path: Path | None, what: str, allowed: dict[str, str]) -> str | None:
     if path is None:
         return None
@@ -248,8 +258,8 @@ def cmd_simulate(args) -> int:
     prof_items, eff_items = split_overrides(args.overrides)
     p = load_system(args.table, args.specimen, prof_items)
     rate = (
-        _rate(args.rate, "--rate")
-        if args.rate is not None
+        _rate(args.loop_rate, "--loop-rate")
+        if args.loop_rate is not None
         else (p.loop_rate if p.loop_rate > 0 else 1000.0)
     )
     internal = _rate(args.internal_rate, "--internal-rate")
@@ -269,16 +279,15 @@ def cmd_simulate(args) -> int:
         args.input,
         fs=rate,
         units=args.record_units,
-        dt=_optional_quantity(args.record_dt, "time", "--record-dt"),
+        dt=args.record_dt,
         column=args.record_column,
-        pga=_optional_quantity(args.pga, "acceleration", "--pga"),
-        peak_displacement=_optional_quantity(
-            args.peak_displacement, "length", "--peak-displacement"
-        ),
-        highpass_hz=_highpass(args.highpass),
+        pga=args.pga,
+        peak_displacement=args.peak_displacement,
+        highpass_hz=args.highpass,
     )
     ref = ex.displacement * args.scale
-    res = simulate_closed_loop(p, ref, effects=eff, seed=args.seed, internal_rate=internal)
+    with progress(args, f"simulating {ref.size / rate:.4g} s at {rate:g} Hz"):
+        res = simulate_closed_loop(p, ref, effects=eff, seed=args.seed, internal_rate=internal)
     if p.n_dof:
         res["specimen_relative_fixed_base"] = fixed_base_response(p, ref, 1.0 / rate)
     else:
@@ -302,18 +311,12 @@ def cmd_simulate(args) -> int:
         write_csv(args.out, res, p, rate=rate, periodic=periodic)
     if args.plot:
         plot_run(args.plot, res, summary)
+    wrote(args.out, args.plot)
     if args.effect:
         summary["effect"] = list(args.effect)  # switched on by name (--effect)
     summary["files"] = {k: str(v) for k, v in (("out", args.out), ("plot", args.plot)) if v}
     show(summary, args.json, _print_summary)
     return EXIT_LIMITS if summary["flags"] else 0
-
-
-def _highpass(text: str) -> float:
-    v = parse_quantity(text, "frequency", where="--highpass: ")[0]
-    if not (v >= 0 and math.isfinite(v)):
-        raise InputDataError(f"--highpass: must be >= 0, got {text!r}")
-    return v
 
 
 def _peak(x) -> float:

@@ -71,11 +71,19 @@ def _check_columns(src: str, hline: int, names: list[str]) -> bool:
     if "frequency" not in names:
         raise InputDataError(f"{src}: missing column 'frequency' (header on line {hline})")
     cart = "real" in names or "imag" in names
-    if cart and ("magnitude" in names or "phase" in names):
-        raise InputDataError(f"{src}: give either real/imag or magnitude/phase columns, not both")
-    for req in ("real", "imag") if cart else ("magnitude", "phase"):
+    polar = "magnitude" in names or "phase" in names
+    for req in (("real", "imag") if cart else ()) + (("magnitude", "phase") if polar else ()):
         if req not in names:
-            raise InputDataError(f"{src}: missing column {req!r} (header on line {hline})")
+            both = (
+                "give either real/imag or magnitude/phase columns, or both complete: "
+                if cart and polar
+                else ""
+            )
+            raise InputDataError(f"{src}: {both}missing column {req!r} (header on line {hline})")
+    if not (cart or polar):
+        raise InputDataError(
+            f"{src}: missing columns real/imag or magnitude/phase (header on line {hline})"
+        )
     return cart
 
 
@@ -93,10 +101,27 @@ def _frequencies(t: _Table) -> np.ndarray:
     return f
 
 
+#: how closely magnitude/phase must agree with real/imag in a table that has both (the
+#: certification export's, for spreadsheets): 8 and 6 significant digits are written
+_BOTH_FORMS_RTOL = 1e-4
+
+
 def _response(t: _Table, cart: bool) -> np.ndarray:
     hdim = OUTPUTS[t.output][0]
     if cart:
-        return t.scaled("real", hdim) + 1j * t.scaled("imag", hdim)
+        H = t.scaled("real", hdim) + 1j * t.scaled("imag", hdim)
+        if "magnitude" in t.col:  # both forms: the polar one must say the same
+            bad = np.abs(_polar(t, hdim) - H) > _BOTH_FORMS_RTOL * np.abs(H) + 1e-300
+            if np.any(bad):
+                raise InputDataError(
+                    f"{t.src}: line {t.first_line(bad)}: magnitude/phase disagree with "
+                    "real/imag (give one form, or both of the same H)"
+                )
+        return H
+    return _polar(t, hdim)
+
+
+def _polar(t: _Table, hdim) -> np.ndarray:
     if (t.unit["magnitude"] or "").strip() == "dB":
         mag = 10 ** (t.col["magnitude"] / 20)
     else:
@@ -150,7 +175,8 @@ def read_frf_csv(path: str | Path) -> FRF:
     Raises
     ------
     InputDataError
-        Missing or conflicting columns, unknown unit, NaN, non-increasing frequencies,
+        Missing or conflicting columns (a table may give both real/imag and magnitude/phase
+        when they agree), unknown unit, NaN, non-increasing frequencies,
         coherence outside [0, 1], no noise information — naming file, line and column.
     """
     path = Path(path)
