@@ -17,7 +17,7 @@ import sys
 
 from stsi_hil import __version__
 from stsi_hil.commands import COMMAND_ALIASES, COMMANDS, PROFILES_HELP
-from stsi_hil.commands._args import NOTICES
+from stsi_hil.commands._args import NOTICES, missing_required
 from stsi_hil.errors import ERRORS
 
 
@@ -87,6 +87,13 @@ def main(argv: list[str] | None = None) -> int:
     except SystemExit as done:  # argparse: a usage error (2), or --help / --version (0)
         return done.code if isinstance(done.code, int) else 0
     prog = getattr(args, "prog", None) or "stsi"
+    missing = missing_required(args)
+    if missing:  # as argparse says it (the option has an old spelling it cannot see)
+        print(
+            f"{prog}: error: the following arguments are required: {missing}{_noted()}",
+            file=sys.stderr,
+        )
+        return 2
     try:
         status = _run(args)
     except Exception as err:

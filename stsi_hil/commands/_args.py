@@ -287,7 +287,16 @@ class _Alias(argparse.Action):
 
 
 def alias(parser, action: argparse.Action, *old: str) -> argparse.Action:
-    """Keep ``old`` spellings of ``action``'s option working (hidden, with a notice)."""
+    """Keep ``old`` spellings of ``action``'s option working (hidden, with a notice).
+
+    A required option stays required, either spelling given: argparse would ask for the
+    new spelling even when the old one was given, so :func:`missing_required` checks it
+    once the command line is parsed.
+    """
+    if action.required:
+        action.required = False
+        needed = parser.get_default("required_options") or []
+        parser.set_defaults(required_options=[*needed, (action.dest, action.option_strings[-1])])
     parser.add_argument(
         *old,
         action=_Alias,
@@ -307,3 +316,11 @@ def alias(parser, action: argparse.Action, *old: str) -> argparse.Action:
 def is_alias(action: argparse.Action) -> bool:
     """Whether ``action`` is an old spelling kept by :func:`alias`."""
     return isinstance(action, _Alias)
+
+
+def missing_required(args: argparse.Namespace) -> str | None:
+    """The first required option (one with old spellings, :func:`alias`) not given."""
+    for dest, flag in getattr(args, "required_options", None) or ():
+        if getattr(args, dest, None) is None:
+            return flag
+    return None

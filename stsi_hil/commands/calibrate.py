@@ -19,7 +19,7 @@ from stsi_hil.commands import (
     add_table_arguments,
     show,
 )
-from stsi_hil.commands._args import frequency, input_file, integer, number, output_file
+from stsi_hil.commands._args import alias, frequency, input_file, integer, number, output_file
 from stsi_hil.commands._output import progress, wrote
 from stsi_hil.datafiles import read_data
 from stsi_hil.errors import ProfileError
@@ -93,12 +93,14 @@ def register(sub) -> None:
     )
     add_band(p, "lowest frequency fitted (Hz), e.g. 0.5Hz", "highest frequency fitted (Hz)")
     p.add_argument("--no-spool", action="store_true", help="do not fit a logged spool position")
-    p.add_argument(
-        "--alpha",
+    level = p.add_argument(
+        "--significance",
+        dest="alpha",
         type=number(above=0, below=0.5),
         default=1e-3,
-        help="significance level of the χ² tests (default 0.001)",
+        help="significance level α of the χ² tests (default 0.001)",
     )
+    alias(p, level, "--alpha")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.add_argument(
         "--plot",
@@ -145,7 +147,7 @@ def _check(args) -> None:
             f"--f-min/--f-max: need f-min < f-max (fmin < fmax), got {args.f_min}, {args.f_max}"
         )
     if not 0 < args.alpha < 0.5:
-        raise ProfileError(f"--alpha: must be in (0, 0.5), got {args.alpha}")
+        raise ProfileError(f"--significance: must be in (0, 0.5), got {args.alpha}")
     if not 0 <= args.max_effects <= 5:
         raise ProfileError(f"--max-effects: must be 0..5, got {args.max_effects}")
 

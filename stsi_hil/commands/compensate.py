@@ -82,7 +82,9 @@ def register(sub) -> None:
         "--lambda", dest="lam", type=nonnegative_number(), help="regularization λ (default 1e-3)"
     )
     add_band(
-        p, "band start of the inverse (Hz; default 0)", "band end of the inverse (Hz; default 30)"
+        p,
+        "lowest frequency of the inverse's band (Hz; default 0)",
+        "highest frequency of the inverse's band (Hz; default 30)",
     )
     p.add_argument(
         "--crossover",

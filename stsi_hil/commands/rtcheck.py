@@ -78,8 +78,9 @@ def register(sub) -> None:
         "--cpu-dma-latency",
         type=integer(),
         metavar="US",
-        help="hold idle CPUs within US microseconds of waking while measuring (0: poll; "
-        "cyclictest's --latency); default: idle states left alone, as the controller does",
+        help="hold idle CPUs within US microseconds (a whole number) of waking while "
+        "measuring (0: poll; cyclictest's --latency); default: idle states left alone, as "
+        "the controller does",
     )
     p.add_argument(
         "--keep-timer-slack",

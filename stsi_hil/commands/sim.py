@@ -50,7 +50,7 @@ def register(sub) -> None:
     add_device(
         p,
         required=True,
-        help_text="the bus or port to serve on, as the controller's --device URL: "
+        help_text="(required) the bus or port to serve on, as the controller's --device URL: "
         "can:socketcan:vcan0, serial:pty, serial:/dev/ttyUSB0",
         old=("--bus",),
     )
