@@ -31,3 +31,21 @@ def assert_one_line_error(proc: subprocess.CompletedProcess, *needles: str) -> N
     assert "Traceback" not in proc.stderr
     for n in needles:
         assert n in lines[0], (n, lines[0])
+
+
+def read_unit_csv(path) -> dict:
+    """A CSV with ``# ...`` lines and a ``name [unit]`` header, read with the standard
+    library only (no project code): ``{name: (unit, numpy array)}``."""
+    import csv
+
+    import numpy as np
+
+    with open(path, newline="") as fh:
+        rows = [r for r in csv.reader(fh) if r and not r[0].lstrip().startswith("#")]
+    head, data = rows[0], np.array(rows[1:], dtype=float)
+    out = {}
+    for j, cell in enumerate(head):
+        name, _, unit = cell.partition(" [")
+        assert unit.endswith("]"), f"{path}: header cell {cell!r} is not 'name [unit]'"
+        out[name] = (unit[:-1], data[:, j])
+    return out

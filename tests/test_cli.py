@@ -9,11 +9,12 @@ import argparse
 import re
 
 import pytest
-from clisupport import run_cli
 
 from stsi_hil import cli
 from stsi_hil.commands import COMMAND_ALIASES, COMMANDS
 from stsi_hil.commands._args import is_alias
+
+from clisupport import run_cli
 
 NAMES = tuple(COMMANDS)
 

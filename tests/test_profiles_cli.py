@@ -7,9 +7,10 @@ import numpy as np
 import pytest
 
 from stsi_hil import model
+from stsi_hil.datafiles import csvtable
 from stsi_physics.profiles import load_system
 
-from clisupport import REPO, assert_one_line_error, run_cli
+from clisupport import REPO, assert_one_line_error, read_unit_csv, run_cli
 
 NBUT = (REPO / "profiles" / "tables" / "nbut.toml").read_text()
 
@@ -176,13 +177,21 @@ def test_frf_json_csv_and_plot(tmp_path):
     }
     assert ind["notch_hz"] == pytest.approx(7.0, abs=0.05)
     assert ind["stable"] is True
-    with open(out_csv) as fh:
-        rows = list(csv.DictReader(fh))
-    assert list(rows[0]) == ["frequency_hz", "magnitude", "phase_deg"]
-    f = np.array([float(r["frequency_hz"]) for r in rows])
-    mag = np.array([float(r["magnitude"]) for r in rows])
+    cols = read_unit_csv(out_csv)
+    assert {k: u for k, (u, _) in cols.items()} == {
+        "frequency": "Hz",
+        "magnitude": "1",
+        "phase": "deg",
+    }
+    f, mag = cols["frequency"][1], cols["magnitude"][1]
     p = load_system("nbut", "nbut-sdof", ["Gp=2"])
     np.testing.assert_allclose(mag, model.frf(p, f).magnitude, rtol=1e-6)
+    # the project's own reader takes the table's header and metadata back
+    meta, _sets, (hline, cells), _rows, _num = csvtable.split_csv(
+        out_csv.read_text().splitlines(), str(out_csv)
+    )
+    assert csvtable.parse_header(str(out_csv), hline, cells)[1] == ("magnitude", "1")
+    assert meta["table"] == "nbut" and meta["specimen"] == "nbut-sdof"
     assert out_png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and out_png.stat().st_size > 10_000
 
 

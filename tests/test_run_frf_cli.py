@@ -1,15 +1,15 @@
 """``stsi run`` unattended and ``stsi frf`` on its run log, end to end through the CLI."""
 
-import csv
 import json
 
 import numpy as np
 import pytest
 
 from stsi_hil import model
+from stsi_hil.datafiles import read_data
 from stsi_physics.profiles import load_system
 
-from clisupport import assert_one_line_error, run_cli
+from clisupport import assert_one_line_error, read_unit_csv, run_cli
 
 URL = "sim:nbut?specimen=nbut-sdof"
 MULTISINE = """
@@ -72,10 +72,22 @@ def test_frf_of_the_run_log_against_the_model(run_log, tmp_path):
     }
     assert s["indicators"]["notch_hz"] == pytest.approx(7.0, abs=0.3)
     assert s["model"]["max_abs_db_where_coherent"] < 0.5
-    with open(csv_path) as fh:
-        rows = list(csv.DictReader(fh))
-    f = np.array([float(r["frequency_hz"]) for r in rows])
-    mag = np.array([float(r["magnitude"]) for r in rows])
+    cols = read_unit_csv(csv_path)
+    assert [(k, u) for k, (u, _) in cols.items()] == [
+        ("frequency", "Hz"),
+        ("magnitude", "1"),
+        ("phase", "deg"),
+        ("coherence", "1"),
+        ("random_error", "1"),
+    ]
+    f, mag = cols["frequency"][1], cols["magnitude"][1]
+    # the project's reader reads it back, with no flags: the same FRF and its system
+    (F,) = read_data(csv_path)
+    np.testing.assert_allclose(F.frequency_hz, f)
+    np.testing.assert_allclose(np.abs(F.response), mag, rtol=1e-8)
+    np.testing.assert_allclose(F.coherence, cols["coherence"][1], rtol=1e-8)
+    assert F.config.table == "nbut" and F.config.specimen == "nbut-sdof"
+    assert F.config.si["loop_rate"] == pytest.approx(1000.0)
     Hm = model.frf(load_system("nbut", "nbut-sdof").with_(loop_rate=1000.0), f).response
     sel = (f >= 1) & (f <= 25)
     assert np.max(np.abs(20 * np.log10(mag[sel] / np.abs(Hm[sel])))) < 0.5

@@ -171,13 +171,10 @@ def test_frf_reads_every_writer(written, writer, tmp_path):
     if s["method"] == "multisine":  # Welch (a compensation drive) has lines out of band
         # the 6.5 t / 7 Hz specimen's notch, as the frequency-domain model has it
         assert s["indicators"]["notch_hz"] == pytest.approx(7.0, abs=0.5)
-    with open(table, newline="") as fh:
-        rows = list(csv.DictReader(fh))
-    f = np.array([float(r["frequency_hz"]) for r in rows])
-    mag = np.array([float(r["magnitude"]) for r in rows])
-    coh = np.array([float(r["coherence"]) for r in rows])
+    cols = _raw(table)  # 'name [unit]' columns after '# key: value' lines
+    f, mag, coh = cols["frequency"], cols["magnitude"], cols["coherence"]
     Hm = model.frf(load_system("nbut", "nbut-sdof").with_(loop_rate=1000.0), f).response
-    err = np.array([float(r["random_error"]) for r in rows])
+    err = cols["random_error"]
     band = (f >= 1) & (f <= 10) & (coh > 0.95)  # inside every writer's excitation band
     assert band.sum() >= 5
     d_db = np.abs(20 * np.log10(mag[band] / np.abs(Hm[band])))

@@ -89,7 +89,7 @@ def register(sub) -> None:
     p.add_argument(
         "--resolution",
         type=frequency(above=0),
-        help="FRF line spacing from time histories (Hz), e.g. 0.25Hz",
+        help="FRF frequency resolution (line spacing) from time histories (Hz), e.g. 0.25Hz",
     )
     add_band(p, "lowest frequency fitted (Hz), e.g. 0.5Hz", "highest frequency fitted (Hz)")
     p.add_argument("--no-spool", action="store_true", help="do not fit a logged spool position")
