@@ -134,16 +134,58 @@ def compact_sizes(data: np.ndarray, folder: Path) -> dict[str, int]:
     return {"h5py gzip-9 copy": h5.stat().st_size, "npz compressed": npz.stat().st_size}
 
 
+def measure_log(path: Path, *, quick: bool) -> int:
+    """Size of a run log written by ``stsi run`` against compact copies of its data."""
+    with h5py.File(path, "r") as f:
+        data = f["cycles/data"][:]
+        ds = f["cycles/data"]
+        stored = ds.id.get_storage_size()
+        events = f["events"].id.get_storage_size() if "events" in f else 0
+        layout = f"chunks {ds.chunks}, {ds.compression}, shuffle {ds.shuffle}"
+    size = path.stat().st_size
+    rows: list[Row] = []
+    with tempfile.TemporaryDirectory(prefix="bench-runlog-") as tmp:
+        compact = compact_sizes(data, Path(tmp))
+    note = f"{path.name}: {len(data)} rows × {data.shape[1]} channels, {layout}"
+    print(f"run log {size / 1e6:.3f} MB ({note}); /cycles/data stores {stored / 1e6:.3f} MB, ")
+    print(
+        f"/events {events / 1e3:.1f} kB, the rest (attributes, metadata) {(size - stored - events) / 1e3:.1f} kB"
+    )
+    for k, v in compact.items():
+        print(f"{k}: {v / 1e6:.3f} MB; run log / {k} = {size / v:.3f}")
+        rows.append(
+            Row(
+                BENCH,
+                f"given run-log size / {k}",
+                "×",
+                [size / v],
+                target=1.5,
+                note=note,
+                quick=quick,
+            )
+        )
+    emit(rows)
+    return 0
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     add_quick(ap)
     ap.add_argument("--kills", type=int, help="SIGKILL trials (default 12; --quick 2)")
     ap.add_argument("--seed", type=int, default=16, help="seed of the kill moments")
     ap.add_argument("--child", nargs=3, help=argparse.SUPPRESS)
+    ap.add_argument(
+        "--log",
+        type=Path,
+        help="measure this run log instead (e.g. make demo's out/nbut-random-frf.h5): its "
+        "size against the compact copies of its /cycles/data; no kills",
+    )
     args = ap.parse_args()
     if args.child:
         child(args.child[0], args.child[1], float(args.child[2]))
         return 0
+    if args.log is not None:
+        return measure_log(args.log, quick=args.quick)
     from stsi_hil.runlog import read_run
 
     seconds = 4.0 if args.quick else 60.0

@@ -5,13 +5,14 @@ Layout (one file per run)::
     /                    attrs: table, specimen, device, profile (TOML text), software_version,
                                 loop_rate_hz, started_utc, complete (bool), final_state, gains…
     /cycles/data         float64 (cycles × channels), chunks of ≈ 32 ms of cycles,
-                         shuffled and gzip-compressed (:func:`chunk_rows`); attribute
+                         gzip-compressed, not shuffled (:func:`chunk_rows`); attribute
                          ``channels`` (JSON list) names the columns, ``units`` their units:
                          time (s), reference (m), command (valve command u, fraction of
                          full opening), table_displacement (m), table_acceleration (m/s²),
                          load_pressure (Pa), spool (measured spool position, fraction),
                          state (enum code)
-    /events              fixed-length JSON rows {time, kind, message, …} (1024 bytes)
+    /events              fixed-length JSON rows {time, kind, message, …} (1024 bytes),
+                         chunks of 8 rows
 
 The writer is one of the run engine's listeners (:mod:`stsi_hil.run.listeners`): the
 engine hands it each cycle (:meth:`RunLogWriter.on_cycle`) and each event
@@ -252,8 +253,11 @@ class RunLogWriter:
             self._file.attrs[k] = json.dumps(v) if isinstance(v, (dict, list, tuple)) else v
         self._file.attrs["complete"] = False
         # fixed-length rows: SWMR can append to a dataset but not grow variable-length data
+        # 8 rows a chunk: a chunk is allocated whole (64 rows were 64 KiB for the few
+        # events of a run, 1 % of the demo's log); uncompressed, as an event row is
+        # written at the flush after it happens, into a chunk a SWMR writer cannot reuse
         self._ev_ds = self._file.create_dataset(
-            "events", shape=(0,), maxshape=(None,), dtype=f"S{EVENT_BYTES}", chunks=(64,)
+            "events", shape=(0,), maxshape=(None,), dtype=f"S{EVENT_BYTES}", chunks=(8,)
         )
         self._ev_written = 0
         g = self._file.create_group("cycles")
@@ -265,11 +269,15 @@ class RunLogWriter:
             dtype="f8",
             # compressed, and written only whole (or once, partial, at the end): a SWMR
             # writer never reuses freed file space, so a compressed chunk rewritten at
-            # every flush leaves each old copy behind (benchmarks/bench_runlog.py)
+            # every flush leaves each old copy behind (benchmarks/bench_runlog.py).
+            # No shuffle filter: a chunk is row-major (a row holds every channel), so the
+            # shuffle's byte planes mix channels of unlike magnitudes, while unshuffled
+            # gzip finds each channel's sign/exponent bytes again one row (nc × 8 bytes)
+            # later: on the demo's 128 s log, 1.52× -> 1.40× of a compact copy
             chunks=(chunk, nc),
             compression="gzip",
             compression_opts=GZIP_LEVEL,
-            shuffle=True,
+            shuffle=False,
         )
         self._ds.attrs["channels"] = json.dumps(list(self.channels))
         self._ds.attrs["units"] = json.dumps([UNITS.get(c, "") for c in self.channels])
