@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import shlex
 
 from rich.console import Console
 from rich.table import Table
@@ -243,6 +244,18 @@ def _print_batch(rows: list[dict]) -> None:
     Console().print(t)
 
 
+def set_flags(parameters: dict) -> str:
+    """The calibrated parameters as ``--set NAME=VALUEUNIT`` flags (6 digits, SI units the
+    quantity parser reads back), quoted for a POSIX shell."""
+    out = []
+    for name, e in parameters.items():
+        if e.get("value") is None:
+            continue
+        unit = "" if e["unit"] in ("", "1") else e["unit"]
+        out.append("--set " + shlex.quote(f"{name}={e['value']:.6g}{unit}"))
+    return " ".join(out)
+
+
 def _print(d: dict) -> None:
     c = Console()
     eff = d["effect"] or "none found"
@@ -300,6 +313,11 @@ def _print(d: dict) -> None:
             "; ".join(e["flags"]),
         )
     c.print(t)
+    flags = set_flags(d["parameters"])
+    if flags:
+        # print(), not rich: one line, never wrapped, to copy into a command line
+        c.file.flush()
+        print(f"as flags (stsi model frf / simulate / run): {flags}", flush=True)
     t = Table(title="candidates")
     for col in ("effect", "status", "FRF error", "ΔBIC", "reason"):
         t.add_column(col)
