@@ -25,7 +25,7 @@ demo: setup
 	$(BIN)/stsi run nbut-random-frf --device '$(DEVICE)' --yes --no-console --out out/nbut-random-frf.h5
 	$(BIN)/stsi frf out/nbut-random-frf.h5 --plot out/nbut-frf-measured-vs-model.png --csv out/nbut-frf-measured.csv
 	$(BIN)/stsi model frf --table nbut --specimen nbut-sdof --plot out/nbut-sdof-model-bode.png
-	$(BIN)/stsi model sweep --out out/sweeps
+	$(BIN)/stsi model sweep --out-dir out/sweeps
 	@echo "make demo wrote:"
 	@ls -1 out/nbut-random-frf.h5 out/nbut-frf-measured-vs-model.png out/nbut-frf-measured.csv \
 		out/nbut-sdof-model-bode.png out/sweeps/* | sed 's/^/  /'
