@@ -38,6 +38,11 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     parser = _OneLineParser(
         prog="stsi",
         description="Servo-hydraulic shake-table controller and table-structure model.",
+        epilog="Flags of a physical quantity take a unit (--f-min 0.5Hz, --duration 2min, "
+        "--loop-rate 1kHz, --set Ka=2.3e-12m^3/Pa); a bare number is in the unit the flag's "
+        "help names. Results go to stdout (--json: JSON only); 'wrote PATH' lines and "
+        "progress bars (a terminal only; never with --quiet) to stderr. Errors: one line, "
+        "exit status 2. Old names still work: 'stsi sim' is 'stsi serve-sim'.",
     )
     parser.add_argument("--version", action="version", version=f"stsi-hil {__version__}")
     parser.add_argument(

@@ -324,6 +324,7 @@ def cmd_compensate(args) -> int:
     plots = args.plots or out.with_name(out.stem + "-plots")
     runs = args.runs or out.with_name(out.stem + "-runs")
     limits = Limits.for_table(p, **tp.limits)
+    old_runs = set(runs.glob("*.h5"))
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", DriveWarning)
         with (
@@ -357,7 +358,7 @@ def cmd_compensate(args) -> int:
         _drive_metadata(args, tp, filt, result, cfg),
     )
     written = _plots(plots, target, result, fs, tp.name)
-    wrote(out, *written, *sorted(runs.glob("*.h5")))
+    wrote(out, *written, *sorted(set(runs.glob("*.h5")) - old_runs))
     keys = (
         "iteration",
         "error",
