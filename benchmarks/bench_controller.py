@@ -71,7 +71,7 @@ def decode_cost(n: int = 20000) -> float:
 
 
 class DeviceProcess:
-    """``stsi sim`` on a pseudo-terminal in its own process, as a real servo controller would
+    """``stsi serve-sim`` on a pseudo-terminal in its own process, as a real servo controller would
     be: it shares no interpreter (and no GIL) with the loop."""
 
     def __init__(self):
@@ -84,8 +84,8 @@ class DeviceProcess:
                 sys.executable,
                 "-m",
                 "stsi_hil.cli",
-                "sim",
-                "--bus",
+                "serve-sim",
+                "--device",
                 "serial:pty",
                 "--table",
                 "nbut",
@@ -100,7 +100,7 @@ class DeviceProcess:
         m = re.search(r"on (serial:\S+)", line)
         if not m:
             self.proc.kill()
-            raise RuntimeError(f"stsi sim did not start: {line!r}")
+            raise RuntimeError(f"stsi serve-sim did not start: {line!r}")
         self.url = m.group(1)
 
     def close(self):
