@@ -108,7 +108,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{prog}: error: {' '.join(str(err).split())}{_noted()}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print(f"{prog}: interrupted", file=sys.stderr)
+        print("stsi: interrupted", file=sys.stderr)  # not an error: exit 130, as a shell says
         return 130
     for note in NOTICES:
         print(f"{prog}: warning: {note}", file=sys.stderr)
