@@ -17,6 +17,8 @@
    Target: ≤ 0.1 s lost, every file readable.
 
 Run: python benchmarks/bench_runlog.py [--quick] [--kills N] [--seed S]
+     python benchmarks/bench_runlog.py --log out/nbut-random-frf.h5   (a given log's size
+     against compact copies of its data, e.g. ``make demo``'s; no kills)
 """
 
 from __future__ import annotations
