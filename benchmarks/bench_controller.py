@@ -8,7 +8,7 @@
    engine p99 ≤ 160 µs. Also the feedback decode (two frames: CRC check + unpack).
 2. Real time (skipped with ``--lockstep-only``): per repeat, the host floor (``stsi
    rt-check``'s compiled loop, at SCHED_OTHER and at SCHED_FIFO ``--rt-priority``), a bare
-   ``time.sleep``-paced loop, and 1 kHz runs of the engine against ``stsi sim`` as its own
+   ``time.sleep``-paced loop, and 1 kHz runs of the engine against ``stsi serve-sim`` as its own
    process on a pty given SCHED_FIFO (as a hardware controller, which does not wait for
    the host's CPU), once per step of :class:`stsi_hil.run.pacing.PacingOptions`; then the
    default against the device at default scheduling, with the loop at SCHED_FIFO, and
