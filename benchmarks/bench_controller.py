@@ -8,7 +8,7 @@
    engine p99 ≤ 160 µs. Also the feedback decode (two frames: CRC check + unpack).
 2. Real time (skipped with ``--lockstep-only``): per repeat, the host floor (``stsi
    rt-check``'s compiled loop, at SCHED_OTHER and at SCHED_FIFO ``--rt-priority``), a bare
-   ``time.sleep``-paced loop, and 1 kHz runs of the engine against ``stsi sim`` as its own
+   ``time.sleep``-paced loop, and 1 kHz runs of the engine against ``stsi serve-sim`` as its own
    process on a pty given SCHED_FIFO (as a hardware controller, which does not wait for
    the host's CPU), once per step of :class:`stsi_hil.run.pacing.PacingOptions`; then the
    default against the device at default scheduling, with the loop at SCHED_FIFO, and
@@ -78,7 +78,7 @@ def decode_cost(n: int = 20000) -> float:
 
 
 class DeviceProcess:
-    """``stsi sim`` on a pseudo-terminal in its own process, as a real servo controller would
+    """``stsi serve-sim`` on a pseudo-terminal in its own process, as a real servo controller would
     be: it shares no interpreter (and no GIL) with the loop."""
 
     def __init__(self):
@@ -91,8 +91,8 @@ class DeviceProcess:
                 sys.executable,
                 "-m",
                 "stsi_hil.cli",
-                "sim",
-                "--bus",
+                "serve-sim",
+                "--device",
                 "serial:pty",
                 "--table",
                 "nbut",
@@ -107,7 +107,7 @@ class DeviceProcess:
         m = re.search(r"on (serial:\S+)", line)
         if not m:
             self.proc.kill()
-            raise RuntimeError(f"stsi sim did not start: {line!r}")
+            raise RuntimeError(f"stsi serve-sim did not start: {line!r}")
         self.url = m.group(1)
 
     def close(self):
