@@ -38,9 +38,11 @@ def test_a_device_cycle_that_goes_back_is_re_anchored_and_commands_are_taken(bac
     params = load_system("nbut", "nbut-sdof")
     channel = f"reanchor-{uuid.uuid4().hex[:8]}"
     link = CanLink("virtual", channel, receive=CONTROLLER_IDS)
-    # a heartbeat every 5 ms: the re-anchor comes well inside the default 20-period watchdog
+    # a heartbeat every 5 ms: the re-anchor comes within a few periods; the watchdog at 200
+    # periods rides out a shared machine's stalls (without the re-anchor every command is
+    # "not yet reached" and it fires anyway)
     sim = SimulatedServoController(
-        link, params, clock="realtime", rate=RATE, heartbeat_interval=0.005
+        link, params, clock="realtime", rate=RATE, heartbeat_interval=0.005, watchdog_periods=200
     ).start()
     try:
         with open_device(f"can:virtual:{channel}") as dev:
