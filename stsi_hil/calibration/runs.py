@@ -135,15 +135,42 @@ def _padded(th: TimeHistory):
     return th.fs, r, x, r.size, nf, np.fft.rfftfreq(nf, 1 / th.fs)
 
 
+def _wiener(y: np.ndarray, r: np.ndarray, fs: float, fmax: float, f: np.ndarray) -> np.ndarray:
+    """Gain on the lines ``f`` that takes the sensor noise out of channel ``y``:
+    1 − N/G_yy (≥ 0), with G_yy its Welch PSD and N the white noise level read above the
+    excited band (as for the time-domain floor). Ones when no such lines exist.
+
+    The operating samples are statistics of the signal (E|v|, E[v²], the spread of s and
+    P_L), and white sensor noise, differentiated for the velocity, inflates them: at the
+    lowest of three levels recorded at 20 dB, the table velocity's spread came out 2.4 ×
+    the true one, and the Coulomb force fitted through c_eq = F_c·E|v|/E[v²] 2.4 × too
+    large (referee case ref300).
+    """
+    nper = int(min(max(256, fs * 4), y.size // 4)) if y.size >= 1024 else y.size
+    fw, Gyy = signal.welch(y, fs=fs, nperseg=nper, noverlap=nper // 2, average="mean")
+    _, Grr = signal.welch(r, fs=fs, nperseg=nper, noverlap=nper // 2, average="mean")
+    above = (fw > 1.3 * fmax) & (fw < 0.45 * fs) & (Grr < BAND_THRESHOLD * Grr[1:].max())
+    if above.sum() < 8:
+        return np.ones(f.size)
+    noise = float(np.median(Gyy[above]))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        g = np.where(Gyy > 0, np.clip(1.0 - noise / Gyy, 0.0, 1.0), 0.0)
+    return np.interp(f, fw, g)
+
+
 def _samples(th: TimeHistory, p: SystemParameters, fmax: float) -> dict:
-    """Operating samples for equivalent linearization (decimated to ≤ 8000)."""
+    """Operating samples for equivalent linearization (decimated to ≤ 8000); the measured
+    channels with their sensor noise taken out (:func:`_wiener`)."""
     fs, r, x, n, nf, f = _padded(th)
     band = f <= min(1.5 * fmax, 0.45 * fs)
-    X = np.fft.rfft(x - x.mean(), nf) * band
+    X = np.fft.rfft(x - x.mean(), nf) * band * _wiener(x, r, fs, fmax, f)
     s = 2j * np.pi * f
     v = np.fft.irfft(X * s, nf)[:n]
     if "load_pressure" in th.channels:
         P = th.channels["load_pressure"] - th.channels["load_pressure"].mean()
+        W = _wiener(P, r, fs, fmax, f)
+        if not np.all(W == 1.0):
+            P = np.fft.irfft(np.fft.rfft(P, nf) * W, nf)[:n]
     else:
         Z = np.zeros(f.size, complex)
         Z[band] = model.dynamic_stiffness(p, f[band]) if band.sum() else 0
