@@ -71,6 +71,7 @@ from stsi_physics.units import SI_UNITS
 __all__ = [
     "DISTORTION_LIMIT",
     "UNEXPLAINED_RATIO",
+    "TIME_UNEXPLAINED_RATIO",
     "CandidateResult",
     "Calibration",
     "calibrate",
@@ -88,6 +89,12 @@ MAX_ERROR_RATIO = 1.01
 #: A residual above this multiple of its noise floor, that no effect explains, is reported
 #: as unexplained.
 UNEXPLAINED_RATIO = 2.0
+#: A time-domain NRMSE above this multiple of its noise floor is unexplained too (on the
+#: referee's cases without an effect the calibrated model ends at 1.0–1.2 × its floor).
+TIME_UNEXPLAINED_RATIO = 2.0
+#: Of equal FRF explanations the simplest is named unless its time-domain NRMSE stays above
+#: this multiple of its floor and another's time-domain excess is less than half its own.
+TIME_PREFERENCE_RATIO = 1.5
 #: Equally good optima of a key frequency further apart than this factor: not identified.
 MULTIMODAL_FACTOR = 1.5
 
@@ -208,23 +215,66 @@ class Calibration:
     def candidates(self) -> list[CandidateResult]:
         return self.rounds[0] if self.rounds else []
 
+    def time_ratio(self) -> tuple[float, float] | None:
+        """(time-domain NRMSE of the final model, its noise floor): the plant check
+        (:attr:`time_domain`, nonlinear effects in their own form) when it ran, else the
+        linear model's NRMSE when no nonlinear effect is named; None without either."""
+        td = self.time_domain or {}
+        if td.get("nrmse_after") is not None and td.get("noise_floor"):
+            return float(td["nrmse_after"]), float(td["noise_floor"])
+        nonlinear = any(LIBRARY[e].nonlinear for e in self.effects)
+        if self.nrmse_time_after is not None and self.noise_floor_time and not nonlinear:
+            return float(self.nrmse_time_after), float(self.noise_floor_time)
+        return None
+
+    @property
+    def unexplained_in_time(self) -> bool:
+        """The time-domain NRMSE of the final model stays above
+        :data:`TIME_UNEXPLAINED_RATIO` × its noise floor."""
+        tr = self.time_ratio()
+        return bool(tr is not None and tr[0] > TIME_UNEXPLAINED_RATIO * tr[1])
+
     @property
     def unexplained(self) -> bool:
-        """The error stays above :data:`UNEXPLAINED_RATIO` × the noise floor."""
-        return bool(self.error_after > UNEXPLAINED_RATIO * self.noise_floor)
+        """The FRF error stays above :data:`UNEXPLAINED_RATIO` × its noise floor, or the
+        time-domain NRMSE above :data:`TIME_UNEXPLAINED_RATIO` × its floor.
+
+        The FRF metric alone misses what the equivalent linear gain of a nonlinear effect
+        hides at one level (a spool stop at 0.8 σ left the FRF error at 1.2 × its floor and
+        the time-domain NRMSE at 11 ×, referee case ref321), and a delay fitted for a
+        damped valve stage (ref181: FRF 1.04 ×, time domain 3.2 ×).
+        """
+        return bool(self.error_after > UNEXPLAINED_RATIO * self.noise_floor) or (
+            self.unexplained_in_time
+        )
 
     def residual(self) -> dict:
-        """Where the residual that is left lives: band and residual poles (after)."""
+        """Where the residual that is left lives: band and residual poles (after), and
+        the time-domain NRMSE against its floor."""
         tr = self.trace_after or self.trace_before
         if tr is None:
             return {}
         d = tr.as_dict()
+        why = []
+        if self.error_after > UNEXPLAINED_RATIO * self.noise_floor:
+            why.append(
+                f"FRF error {self.error_after:.3g} is "
+                f"{self.error_after / self.noise_floor:.2g} × its floor {self.noise_floor:.3g}"
+            )
+        tt = self.time_ratio()
+        if self.unexplained_in_time:
+            why.append(
+                f"time-domain NRMSE {tt[0]:.3g} is {tt[0] / tt[1]:.2g} × its floor {tt[1]:.3g}"
+            )
         return {
             "band_hz": d["band_hz"],
             "poles": d["poles"],
             "zeros": d["zeros"],
             "delay_s": d["delay_s"],
-            "summary": tr.summary(),
+            "time_nrmse": None if tt is None else tt[0],
+            "time_noise_floor": None if tt is None else tt[1],
+            "unexplained_in_time": self.unexplained_in_time,
+            "summary": "; ".join([*why, tr.summary()]),
         }
 
     def simulate_with(self) -> str | None:
@@ -692,8 +742,37 @@ def _name_best(
         if c.fit.bic - top.fit.bic < BIC_MARGIN or abs(c.error**2 - top.error**2) <= drop_needed
     ]
     best = min(equal, key=lambda c: (c.k_effect, c.fit.bic))
+    best = _time_separated(best, equal)
     best.status, best.reason = "named", ""
     return best, [c.name for c in equal if c is not best]
+
+
+def _time_separated(best: CandidateResult, equal: list[CandidateResult]) -> CandidateResult:
+    """Of equal FRF explanations, the one the time history prefers, when it clearly does.
+
+    Equal in the FRF metric is not always equal in the time domain, which weights the
+    lines by their power: a 29 Hz, ζ 0.86 valve stage fitted as a 4.1 ms delay matched the
+    FRF as well as the valve did (1.04 × the floor) but left the time-domain NRMSE at
+    3.2 × its floor, the valve at 1.05 × (referee case ref181). Each linear candidate's
+    model at its fit predicts the time history (:func:`_time_errors`); another candidate
+    replaces the simplest one when the simplest leaves more than
+    :data:`TIME_PREFERENCE_RATIO` × the floor and the other less than half its excess
+    error² above the floor.
+    """
+    if len(equal) < 2 or any(c.effect.nonlinear for c in equal):
+        return best
+    excess = {}
+    floor = None
+    for c in equal:
+        nt, fl = _time_errors(c.problem, c.fit.theta)
+        if nt is None or not fl:
+            return best
+        excess[id(c)], floor = nt * nt - fl * fl, fl
+    e0 = excess[id(best)]
+    if e0 <= (TIME_PREFERENCE_RATIO**2 - 1) * floor**2:
+        return best
+    other = min(equal, key=lambda c: excess[id(c)])
+    return other if excess[id(other)] < 0.5 * e0 else best
 
 
 def _search_effects(pool_names, before: _Stage, search: _Search, max_effects: int, say):

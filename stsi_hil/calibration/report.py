@@ -317,8 +317,9 @@ def summary_markdown(cal: Calibration) -> str:
     if d["unexplained"]:
         lines += [
             "",
-            "**Unexplained:** the error stays above 2 × the noise floor and no candidate "
-            f"explains it: {d['residual'].get('summary', '')}.",
+            "**Unexplained:** the error stays above 2 × its noise floor (the FRF metric or "
+            f"the time-domain NRMSE) and no candidate explains it: "
+            f"{d['residual'].get('summary', '')}.",
         ]
     if d["simulate_with"]:
         lines += [
