@@ -13,6 +13,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -113,3 +114,70 @@ def test_flow_saturation_with_the_orifice_law_at_two_levels(tmp_path):
     assert v["max_opening"] == pytest.approx(0.08, rel=0.25)
     assert 3e6 < v["supply_pressure"] < 60e6
     assert cal.time_domain["nrmse_after"] < 0.5 * cal.time_domain["nrmse_before"]
+
+
+def test_operating_samples_carry_no_sensor_noise(tmp_path):
+    """The table velocity the nonlinear candidates are linearized on has the spread of the
+    referee's true velocity, not of the differentiated sensor noise: at the lowest of three
+    levels recorded at 20 dB the noisy estimate was 2.4 × the truth, and the Coulomb force
+    fitted through c_eq = F_c·E|v|/E[v²] 2.4 × too large (matrix case ref300)."""
+    case = make_case(
+        table="eerc",
+        effect="friction",
+        effect_params={"Fc": 8e3, "viscous": 5e4},
+        levels=[1e-3, 2e-3, 4e-3],
+        snr_db=20.0,
+        duration=40.0,
+        seed=207,
+        name="friction-noise",
+    )
+    ths, res = case_runs(case, tmp_path)
+    runs = prepare_runs(ths)
+    for run, truth in zip(runs, res["runs"]):
+        states = np.asarray(truth["states"])
+        j = truth["state_names"].index("v_t")
+        v_true = states[:, j] if states.shape[0] == len(truth["time"]) else states[j]
+        assert np.std(run.samples["v"]) == pytest.approx(np.std(v_true), rel=0.15)
+
+
+def test_a_time_domain_residual_far_above_its_floor_is_unexplained(tmp_path):
+    """A spool stop at 0.9 σ of the spool recorded at one level: no amplitude evidence, so
+    no nonlinear effect is named, and the FRF error stays near its floor (the equivalent
+    gain hides in CF·G_p) — but the time history is far off the linear model, and the
+    answer must say so (issue 12: a residual far above its floor never reads as nothing
+    missing)."""
+    case = make_case(
+        table="nbut",
+        specimen="nbut-sdof",
+        effect="flow_saturation",
+        effect_params={"spool_limit": 0.06},
+        duration=40.0,
+        seed=208,
+        name="stop-one-level",
+    )
+    runs, _res = case_runs(case, tmp_path)
+    cal = calibrate(prepare_runs(runs), free=list(case.declared["free"]))
+    res = cal.residual()
+    nt, floor = cal.time_ratio()
+    assert nt > 2.0 * floor, (nt, floor)
+    assert cal.unexplained and res["unexplained_in_time"], res
+    assert "time-domain NRMSE" in res["summary"]
+    assert cal.as_dict()["unexplained"] is True
+
+
+def test_the_time_history_separates_equal_frf_explanations(tmp_path):
+    """A 29 Hz valve stage with ζ 0.86 (matrix case ref181): below its corner it is a
+    delay to the FRF (both fit it to 1.04 × the floor), but the delay leaves the
+    time-domain NRMSE at 3 × its floor and the valve at its floor: the valve is named,
+    the delay listed as as good in the FRF."""
+    from benchmarks.referee import validation_matrix
+
+    case = next(c for c in validation_matrix(seed=2026) if c.name == "ref181-valve_dynamics")
+    runs, _res = case_runs(case, tmp_path)
+    cal = calibrate(prepare_runs(runs), free=list(case.declared["free"]))
+    assert cal.effect == "valve_dynamics", [(c.name, c.reason) for c in cal.candidates]
+    assert "transport_delay" in cal.ambiguous_with
+    v = cal.fit_after.values
+    assert v["valve_fn"] == pytest.approx(case.effect_params["fn"], rel=0.1)
+    td = cal.time_domain
+    assert td["nrmse_after"] < 1.5 * td["noise_floor"], td

@@ -39,6 +39,8 @@ __all__ = ["MIN_COHERENCE", "TimeData", "Run", "prepare_runs"]
 MIN_COHERENCE = 0.5
 #: A line is excited when the reference PSD there is at least this fraction of its peak.
 BAND_THRESHOLD = 1e-3
+#: Over-subtraction of the sensor noise in the operating samples (:func:`_wiener`).
+OVERSUBTRACTION = 1.5
 #: Segments (non-overlapping) a record must hold at the requested resolution.
 MIN_SEGMENTS = 4
 
@@ -137,8 +139,12 @@ def _padded(th: TimeHistory):
 
 def _wiener(y: np.ndarray, r: np.ndarray, fs: float, fmax: float, f: np.ndarray) -> np.ndarray:
     """Gain on the lines ``f`` that takes the sensor noise out of channel ``y``:
-    1 − N/G_yy (≥ 0), with G_yy its Welch PSD and N the white noise level read above the
-    excited band (as for the time-domain floor). Ones when no such lines exist.
+    1 − β·N/G_yy (≥ 0, β = :data:`OVERSUBTRACTION`), with G_yy its Welch PSD and N the
+    white noise level read above the excited band (as for the time-domain floor). Ones
+    when no such lines exist. β > 1 because G_yy fluctuates about N on lines the signal
+    does not reach, and the velocity weights those lines by (2πf)²: with β = 1 the
+    velocity spread at 8 dB came out 1.8 × the truth, with 1.5 within 0.9–1.04 × from
+    8 to 30 dB (referee friction cases).
 
     The operating samples are statistics of the signal (E|v|, E[v²], the spread of s and
     P_L), and white sensor noise, differentiated for the velocity, inflates them: at the
@@ -154,7 +160,7 @@ def _wiener(y: np.ndarray, r: np.ndarray, fs: float, fmax: float, f: np.ndarray)
         return np.ones(f.size)
     noise = float(np.median(Gyy[above]))
     with np.errstate(divide="ignore", invalid="ignore"):
-        g = np.where(Gyy > 0, np.clip(1.0 - noise / Gyy, 0.0, 1.0), 0.0)
+        g = np.where(Gyy > 0, np.clip(1.0 - OVERSUBTRACTION * noise / Gyy, 0.0, 1.0), 0.0)
     return np.interp(f, fw, g)
 
 
