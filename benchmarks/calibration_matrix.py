@@ -63,6 +63,24 @@ CHANNELS = (
 #: Targets of issue 12.
 RECALL_TARGET, NULL_FP_TARGET, FLOOR_RATIO, FLOOR_SHARE = 0.90, 0.05, 1.5, 0.90
 NO_EFFECT = ("null", "zero_computation_delay")
+#: Classes whose effect is nonlinear: docs/calibration.md (§6, §10.3) claims them only with
+#: amplitude evidence, i.e. runs at two or more levels (or a distortion index above 3).
+NONLINEAR = ("friction", "flow_saturation", "flow_nonlinearity", "flow_saturation_orifice")
+
+
+def claimed(row: dict) -> bool:
+    """Whether the docs call the case detectable: every case of a linear class (its
+    magnitude is drawn within the declared detectable range), a nonlinear one only when it
+    was recorded at two or more levels."""
+    return row["klass"] not in NONLINEAR or row.get("levels", 1) >= 2
+
+
+def time_unexplained(row: dict, ratio: float = 2.0) -> bool:
+    """The time-domain NRMSE of the final model above ``ratio`` × its floor (the
+    calibration's own flag since the time domain joined it; recomputed for rows of older
+    runs)."""
+    a, f = row.get("nrmse_after"), row.get("nrmse_floor")
+    return bool(a is not None and f and a > ratio * f)
 
 
 def case_runs(case, folder: Path):
@@ -217,7 +235,7 @@ def markdown(rows: list[dict], *, seconds: float | None = None) -> str:
         ok = sum(r["correct"] for r in rk)
         lo, hi = wilson(ok, len(rk))
         amb = sum((not r["correct"]) and r["expected"] in (r["ambiguous_with"] or []) for r in rk)
-        unex = sum(bool(r["unexplained"]) for r in rk)
+        unex = sum(bool(r["unexplained"]) or time_unexplained(r) for r in rk)
         ratio = np.median([r["error_after"] / r["noise_floor"] for r in rk])
         met = ok / len(rk) >= (1 - NULL_FP_TARGET if k in NO_EFFECT else RECALL_TARGET)
         lines.append(
@@ -227,6 +245,32 @@ def markdown(rows: list[dict], *, seconds: float | None = None) -> str:
         if not met:
             short_of.append((k, rk))
     lines.append("")
+    nl = [k for k in classes if k in NONLINEAR]
+    if nl:
+        lines.append(
+            "**Nonlinear classes within the documented claim** (recorded at two or more "
+            "levels; at one level the docs claim nothing: an equivalent linear gain is a "
+            "change of CF·G_p, C_t or C_l there, §10.3), and what the single-level cases "
+            "answered (unexplained = FRF error above 2 × its floor or time-domain NRMSE "
+            "above 2 × its floor)\n"
+        )
+        lines.append(
+            "| class | n claimed | recall, claimed | 95 % interval | n one level | named | "
+            "flagged unexplained |"
+        )
+        lines.append("| --- | --- | --- | --- | --- | --- | --- |")
+        for k in nl:
+            rk = [r for r in rows if r["klass"] == k and claimed(r)]
+            one = [r for r in rows if r["klass"] == k and not claimed(r)]
+            ok = sum(r["correct"] for r in rk)
+            lo, hi = wilson(ok, len(rk))
+            rec = f"{_pct(ok / len(rk))} | {_pct(lo)}–{_pct(hi)}" if rk else "— | —"
+            lines.append(
+                f"| {k.replace('_', ' ')} | {len(rk)} | {rec} | {len(one)} | "
+                f"{sum(r['named'] is not None for r in one)} | "
+                f"{sum(bool(r['unexplained']) or time_unexplained(r) for r in one)} |"
+            )
+        lines.append("")
     nulls = [r for r in rows if r["klass"] in NO_EFFECT]
     if nulls:
         fp = sum(r["named"] is not None for r in nulls)
