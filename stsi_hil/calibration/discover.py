@@ -23,9 +23,12 @@
    equally good optimum elsewhere), and — for a nonlinear effect — evidence of
    nonlinearity (FRFs that change with the level, or distortion). Candidates that
    explain the data equally well (errors within the noise of each other) are reported in
-   ``ambiguous_with``, and the one with the fewest parameters is named;
-6. when no effect brings the error below :data:`UNEXPLAINED_RATIO` × the noise floor, the
-   result says ``unexplained`` and where the residual lives (band, residual poles);
+   ``ambiguous_with``, and the one with the fewest parameters is named — unless the time
+   history clearly prefers another (:func:`_time_separated`);
+6. when no effect brings the FRF error below :data:`UNEXPLAINED_RATIO` × its noise floor,
+   or the time-domain NRMSE stays above :data:`TIME_UNEXPLAINED_RATIO` × its floor, the
+   result says ``unexplained`` and where the residual lives (band, residual poles, the
+   time-domain error against its floor);
 7. close the loop in the time domain (:mod:`stsi_hil.calibration.timecheck`): the
    calibrated model with the named effect, switched on in the time-domain plant by the
    one effect table, driven by the measured reference, against the measured output;
@@ -727,8 +730,9 @@ def _name_best(
 
     Candidates whose error² is within ``drop_needed`` (what noise can do) of the best
     eligible one's, or whose BIC is within :data:`BIC_MARGIN`, are equal explanations:
-    of those, the one with the fewest parameters is named (then the lowest BIC), the
-    others go to ``ambiguous_with``.
+    of those, the one with the fewest parameters is named (then the lowest BIC) unless
+    the time history clearly prefers another (:func:`_time_separated`), the others go to
+    ``ambiguous_with``.
     """
     ok = [c for c in results if c.status == "eligible"]
     for c in ok:
