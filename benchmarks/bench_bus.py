@@ -1,16 +1,22 @@
-"""Benchmark: the device layer on the python-can ``virtual`` bus, one process, two threads.
+"""Benchmark: the device layer's bus path, one process, two threads (controller and
+simulated device).
 
 1. Baseline, measured in the same run: raw python-can virtual bus — send + receive rate of
    8-byte frames in one thread, and a two-thread ping-pong (one frame each way: the
    smallest possible command -> feedback round trip).
-2. Protocol cost per frame: encode + rolling counter + CRC-8, and CRC check + decode
-   (cantools' encode/decode printed beside it).
-3. Lockstep loop through the bus, controller thread <-> simulated device thread, every
-   frame encoded, CRC-checked, counted and decoded: command -> feedback round trip
-   latency and the sustained cycle rate. Target >= 5,000 cycles/s. Run twice: with the
-   real plant (NBUT + SDOF specimen, 10 kHz internal steps) and with a trivial plant, to
-   separate the bus and protocol cost from the plant's. The serial driver over a pty is
-   printed for comparison.
+2. Protocol cost per frame: the encoder (payload + rolling counter + CRC-8) against the
+   per-signal loop it replaced (re-implemented below as the same-run baseline), CRC check
+   + decode, and cantools' encode/decode beside them.
+3. Lockstep loop, controller thread <-> simulated device thread, every frame encoded,
+   CRC-checked, counted and decoded, over the in-process link of ``sim:`` devices
+   (``transport=inproc``, :class:`drivers.link.MemoryLink`) and over the python-can
+   ``virtual`` bus (``transport=can``, the path ``sim:`` took before), interleaved repeat by
+   repeat: cycles/s, round trip, and the controller thread's CPU time per cycle (send +
+   receive + decode) p50/p99. Targets: in-process >= 2.5x the virtual bus and >= 0.8x the
+   raw ping-pong of step 1, in the same run; the virtual bus against the issue's 5,000
+   cycles/s. Run with the real plant (NBUT + SDOF specimen, 10 kHz internal steps) and with
+   a trivial plant, to separate the bus and protocol cost from the plant's. The serial
+   driver over a pty is printed for comparison.
 4. Bus load of a 1 kHz loop on a 1 Mbit/s classic CAN bus, counted bit by bit on the
    frames the loop actually sent (SOF to CRC with the real CRC-15 and bit stuffing, plus
    delimiter, ACK, EOF and intermission).
@@ -21,21 +27,33 @@
    worst-case stuffing) and measured (frames counted on the virtual bus, stuffing exact),
    and the highest loop rate a 1 Mbit/s bus allows.
 
-Run: python benchmarks/bench_bus.py [--cycles N] [--repeat R] [--quick]
+The figures go to one table (``benchmarks/_report.py``); none is asserted.
+
+Run: python benchmarks/bench_bus.py [--cycles N] [--repeat R] [--quick] [--part P ...]
 """
 
 from __future__ import annotations
 
 import argparse
 import statistics
+import sys
 import threading
 import time
 import uuid
+from pathlib import Path
 
 import numpy as np
 
-TARGET = 5000.0  # cycles/s
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _report import Row, add_quick, emit  # noqa: E402
+
+BENCH = "bench_bus"
+TARGET = 5000.0  # cycles/s through the virtual bus (issue 15)
 CANOPEN_TARGET = 2000.0  # cycles/s through the canopen stack
+INPROC_OVER_VIRTUAL = 2.5  # in-process link against the virtual bus, same run
+INPROC_OVER_PING_PONG = 0.8  # in-process link against raw python-can ping-pong, same run
+WORK_P99_TARGET = 50.0  # µs of controller work per cycle
+PARTS = ("codec", "lockstep", "canopen")
 
 
 def _channel() -> str:
@@ -99,6 +117,50 @@ def raw_ping_pong(n: int) -> tuple[float, np.ndarray]:
 # ---------------------------------------------------------------------------- codec
 
 
+def loop_pack(layout, values, counter: int, frame_id: int) -> bytes:
+    """The encoder the generated one replaced, as it was: a loop over the signals, then
+    the counter and a byte-by-byte CRC-8 (the same-run baseline of the encoder figure)."""
+    from drivers.protocol import CRC8_TABLE
+
+    word = 0
+    for (start, mask, scale, offset, lo, hi), v in zip(layout._enc, values, strict=True):
+        raw = round((v - offset) / scale)
+        if raw < lo:
+            raw = lo
+        elif raw > hi:
+            raw = hi
+        word |= (raw & mask) << start
+    word = (word & ~(0xFF << 56 | 0xF << 52)) | ((counter & 0xF) << 52)
+    data = bytearray(word.to_bytes(8, "little"))
+    crc = CRC8_TABLE[0xFF ^ ((frame_id >> 8) & 0xFF)]
+    crc = CRC8_TABLE[crc ^ (frame_id & 0xFF)]
+    for i in range(7):
+        crc = CRC8_TABLE[crc ^ data[i]]
+    data[7] = crc ^ 0xFF
+    return bytes(data)
+
+
+def encoder_cost(n: int) -> tuple[float, float]:
+    """s per frame: the project's encoder, and the loop encoder it replaced (same frames:
+    checked here on every message before timing)."""
+    from drivers import protocol as P
+
+    for lay in P.LAYOUTS.values():
+        vals = tuple(0.37 * (i + 1) for i in range(len(lay.names)))
+        assert lay.pack(vals, 9) == loop_pack(lay, vals, 9, lay.frame_id), lay.name
+    layout = P.FEEDBACK_MOTION
+    values = (17, 0.0123456, -3.25)
+    fid = layout.frame_id
+    t = time.perf_counter()
+    for i in range(n):
+        layout.pack(values, i & 15, fid)
+    ours = (time.perf_counter() - t) / n
+    t = time.perf_counter()
+    for i in range(n):
+        loop_pack(layout, values, i & 15, fid)
+    return ours, (time.perf_counter() - t) / n
+
+
 def codec_cost(n: int) -> dict[str, float]:
     from drivers import protocol as P
 
@@ -108,10 +170,7 @@ def codec_cost(n: int) -> dict[str, float]:
     values = (17, 0.0123456, -3.25)
     data = layout.pack(values, 5)
     out = {}
-    t = time.perf_counter()
-    for i in range(n):
-        layout.pack(values, i & 15)
-    out["encode + counter + CRC-8 (ours)"] = (time.perf_counter() - t) / n
+    out["encode + counter + CRC-8 (ours)"], out["the loop encoder it replaced"] = encoder_cost(n)
     t = time.perf_counter()
     for _ in range(n):
         P.check_frame(layout.frame_id, data)
@@ -160,15 +219,24 @@ class TrivialPlant:
 
 
 def lockstep(n: int, *, plant=None, transport: str = "can", keep_frames: bool = False):
-    """Cycles/s, round-trip times (s), and (optionally) the frames on the bus."""
+    """Cycles/s, round-trip times (s), the frames on the link (with ``keep_frames``) and
+    the controller thread's CPU time per cycle (s).
+
+    ``transport``: ``inproc`` (the in-process link of ``sim:``), ``can`` (python-can
+    ``virtual``) or ``serial`` (a pty)."""
     from drivers.can_driver import CanDevice, CanLink
+    from drivers.link import MemoryLink
     from drivers.protocol import CONTROLLER_IDS
     from drivers.serial_driver import SerialDevice, SerialLink
+    from drivers.stsi_device import LinkDevice
     from sim_backend.device import SimulatedServoController
     from stsi_physics.profiles import load_system
 
     params = load_system("nbut", "nbut-sdof")
-    if transport == "can":
+    if transport == "inproc":
+        link, controller_end = MemoryLink.pair("bench (device)", "bench (controller)")
+        dev = LinkDevice("bench", lambda: controller_end)
+    elif transport == "can":
         ch = _channel()
         link = CanLink("virtual", ch, receive=CONTROLLER_IDS)
         dev = CanDevice("virtual", ch)
@@ -194,17 +262,21 @@ def lockstep(n: int, *, plant=None, transport: str = "can", keep_frames: bool = 
             dev.send_command(fb.cycle, kc * (0.001 - fb.table_displacement))
             fb = dev.recv_feedback(fb.cycle + 1)
         rtt = np.empty(n)
+        work = np.empty(n)
         sent = []
-        t0 = time.perf_counter()
+        clock, cpu = time.perf_counter, time.thread_time
+        t0 = clock()
         for i in range(n):
-            t = time.perf_counter()
+            t = clock()
             u = kc * (0.002 * np.sin(i * 0.01) - fb.table_displacement)
+            c = cpu()
             dev.send_command(fb.cycle, u)
             if keep_frames:
                 sent.append(dev._last_command)
             fb = dev.recv_feedback(fb.cycle + 1)
-            rtt[i] = time.perf_counter() - t
-        total = time.perf_counter() - t0
+            work[i] = cpu() - c
+            rtt[i] = clock() - t
+        total = clock() - t0
         stats = dev.stats
         assert stats.lost == stats.corrupted == stats.late == 0, stats
         dev.disarm()
@@ -218,7 +290,7 @@ def lockstep(n: int, *, plant=None, transport: str = "can", keep_frames: bool = 
             (COMMAND.frame_id, COMMAND.pack((c & 0xFFFF, u, 0), i & 15))
             for i, (c, u) in enumerate(sent)
         ]
-    return n / total, rtt, frames
+    return n / total, rtt, frames, work
 
 
 def plant_step_cost(n: int = 20000) -> float:
@@ -368,59 +440,137 @@ def _ms(x) -> str:
     return f"{x * 1e6:8.1f} us"
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--cycles", type=int, default=20000, help="lockstep cycles per run")
-    ap.add_argument("--repeat", type=int, default=3, help="runs of each loop (best is kept)")
-    ap.add_argument("--quick", action="store_true", help="2,000 cycles, one run of each")
-    args = ap.parse_args(argv)
-    if args.quick:
-        args.cycles, args.repeat = 2000, 1
-    n = args.cycles
+def _us(values) -> list[float]:
+    return [v * 1e6 for v in values]
 
-    print("== baseline: raw python-can virtual bus (same run) ==")
-    raw_rate = raw_send_recv(n)
-    pp_rate, pp_rtt = raw_ping_pong(n)
-    print(f"send + recv, one thread      {raw_rate:10.0f} frames/s")
-    print(
-        f"ping-pong, two threads       {pp_rate:10.0f} round trips/s   "
-        f"rtt median {_ms(np.median(pp_rtt))}  p99 {_ms(np.percentile(pp_rtt, 99))}"
-    )
 
-    print("\n== protocol cost per frame ==")
-    for name, cost in codec_cost(100_000).items():
-        print(f"{name:34s} {_ms(cost)}")
+LOCKSTEP_CONFIGS = (
+    ("real plant, in-process link", "real", "inproc"),
+    ("real plant, CAN virtual", "real", "can"),
+    ("trivial plant, in-process link", "trivial", "inproc"),
+    ("trivial plant, CAN virtual", "trivial", "can"),
+    ("real plant, serial pty", "real", "serial"),
+)
 
-    print("\n== lockstep loop through the virtual bus (command -> 2 feedback frames) ==")
-    print(f"(best of {args.repeat} interleaved runs of {n} cycles: the machine is shared)")
-    configs = (
-        ("real plant, CAN virtual", None, "can"),
-        ("trivial plant, CAN virtual", TrivialPlant(), "can"),
-        ("real plant, serial pty", None, "serial"),
-    )
-    results: dict[str, tuple] = {}
-    for _ in range(args.repeat):
-        for label, plant, transport in configs:
-            run = lockstep(
-                n, plant=plant, transport=transport, keep_frames=label.startswith("real plant, CAN")
+
+def lockstep_part(n: int, repeat: int, quick: bool) -> tuple[list[Row], dict]:
+    """The lockstep loop on every link, interleaved with the raw ping-pong, ``repeat``
+    rounds: rows and the runs (label -> list of runs)."""
+    runs: dict[str, list] = {label: [] for label, _, _ in LOCKSTEP_CONFIGS}
+    pp: list[float] = []
+    for _ in range(repeat):
+        pp.append(raw_ping_pong(n)[0])
+        for label, plant, transport in LOCKSTEP_CONFIGS:
+            runs[label].append(
+                lockstep(
+                    n,
+                    plant=TrivialPlant() if plant == "trivial" else None,
+                    transport=transport,
+                    keep_frames=label == "real plant, CAN virtual" and not runs[label],
+                )
             )
-            if label not in results or run[0] > results[label][0]:
-                results[label] = run
-    for label, _, _ in configs:
-        rate, rtt, _frames = results[label]
-        verdict = "meets" if rate >= TARGET else "MISSES"
+    print(f"\n== lockstep loop (command -> 2 feedback frames), {repeat} x {n} cycles ==")
+    print(f"raw python-can ping-pong, same rounds: {' / '.join(f'{r:.0f}' for r in pp)} /s")
+    for label, _, _ in LOCKSTEP_CONFIGS:
+        rates = [r[0] for r in runs[label]]
+        rtt = np.concatenate([r[1] for r in runs[label]])
+        work = np.concatenate([r[3] for r in runs[label]])
         print(
-            f"{label:28s} {rate:8.0f} cycles/s ({rate / TARGET:4.2f}x the {TARGET:.0f} target:"
-            f" {verdict}); {rate / pp_rate:4.2f}x raw ping-pong"
-        )
-        print(
-            f"{'':28s} round trip median {_ms(np.median(rtt))}  p99 "
-            f"{_ms(np.percentile(rtt, 99))}  max {_ms(rtt.max())}"
+            f"{label:32s} {statistics.median(rates):8.0f} cycles/s (median)  round trip "
+            f"median {_ms(np.median(rtt))} p99 {_ms(np.percentile(rtt, 99))}; controller "
+            f"CPU per cycle p50 {_ms(np.median(work))} p99 {_ms(np.percentile(work, 99))}"
         )
     print(f"plant step alone (NBUT + SDOF, 10 internal RK4 steps): {_ms(plant_step_cost())}")
 
+    def rates(label):
+        return [r[0] for r in runs[label]]
+
+    def work(label, q):
+        return [float(np.percentile(r[3], q)) * 1e6 for r in runs[label]]
+
+    rows = []
+    for plant in ("real", "trivial"):
+        inproc, virtual = (
+            rates(f"{plant} plant, in-process link"),
+            rates(f"{plant} plant, CAN virtual"),
+        )
+        rows += [
+            Row(
+                BENCH,
+                f"lockstep, in-process link, {plant} plant",
+                "cycles/s",
+                inproc,
+                target=INPROC_OVER_VIRTUAL * statistics.median(virtual),
+                higher_is_better=True,
+                baseline=virtual,
+                baseline_name="sim: over the python-can virtual bus",
+                note=f"target {INPROC_OVER_VIRTUAL}x the same-run virtual-bus median",
+            ),
+            Row(
+                BENCH,
+                f"lockstep, in-process link, {plant} plant, against ping-pong",
+                "cycles/s",
+                inproc,
+                target=INPROC_OVER_PING_PONG * statistics.median(pp),
+                higher_is_better=True,
+                baseline=pp,
+                baseline_name="raw python-can ping-pong",
+                note=f"target {INPROC_OVER_PING_PONG}x the same-run ping-pong median",
+            ),
+        ]
+    rows.append(
+        Row(
+            BENCH,
+            "lockstep, python-can virtual bus, real plant",
+            "cycles/s",
+            rates("real plant, CAN virtual"),
+            target=TARGET,
+            higher_is_better=True,
+            baseline=pp,
+            baseline_name="raw python-can ping-pong",
+        )
+    )
+    for q in (99, 50):
+        rows.append(
+            Row(
+                BENCH,
+                f"controller CPU per cycle p{q} (send + receive + decode), in-process, real plant",
+                "µs",
+                work("real plant, in-process link", q),
+                target=WORK_P99_TARGET if q == 99 else None,
+                baseline=work("real plant, CAN virtual", q),
+                baseline_name="virtual bus",
+            )
+        )
+    for r in rows:
+        r.quick = quick
+    return rows, runs
+
+
+def codec_part(n: int, repeat: int, quick: bool) -> list[Row]:
+    print("\n== protocol cost per frame ==")
+    for name, cost in codec_cost(n).items():
+        print(f"{name:34s} {_ms(cost)}")
+    ours, loop = [], []
+    for _ in range(max(repeat, 3)):
+        a, b = encoder_cost(n)
+        ours.append(a)
+        loop.append(b)
+    return [
+        Row(
+            BENCH,
+            "frame encoder (payload + counter + CRC-8), FEEDBACK_MOTION",
+            "µs",
+            _us(ours),
+            baseline=_us(loop),
+            baseline_name="the per-signal loop encoder it replaced",
+            quick=quick,
+        )
+    ]
+
+
+def bus_load_part(frames) -> None:
     print("\n== bus load of a 1 kHz loop on 1 Mbit/s classic CAN ==")
-    frames = results["real plant, CAN virtual"][2]
     from drivers.protocol import COMMAND, FEEDBACK_HYDRAULIC, FEEDBACK_MOTION, HEARTBEAT
 
     by_id: dict[int, list[int]] = {}
@@ -445,29 +595,72 @@ def main(argv=None) -> int:
         f"(worst-case stuffing: {1e6 / (3 * 135):.0f} Hz)"
     )
 
+
+def canopen_part(n: int, repeat: int, quick: bool, own_rate: float | None) -> list[Row]:
     print("\n== lockstep loop through the canopen stack (CiA 408 valve node) ==")
-    own_rate, own_rtt, _ = results["real plant, CAN virtual"]
-    co: dict[str, tuple] = {}
-    for _ in range(args.repeat):
+    co: dict[str, list] = {"1 node": [], "2 nodes": []}
+    for _ in range(repeat):
         for label, nodes in (("1 node", "32"), ("2 nodes", "32,33")):
-            run = canopen_lockstep(n, nodes=nodes, keep_frames=nodes == "32,33")
-            if label not in co or run[0] > co[label][0]:
-                co[label] = run
-    for label, (rate, rtt, work, _frames) in co.items():
-        verdict = "meets" if rate >= CANOPEN_TARGET else "MISSES"
+            co[label].append(canopen_lockstep(n, nodes=nodes, keep_frames=nodes == "32,33"))
+    rows = []
+    for label, runs in co.items():
+        rates = [r[0] for r in runs]
+        rtt = np.concatenate([r[1] for r in runs])
+        work = np.concatenate([r[2] for r in runs])
+        rate = statistics.median(rates)
+        own = f"; {rate / own_rate:4.2f}x the own protocol (virtual bus)" if own_rate else ""
         print(
-            f"canopen, {label:8s} {rate:8.0f} cycles/s ({rate / CANOPEN_TARGET:4.2f}x the "
-            f"{CANOPEN_TARGET:.0f} target: {verdict}); {rate / own_rate:4.2f}x the own "
-            f"protocol in this run ({own_rate:.0f} cycles/s)"
+            f"canopen, {label:8s} {rate:8.0f} cycles/s{own}; round trip median "
+            f"{_ms(np.median(rtt))} p99 {_ms(np.percentile(rtt, 99))}; host work per cycle "
+            f"median {_ms(np.median(work))} p99 {_ms(np.percentile(work, 99))}"
         )
-        print(
-            f"{'':18s} round trip median {_ms(np.median(rtt))}  p99 "
-            f"{_ms(np.percentile(rtt, 99))}; host work per cycle median "
-            f"{_ms(np.median(work))}  p99 {_ms(np.percentile(work, 99))}"
+        rows.append(
+            Row(
+                BENCH,
+                f"lockstep through the canopen stack, {label}",
+                "cycles/s",
+                rates,
+                target=CANOPEN_TARGET,
+                higher_is_better=True,
+                quick=quick,
+            )
         )
-    print(f"own protocol, same run: round trip p99 {_ms(np.percentile(own_rtt, 99))}")
     print("\n== bus load of two CiA 408 valve nodes at 1 kHz on 1 Mbit/s ==")
-    canopen_bus_load(co["2 nodes"][3], n)
+    canopen_bus_load(co["2 nodes"][0][3], n)
+    return rows
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    add_quick(ap)
+    ap.add_argument("--cycles", type=int, default=None, help="lockstep cycles per run")
+    ap.add_argument("--repeat", type=int, default=None, help="interleaved rounds of each loop")
+    ap.add_argument("--part", choices=PARTS, action="append", help="only these (repeatable)")
+    args = ap.parse_args(argv)
+    n = args.cycles or (2000 if args.quick else 20000)
+    repeat = args.repeat or (1 if args.quick else 3)
+    parts = args.part or PARTS
+
+    print("== baseline: raw python-can virtual bus (same run) ==")
+    raw_rate = raw_send_recv(n)
+    pp_rate, pp_rtt = raw_ping_pong(n)
+    print(f"send + recv, one thread      {raw_rate:10.0f} frames/s")
+    print(
+        f"ping-pong, two threads       {pp_rate:10.0f} round trips/s   "
+        f"rtt median {_ms(np.median(pp_rtt))}  p99 {_ms(np.percentile(pp_rtt, 99))}"
+    )
+    rows: list[Row] = []
+    own_rate = None
+    if "codec" in parts:
+        rows += codec_part(20_000 if args.quick else 100_000, repeat, args.quick)
+    if "lockstep" in parts:
+        part_rows, runs = lockstep_part(n, repeat, args.quick)
+        rows += part_rows
+        bus_load_part(runs["real plant, CAN virtual"][0][2])
+        own_rate = statistics.median(r[0] for r in runs["real plant, CAN virtual"])
+    if "canopen" in parts:
+        rows += canopen_part(n, repeat, args.quick, own_rate)
+    emit(rows)
     return 0
 
 

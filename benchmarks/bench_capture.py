@@ -40,7 +40,7 @@ TABLE, SPECIMEN = "nbut", "nbut-sdof"
 #: the simulated devices' watchdogs wide: on a machine shared with other work the loop
 #: may stall for seconds, and the import, not the loop, is measured here
 URLS = {
-    "own protocol": f"sim:{TABLE}?specimen={SPECIMEN}&lockstep_timeout=60",
+    "own protocol": f"sim:{TABLE}?specimen={SPECIMEN}&lockstep_timeout=60&transport=can",
     "CANopen": f"sim-canopen:{TABLE}?specimen={SPECIMEN}&sync_timeout=60",
 }
 FORMATS = ("blf", "asc", "log")

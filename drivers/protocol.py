@@ -147,14 +147,29 @@ def crc8(data: bytes | bytearray | Iterable[int], *, init: int = 0xFF) -> int:
     return crc ^ 0xFF
 
 
+def _crc8_pair_table(table: tuple[int, ...]) -> bytes:
+    """Two bytes per lookup: entry ``b1 << 8 | (crc ^ b0)`` is the CRC state after ``b0``
+    then ``b1`` (64 KiB). A little-endian 16-bit slice of the payload XORed with the state
+    is the index, so the hot path never splits the payload into bytes."""
+    return bytes(table[table[x] ^ b1] for b1 in range(256) for x in range(256))
+
+
+_CRC8_PAIRS = _crc8_pair_table(CRC8_TABLE)
+
+
+def _word_crc(can_id: int, word: int) -> int:
+    """The frame CRC of a payload given as a 64-bit little-endian integer (bytes 0-6)."""
+    pairs = _CRC8_PAIRS
+    crc = pairs[(can_id & 0xFF) << 8 | (0xFF ^ ((can_id >> 8) & 0xFF))]
+    crc = pairs[(word & 0xFFFF) ^ crc]
+    crc = pairs[((word >> 16) & 0xFFFF) ^ crc]
+    crc = pairs[((word >> 32) & 0xFFFF) ^ crc]
+    return CRC8_TABLE[((word >> 48) & 0xFF) ^ crc] ^ 0xFF
+
+
 def frame_crc(can_id: int, data: bytes | bytearray) -> int:
     """The frame CRC: CRC-8/AUTOSAR over ``can_id`` (2 bytes, big-endian) + ``data[0:7]``."""
-    table = CRC8_TABLE
-    crc = table[0xFF ^ ((can_id >> 8) & 0xFF)]
-    crc = table[crc ^ (can_id & 0xFF)]
-    for i in range(7):
-        crc = table[crc ^ data[i]]
-    return crc ^ 0xFF
+    return _word_crc(can_id, int.from_bytes(data[:7], "little"))
 
 
 def frame_counter(data: bytes | bytearray) -> int:
@@ -165,9 +180,7 @@ def frame_counter(data: bytes | bytearray) -> int:
 def seal(can_id: int, word: int, counter: int) -> bytes:
     """Put the rolling counter and the CRC into a payload given as a 64-bit integer."""
     word = (word & ~(0xFF << CRC_START | 0xF << COUNTER_START)) | ((counter & 0xF) << COUNTER_START)
-    data = bytearray(word.to_bytes(8, "little"))
-    data[7] = frame_crc(can_id, data)
-    return bytes(data)
+    return (word | _word_crc(can_id, word) << CRC_START).to_bytes(8, "little")
 
 
 def control_owner(data: bytes | bytearray) -> int:
@@ -182,7 +195,10 @@ def command_session(data: bytes | bytearray) -> int:
 
 def check_frame(can_id: int, data: bytes | bytearray) -> bool:
     """True if ``data`` is 8 bytes and its CRC matches identifier and payload."""
-    return len(data) == FRAME_LENGTH and frame_crc(can_id, data) == data[7]
+    if len(data) != FRAME_LENGTH:
+        return False
+    word = int.from_bytes(data, "little")
+    return _word_crc(can_id, word) == word >> CRC_START
 
 
 # ---------------------------------------------------------------------------- layouts
@@ -275,6 +291,7 @@ class MessageLayout:
             )
             for s in self.payload
         )
+        self._pack, self._unpack = _compile_codec(self)
 
     def __repr__(self) -> str:
         return f"MessageLayout({self.name}, 0x{self.frame_id:03X})"
@@ -282,18 +299,13 @@ class MessageLayout:
     def pack(self, values: tuple | list, counter: int, frame_id: int | None = None) -> bytes:
         """Encode the payload signals (in :attr:`names` order) and seal the frame (the CRC
         covers ``frame_id``, default the DBC's: node 1, see :class:`ProtocolIds`)."""
-        word = 0
         try:
-            for (start, mask, scale, offset, lo, hi), v in zip(self._enc, values, strict=True):
-                raw = round((v - offset) / scale)
-                if raw < lo:
-                    raw = lo
-                elif raw > hi:
-                    raw = hi
-                word |= (raw & mask) << start
+            return self._pack(values, counter, self.frame_id if frame_id is None else frame_id)
         except (ValueError, OverflowError, TypeError) as err:
-            raise ProtocolError(f"{self.name}: cannot encode {values!r}: {err}") from err
-        return seal(self.frame_id if frame_id is None else frame_id, word, counter)
+            why = str(err)
+            if len(values) != len(self._enc):  # the generated unpacking's words say less
+                why = f"{len(values)} values for {len(self._enc)} signals"
+            raise ProtocolError(f"{self.name}: cannot encode {values!r}: {why}") from err
 
     def encode(self, values: Mapping[str, float], *, counter: int) -> bytes:
         """Encode from a mapping of signal name to physical value (missing ones are 0)."""
@@ -304,14 +316,7 @@ class MessageLayout:
 
     def unpack(self, data: bytes | bytearray) -> tuple:
         """Decode the payload signals (in :attr:`names` order); the CRC is not checked."""
-        word = int.from_bytes(data, "little")
-        out = []
-        for start, mask, sign, span, scale, offset, integer in self._dec:
-            raw = (word >> start) & mask
-            if sign and raw & sign:
-                raw -= span
-            out.append(raw if integer else raw * scale + offset)
-        return tuple(out)
+        return self._unpack(data)
 
     def decode(self, data: bytes | bytearray) -> dict[str, float | int]:
         """Decode to a dict (payload signals plus ``counter`` and ``crc``)."""
@@ -321,6 +326,57 @@ class MessageLayout:
         values["counter"] = frame_counter(data)
         values["crc"] = data[7]
         return values
+
+
+def _compile_codec(layout: MessageLayout):
+    """The layout's ``pack(values, counter, frame_id)`` and ``unpack(data)`` as straight-line
+    code, one line per signal, the DBC's constants folded in (the way :mod:`dataclasses`
+    builds its methods): no loop, no per-signal tuple, one ``bytes`` per frame. The
+    arithmetic is the generic one's, term by term — raw = round((value − offset)/scale),
+    saturated to [raw_min, raw_max]; value = raw·scale + offset — so the frames and values
+    are identical (the tests check both against cantools)."""
+    names = [f"v{i}" for i in range(len(layout._enc))]
+    pack = ["def pack(values, counter, frame_id):", f"    {', '.join(names)}, = values"]
+    terms = []
+    for i, (start, mask, scale, offset, lo, hi) in enumerate(layout._enc):
+        v = names[i]
+        if scale == 1 and offset == 0:
+            expr = f"round({v})"
+        elif offset == 0:
+            expr = f"round({v} / {scale!r})"
+        else:
+            expr = f"round(({v} - {offset!r}) / {scale!r})"
+        pack.append(f"    r = {expr}")
+        pack.append(f"    r{i} = {lo} if r < {lo} else {hi} if r > {hi} else r")
+        terms.append(f"(r{i} & {mask}) << {start}" if start else f"(r{i} & {mask})")
+    terms.append(f"(counter & 15) << {COUNTER_START}")
+    pack.append(f"    word = {' | '.join(terms)}")
+    # _word_crc, inlined (a call costs as much as the lookups)
+    pack += [
+        "    c = _P[(frame_id & 255) << 8 | (255 ^ ((frame_id >> 8) & 255))]",
+        "    c = _P[(word & 65535) ^ c]",
+        "    c = _P[((word >> 16) & 65535) ^ c]",
+        "    c = _P[((word >> 32) & 65535) ^ c]",
+        "    c = _T[((word >> 48) & 255) ^ c] ^ 255",
+        f"    return (word | c << {CRC_START}).to_bytes(8, 'little')",
+    ]
+    unpack = ["def unpack(data):", "    w = int.from_bytes(data, 'little')"]
+    outs = []
+    for i, (start, mask, sign, _span, scale, offset, integer) in enumerate(layout._dec):
+        raw = f"(w >> {start}) & {mask}" if start else f"w & {mask}"
+        if sign:  # two's complement: (raw + half) mod span − half
+            raw = f"((((w >> {start}) + {sign}) & {mask}) - {sign})"
+        unpack.append(f"    r{i} = {raw}")
+        if integer:
+            outs.append(f"r{i}")
+        elif offset == 0:
+            outs.append(f"r{i} * {scale!r}")
+        else:
+            outs.append(f"r{i} * {scale!r} + {offset!r}")
+    unpack.append(f"    return ({', '.join(outs)},)")
+    scope = {"_P": _CRC8_PAIRS, "_T": CRC8_TABLE}
+    exec("\n".join(pack) + "\n\n" + "\n".join(unpack), scope)  # noqa: S102 - own constants
+    return scope["pack"], scope["unpack"]
 
 
 def load_database(path: str | Path = DBC_PATH):

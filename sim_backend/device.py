@@ -304,6 +304,7 @@ class SimulatedServoController:
         self._acct.stats = DeviceCounters()
         self._rng = random.Random(self.faults.seed)
         self._tx_counter: dict[int, int] = {}
+        self._batch: list[tuple[int, bytes]] | None = None  # frames _transmit collects
         self._held: dict[int, list[list]] = {}
         self._lock = threading.Lock()
         self._stop = threading.Event()
@@ -637,23 +638,32 @@ class SimulatedServoController:
         )
 
     def _send_feedback(self) -> None:
+        """Both feedback frames of the cycle, handed to the link at once (one wake-up of
+        the receiver where the link can, :meth:`~drivers.link.FrameLink.send_many`)."""
         x, a, p, s, sat = self._sample
         refused, held = self._flags
         c8 = self.cycle & 0xFF
-        self._emit(FEEDBACK_MOTION, (c8, x, a))
-        self._emit(
-            FEEDBACK_HYDRAULIC,
-            (
-                c8,
-                p,
-                s,
-                int(self.state),
-                int(sat),
-                int(refused),
-                int(held),
-                int(self.hydraulics.supply_low),
-            ),
-        )
+        batch = self._batch = []
+        try:
+            self._emit(FEEDBACK_MOTION, (c8, x, a))
+            self._emit(
+                FEEDBACK_HYDRAULIC,
+                (
+                    c8,
+                    p,
+                    s,
+                    int(self.state),
+                    int(sat),
+                    int(refused),
+                    int(held),
+                    int(self.hydraulics.supply_low),
+                ),
+            )
+        finally:
+            self._batch = None
+        if batch:
+            taken = self.link.send_many(batch)
+            self.stats.tx_dropped += len(batch) - taken
 
     def _count(self, kind: str) -> None:
         inj = self.stats.injected
@@ -688,7 +698,10 @@ class SimulatedServoController:
         st.tx_frames += 1
 
     def _transmit(self, can_id: int, data: bytes) -> None:
-        if not self.link.send(can_id, data):
+        batch = self._batch
+        if batch is not None:  # sent with the rest of the batch (_send_feedback)
+            batch.append((can_id, data))
+        elif not self.link.send(can_id, data):
             self.stats.tx_dropped += 1
         held = self._held.get(can_id)
         if held:
@@ -699,4 +712,7 @@ class SimulatedServoController:
                     due.append(item)
             for item in due:
                 held.remove(item)
-                self.link.send(can_id, item[1])
+                if batch is not None:
+                    batch.append((can_id, item[1]))
+                else:
+                    self.link.send(can_id, item[1])

@@ -6,7 +6,10 @@ process behind ``stsi sim``.
 ========================  ================================================================
 ``specimen``              specimen profile (default bare table)
 ``clock``                 ``lockstep`` (default) or ``realtime``
-``transport``             ``can`` (python-can ``virtual`` bus, default) or ``serial`` (a pty)
+``transport``             ``inproc`` (default: an in-process :class:`~drivers.link.MemoryLink`,
+                          the same frames, CRCs and counters without a bus), ``can`` (a
+                          python-can ``virtual`` bus other python-can users can join:
+                          a second controller, a logger) or ``serial`` (a pty)
 ``rate``                  loop rate, Hz (default the table's ``loop_rate`` or 1000)
 ``watchdog``              real-time watchdog, periods (default 20)
 ``lockstep_timeout``      lockstep watchdog, s (default 1)
@@ -33,6 +36,7 @@ import uuid
 
 from drivers.can_driver import CanDevice, CanLink
 from drivers.errors import DriverUrlError
+from drivers.link import MemoryLink
 from drivers.protocol import ProtocolIds
 from drivers.registry import (
     DeviceUrl,
@@ -43,12 +47,16 @@ from drivers.registry import (
     protocol_ids,
 )
 from drivers.serial_driver import SerialDevice, SerialLink
+from drivers.stsi_device import LinkDevice
 from sim_backend.device import CHANNELS, CLOCKS, FaultInjection, SimulatedServoController
 from sim_backend.plant import PlantEffects, apply_effect, parse_effect
 from stsi_physics.errors import PhysicsError
 from stsi_physics.profiles import load_system
 
-__all__ = ["SIM_OPTIONS", "simulator_from_options", "open_sim"]
+__all__ = ["SIM_OPTIONS", "TRANSPORTS", "simulator_from_options", "open_sim"]
+
+#: the ``transport`` option of ``sim:`` URLs (the first is the default)
+TRANSPORTS = ("inproc", "can", "serial")
 
 _INJECTION_FLOATS = (
     "drop",
@@ -88,9 +96,9 @@ def simulator_from_options(u: DeviceUrl, table: str, opts: dict, link_factory):
     clock = opts.pop("clock", "lockstep")
     if clock not in CLOCKS:
         raise u.error(f"option clock={clock!r}: expected one of {', '.join(CLOCKS)}")
-    transport = opts.pop("transport", "can")
-    if transport not in ("can", "serial"):
-        raise u.error(f"option transport={transport!r}: expected can or serial")
+    transport = opts.pop("transport", "inproc")
+    if transport not in TRANSPORTS:
+        raise u.error(f"option transport={transport!r}: expected {', '.join(TRANSPORTS)}")
     kw: dict = {"clock": clock}
     if "rate" in opts:
         kw["rate"] = as_float(u, "rate", opts.pop("rate"), positive=True)
@@ -168,6 +176,11 @@ def open_sim(u: DeviceUrl, overrides: dict):
 
     def link_factory(transport: str):
         chosen["transport"] = transport
+        if transport == "inproc":
+            device_end, chosen["controller_end"] = MemoryLink.pair(
+                f"{u.url} (device)", f"{u.url} (controller)"
+            )
+            return device_end
         if transport == "can":
             return CanLink("virtual", channel, receive=ids.controller, name=f"{u.url} (device)")
         link = SerialLink("pty", name=f"{u.url} (device)")
@@ -176,12 +189,17 @@ def open_sim(u: DeviceUrl, overrides: dict):
 
     sim = simulator_from_options(u, u.target, opts, link_factory)
     try:
-        if chosen["transport"] == "can":
+        if chosen["transport"] == "inproc":
+            controller_end = chosen["controller_end"]
+            dev = LinkDevice(u.url, lambda: controller_end, **dev_kw)
+        elif chosen["transport"] == "can":
             dev = CanDevice("virtual", channel, url=u.url, **dev_kw)
         else:
             dev = SerialDevice(chosen["pty"], url=u.url, **dev_kw)
     except BaseException:
         sim.close()
+        if "controller_end" in chosen:
+            chosen["controller_end"].close()
         raise
     dev.simulator = sim
     dev.own(sim)

@@ -35,7 +35,7 @@ from clisupport import run_cli
 
 # the lockstep watchdogs wide: a machine busy with other tests may stall the loop for
 # seconds (the import, not the loop's timing, is under test)
-OWN = f"sim:{TABLE}?specimen={SPECIMEN}&lockstep_timeout=60"
+OWN = f"sim:{TABLE}?specimen={SPECIMEN}&lockstep_timeout=60&transport=can"
 CANOPEN = f"sim-canopen:{TABLE}?specimen={SPECIMEN}&sync_timeout=60"
 FORMATS = ("asc", "blf", "log")
 #: the wire's command increment: own protocol 1e-6, the simulated valve 1/16384

@@ -1,5 +1,6 @@
-"""Fixtures of the device-layer tests: every driver test runs over both transports, the
-python-can ``virtual`` bus and a real pseudo-terminal pair."""
+"""Fixtures of the device-layer tests: every driver test runs over the three transports of
+``sim:`` devices: the in-process link, the python-can ``virtual`` bus and a real
+pseudo-terminal pair."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ import pytest
 from drivers import open_device
 from stsi_physics.profiles import load_system
 
-TRANSPORTS = ("can", "serial")
+TRANSPORTS = ("inproc", "can", "serial")
 TABLE, SPECIMEN = "nbut", "nbut-sdof"
 
 

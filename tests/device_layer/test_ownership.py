@@ -28,9 +28,9 @@ from drivers.protocol import COMMAND, SESSION_MASK, FaultCode
 
 from clisupport import assert_one_line_error, run_cli
 
-SIM = "sim:nbut?specimen=nbut-sdof&lockstep_timeout=30"
+SIM = "sim:nbut?specimen=nbut-sdof&lockstep_timeout=30&transport=can"
 #: real time: a generous watchdog (this checks ownership, not the machine's scheduling)
-SIM_REALTIME = "sim:nbut?specimen=nbut-sdof&clock=realtime&watchdog=3000"
+SIM_REALTIME = "sim:nbut?specimen=nbut-sdof&clock=realtime&watchdog=3000&transport=can"
 TRIALS = {"lockstep": 24, "realtime": 6}
 #: the winner's set-point and how far the table may be from it at the end (m)
 TARGET, TOLERANCE = 0.002, 3e-4
