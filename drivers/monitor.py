@@ -75,7 +75,8 @@ class FeedbackMonitor:
         hist.append(fb)
         events: list[tuple[str, str]] = []
         if self.spike_threshold > 0 and len(hist) == 3 and period > 0:
-            x0, x1, x2 = (h.table_displacement for h in hist)
+            h0, h1, h2 = hist
+            x0, x1, x2 = h0.table_displacement, h1.table_displacement, h2.table_displacement
             t2 = period * period
             d2 = (x2 - 2.0 * x1 + x0) / t2
             residual = d2 - hist[1].table_acceleration

@@ -764,7 +764,7 @@ class StsiDevice(Device):
             a,
             p,
             s,
-            DeviceState(state),
+            _STATES.get(state) or DeviceState(state),
             bool(sat),
             bool(refused),
             bool(held),
@@ -890,6 +890,12 @@ class StsiDevice(Device):
 
 def _cycle_of(fb: Feedback) -> int:
     return fb.cycle
+
+
+#: DeviceState by value, for the feedback path (a dict lookup costs less than the enum
+#: call); ``.get(v) or DeviceState(v)``: BOOT (0) is falsy and takes the call, as does a
+#: value the protocol does not define, which DeviceState refuses
+_STATES = {int(st): st for st in DeviceState}
 
 
 class LinkDevice(StsiDevice):

@@ -512,8 +512,8 @@ class SimulatedServoController:
             cid == self._command_id
             and self.owner
             and frame.ok
-            and check_frame(cid, data)
             and command_session(data) != self._session
+            and check_frame(cid, data)
         ):
             acct.accept(frame, self._controller_ids, judge=False)
             self._on_foreign_command()
