@@ -4,9 +4,10 @@ frame accounting.
 ``stsi_hil.dbc`` (next to this module) is the single source of truth for identifiers,
 signal positions and scaling: at import the DBC is read with cantools and every layout
 below is taken from it, and the enumerations here are checked against its value tables.
-Encoding and decoding on the hot path use those layouts over one 64-bit integer (a few
-microseconds per frame, against 2–7 µs for cantools); the tests check them byte for byte
-against cantools. ``docs/protocol.md`` is the specification for a device implementer.
+Encoding and decoding on the hot path use those layouts over one 64-bit integer, as
+straight-line code generated per message at import (about 1–2 µs per frame, against 2–7 µs
+for cantools), and the CRC-8 two bytes per table lookup; the tests check them byte for
+byte against cantools. ``docs/protocol.md`` is the specification for a device implementer.
 
 Frame rules (every message):
 

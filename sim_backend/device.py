@@ -1,8 +1,11 @@
 """The simulated servo controller: the device side of the wire protocol around the plant.
 
 It speaks :mod:`drivers.protocol` over any :class:`~drivers.link.FrameLink` (CAN through
-python-can, serial through pyserial or a pty) and drives :class:`sim_backend.plant.Plant`,
-so the controller cannot tell it from a real servovalve controller.
+python-can, serial through pyserial or a pty, or the in-process
+:class:`~drivers.link.MemoryLink` of ``sim:`` URLs) and drives
+:class:`sim_backend.plant.Plant`, so the controller cannot tell it from a real servovalve
+controller. A cycle's two feedback frames go to the link together
+(:meth:`~drivers.link.FrameLink.send_many`: one wake-up of the controller).
 
 Clock modes
 -----------
