@@ -1,5 +1,6 @@
-"""The driver suite: every test runs over the CAN driver (python-can ``virtual``) and the
-serial driver (a real pty pair), against the simulated servo controller in lockstep."""
+"""The driver suite: every test runs over the in-process link of ``sim:`` devices, the CAN
+driver (python-can ``virtual``) and the serial driver (a real pty pair), against the
+simulated servo controller in lockstep."""
 
 from __future__ import annotations
 
