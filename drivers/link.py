@@ -85,8 +85,7 @@ class FrameLink(abc.ABC):
         are counted in ``tx_dropped``)."""
         if self._closed:
             raise DriverStateError(f"{self.name}: link is closed")
-        taken = self._send_many(frames)
-        return taken
+        return self._send_many(frames)
 
     def _send_many(self, frames: Iterable[tuple[int, bytes]]) -> int:
         """Default: one :meth:`send` per frame."""
