@@ -1,5 +1,5 @@
 """Running the simulated servo controller: in-process for ``sim:`` URLs, or as its own
-process behind ``stsi sim``.
+process behind ``stsi serve-sim``.
 
 ``sim:TABLE?OPTIONS`` options (besides the :class:`~drivers.device.Device` ones):
 
