@@ -29,6 +29,7 @@ import statistics
 import sys
 import tempfile
 import time
+from math import nan
 from pathlib import Path
 
 import numpy as np
@@ -191,7 +192,7 @@ def lockstep_part(folder: Path, seconds: float, repeats: int) -> list[Row]:
             f"{np.median(cps):6.0f} cycles/s incl. device and plant   ({runs[0]['state']})"
         )
     print(f"  feedback decode (2 frames, CRC + unpack): {dec:.1f} µs")
-    note = "lockstep, simulated device on the virtual bus, same process, interleaved"
+    note = "lockstep, simulated device on its in-process link (sim: default), interleaved"
     return [
         Row(
             "bench_controller",
@@ -333,7 +334,8 @@ def realtime_part(folder: Path, seconds: float, rt_priority: int, repeats: int) 
             print("  runs that did not complete: " + ", ".join(bad))
         print(
             f"  repeat {rep + 1}/{repeats}: floor {100 * runs['floor'][-1]['within_100us']:.2f} %"
-            f", loop {100 * runs[steps[DEFAULT_STEP][0]][-1]['within_100us']:.2f} %",
+            # a run that tripped before its first deadline has no share: nan, not a crash
+            f", loop {100 * runs[steps[DEFAULT_STEP][0]][-1].get('within_100us', nan):.2f} %",
             flush=True,
         )
 
@@ -373,7 +375,7 @@ def realtime_part(folder: Path, seconds: float, rt_priority: int, repeats: int) 
     )
 
     def share(key):
-        return [100 * r["within_100us"] for r in runs[key]]
+        return [100 * r.get("within_100us", nan) for r in runs[key]]
 
     loop, floor = share(steps[DEFAULT_STEP][0]), share("floor")
     return [
