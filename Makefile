@@ -45,7 +45,8 @@ install-check: setup
 #   make bench QUICK=1                           seconds each: what CI runs
 #   make bench ARGS="--part batch"               passed to each benchmark
 # A benchmark that crashes is reported and the others still run; the exit status says so.
-BENCH ?= $(sort $(basename $(notdir $(wildcard benchmarks/bench_*.py)))) validate_compensation
+BENCH ?= $(sort $(basename $(notdir $(wildcard benchmarks/bench_*.py)))) validate_compensation \
+	fault_matrix safe_stop_matrix calibration_matrix
 BENCH_JSON ?= out/bench.jsonl
 bench: setup
 	@mkdir -p $(dir $(BENCH_JSON)); rm -f $(BENCH_JSON); failed=""; \
