@@ -17,7 +17,6 @@ from stsi_hil.commands import (
 )
 from stsi_hil.commands._args import alias, integer, output_file, output_folder
 from stsi_hil.commands._output import progress, wrote
-from stsi_hil.datafiles.frftable import write_frf_csv
 from stsi_hil.errors import ProfileError
 from stsi_hil.indicators import model_indicators
 from stsi_hil.plots import MARK_FIELDS, bode, indicator_marks, quantity_label
@@ -103,6 +102,10 @@ def cmd_frf(args) -> int:
     H = disp if response == "table_displacement" else model.frf(p, f, response)
     ind = model_indicators(p, f, disp.response)
     if args.csv:
+        # local: the FRF table module pulls in scipy.signal and h5py (≈ 1.5 s of start-up
+        # measured with -X importtime), which `stsi model frf` without --csv never needs
+        from stsi_hil.datafiles.frftable import write_frf_csv
+
         write_frf_csv(args.csv, H, output=response, meta=_csv_meta(p), polar=True)
     if args.plot:
         marks = indicator_marks(ind, list(MARK_FIELDS))
