@@ -690,16 +690,19 @@ def host_latency(
     start_utc = datetime.now(UTC).isoformat(timespec="milliseconds")
     t_wall = time.monotonic()
     try:
-        for r in runs:
-            r.start()
         try:
+            # the start inside the try: a Ctrl-C that lands while Thread.start() waits for
+            # the thread to run must stop it too, or it measures on for the whole duration
+            for r in runs:
+                r.start()
             for r in runs:
                 while r.is_alive():
                     r.join(0.1)
         except KeyboardInterrupt:
             stop.value = 1
             for r in runs:
-                r.join()
+                if r.ident is not None:  # started
+                    r.join()
             raise
     finally:
         if unlock:
