@@ -36,6 +36,13 @@ def _cli_env(**extra) -> dict:
     return env
 
 
+def _sigint_default() -> None:
+    # a suite started in the background by a non-interactive shell inherits SIGINT
+    # ignored, and Python then installs no KeyboardInterrupt handler in the child: give the
+    # child the terminal's default, as an operator's shell does
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _popen(*args: str, **env) -> subprocess.Popen:
     return subprocess.Popen(
         [sys.executable, "-m", "stsi_hil.cli", "rt-check", *args],
@@ -43,6 +50,7 @@ def _popen(*args: str, **env) -> subprocess.Popen:
         stderr=subprocess.PIPE,
         text=True,
         env=_cli_env(**env),
+        preexec_fn=_sigint_default,
     )
 
 
