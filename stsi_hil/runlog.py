@@ -53,12 +53,20 @@ import collections
 import contextlib
 import errno
 import json
+import math
+import mmap
 import os
 import re
+import select
+import signal
+import struct
+import subprocess
+import sys
 import threading
 import time
 import warnings
 from dataclasses import dataclass, field
+from multiprocessing import shared_memory
 from pathlib import Path
 
 import h5py
@@ -66,11 +74,11 @@ import numpy as np
 
 from stsi_hil import h5safe
 from stsi_hil.errors import InputDataError, StsiError
-from stsi_hil.safety import State
 
 __all__ = [
     "CHANNELS",
     "RunLogWriter",
+    "RunLogProcess",
     "chunk_rows",
     "RunRecord",
     "RunningPart",
@@ -199,11 +207,23 @@ class RunLogWriter:
         loop_rate_hz: float | None = None,
         chunk: int | None = None,
     ) -> None:
+        self._setup(path, attrs, channels, flush_interval, loop_rate_hz, chunk)
+        self._create_file(attrs)
+        self._thread: threading.Thread | None = threading.Thread(
+            target=self._run, name="runlog-writer", daemon=True
+        )
+        self._thread.start()
+
+    def _setup(
+        self, path, attrs, channels, flush_interval, loop_rate_hz, chunk, *, new=True
+    ) -> None:
+        """Check the path (a ``new`` one) and the chunk, set up the queues (no file yet)."""
         self.path = Path(path)
-        if self.path.exists():
+        if new and self.path.exists():
             raise RunLogError(f"{self.path}: run log exists already; not overwriting it")
         try:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
+            if new:
+                self.path.parent.mkdir(parents=True, exist_ok=True)
         except OSError as err:
             raise RunLogError(
                 f"{self.path}: cannot make its folder {self.path.parent}: {err.strerror or err}"
@@ -233,6 +253,13 @@ class RunLogWriter:
         self.end_reason: dict | None = None
         self.flush_interval = float(flush_interval)
         self._abandoned = False
+        self._thread = None
+        #: more root attributes written when the log is closed (the writer process's
+        #: counts of dropped cycles)
+        self.close_attrs: dict = {}
+
+    def _create_file(self, attrs: dict | None) -> None:
+        """Create the file with its layout (SWMR on); nothing stays behind when it fails."""
         try:
             self._file = h5py.File(self.path, "w-", libver=("v110", "v110"))
         except OSError as err:
@@ -249,8 +276,22 @@ class RunLogWriter:
                 self.path.unlink()
             self._closed = True
             raise RunLogError(f"{self.path}: cannot create run log: {_reason(err)}") from None
-        self._thread = threading.Thread(target=self._run, name="runlog-writer", daemon=True)
-        self._thread.start()
+
+    @classmethod
+    def _attach(cls, path: str | Path, chunk: int, flush_interval: float) -> RunLogWriter:
+        """The log another process created, opened again to append (SWMR), with no thread:
+        the caller (:func:`_writer_process`) fills the queues and drains them."""
+        self = cls.__new__(cls)
+        with h5py.File(path, "r") as fh:
+            channels = json.loads(fh["cycles/data"].attrs["channels"])
+        self._setup(path, None, channels, flush_interval, None, chunk, new=False)
+        self._file = h5py.File(self.path, "r+", libver=("v110", "v110"))
+        self._ds = self._file["cycles/data"]
+        self._ev_ds = self._file["events"]
+        self._n = int(self._ds.shape[0])
+        self._ev_written = int(self._ev_ds.shape[0])
+        self._file.swmr_mode = True
+        return self
 
     def _create(self, attrs: dict | None, chunk: int) -> None:
         for k, v in (attrs or {}).items():
@@ -391,7 +432,8 @@ class RunLogWriter:
             return
         self._closed = True
         self._stop.set()
-        self._thread.join()
+        if self._thread is not None:
+            self._thread.join()
         try:
             if self._error is None:
                 self._file.close()
@@ -405,6 +447,8 @@ class RunLogWriter:
                         fh.attrs["end_reason"] = str(why.get("check", ""))
                         fh.attrs["end_time_s"] = float(why.get("time_s", float("nan")))
                         fh.attrs["end_message"] = str(why.get("message", ""))
+                    for k, v in self.close_attrs.items():
+                        fh.attrs[k] = v
         except Exception as err:  # the last flush or the marking failed: same as mid-run
             self._error = err
             self._abandon()
@@ -431,8 +475,435 @@ class RunLogWriter:
             warnings.warn(f"run log {self.path} was not closed", ResourceWarning, stacklevel=1)
 
 
-#: state code of the cycles in which the program ran
-_RUNNING = float(State.RUNNING)
+# ---------------------------------------------------------------- the writer process
+#: seconds of cycles the shared-memory ring holds (at the loop rate) before it drops one:
+#: room for a stalled disk, 3.8 MB at 1 kHz with 8 channels
+RING_S = 60.0
+#: event slots of the ring (events are rare: state changes, trips, warnings)
+EVENT_SLOTS = 512
+#: s the close waits for the writer process to write what the ring holds and exit
+CLOSE_TIMEOUT_S = 120.0
+
+# header of the shared block: int64 words, each written by one side only
+_HEAD, _TAIL, _DROPPED, _STATUS, _WRITTEN, _EV_HEAD, _EV_TAIL, _EV_DROPPED = range(8)
+_START_NS, _READY_NS = 8, 9
+_HEADER_WORDS = 16
+_REASON_BYTES = 512
+_ROWS_OFF = 8 * _HEADER_WORDS + _REASON_BYTES
+_EV_SLOT = 8 + EVENT_BYTES
+# the writer process's state (_STATUS)
+_STARTING, _WRITING, _FAILED, _DONE = 0, 1, 2, 3
+#: the close message when the controller is gone (its pipe's end, its pid)
+_LOST = {"lost": True}
+
+
+class RunLogProcess:
+    """The run log written by a writer process fed through a lock-free shared-memory ring:
+    the same interface as :class:`RunLogWriter` (the run engine's listener), no HDF5 call
+    in the controller's process while it runs.
+
+    h5py holds the GIL through every HDF5 call (a flush took 0.6 ms median, 47 ms p99 on
+    a busy host), so a writer *thread* keeps the loop thread from its deadline. Here the
+    loop thread packs each cycle into a ring in shared memory (one producer, one
+    consumer: it writes the row, then publishes the head; the writer process copies rows
+    up to the head, then publishes the tail: no lock, no system call, never a wait). A
+    full ring drops the cycle and counts it (:attr:`failed` then says so: the run trips,
+    the file gets ``dropped_cycles``). The writer process (``spawn``: a fresh interpreter
+    that imports only numpy, h5py and this module) appends exactly as the writer thread
+    does (:class:`RunLogWriter`'s whole chunks, SWMR, a flush per ``flush_interval``).
+    Its errors (ENOSPC, EIO, EFBIG) come back through the shared status word with the
+    same one-line reason; a writer process that dies is a failure too. The close sends
+    ``final_state`` and :attr:`end_reason` through its pipe; the writer drains the ring,
+    marks the file and exits. When the controller's process dies (SIGKILL), the pipe's
+    end tells the writer, which writes everything the ring holds and marks the log
+    ``complete = False``, ``end_reason = controller_lost``.
+
+    The file is created (with its attributes) here, before the process starts, so a
+    path that cannot be written is refused at once, as :class:`RunLogWriter` does.
+    The ring's stores are ordered on x86-64 (stores are not reordered with stores);
+    events must come from one thread (the engine's loop thread) like the cycles.
+
+    Parameters
+    ----------
+    path, attrs, channels, flush_interval, loop_rate_hz, chunk
+        As :class:`RunLogWriter`.
+    ring_seconds : float
+        Cycles the ring holds, in s at the loop rate (:data:`RING_S`).
+    """
+
+    def __init__(
+        self,
+        path: str | Path,
+        *,
+        attrs: dict | None = None,
+        channels: tuple[str, ...] = CHANNELS,
+        flush_interval: float = 0.025,
+        loop_rate_hz: float | None = None,
+        chunk: int | None = None,
+        ring_seconds: float = RING_S,
+    ) -> None:
+        t0 = time.monotonic_ns()
+        self._closed = True  # until the process runs
+        made = RunLogWriter.__new__(RunLogWriter)
+        made._setup(path, attrs, channels, flush_interval, loop_rate_hz, chunk)
+        made._create_file(attrs)  # raises RunLogError, leaving nothing behind
+        made._file.close()
+        made._closed = True
+        self.path, self.channels, self.chunk = made.path, made.channels, made.chunk
+        self.flush_interval = made.flush_interval
+        rate = (attrs or {}).get("loop_rate_hz", DEFAULT_RATE_HZ)
+        rate = float(rate if loop_rate_hz is None else loop_rate_hz)
+        nch = len(self.channels)
+        #: cycles the ring holds
+        self.capacity = max(64 * self.chunk, int(math.ceil(float(ring_seconds) * rate)))
+        self._ring_s = self.capacity / rate
+        self._events: list[dict] = []
+        self._error: BaseException | None = None
+        self._samples = 0
+        self._dropped = 0
+        self._ev_dropped = 0
+        self._head = 0
+        self._tail = 0
+        self._ev_head = 0
+        #: why the run ended early, as :attr:`RunLogWriter.end_reason`
+        self.end_reason: dict | None = None
+        size = _ROWS_OFF + self.capacity * nch * 8 + EVENT_SLOTS * _EV_SLOT
+        try:
+            self._shm = shared_memory.SharedMemory(create=True, size=size)
+        except OSError as err:
+            with contextlib.suppress(OSError):
+                self.path.unlink()
+            raise RunLogError(
+                f"{self.path}: cannot make the writer's shared memory ({size} bytes): "
+                f"{_reason(err)}"
+            ) from None
+        self._buf = self._shm.buf
+        self._hq = self._buf[: 8 * _HEADER_WORDS].cast("q")
+        self._hq[_START_NS] = t0
+        self._pack_row = struct.Struct(f"<{nch}d").pack_into
+        self._row_bytes = 8 * nch
+        self._ev_off = _ROWS_OFF + self.capacity * self._row_bytes
+        # a fresh interpreter (fork + exec: the spawn start method's way, never a fork of
+        # this threaded process), started by hand rather than through multiprocessing's
+        # spawn context: that one re-runs the parent's __main__ in the child, and a script
+        # without the main guard would run its test on the table a second time
+        reader, self._pipe = os.pipe()
+        args = [str(self.path), self._shm.name, self.capacity, nch, self.chunk]
+        args += [self.flush_interval, reader, os.getpid()]
+        env = dict(os.environ)
+        for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+            env.setdefault(var, "1")  # the writer needs no BLAS thread pool
+        here = str(Path(__file__).resolve().parent.parent)
+        env["PYTHONPATH"] = os.pathsep.join([here, *filter(None, [env.get("PYTHONPATH")])])
+        code = "import sys, json; from stsi_hil.runlog import _writer_process as w; "
+        code += "w(*json.loads(sys.argv[1]))"
+        try:
+            self._proc = subprocess.Popen(
+                [sys.executable, "-c", code, json.dumps(args)],
+                pass_fds=(reader,),
+                stdin=subprocess.DEVNULL,
+                env=env,
+            )
+        except OSError as err:
+            os.close(self._pipe)
+            self._release()
+            with contextlib.suppress(OSError):
+                self.path.unlink()
+            raise RunLogError(f"{self.path}: cannot start the writer process: {err}") from None
+        finally:
+            os.close(reader)
+        self._closed = False
+
+    # -- loop-thread side: a few stores into shared memory, no lock, no system call
+    def append(self, row: tuple) -> None:
+        """Put one cycle (a tuple in channel order) into the ring; a full ring drops it
+        and counts it (never a wait)."""
+        h = self._head
+        if h - self._tail >= self.capacity and h - self._hq[_TAIL] >= self.capacity:
+            self._dropped += 1
+            self._hq[_DROPPED] = self._dropped
+            return
+        self._pack_row(self._buf, _ROWS_OFF + (h % self.capacity) * self._row_bytes, *row)
+        self._head = h = h + 1
+        self._hq[_HEAD] = h  # published after the row is in place
+        if h - self._tail >= self.capacity:  # the tail as last read, refreshed when needed
+            self._tail = self._hq[_TAIL]
+
+    on_cycle = append
+
+    def on_event(self, event: dict) -> None:
+        """Record an event dict ``{time, kind, message, …}`` (extra keys are kept)."""
+        ev = dict(event, time=float(event["time"]))
+        self._events.append(ev)
+        if self._closed:
+            return
+        h = self._ev_head
+        if h - self._hq[_EV_TAIL] >= EVENT_SLOTS:
+            self._ev_dropped += 1
+            self._hq[_EV_DROPPED] = self._ev_dropped
+            return
+        row = _event_row(ev)
+        off = self._ev_off + (h % EVENT_SLOTS) * _EV_SLOT
+        struct.pack_into(f"<q{len(row)}s", self._buf, off, len(row), row)
+        self._ev_head = h = h + 1
+        self._hq[_EV_HEAD] = h
+
+    def event(self, t: float, kind: str, message: str) -> None:
+        """Record an event (state change, trip, overrun …)."""
+        self.on_event({"time": t, "kind": kind, "message": message})
+
+    def on_finish(self, final_state: str) -> None:
+        """As :meth:`RunLogWriter.on_finish`."""
+        self.finish(final_state=final_state)
+
+    @property
+    def events(self) -> list[dict]:
+        """A copy of the events recorded so far."""
+        return list(self._events)
+
+    # -- status, read through the shared words
+    def _check(self) -> BaseException | None:
+        hq = self._hq
+        status = hq[_STATUS]
+        if status == _FAILED:
+            raw = bytes(self._buf[8 * _HEADER_WORDS : _ROWS_OFF])
+            return RunLogError(raw.split(b"\0", 1)[0].decode("utf-8", "replace"))
+        if self._dropped:
+            return RunLogError(
+                f"the writer process fell behind: {self._dropped} cycles dropped, its ring "
+                f"of {self.capacity} cycles ({self._ring_s:.3g} s) was full"
+            )
+        if status != _DONE and self._proc.poll() is not None:
+            code = self._proc.returncode
+            how = f"killed by signal {-code}" if code is not None and code < 0 else code
+            return RunLogError(f"the run-log writer process ended ({how}) before the run did")
+        return None
+
+    @property
+    def failed(self) -> BaseException | None:
+        """Why writing failed (the writer's error, a dropped cycle, the writer process
+        gone), else None; the loop checks it."""
+        if self._error is None and not self._closed:
+            self._error = self._check()
+        return self._error
+
+    @property
+    def failure(self) -> str | None:
+        """Why writing failed, in one line (None while it has not)."""
+        err = self.failed
+        return None if err is None else str(err)
+
+    @property
+    def samples(self) -> int:
+        """Cycles written to disk so far."""
+        return self._samples if self._closed else int(self._hq[_WRITTEN])
+
+    @property
+    def dropped(self) -> int:
+        """Cycles the full ring dropped."""
+        return self._dropped
+
+    @property
+    def writer_pid(self) -> int | None:
+        """The writer process's pid."""
+        return self._proc.pid
+
+    @property
+    def start_cost_s(self) -> float | None:
+        """s from this writer's creation to its process having the file open (None
+        while it has not yet)."""
+        if self._closed:
+            return getattr(self, "_start_cost", None)
+        ready = self._hq[_READY_NS]
+        return (ready - self._hq[_START_NS]) / 1e9 if ready else None
+
+    def close(self, *, final_state: str | None = None) -> None:
+        """Send the end (``final_state``, :attr:`end_reason`), wait for the writer to
+        write what the ring holds, mark the file and exit (idempotent)."""
+        if self._closed:
+            return
+        _ = self.failed  # a drop or a dead writer, seen before the end
+        end = {"final_state": final_state, "end_reason": self.end_reason}
+        with contextlib.suppress(OSError):
+            os.write(self._pipe, json.dumps(end).encode() + b"\n")
+        os.close(self._pipe)
+        try:
+            self._proc.wait(CLOSE_TIMEOUT_S)
+        except subprocess.TimeoutExpired:
+            self._proc.terminate()
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                self._proc.wait(10.0)
+            if self._error is None:
+                self._error = RunLogError(
+                    f"the run-log writer process did not finish within {CLOSE_TIMEOUT_S:g} s"
+                )
+        if self._error is None:
+            self._error = self._check()
+        self._samples = int(self._hq[_WRITTEN])
+        self._start_cost = self.start_cost_s
+        self._closed = True
+        self._release()
+        if self._error is not None:
+            raise RunLogError(f"{self.path}: writing the run log failed: {self.failure}")
+
+    def _release(self) -> None:
+        with contextlib.suppress(Exception):
+            self._hq.release()
+        self._buf = None
+        with contextlib.suppress(Exception):
+            self._shm.close()
+        with contextlib.suppress(Exception):
+            self._shm.unlink()
+
+    def finish(self, *, final_state: str | None = None) -> str | None:
+        """:meth:`close`, a failed write returned (one line), not raised."""
+        try:
+            self.close(final_state=final_state)
+        except RunLogError:
+            return self.failure
+        return None
+
+    def __enter__(self) -> RunLogProcess:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def __del__(self):
+        if not getattr(self, "_closed", True):
+            warnings.warn(f"run log {self.path} was not closed", ResourceWarning, stacklevel=1)
+
+
+def _writer_process(
+    path: str,
+    shm_name: str,
+    capacity: int,
+    nch: int,
+    chunk: int,
+    flush_interval: float,
+    pipe: int,
+    parent_pid: int,
+) -> None:
+    """The writer process of :class:`RunLogProcess`: take the ring's rows and events into
+    a :class:`RunLogWriter` attached to the file, write whole chunks every
+    ``flush_interval``, finish on the close message or when the controller is gone."""
+    # Ctrl-C is the operator's stop for the controller, which then closes the log
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    term: list[int] = []
+    signal.signal(signal.SIGTERM, lambda *_: term.append(1))
+    shm = _attach_shared(shm_name)
+    buf = memoryview(shm)
+    hq = buf[: 8 * _HEADER_WORDS].cast("q")
+    rows = np.ndarray((capacity, nch), dtype="<f8", buffer=buf, offset=_ROWS_OFF)
+    ev_off = _ROWS_OFF + capacity * nch * 8
+    slots = np.ndarray((EVENT_SLOTS, _EV_SLOT), dtype=np.uint8, buffer=buf, offset=ev_off)
+    log: RunLogWriter | None = None
+
+    def fail(err: BaseException) -> None:
+        text = _reason(err).encode("utf-8")[: _REASON_BYTES - 1]
+        buf[8 * _HEADER_WORDS : 8 * _HEADER_WORDS + len(text) + 1] = text + b"\0"
+        hq[_STATUS] = _FAILED
+
+    def take() -> None:
+        """Rows and events from the ring into the log's queues (discarded when the log
+        failed), then the slots handed back."""
+        head, tail = hq[_HEAD], hq[_TAIL]
+        if head > tail:
+            idx = np.arange(tail, head) % capacity
+            block = rows[idx]  # a copy: the slots may be reused once the tail moves
+            hq[_TAIL] = head
+            if log is not None and log._error is None:
+                log._pending.extend(block.tolist())
+        head, tail = hq[_EV_HEAD], hq[_EV_TAIL]
+        for i in range(tail, head):
+            slot = slots[i % EVENT_SLOTS]
+            n = int(slot[:8].view("<i8")[0])
+            raw = slot[8 : 8 + n].tobytes()
+            if log is not None:
+                with contextlib.suppress(ValueError):
+                    log._events.append(json.loads(raw))
+        hq[_EV_TAIL] = head
+
+    try:
+        log = RunLogWriter._attach(path, chunk, flush_interval)
+        hq[_STATUS] = _WRITING
+    except Exception as err:
+        fail(err)
+    hq[_READY_NS] = time.monotonic_ns()
+    msg = None
+    got = b""
+    while msg is None:
+        if select.select([pipe], [], [], flush_interval)[0]:
+            part = os.read(pipe, 65536)
+            got += part
+            if not part:  # the pipe's end: the close message, or the controller is gone
+                line = got.split(b"\n", 1)[0]
+                try:
+                    msg = json.loads(line) if got.endswith(b"\n") else _LOST
+                except ValueError:
+                    msg = _LOST
+        elif term or os.getppid() != parent_pid:
+            msg = _LOST
+        take()
+        if log is not None and log._error is None and msg is None:
+            try:
+                log._drain()
+            except Exception as err:
+                log._error = err
+                log._abandon()
+                fail(err)
+            hq[_WRITTEN] = log._n
+    take()
+    if log is not None:
+        if msg is _LOST:
+            last = log._pending[-1][0] if log._pending else float("nan")
+            log.end_reason = {
+                "check": "controller_lost",
+                "time_s": last,
+                "message": "the controller process ended without closing the run log "
+                "(killed?); the writer process wrote every cycle it had been handed",
+            }
+            final = None
+        else:
+            log.end_reason = msg.get("end_reason")
+            final = msg.get("final_state")
+        dropped = hq[_DROPPED] + hq[_EV_DROPPED]
+        if dropped:
+            log.close_attrs = {
+                "dropped_cycles": int(hq[_DROPPED]),
+                "dropped_events": int(hq[_EV_DROPPED]),
+            }
+        if log._error is None:
+            try:
+                log._drain(last=True)  # the held-back rows too, the partial last chunk
+            except Exception as err:
+                log._error = err
+                log._abandon()
+                fail(err)
+        failed_before = log._error is not None
+        try:
+            log.close(final_state=final)
+        except RunLogError:
+            if not failed_before:
+                fail(log._error)
+        hq[_WRITTEN] = log._n
+        if hq[_STATUS] != _FAILED:
+            hq[_STATUS] = _DONE
+    rows = slots = None  # the views go before the mapping
+    hq.release()
+    buf.release()
+    shm.close()
+
+
+def _attach_shared(name: str) -> mmap.mmap:
+    """The controller's shared block, mapped without registering it with a resource
+    tracker of this process (which would unlink it when this process exits): on Linux
+    the POSIX shared-memory object is the file /dev/shm/NAME."""
+    fd = os.open(f"/dev/shm/{name}", os.O_RDWR)
+    try:
+        return mmap.mmap(fd, os.fstat(fd).st_size)
+    finally:
+        os.close(fd)
 
 
 def _json_attr(attrs: dict, key: str) -> dict:
@@ -555,11 +1026,15 @@ class RunRecord:
         InputDataError
             Fewer than ``min_cycles`` such cycles (``purpose`` says for what).
         """
+        # local: the writer process imports this module, and stsi_hil.safety pulls in the
+        # device layer (≈ 0.3 s of imports a writer never needs)
+        from stsi_hil.safety import State
+
         ch = self.channels
         if "state" not in ch:
             idx = np.arange(len(self))
         else:
-            idx = np.flatnonzero(ch["state"] == _RUNNING)
+            idx = np.flatnonzero(ch["state"] == float(State.RUNNING))
         if idx.size < min_cycles:
             raise InputDataError(
                 f"{self.path}: the run holds {idx.size} running cycles; too few {purpose}"

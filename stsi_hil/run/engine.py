@@ -88,7 +88,7 @@ from stsi_hil.run.listeners import Listener, LoopTiming
 from stsi_hil.run.pacing import DEFAULT as DEFAULT_PACING
 from stsi_hil.run.pacing import DeadlinePacer, PacingOptions
 from stsi_hil.run.program import Hold, Move, Program
-from stsi_hil.runlog import RunLogWriter
+from stsi_hil.runlog import RunLogProcess, RunLogWriter
 from stsi_hil.safety import Limits, ReturnLimits, State, Trip, level_ceiling, preflight
 from stsi_hil.testprofile import TestProfile
 from stsi_physics.parameters import SystemParameters
@@ -328,6 +328,12 @@ class RunEngine:
     listeners : sequence of Listener
         Besides the run log (console ring, event pane …).
     """
+
+    #: who writes the run log: "process" (:class:`RunLogProcess`, no HDF5 call in this
+    #: process while the loop runs), "thread" (:class:`RunLogWriter`), None: the process
+    #: for a real-time run, the thread for a lockstep one (its start costs more than the
+    #: thread's GIL time saves there: docs/controller.md)
+    log_writer: str | None = None
 
     def __init__(
         self,
@@ -901,7 +907,10 @@ class RunEngine:
         if not gated:
             self._arm_req.set()
             self._start_req.set()
-        log = RunLogWriter(self.run_path, attrs=self._attrs())
+        writer = self.log_writer or ("process" if self.realtime else "thread")
+        log = (RunLogProcess if writer == "process" else RunLogWriter)(
+            self.run_path, attrs=self._attrs()
+        )
         self._log = log
         listeners = [log, *self.extra_listeners]
         # a listener that does not take cycles costs nothing per cycle
