@@ -12,7 +12,9 @@
    process on a pty given SCHED_FIFO (as a hardware controller, which does not wait for
    the host's CPU), once per step of :class:`stsi_hil.run.pacing.PacingOptions`; then the
    default against the device at default scheduling, with the loop at SCHED_FIFO, and
-   in-process. Share of all deadlines met within 100 µs (skipped ones missed), lateness
+   in-process; and the default (and the SCHED_FIFO run) with the run log written by a
+   writer thread in the loop's process, as before the writer process
+   (:class:`stsi_hil.runlog.RunLogProcess`, the default of a real-time run). Share of all deadlines met within 100 µs (skipped ones missed), lateness
    p99, the spin's CPU share, cycles whose feedback came > 100 µs after the deadline;
    min / median / max over the repeats with the load average. Targets: the loop's share
    ≥ 0.9× the floor's in the same repeat, and ≥ 99.5 %.
@@ -141,8 +143,10 @@ def controller_run(
     url: str = "sim:nbut?specimen=nbut-sdof",
     baseline: bool = False,
     pacing=None,
+    log_writer: str | None = None,
 ) -> dict:
-    """One run of the engine (or, with ``baseline``, of today's loop); its loop figures."""
+    """One run of the engine (or, with ``baseline``, of today's loop); its loop figures
+    (``log_writer``: the engine's, None for its default)."""
     from drivers.registry import open_device
     from stsi_hil.controller import Controller
     from stsi_hil.testprofile import load_test_profile
@@ -163,6 +167,8 @@ def controller_run(
             rt_priority=rt_priority,
             **({"pacing": pacing} if pacing is not None else {}),
         )
+        if log_writer is not None:
+            c.log_writer = log_writer
         t0 = time.perf_counter()
         res = c.run()
         wall = time.perf_counter() - t0
@@ -283,6 +289,8 @@ def realtime_part(folder: Path, seconds: float, rt_priority: int, repeats: int) 
     steps = _steps()
     default = steps[DEFAULT_STEP][1]
     extra = [
+        ("default, run log by a writer thread (before)", "log-thread"),
+        (f"default, writer thread, loop at SCHED_FIFO {rt_priority}", "log-thread-fifo"),
         ("default, device process at default scheduling", "dev-other"),
         (f"default, loop at SCHED_FIFO {rt_priority}", "loop-fifo"),
         ("default, device in-process (one interpreter)", "in-process"),
@@ -297,7 +305,7 @@ def realtime_part(folder: Path, seconds: float, rt_priority: int, repeats: int) 
         runs["sleep"].append(sleep_paced_loop(seconds, 1e-3))
         dev = DeviceProcess()
 
-        def run(opts, prio=None, key=None, _dev=dev):
+        def run(opts, prio=None, key=None, _dev=dev, writer=None):
             return controller_run(
                 seconds,
                 realtime=True,
@@ -305,18 +313,22 @@ def realtime_part(folder: Path, seconds: float, rt_priority: int, repeats: int) 
                 folder=folder,
                 url=_dev.url,
                 pacing=opts,
+                log_writer=writer,
             )
 
         try:
             dev_sched = _set_fifo(dev.proc.pid, max(1, rt_priority - 10))
             for name, opts in steps:
                 runs[name].append(run(opts))
+                if name == steps[DEFAULT_STEP][0]:  # the writer thread right after it
+                    runs["log-thread"].append(run(opts, writer="thread"))
         finally:
             dev.close()
         dev = DeviceProcess()  # a fresh one: a long stall may have faulted the first
         try:
             _set_fifo(dev.proc.pid, max(1, rt_priority - 10))
             runs["loop-fifo"].append(run(default, rt_priority, _dev=dev))
+            runs["log-thread-fifo"].append(run(default, rt_priority, _dev=dev, writer="thread"))
             _set_fifo(dev.proc.pid, None)
             runs["dev-other"].append(run(default, _dev=dev))
         finally:
@@ -409,6 +421,28 @@ def realtime_part(folder: Path, seconds: float, rt_priority: int, repeats: int) 
             target=0.9,
             higher_is_better=True,
             note=f"{load}; {runs['loop-fifo'][0].get('scheduler')}",
+        ),
+        Row(
+            "bench_controller",
+            "real-time 1 kHz: loop's share / floor's, run log by the writer process",
+            "×",
+            [a / b for a, b in zip(loop, floor)],
+            target=0.9,
+            higher_is_better=True,
+            baseline=[a / b for a, b in zip(share("log-thread"), floor)],
+            baseline_name="writer thread (before) / floor",
+            note=load,
+        ),
+        Row(
+            "bench_controller",
+            f"real-time 1 kHz, SCHED_FIFO {rt_priority}: loop / floor, writer process",
+            "×",
+            [a / b for a, b in zip(share("loop-fifo"), share("floor-fifo"))],
+            target=0.9,
+            higher_is_better=True,
+            baseline=[a / b for a, b in zip(share("log-thread-fifo"), share("floor-fifo"))],
+            baseline_name="writer thread (before) / floor",
+            note=load,
         ),
         Row(
             "bench_controller",

@@ -16,6 +16,14 @@
    :func:`stsi_hil.runlog.read_run` and hold exactly the rows handed over, in order.
    Target: ≤ 0.1 s lost, every file readable.
 
+Parts 1 and 2 run for both writers: the writer thread (:class:`stsi_hil.runlog.RunLogWriter`)
+and the writer process (:class:`stsi_hil.runlog.RunLogProcess`, whose pid the killed process
+leaves in the same shared file: the figure is taken once that writer has exited).
+
+3. The writer process's start: from its creation to the new process having the file
+   open, against ``python -c pass`` in the same run; and the wall time of a lockstep
+   engine run (``nbut-sine-7hz`` on the simulated device) with each writer.
+
 Run: python benchmarks/bench_runlog.py [--quick] [--kills N] [--seed S]
      python benchmarks/bench_runlog.py --log out/nbut-random-frf.h5   (a given log's size
      against compact copies of its data, e.g. ``make demo``'s; no kills)
@@ -67,15 +75,18 @@ def realistic_rows(seconds: float, seed: int = 1) -> np.ndarray:
     return np.column_stack([np.asarray(res[c], float)[:n] for c in CHANNELS])
 
 
-def child(data_path: str, out: str, seconds: float) -> None:
-    """The writer process: hand rows to a RunLogWriter at RATE in real time, counting the
-    rows handed over in a shared file the parent reads after the kill."""
-    from stsi_hil.runlog import RunLogWriter
+def child(data_path: str, out: str, seconds: float, writer: str = "thread") -> None:
+    """The controller's process: hand rows to the run log (``writer``: a RunLogWriter
+    thread, or a RunLogProcess) at RATE in real time, counting the rows handed over in a
+    shared file the parent reads after the kill (and the writer process's pid)."""
+    from stsi_hil.runlog import RunLogProcess, RunLogWriter
 
     data = np.load(data_path)
     rows = [tuple(r) for r in data[: int(seconds * RATE)]]
-    handed = np.memmap(out + ".count", dtype="<i8", mode="r+", shape=(1,))
-    log = RunLogWriter(out, attrs={"table": "nbut", "loop_rate_hz": RATE})
+    handed = np.memmap(out + ".count", dtype="<i8", mode="r+", shape=(2,))
+    cls = RunLogProcess if writer == "process" else RunLogWriter
+    log = cls(out, attrs={"table": "nbut", "loop_rate_hz": RATE})
+    handed[1] = getattr(log, "writer_pid", 0)
     t0 = time.monotonic()
     print(f"{t0!r}", flush=True)  # CLOCK_MONOTONIC: the parent reads the same clock
     i = 0
@@ -89,10 +100,12 @@ def child(data_path: str, out: str, seconds: float) -> None:
     log.close(final_state="COMPLETE")
 
 
-def start_writer(data_path: Path, out: Path, seconds: float) -> tuple[subprocess.Popen, float]:
-    np.zeros(1, "<i8").tofile(f"{out}.count")
+def start_writer(
+    data_path: Path, out: Path, seconds: float, writer: str = "thread"
+) -> tuple[subprocess.Popen, float]:
+    np.zeros(2, "<i8").tofile(f"{out}.count")
     proc = subprocess.Popen(
-        [sys.executable, __file__, "--child", str(data_path), str(out), repr(seconds)],
+        [sys.executable, __file__, "--child", str(data_path), str(out), repr(seconds), writer],
         stdout=subprocess.PIPE,
         text=True,
     )
@@ -170,12 +183,189 @@ def measure_log(path: Path, *, quick: bool) -> int:
     return 0
 
 
+def size_and_kills(data, data_path, folder, seconds, kills, writer, args) -> list[Row]:
+    """Parts 1 and 2 for one writer (``thread``: RunLogWriter, ``process``: RunLogProcess),
+    killed at the same seeded moments."""
+    from stsi_hil.runlog import read_run
+
+    rows: list[Row] = []
+    rng = np.random.default_rng(args.seed)
+    # 1. size: a real-time run, complete
+    out = folder / f"run-{writer}.h5"
+    proc, _ = start_writer(data_path, out, seconds, writer)
+    if proc.wait() != 0:
+        print("writer process failed", file=sys.stderr)
+        raise SystemExit(1)
+    written = data[: int(seconds * RATE)]
+    rec = read_run(out)
+    assert len(rec) == len(written) and np.array_equal(
+        rec.channels["table_displacement"], written[:, 3]
+    ), "the complete run log does not hold the rows handed over"
+    size = out.stat().st_size
+    old = old_writer_size(written, folder / f"old-{writer}.h5")
+    compact = compact_sizes(written, folder)
+    note = f"{seconds:g} s at {RATE:g} Hz, {written.shape[1]} channels, {written.nbytes / 1e6:.2f} MB raw"
+    print(f"writer {writer}: run log {size / 1e6:.2f} MB ({note})")
+    print(f"previous writer settings (gzip 1, SWMR): {old / 1e6:.2f} MB")
+    for k, v in compact.items():
+        print(f"{k}: {v / 1e6:.2f} MB; run log / {k} = {size / v:.2f}")
+    for k, v in compact.items():
+        rows.append(
+            Row(
+                BENCH,
+                f"run-log size / {k}, writer {writer}",
+                "×",
+                [size / v],
+                target=1.5,
+                baseline=[old / v],
+                baseline_name="previous gzip-1 writer",
+                note=note,
+                quick=args.quick,
+                extra={"run_log_bytes": size, "compact_bytes": v, "previous_bytes": old},
+            )
+        )
+
+    # 2. SIGKILL at seeded random moments
+    lost, opened = [], []
+    for k in range(kills):
+        out = folder / f"kill-{writer}-{k}.h5"
+        at = float(rng.uniform(0.5, 3.0))
+        proc, t0 = start_writer(data_path, out, 4.0, writer)
+        time.sleep(max(0.0, t0 + at - time.monotonic()))
+        t_kill = time.monotonic()
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+        handed, pid = (int(x) for x in np.fromfile(f"{out}.count", dtype="<i8"))
+        if pid:
+            wait_gone(pid)  # the writer process writes what its ring holds, then exits
+        late = (t_kill - t0) - handed / RATE  # how far the loop itself lagged
+        try:
+            rec = read_run(out)
+        except Exception as err:  # the figure: a file that does not open
+            print(f"kill {k} at {at:.3f} s: file does not open: {err}")
+            opened.append(0.0)
+            lost.append(handed / RATE)
+            continue
+        n = len(rec)
+        ok = n <= handed and np.array_equal(rec.channels["time"], data[:n, 0])
+        opened.append(1.0 if ok else 0.0)
+        lost.append((handed - n) / RATE)
+        print(
+            f"kill {k} at {at:.3f} s: {handed} rows handed over, {n} in the file, "
+            f"lost {lost[-1]:.3f} s, {'opens, rows in order' if ok else 'WRONG ROWS'} "
+            f"(the loop ran {late:.3f} s behind real time)"
+        )
+    rows.append(
+        Row(
+            BENCH,
+            f"data lost on SIGKILL, worst of {kills} kills, writer {writer}",
+            "s",
+            [max(lost)],
+            target=0.1,
+            note="flush interval 0.025 s, < 32 ms held back short of a whole chunk; "
+            + "per kill: "
+            + ", ".join(f"{x:.3f}" for x in lost)
+            + " s",
+            extra={"lost_s": lost},
+            quick=args.quick,
+        )
+    )
+    rows.append(
+        Row(
+            BENCH,
+            f"killed run logs that open with their rows, writer {writer}",
+            "fraction",
+            [sum(opened) / len(opened)],
+            target=1.0,
+            higher_is_better=True,
+            quick=args.quick,
+        )
+    )
+    return rows
+
+
+def wait_gone(pid: int, timeout: float = 60.0) -> None:
+    """Until process ``pid`` (not a child of ours) has exited."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return
+        time.sleep(0.01)
+
+
+def start_costs(folder: Path, n: int, quick: bool) -> list[Row]:
+    """3. The writer process's start (created to file open in the new process), against
+    ``python -c pass`` and a lockstep engine run's wall time with each writer."""
+    from drivers.registry import open_device
+    from stsi_hil.controller import Controller
+    from stsi_hil.runlog import RunLogProcess
+    from stsi_hil.testprofile import load_test_profile
+    from stsi_physics.profiles import load_system
+
+    starts, bare = [], []
+    for k in range(n):
+        t0 = time.perf_counter()
+        subprocess.run([sys.executable, "-c", "pass"], check=True)
+        bare.append(time.perf_counter() - t0)
+        log = RunLogProcess(folder / f"start-{k}.h5", attrs={"loop_rate_hz": RATE})
+        while log.start_cost_s is None:
+            time.sleep(0.002)
+        starts.append(log.start_cost_s)
+        log.close()
+    p = load_system("nbut", "nbut-sdof")
+    walls: dict[str, list[float]] = {"thread": [], "process": []}
+    for k in range(max(1, n // 3)):
+        for writer in walls:
+            with open_device("sim:nbut?specimen=nbut-sdof") as dev:
+                c = Controller(
+                    dev,
+                    p,
+                    load_test_profile("nbut-sine-7hz"),
+                    run_path=folder / f"lockstep-{writer}-{k}.h5",
+                )
+                c.log_writer = writer
+                t0 = time.perf_counter()
+                c.run()
+                walls[writer].append(time.perf_counter() - t0)
+    load = f"load average {os.getloadavg()[0]:.1f}"
+    print(
+        f"writer process start: median {1e3 * np.median(starts):.0f} ms "
+        f"(python -c pass {1e3 * np.median(bare):.0f} ms); lockstep nbut-sine-7hz run "
+        f"(10 s of cycles): thread {np.median(walls['thread']):.2f} s, process "
+        f"{np.median(walls['process']):.2f} s; {load}"
+    )
+    return [
+        Row(
+            BENCH,
+            "writer process start (to its file open)",
+            "s",
+            starts,
+            baseline=bare,
+            baseline_name="python -c pass",
+            note=load,
+            quick=quick,
+        ),
+        Row(
+            BENCH,
+            "lockstep run wall time, writer process (nbut-sine-7hz)",
+            "s",
+            walls["process"],
+            baseline=walls["thread"],
+            baseline_name="writer thread",
+            note=load,
+            quick=quick,
+        ),
+    ]
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     add_quick(ap)
     ap.add_argument("--kills", type=int, help="SIGKILL trials (default 12; --quick 2)")
     ap.add_argument("--seed", type=int, default=16, help="seed of the kill moments")
-    ap.add_argument("--child", nargs=3, help=argparse.SUPPRESS)
+    ap.add_argument("--child", nargs=4, help=argparse.SUPPRESS)
     ap.add_argument(
         "--log",
         type=Path,
@@ -184,15 +374,13 @@ def main() -> int:
     )
     args = ap.parse_args()
     if args.child:
-        child(args.child[0], args.child[1], float(args.child[2]))
+        child(args.child[0], args.child[1], float(args.child[2]), args.child[3])
         return 0
     if args.log is not None:
         return measure_log(args.log, quick=args.quick)
-    from stsi_hil.runlog import read_run
 
     seconds = 4.0 if args.quick else 60.0
     kills = args.kills or (2 if args.quick else 12)
-    rng = np.random.default_rng(args.seed)
     rows: list[Row] = []
     with tempfile.TemporaryDirectory(prefix="bench-runlog-") as tmp:
         folder = Path(tmp)
@@ -200,95 +388,9 @@ def main() -> int:
         data_path = folder / "rows.npy"
         np.save(data_path, data)
 
-        # 1. size: a real-time run, complete
-        out = folder / "run.h5"
-        proc, _ = start_writer(data_path, out, seconds)
-        if proc.wait() != 0:
-            print("writer process failed", file=sys.stderr)
-            return 1
-        written = data[: int(seconds * RATE)]
-        rec = read_run(out)
-        assert len(rec) == len(written) and np.array_equal(
-            rec.channels["table_displacement"], written[:, 3]
-        ), "the complete run log does not hold the rows handed over"
-        size = out.stat().st_size
-        old = old_writer_size(written, folder / "old.h5")
-        compact = compact_sizes(written, folder)
-        note = f"{seconds:g} s at {RATE:g} Hz, {written.shape[1]} channels, {written.nbytes / 1e6:.2f} MB raw"
-        print(f"run log {size / 1e6:.2f} MB ({note})")
-        print(f"previous writer settings (gzip 1, SWMR): {old / 1e6:.2f} MB")
-        for k, v in compact.items():
-            print(f"{k}: {v / 1e6:.2f} MB; run log / {k} = {size / v:.2f}")
-        for k, v in compact.items():
-            rows.append(
-                Row(
-                    BENCH,
-                    f"run-log size / {k}",
-                    "×",
-                    [size / v],
-                    target=1.5,
-                    baseline=[old / v],
-                    baseline_name="previous gzip-1 writer",
-                    note=note,
-                    quick=args.quick,
-                    extra={"run_log_bytes": size, "compact_bytes": v, "previous_bytes": old},
-                )
-            )
-
-        # 2. SIGKILL at seeded random moments
-        lost, opened = [], []
-        for k in range(kills):
-            out = folder / f"kill-{k}.h5"
-            at = float(rng.uniform(0.5, 3.0))
-            proc, t0 = start_writer(data_path, out, 4.0)
-            time.sleep(max(0.0, t0 + at - time.monotonic()))
-            t_kill = time.monotonic()
-            proc.send_signal(signal.SIGKILL)
-            proc.wait()
-            handed = int(np.fromfile(f"{out}.count", dtype="<i8")[0])
-            late = (t_kill - t0) - handed / RATE  # how far the loop itself lagged
-            try:
-                rec = read_run(out)
-            except Exception as err:  # the figure: a file that does not open
-                print(f"kill {k} at {at:.3f} s: file does not open: {err}")
-                opened.append(0.0)
-                lost.append(handed / RATE)
-                continue
-            n = len(rec)
-            ok = n <= handed and np.array_equal(rec.channels["time"], data[:n, 0])
-            opened.append(1.0 if ok else 0.0)
-            lost.append((handed - n) / RATE)
-            print(
-                f"kill {k} at {at:.3f} s: {handed} rows handed over, {n} in the file, "
-                f"lost {lost[-1]:.3f} s, {'opens, rows in order' if ok else 'WRONG ROWS'} "
-                f"(the loop ran {late:.3f} s behind real time)"
-            )
-        rows.append(
-            Row(
-                BENCH,
-                f"data lost on SIGKILL, worst of {kills} kills",
-                "s",
-                [max(lost)],
-                target=0.1,
-                note="flush interval 0.025 s, < 32 ms held back short of a whole chunk; "
-                + "per kill: "
-                + ", ".join(f"{x:.3f}" for x in lost)
-                + " s",
-                extra={"lost_s": lost},
-                quick=args.quick,
-            )
-        )
-        rows.append(
-            Row(
-                BENCH,
-                "killed run logs that open with their rows",
-                "fraction",
-                [sum(opened) / len(opened)],
-                target=1.0,
-                higher_is_better=True,
-                quick=args.quick,
-            )
-        )
+        for writer in ("thread", "process"):
+            rows += size_and_kills(data, data_path, folder, seconds, kills, writer, args)
+        rows += start_costs(folder, 3 if args.quick else 10, args.quick)
     emit(rows)
     return 0
 
