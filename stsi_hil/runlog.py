@@ -57,6 +57,7 @@ import math
 import mmap
 import os
 import re
+import resource
 import select
 import signal
 import struct
@@ -480,7 +481,7 @@ class RunLogWriter:
 #: room for a stalled disk, 3.8 MB at 1 kHz with 8 channels
 RING_S = 60.0
 #: event slots of the ring (events are rare: state changes, trips, warnings)
-EVENT_SLOTS = 512
+EVENT_SLOTS = 128
 #: s the close waits for the writer process to write what the ring holds and exit
 CLOSE_TIMEOUT_S = 120.0
 
@@ -528,7 +529,10 @@ class RunLogProcess:
     path, attrs, channels, flush_interval, loop_rate_hz, chunk
         As :class:`RunLogWriter`.
     ring_seconds : float
-        Cycles the ring holds, in s at the loop rate (:data:`RING_S`).
+        Cycles the ring holds, in s at the loop rate (:data:`RING_S`); under a file-size
+        limit (``RLIMIT_FSIZE``, which binds the shared block too) fewer.
+    wait_when_full : bool
+        A full ring waits for room instead of dropping the cycle (a lockstep loop).
     """
 
     def __init__(
@@ -541,8 +545,12 @@ class RunLogProcess:
         loop_rate_hz: float | None = None,
         chunk: int | None = None,
         ring_seconds: float = RING_S,
+        wait_when_full: bool = False,
     ) -> None:
         t0 = time.monotonic_ns()
+        #: a full ring waits for room (a lockstep loop, which sets its own pace) instead
+        #: of dropping the cycle (a real-time loop must never wait)
+        self.wait_when_full = bool(wait_when_full)
         self._closed = True  # until the process runs
         made = RunLogWriter.__new__(RunLogWriter)
         made._setup(path, attrs, channels, flush_interval, loop_rate_hz, chunk)
@@ -554,8 +562,15 @@ class RunLogProcess:
         rate = (attrs or {}).get("loop_rate_hz", DEFAULT_RATE_HZ)
         rate = float(rate if loop_rate_hz is None else loop_rate_hz)
         nch = len(self.channels)
+        cap = max(64 * self.chunk, int(math.ceil(float(ring_seconds) * rate)))
+        # the shared block is a file (on /dev/shm), bound by the file-size limit too: a
+        # smaller ring under a limit, within half of it
+        limit = resource.getrlimit(resource.RLIMIT_FSIZE)[0]
+        if limit != resource.RLIM_INFINITY:
+            fit = (limit // 2 - _ROWS_OFF - EVENT_SLOTS * _EV_SLOT) // (8 * nch)
+            cap = min(cap, max(4 * self.chunk, fit))
         #: cycles the ring holds
-        self.capacity = max(64 * self.chunk, int(math.ceil(float(ring_seconds) * rate)))
+        self.capacity = int(cap)
         self._ring_s = self.capacity / rate
         self._events: list[dict] = []
         self._error: BaseException | None = None
@@ -620,6 +635,12 @@ class RunLogProcess:
         and counts it (never a wait)."""
         h = self._head
         if h - self._tail >= self.capacity and h - self._hq[_TAIL] >= self.capacity:
+            if self.wait_when_full:
+                while h - self._hq[_TAIL] >= self.capacity and self._check() is None:
+                    time.sleep(self.flush_interval / 10)
+                self._tail = self._hq[_TAIL]
+                if h - self._tail < self.capacity:
+                    return self.append(row)
             self._dropped += 1
             self._hq[_DROPPED] = self._dropped
             return

@@ -243,3 +243,64 @@ def test_an_injected_write_error_mid_run_trips_the_run_and_keeps_what_was_writte
     assert not rec.complete and 0 < len(rec) == res.samples <= EIO_AFTER_ROWS + 200
     np.testing.assert_allclose(np.diff(rec.channels["time"]), 1e-3, atol=1e-9)
     _check_the_log_left_behind(out, {"samples": res.samples})
+
+
+# ---------------------------------------------------------------- the writer process
+# A real-time run writes its log from a writer process (RunLogProcess): the same kernel
+# errors reach that process's HDF5 calls and come back through the shared status word.
+# The run is the same lockstep one as above, its writer forced to the process.
+_PROCESS_RUN = """
+import json, sys
+from drivers.registry import open_device
+from stsi_hil.controller import Controller
+from stsi_hil.testprofile import load_test_profile
+from stsi_physics.profiles import load_system
+with open_device(sys.argv[2]) as dev:
+    c = Controller(dev, load_system("nbut", "nbut-sdof"), load_test_profile("nbut-sine-7hz"),
+                   run_path=sys.argv[1])
+    c.log_writer = "process"
+    res = c.run()
+print(json.dumps({"state": res.state, "trips": res.trips, "log_error": res.log_error,
+                  "samples": res.samples, "final_position_m": res.final_position_m}))
+"""
+
+
+def _check_the_process_stop(proc: subprocess.CompletedProcess, words: str) -> dict:
+    assert proc.returncode == 0, (proc.returncode, proc.stderr[-2000:])
+    assert "Traceback" not in proc.stderr and "free()" not in proc.stderr
+    summary = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert summary["state"] == "TRIPPED"
+    assert words in summary["log_error"], summary["log_error"]
+    assert len(summary["trips"]) == 1 and summary["trips"][0].startswith("run_log")
+    assert "tapering to the test's mean" in summary["trips"][0]
+    assert abs(summary["final_position_m"]) <= 0.1e-3
+    return summary
+
+
+def test_a_file_size_limit_stops_the_writer_process_and_trips_the_run(tmp_path):
+    def limit():
+        resource.setrlimit(resource.RLIMIT_FSIZE, (HALF_RUN_LOG_BYTES, HALF_RUN_LOG_BYTES))
+
+    out = tmp_path / "run.h5"
+    proc = subprocess.run(
+        [sys.executable, "-c", _PROCESS_RUN, str(out), DEVICE],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        preexec_fn=limit,  # inherited by the writer process
+    )
+    summary = _check_the_process_stop(proc, "File too large")
+    _check_the_log_left_behind(out, summary)
+
+
+@needs_mount
+def test_a_disk_that_fills_stops_the_writer_process_and_trips_the_run(tmp_path):
+    code = shlex.quote(_PROCESS_RUN)
+    proc = _on_small_disk(
+        tmp_path,
+        HALF_RUN_DISK,
+        f'"$PY" -c {code} disk/run.h5 {shlex.quote(DEVICE)}; rc=$?; cp disk/run.h5 left.h5; '
+        "exit $rc",
+    )
+    summary = _check_the_process_stop(proc, "No space left on device")
+    _check_the_log_left_behind(tmp_path / "left.h5", summary)

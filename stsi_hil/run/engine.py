@@ -908,9 +908,12 @@ class RunEngine:
             self._arm_req.set()
             self._start_req.set()
         writer = self.log_writer or ("process" if self.realtime else "thread")
-        log = (RunLogProcess if writer == "process" else RunLogWriter)(
-            self.run_path, attrs=self._attrs()
-        )
+        if writer == "process":  # a lockstep loop waits for room in a full ring
+            log = RunLogProcess(
+                self.run_path, attrs=self._attrs(), wait_when_full=not self.realtime
+            )
+        else:
+            log = RunLogWriter(self.run_path, attrs=self._attrs())
         self._log = log
         listeners = [log, *self.extra_listeners]
         # a listener that does not take cycles costs nothing per cycle
