@@ -31,6 +31,16 @@ calls per flush, not the bytes, bounds how far the file can lag. Files are pinne
 read them. A finished run sets ``complete = True``. Logs written before the spool channel
 got its name call it ``valve``; :func:`read_run` hands it out as ``spool``.
 
+Two writers, one interface: :class:`RunLogWriter` writes from a thread of the caller's
+process; :class:`RunLogProcess` from a writer process fed through a lock-free ring in
+shared memory, with the same file, the same chunks and flushes, the same failures. h5py
+holds the GIL through each HDF5 call (0.6 ms median, 47 ms p99 on a busy host), which a
+writer thread takes from the loop thread at its deadline; a real-time run therefore
+writes through the process (the run engine's choice, ``RunEngine.log_writer``), while a
+lockstep run, a capture or a simulation keeps the thread, whose start costs nothing.
+A controller killed with SIGKILL loses nothing the ring held: the writer process sees
+its pipe end, writes every row and marks the log ``end_reason = controller_lost``.
+
 A failed write (a full disk: ENOSPC, a failing one: EIO) stops the writer at once: the
 HDF5 file is closed with its descriptor pointed at ``/dev/null``, so the library frees
 its state without writing again (a retried flush on a full disk is what crashed the
@@ -509,15 +519,17 @@ class RunLogProcess:
     consumer: it writes the row, then publishes the head; the writer process copies rows
     up to the head, then publishes the tail: no lock, no system call, never a wait). A
     full ring drops the cycle and counts it (:attr:`failed` then says so: the run trips,
-    the file gets ``dropped_cycles``). The writer process (``spawn``: a fresh interpreter
-    that imports only numpy, h5py and this module) appends exactly as the writer thread
-    does (:class:`RunLogWriter`'s whole chunks, SWMR, a flush per ``flush_interval``).
+    the file gets ``dropped_cycles``; ``wait_when_full`` waits instead, for a lockstep
+    loop). The writer process (a fresh interpreter, fork + exec as the ``spawn`` start
+    method does, that imports only numpy, h5py and this module: not the device layer,
+    not the caller's script) appends exactly as the writer thread does (:class:`RunLogWriter`'s whole chunks, SWMR, a flush per ``flush_interval``).
     Its errors (ENOSPC, EIO, EFBIG) come back through the shared status word with the
     same one-line reason; a writer process that dies is a failure too. The close sends
     ``final_state`` and :attr:`end_reason` through its pipe; the writer drains the ring,
     marks the file and exits. When the controller's process dies (SIGKILL), the pipe's
     end tells the writer, which writes everything the ring holds and marks the log
-    ``complete = False``, ``end_reason = controller_lost``.
+    ``complete = False``, ``end_reason = controller_lost``. The writer ignores SIGINT
+    (Ctrl-C reaches the whole process group: it is the controller's to stop the run).
 
     The file is created (with its attributes) here, before the process starts, so a
     path that cannot be written is refused at once, as :class:`RunLogWriter` does.
