@@ -12,9 +12,9 @@
    process on a pty given SCHED_FIFO (as a hardware controller, which does not wait for
    the host's CPU), once per step of :class:`stsi_hil.run.pacing.PacingOptions`; then the
    default against the device at default scheduling, with the loop at SCHED_FIFO, and
-   in-process; and the default (and the SCHED_FIFO run) with the run log written by a
-   writer thread in the loop's process, as before the writer process
-   (:class:`stsi_hil.runlog.RunLogProcess`, the default of a real-time run). Share of all deadlines met within 100 µs (skipped ones missed), lateness
+   in-process; then, against a fresh device process, the default and the loop at
+   SCHED_FIFO each with the run log's writer process (:class:`stsi_hil.runlog.RunLogProcess`,
+   a real-time run's default) and with the writer thread it replaced, in turn. Share of all deadlines met within 100 µs (skipped ones missed), lateness
    p99, the spin's CPU share, cycles whose feedback came > 100 µs after the deadline;
    min / median / max over the repeats with the load average. Targets: the loop's share
    ≥ 0.9× the floor's in the same repeat, and ≥ 99.5 %.
@@ -174,6 +174,7 @@ def controller_run(
         wall = time.perf_counter() - t0
     out = dict(res.loop)
     out["state"] = res.state
+    out["why"] = (res.trips + res.errors + [res.log_error or ""])[0][:160]
     out["wall_s"] = wall
     out["cycles"] = res.samples
     return out
@@ -289,8 +290,10 @@ def realtime_part(folder: Path, seconds: float, rt_priority: int, repeats: int) 
     steps = _steps()
     default = steps[DEFAULT_STEP][1]
     extra = [
-        ("default, run log by a writer thread (before)", "log-thread"),
-        (f"default, writer thread, loop at SCHED_FIFO {rt_priority}", "log-thread-fifo"),
+        ("default again (run log by the writer process), fresh device", "log-process"),
+        ("  the same, run log by a writer thread (before)", "log-thread"),
+        (f"  writer process, loop at SCHED_FIFO {rt_priority}", "log-process-fifo"),
+        (f"  writer thread, loop at SCHED_FIFO {rt_priority}", "log-thread-fifo"),
         ("default, device process at default scheduling", "dev-other"),
         (f"default, loop at SCHED_FIFO {rt_priority}", "loop-fifo"),
         ("default, device in-process (one interpreter)", "in-process"),
@@ -320,17 +323,23 @@ def realtime_part(folder: Path, seconds: float, rt_priority: int, repeats: int) 
             dev_sched = _set_fifo(dev.proc.pid, max(1, rt_priority - 10))
             for name, opts in steps:
                 runs[name].append(run(opts))
-                if name == steps[DEFAULT_STEP][0]:  # the writer thread right after it
-                    runs["log-thread"].append(run(opts, writer="thread"))
         finally:
             dev.close()
         dev = DeviceProcess()  # a fresh one: a long stall may have faulted the first
         try:
             _set_fifo(dev.proc.pid, max(1, rt_priority - 10))
             runs["loop-fifo"].append(run(default, rt_priority, _dev=dev))
-            runs["log-thread-fifo"].append(run(default, rt_priority, _dev=dev, writer="thread"))
             _set_fifo(dev.proc.pid, None)
             runs["dev-other"].append(run(default, _dev=dev))
+        finally:
+            dev.close()
+        dev = DeviceProcess()  # the run log's writer process against its thread, in turn
+        try:
+            _set_fifo(dev.proc.pid, max(1, rt_priority - 10))
+            runs["log-process"].append(run(default, _dev=dev))
+            runs["log-thread"].append(run(default, _dev=dev, writer="thread"))
+            runs["log-process-fifo"].append(run(default, rt_priority, _dev=dev))
+            runs["log-thread-fifo"].append(run(default, rt_priority, _dev=dev, writer="thread"))
         finally:
             dev.close()
         runs["in-process"].append(
@@ -338,7 +347,7 @@ def realtime_part(folder: Path, seconds: float, rt_priority: int, repeats: int) 
         )
         loads.append(os.getloadavg()[0])
         bad = [
-            f"{k}: {v[-1]['state']}"
+            f"{k}: {v[-1]['state']} ({v[-1].get('why', '')})"
             for k, v in runs.items()
             if v and v[-1].get("state") not in (None, "COMPLETE")
         ]
@@ -426,7 +435,7 @@ def realtime_part(folder: Path, seconds: float, rt_priority: int, repeats: int) 
             "bench_controller",
             "real-time 1 kHz: loop's share / floor's, run log by the writer process",
             "×",
-            [a / b for a, b in zip(loop, floor)],
+            [a / b for a, b in zip(share("log-process"), floor)],
             target=0.9,
             higher_is_better=True,
             baseline=[a / b for a, b in zip(share("log-thread"), floor)],
@@ -437,7 +446,7 @@ def realtime_part(folder: Path, seconds: float, rt_priority: int, repeats: int) 
             "bench_controller",
             f"real-time 1 kHz, SCHED_FIFO {rt_priority}: loop / floor, writer process",
             "×",
-            [a / b for a, b in zip(share("loop-fifo"), share("floor-fifo"))],
+            [a / b for a, b in zip(share("log-process-fifo"), share("floor-fifo"))],
             target=0.9,
             higher_is_better=True,
             baseline=[a / b for a, b in zip(share("log-thread-fifo"), share("floor-fifo"))],

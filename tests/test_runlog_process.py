@@ -91,14 +91,24 @@ def test_a_full_ring_drops_counts_and_reports_cycles(tmp_path):
 
 
 class _KillWriter(Listener):
-    """Kills the run's writer process (SIGKILL) at cycle ``at``."""
+    """Kills the run's writer process (SIGKILL) at cycle ``at``, once it has written rows
+    to ``path`` (a lockstep loop outruns a writer still starting on a busy machine)."""
 
-    def __init__(self, at: int):
-        self.at, self.n = at, 0
+    def __init__(self, at: int, path):
+        self.at, self.n, self.path = at, 0, path
 
     def on_cycle(self, row):
         self.n += 1
         if self.n == self.at:
+            deadline = time.monotonic() + 60
+            while time.monotonic() < deadline:
+                try:  # a live reader (refused while the writer opens the file)
+                    with h5py.File(self.path, "r", swmr=True) as fh:
+                        if fh["cycles/data"].shape[0] > 0:
+                            break
+                except OSError:
+                    pass
+                time.sleep(0.05)
             for pid in _children_running("_writer_process"):
                 os.kill(pid, signal.SIGKILL)
 
@@ -126,7 +136,7 @@ def test_a_writer_process_that_dies_trips_the_run_with_its_reason(tmp_path):
     with open_device(DEVICE) as dev:
         c = Controller(dev, p, load_test_profile("nbut-sine-7hz"), run_path=out)
         c.log_writer = "process"
-        c.extra_listeners.append(_KillWriter(at=2500))
+        c.extra_listeners.append(_KillWriter(at=2500, path=out))
         res = c.run()
     assert res.state == "TRIPPED", res.trips
     assert len(res.trips) == 1 and res.trips[0].startswith("run_log"), res.trips
@@ -134,7 +144,7 @@ def test_a_writer_process_that_dies_trips_the_run_with_its_reason(tmp_path):
     assert "tapering to the test's mean" in res.trips[0]
     assert abs(res.final_position_m) <= 0.1e-3  # the taper reached the mean
     rec = read_run(out)  # what the writer wrote before it died opens, 1 ms apart
-    assert not rec.complete and 0 < len(rec) <= 2500
+    assert not rec.complete and 0 < len(rec) <= 2500 + 64 * 32  # the whole ring at most
     np.testing.assert_allclose(np.diff(rec.channels["time"]), 1e-3, atol=1e-9)
 
 
