@@ -174,7 +174,8 @@ def controller_run(
         wall = time.perf_counter() - t0
     out = dict(res.loop)
     out["state"] = res.state
-    out["why"] = (res.trips + res.errors + [res.log_error or ""])[0][:160]
+    why = [*res.trips, *res.errors, getattr(res, "log_error", None) or ""]
+    out["why"] = str(why[0])[:160]
     out["wall_s"] = wall
     out["cycles"] = res.samples
     return out
