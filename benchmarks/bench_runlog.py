@@ -23,6 +23,9 @@ leaves in the same shared file: the figure is taken once that writer has exited)
 3. The writer process's start: from its creation to the new process having the file
    open, against ``python -c pass`` in the same run; and the wall time of a lockstep
    engine run (``nbut-sine-7hz`` on the simulated device) with each writer.
+4. What the writer costs the thread that hands it rows: a busy Python thread hands a row
+   every 1 ms and counts the gaps > 0.5 ms between its clock reads (the GIL held by
+   h5py in the writer thread, or the OS), writer thread against writer process.
 
 Run: python benchmarks/bench_runlog.py [--quick] [--kills N] [--seed S]
      python benchmarks/bench_runlog.py --log out/nbut-random-frf.h5   (a given log's size
@@ -360,6 +363,99 @@ def start_costs(folder: Path, n: int, quick: bool) -> list[Row]:
     ]
 
 
+def gil_stalls(folder: Path, data: np.ndarray, seconds: float, quick: bool) -> list[Row]:
+    """4. What a writer costs the thread that hands it rows: a busy Python thread (the
+    loop's stand-in) hands a row every 1 ms and reads the clock in between; a gap between
+    two reads longer than 0.5 ms is a stall (the GIL held elsewhere, or the OS). The
+    writer thread, then the writer process, on the same rows."""
+    from stsi_hil.runlog import RunLogProcess, RunLogWriter
+
+    rows = [tuple(r) for r in data[: int(seconds * RATE)]]
+    out = {}
+    kinds = [(n, c, None) for n, c in (("thread", RunLogWriter), ("process", RunLogProcess))]
+    kinds += [(f"{n}, handing thread at SCHED_FIFO 80", c, 80) for n, c, _ in kinds]
+    for name, cls, prio in kinds:
+        log = cls(folder / f"gil-{len(out)}.h5", attrs={"loop_rate_hz": RATE})
+        if prio is not None:  # the writer thread (made before) stays at SCHED_OTHER
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+            except (AttributeError, OSError) as err:
+                print(f"SCHED_FIFO refused ({err}): {name} skipped")
+                log.close()
+                continue
+        gaps = []
+        t0 = last = time.perf_counter()
+        i = 0
+        while i < len(rows):
+            now = time.perf_counter()
+            if now - last > 5e-4:
+                gaps.append(now - last)
+            last = now
+            if now - t0 >= i / RATE:
+                log.append(rows[i])
+                i += 1
+        if prio is not None:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        log.close()
+        out[name] = gaps
+    load = f"load average {os.getloadavg()[0]:.1f}"
+    for name, gaps in out.items():
+        worst = 1e3 * max(gaps, default=0.0)
+        print(
+            f"writer {name}: {len(gaps)} stalls > 0.5 ms of the handing thread in "
+            f"{seconds:g} s, worst {worst:.1f} ms ({load})"
+        )
+    fifo = "process, handing thread at SCHED_FIFO 80"
+    extra = []
+    if fifo in out:  # the OS out of the way: what is left is the GIL (or the hypervisor)
+        t_fifo = "thread, handing thread at SCHED_FIFO 80"
+        extra = [
+            Row(
+                BENCH,
+                f"stalls > 0.5 ms of the handing thread at SCHED_FIFO, {seconds:g} s, "
+                "writer process",
+                "stalls",
+                [float(len(out[fifo]))],
+                baseline=[float(len(out[t_fifo]))],
+                baseline_name="writer thread",
+                note=load,
+                quick=quick,
+            ),
+            Row(
+                BENCH,
+                "worst stall of the handing thread at SCHED_FIFO, writer process",
+                "ms",
+                [1e3 * max(out[fifo], default=0.0)],
+                baseline=[1e3 * max(out[t_fifo], default=0.0)],
+                baseline_name="writer thread",
+                note=load,
+                quick=quick,
+            ),
+        ]
+    return extra + [
+        Row(
+            BENCH,
+            f"stalls > 0.5 ms of the thread handing rows, {seconds:g} s, writer process",
+            "stalls",
+            [float(len(out["process"]))],
+            baseline=[float(len(out["thread"]))],
+            baseline_name="writer thread",
+            note=load,
+            quick=quick,
+        ),
+        Row(
+            BENCH,
+            "worst stall of the thread handing rows, writer process",
+            "ms",
+            [1e3 * max(out["process"], default=0.0)],
+            baseline=[1e3 * max(out["thread"], default=0.0)],
+            baseline_name="writer thread",
+            note=load,
+            quick=quick,
+        ),
+    ]
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     add_quick(ap)
@@ -391,6 +487,7 @@ def main() -> int:
         for writer in ("thread", "process"):
             rows += size_and_kills(data, data_path, folder, seconds, kills, writer, args)
         rows += start_costs(folder, 3 if args.quick else 10, args.quick)
+        rows += gil_stalls(folder, data, 3.0 if args.quick else 10.0, args.quick)
     emit(rows)
     return 0
 
