@@ -492,6 +492,8 @@ class RunLogWriter:
 RING_S = 60.0
 #: event slots of the ring (events are rare: state changes, trips, warnings)
 EVENT_SLOTS = 128
+#: s the writer process may take to start (a fresh interpreter importing numpy and h5py)
+START_TIMEOUT_S = 60.0
 #: s the close waits for the writer process to write what the ring holds and exit
 CLOSE_TIMEOUT_S = 120.0
 
@@ -532,7 +534,9 @@ class RunLogProcess:
     (Ctrl-C reaches the whole process group: it is the controller's to stop the run).
 
     The file is created (with its attributes) here, before the process starts, so a
-    path that cannot be written is refused at once, as :class:`RunLogWriter` does.
+    path that cannot be written is refused at once, as :class:`RunLogWriter` does; the
+    constructor returns once the writer process has the file open (a fresh interpreter's
+    imports then do not compete with the loop's first cycles for the CPU).
     The ring's stores are ordered on x86-64 (stores are not reordered with stores);
     events must come from one thread (the engine's loop thread) like the cycles.
 
@@ -640,6 +644,35 @@ class RunLogProcess:
         finally:
             os.close(reader)
         self._closed = False
+        self._wait_ready()
+
+    def _wait_ready(self) -> None:
+        """Until the writer process has the file open: the loop then starts without a
+        new interpreter's imports competing for the CPU, and a writer that cannot start
+        is refused before anything is armed (the file, still empty, removed)."""
+        deadline = time.monotonic() + START_TIMEOUT_S
+        while not self._hq[_READY_NS] and self._proc.poll() is None:
+            if time.monotonic() > deadline:
+                break
+            time.sleep(0.005)
+        err = self._check() if self._hq[_READY_NS] else None
+        if not self._hq[_READY_NS]:
+            err = self._check() or RunLogError(
+                f"the run-log writer process did not start within {START_TIMEOUT_S:g} s"
+            )
+        if err is None:
+            return
+        self._closed = True
+        os.close(self._pipe)  # the writer, if it still runs, sees the end and exits
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            self._proc.wait(10.0)
+        if self._proc.poll() is None:
+            self._proc.kill()
+            self._proc.wait()
+        self._release()
+        with contextlib.suppress(OSError):
+            self.path.unlink()
+        raise RunLogError(f"{self.path}: cannot start the run log's writer process: {err}")
 
     # -- loop-thread side: a few stores into shared memory, no lock, no system call
     def append(self, row: tuple) -> None:
