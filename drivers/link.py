@@ -9,7 +9,10 @@ once drops it and counts it in :attr:`FrameLink.tx_dropped`.
 :class:`MemoryLink` is the in-process transport of ``sim:`` devices: two ends in one
 process hand each other the same 8-byte frames a bus would carry (every CRC and rolling
 counter is still checked and judged on the far side), without a bus's per-frame message
-objects, copies and queue wake-ups.
+objects, copies and queue wake-ups. :class:`DirectLink` is its lockstep form: the
+device's end takes each frame in the sender's thread, so a lockstep device steps inside
+the controller's send and its feedback is waiting when the controller asks for it (no
+thread wake-up per cycle).
 """
 
 from __future__ import annotations
@@ -24,7 +27,7 @@ from typing import NamedTuple
 from drivers.errors import DriverStateError
 from drivers.lifecycle import close_forgotten
 
-__all__ = ["RawFrame", "FrameLink", "MemoryLink", "EXTENDED_FLAG"]
+__all__ = ["RawFrame", "FrameLink", "MemoryLink", "DirectLink", "EXTENDED_FLAG"]
 
 #: Added to the identifier of 29-bit frames so they can never match a protocol identifier.
 EXTENDED_FLAG = 1 << 31
@@ -61,6 +64,10 @@ class FrameLink(abc.ABC):
     def __init__(self, name: str):
         self.name = name
         self.tx_dropped = 0
+        #: s the far end's frame handler ran inside this end's sends (a
+        #: :class:`DirectLink` device stepping in the sender's thread: its work, not the
+        #: sender's); 0 on links whose far end runs elsewhere
+        self.far_seconds = 0.0
         self._closed = False
 
     def __repr__(self) -> str:
@@ -99,6 +106,23 @@ class FrameLink(abc.ABC):
         if self._closed:
             raise DriverStateError(f"{self.name}: link is closed")
         return self._recv(timeout)
+
+    #: True if frames sent to this end can be handed to a handler in the sender's thread
+    #: (:meth:`attach`; :class:`DirectLink`). A bus or a serial line cannot: its sender
+    #: runs elsewhere
+    hands_over = False
+
+    def attach(self, handler) -> None:
+        """Hand every frame received from now on to ``handler(frame)`` in the sender's
+        thread, instead of queuing it for :meth:`recv` (links whose :attr:`hands_over`
+        is True).
+
+        Raises
+        ------
+        DriverStateError
+            The link cannot, or it is closed.
+        """
+        raise DriverStateError(f"{self.name}: this link cannot hand frames over")
 
     def close(self) -> None:
         """Release the transport (idempotent)."""
@@ -183,18 +207,25 @@ class MemoryLink(FrameLink):
         peer = self._peer
         if peer is None or peer._closed:
             return True  # nobody listening: the frame is lost, the sender does not know
-        inbox = peer._inbox
-        if len(inbox) >= peer.capacity:
-            return False
-        inbox.append(RawFrame(can_id, data, time.monotonic()))
-        self._give(peer._wake)
-        return True
+        return peer._deliver(self, can_id, data)
 
     def _send_many(self, frames: Iterable[tuple[int, bytes]]) -> int:
         peer = self._peer
         if peer is None or peer._closed:
             return sum(1 for _ in frames)
-        inbox, room = peer._inbox, peer.capacity - len(peer._inbox)
+        return peer._deliver_many(self, frames)
+
+    def _deliver(self, sender: MemoryLink, can_id: int, data: bytes) -> bool:
+        """Take one frame from ``sender`` (the receiving end's part of a send)."""
+        inbox = self._inbox
+        if len(inbox) >= self.capacity:
+            return False
+        inbox.append(RawFrame(can_id, data, time.monotonic()))
+        self._give(self._wake)
+        return True
+
+    def _deliver_many(self, sender: MemoryLink, frames: Iterable[tuple[int, bytes]]) -> int:
+        inbox, room = self._inbox, self.capacity - len(self._inbox)
         now = time.monotonic()
         taken = dropped = 0
         for can_id, data in frames:
@@ -203,9 +234,9 @@ class MemoryLink(FrameLink):
                 taken += 1
             else:
                 dropped += 1
-        self.tx_dropped += dropped
+        sender.tx_dropped += dropped
         if taken:
-            self._give(peer._wake)
+            self._give(self._wake)
         return taken
 
     def _recv(self, timeout: float | None) -> RawFrame | None:
@@ -234,3 +265,94 @@ class MemoryLink(FrameLink):
     def _close(self) -> None:
         self._inbox.clear()
         self._give(self._wake)  # a receiver waiting on this end returns
+
+
+class DirectLink(MemoryLink):
+    """The device end of an in-process link whose device steps in the sender's thread.
+
+    Made by :meth:`pair` with a plain :class:`MemoryLink` controller end. Once the device
+    has :meth:`attach`-ed its frame handler, a frame the controller sends is handed to it
+    there and then, in the controller's thread: a lockstep device ticks inside the
+    controller's send and its feedback is already in the controller's inbox when the
+    controller asks for it, with no thread wake-up on either side. The bytes are the
+    ones sent (the receiver checks their CRC and counter as from any link); the frames
+    the device sends go to the controller's inbox as on a :class:`MemoryLink`.
+
+    Handler calls are serialized (one at a time, whichever thread sends). A frame sent to
+    this end from inside its own handler (the same thread) does not recurse: it is
+    queued and handed over when the handler returns, in order. Time spent in the handler
+    is added to the sender's :attr:`~FrameLink.far_seconds`. Before a handler is
+    attached, and after :meth:`close`, the end behaves as a :class:`MemoryLink` end
+    (frames queue for :meth:`recv`; to a closed end they are lost).
+    """
+
+    def __init__(self, name: str, *, capacity: int = 65536):
+        super().__init__(name, capacity=capacity)
+        self._handler = None
+        self._serial = threading.RLock()  # one handler call at a time
+        self._depth = 0  # > 0 inside the handler (on the thread that holds _serial)
+        self._pending: deque[RawFrame] = deque()
+
+    @classmethod
+    def pair(cls, name_device: str, name_controller: str, *, capacity: int = 65536):
+        """The device end (a :class:`DirectLink`) and the controller end (a
+        :class:`MemoryLink`), connected."""
+        a, b = cls(name_device, capacity=capacity), MemoryLink(name_controller, capacity=capacity)
+        a._peer, b._peer = b, a
+        return a, b
+
+    hands_over = True
+
+    @property
+    def handler(self):
+        """The attached frame handler (None before :meth:`attach`)."""
+        return self._handler
+
+    def attach(self, handler) -> None:
+        """Hand every frame to ``handler(frame)`` in the sender's thread from now on;
+        frames queued before are handed over first, in order."""
+        if self._closed:
+            raise DriverStateError(f"{self.name}: link is closed")
+        with self._serial:
+            self._handler = handler
+            while self._inbox:
+                self._hand_over(handler, self._inbox.popleft(), self._peer)
+
+    def _hand_over(self, handler, frame: RawFrame, sender) -> None:
+        with self._serial:
+            if self._depth:  # sent from inside the handler: after it returns
+                self._pending.append(frame)
+                return
+            self._depth = 1
+            clock = time.perf_counter
+            t = clock()
+            try:
+                handler(frame)
+                pending = self._pending
+                while pending:
+                    handler(pending.popleft())
+            finally:
+                self._depth = 0
+                self._pending.clear()
+                if sender is not None:
+                    sender.far_seconds += clock() - t
+
+    def _deliver(self, sender: MemoryLink, can_id: int, data: bytes) -> bool:
+        handler = self._handler
+        if handler is None:
+            return super()._deliver(sender, can_id, data)
+        self._hand_over(handler, RawFrame(can_id, data, time.monotonic()), sender)
+        return True
+
+    def _deliver_many(self, sender: MemoryLink, frames: Iterable[tuple[int, bytes]]) -> int:
+        if self._handler is None:
+            return super()._deliver_many(sender, frames)
+        taken = 0
+        for can_id, data in frames:
+            taken += self._deliver(sender, can_id, data)
+        return taken
+
+    def _close(self) -> None:
+        with self._serial:
+            self._handler = None
+        super()._close()

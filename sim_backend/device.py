@@ -7,6 +7,15 @@ python-can, serial through pyserial or a pty, or the in-process
 controller. A cycle's two feedback frames go to the link together
 (:meth:`~drivers.link.FrameLink.send_many`: one wake-up of the controller).
 
+Serving
+-------
+On a link that hands frames over in the sender's thread (:attr:`FrameLink.hands_over
+<drivers.link.FrameLink.hands_over>`: the :class:`~drivers.link.DirectLink` of lockstep
+``sim:`` URLs), a lockstep device handles each frame there and then: command k makes tick
+k+1 inside the controller's send, and the device's own thread only keeps time (heartbeats,
+the lockstep watchdog), waking at most every 50 ms. On every other link, and in real
+time, the device's thread receives and handles the frames itself (:meth:`serve`).
+
 Clock modes
 -----------
 ``lockstep``
@@ -320,7 +329,8 @@ class SimulatedServoController:
         self._tx_counter: dict[int, int] = {}
         self._batch: list[tuple[int, bytes]] | None = None  # frames _transmit collects
         self._held: dict[int, list[list]] = {}
-        self._lock = threading.Lock()
+        self._lock = threading.Lock()  # frames handed over vs the time-keeping thread
+        self._next_beat = 0.0
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._closed = False
@@ -370,10 +380,23 @@ class SimulatedServoController:
         return self._acct.stats  # type: ignore[return-value]
 
     def start(self) -> SimulatedServoController:
-        """Serve on a background thread (the device's one thread) until :meth:`close`."""
+        """Serve on a background thread (the device's one thread) until :meth:`close`.
+
+        A lockstep device on a link that hands frames over (:attr:`FrameLink.hands_over
+        <drivers.link.FrameLink.hands_over>`) handles them in the sender's thread; its own
+        thread then only keeps time."""
         if self._thread is None:
+            target = self._run
+            if self.lockstep and self.link.hands_over:
+                with self._lock:
+                    now = time.monotonic()
+                    self._begin(now)
+                    self._housekeep(now)
+                # frames sent meanwhile were queued: handed over now, in order
+                self.link.attach(self._on_handed_frame)
+                target = self._keep_time
             self._thread = threading.Thread(
-                target=self._run, name=f"stsi-sim {self.link.name}", daemon=True
+                target=target, name=f"stsi-sim {self.link.name}", daemon=True
             )
             self._thread.start()
         return self
@@ -382,9 +405,13 @@ class SimulatedServoController:
         try:
             self.serve(self._stop)
         except BaseException as err:  # kept for the owner: a dead device thread must show
-            self.error = err
-            if not self._stop.is_set():
-                warnings.warn(f"{self!r} stopped: {err}", RuntimeWarning, stacklevel=1)
+            self._died(err)
+
+    def _died(self, err: BaseException) -> None:
+        self.error = err
+        if not self._stop.is_set():
+            self._stop.set()
+            warnings.warn(f"{self!r} stopped: {err}", RuntimeWarning, stacklevel=1)
 
     def stop(self) -> None:
         """Ask :meth:`serve` to return."""
@@ -411,11 +438,8 @@ class SimulatedServoController:
         """Run the device until ``stop`` is set (blocking)."""
         link = self.link
         now = time.monotonic()
-        next_beat = now
         next_tick = now + self.period
-        self._last_valid = now
-        if self.lockstep:
-            self._send_feedback()
+        self._begin(now)
         while not stop.is_set():
             now = time.monotonic()
             if not self.lockstep and now >= next_tick:
@@ -426,17 +450,55 @@ class SimulatedServoController:
                 self._tick(on_time=behind == 0)
                 next_tick += self.period
                 continue
-            if now >= next_beat:
-                self._send_heartbeat()
-                next_beat = now + self.heartbeat_interval
-            if self.lockstep and self.state == DeviceState.ARMED:
-                if now - self._last_valid > self.lockstep_timeout:
-                    missed = int((now - self._last_valid) / self.period)
-                    self._fault(FaultCode.WATCHDOG, detail=min(missed, 0xFFFF))
-            until = next_beat if self.lockstep else min(next_beat, next_tick)
+            self._housekeep(now)
+            until = self._next_beat if self.lockstep else min(self._next_beat, next_tick)
             frame = link.recv(min(max(until - now, 0.0), 0.05))
             if frame is not None:
                 self._on_frame(frame)
+
+    def _begin(self, now: float) -> None:
+        """Serving starts: the first heartbeat is due, the watchdog counts from now, and
+        a lockstep device offers its first sample."""
+        self._next_beat = now
+        self._last_valid = now
+        if self.lockstep:
+            self._send_feedback()
+
+    def _housekeep(self, now: float) -> None:
+        """What is due on the clock rather than on a frame: the periodic heartbeat, and
+        (lockstep) the watchdog of an armed device without a valid command."""
+        if now >= self._next_beat:
+            self._send_heartbeat()
+            self._next_beat = now + self.heartbeat_interval
+        if self.lockstep and self.state == DeviceState.ARMED:
+            if now - self._last_valid > self.lockstep_timeout:
+                missed = int((now - self._last_valid) / self.period)
+                self._fault(FaultCode.WATCHDOG, detail=min(missed, 0xFFFF))
+
+    def _on_handed_frame(self, frame: RawFrame) -> None:
+        """A frame handed over in the sender's thread (an attached link): handled as
+        :meth:`serve` would, after what fell due on the clock."""
+        with self._lock:
+            if self._stop.is_set():
+                return  # closed, or stopped by an error: silent, as a dead device
+            try:
+                self._housekeep(time.monotonic())
+                self._on_frame(frame)
+            except BaseException as err:  # not the sender's: it sees a silent device
+                self._died(err)
+
+    def _keep_time(self) -> None:
+        """The device's thread beside an attached link: heartbeats and the watchdog."""
+        stop = self._stop
+        while not stop.wait(min(max(self._next_beat - time.monotonic(), 0.0), 0.05)):
+            with self._lock:
+                if stop.is_set():
+                    return
+                try:
+                    self._housekeep(time.monotonic())
+                except BaseException as err:
+                    self._died(err)
+                    return
 
     # ------------------------------------------------------------------ the plant
     def _tick(self, *, on_time: bool = True) -> None:

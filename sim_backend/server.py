@@ -6,8 +6,10 @@ process behind ``stsi serve-sim``.
 ========================  ================================================================
 ``specimen``              specimen profile (default bare table)
 ``clock``                 ``lockstep`` (default) or ``realtime``
-``transport``             ``inproc`` (default: an in-process :class:`~drivers.link.MemoryLink`,
-                          the same frames, CRCs and counters without a bus), ``can`` (a
+``transport``             ``inproc`` (default: an in-process link, the same frames, CRCs and
+                          counters without a bus: lockstep, a :class:`~drivers.link.DirectLink`
+                          (the device steps in the controller's send); real time, a
+                          :class:`~drivers.link.MemoryLink` to the device's thread), ``can`` (a
                           python-can ``virtual`` bus other python-can users can join:
                           a second controller, a logger) or ``serial`` (a pty)
 ``rate``                  loop rate, Hz (default the table's ``loop_rate`` or 1000)
@@ -36,7 +38,7 @@ import uuid
 
 from drivers.can_driver import CanDevice, CanLink
 from drivers.errors import DriverUrlError
-from drivers.link import MemoryLink
+from drivers.link import DirectLink, MemoryLink
 from drivers.protocol import ProtocolIds
 from drivers.registry import (
     DeviceUrl,
@@ -185,7 +187,10 @@ def open_sim(u: DeviceUrl, overrides: dict):
     def link_factory(transport: str):
         chosen["transport"] = transport
         if transport == "inproc":
-            device_end, chosen["controller_end"] = MemoryLink.pair(
+            # the option was checked before the link is made; lockstep: no thread hop
+            lockstep = u.options.get("clock", "lockstep") == "lockstep"
+            pair = DirectLink.pair if lockstep else MemoryLink.pair
+            device_end, chosen["controller_end"] = pair(
                 f"{u.url} (device)", f"{u.url} (controller)"
             )
             return device_end

@@ -1,16 +1,20 @@
-"""The in-process link of ``sim:`` devices (:class:`drivers.link.MemoryLink`).
+"""The in-process links of ``sim:`` devices (:class:`drivers.link.MemoryLink`, and its
+lockstep form :class:`drivers.link.DirectLink`, where the device steps in the
+controller's send).
 
 The referee for "the same frames" is python-can itself: the same seeded lockstep run on
 the ``virtual`` bus, recorded by python-can's own :class:`can.Logger` from a second bus on
 the channel, read back with :class:`can.LogReader` and decoded by cantools from the DBC,
-against the frames that crossed the in-process link. The driver-suite tests run over
-both links too (``conftest.TRANSPORTS``): frame faults injected on the in-process link are
-detected there as on the bus.
+against the frames that crossed the in-process link (the synchronous one of the default,
+and the threaded one it replaced in lockstep). The driver-suite tests run over both links
+too (``conftest.TRANSPORTS``): frame faults injected on the in-process link are detected
+there as on the bus.
 """
 
 from __future__ import annotations
 
 import threading
+from dataclasses import replace
 
 import can
 import numpy as np
@@ -18,8 +22,8 @@ import pytest
 
 from device_layer.drivertools import run_p_loop
 from drivers import open_device
-from drivers.errors import DriverStateError
-from drivers.link import MemoryLink
+from drivers.errors import DriverStateError, DriverTimeoutError
+from drivers.link import DirectLink, MemoryLink
 from drivers.protocol import LAYOUTS, load_database
 
 #: deterministic frames only: the loop's commands and feedback (heartbeats and OWNER
@@ -67,12 +71,13 @@ def _virtual_run(tmp_path, seed, gain, ref):
     return frames, fbs
 
 
-def _inproc_run(seed, gain, ref):
+def _inproc_run(seed, gain, ref, *, expect=DirectLink):
     """The run on the in-process link; every frame either way recorded where the device
-    end sends and receives it."""
+    end sends and receives (or, handed over, takes) it."""
     frames: list[tuple[int, bytes]] = []
     with open_device(URL.format(seed=seed, transport="inproc")) as dev:
         end = dev.link.peer  # the simulated device's end
+        assert type(end) is expect
         send, send_many, recv = end.send, end.send_many, end.recv
 
         def rec_send(can_id, data):
@@ -90,6 +95,14 @@ def _inproc_run(seed, gain, ref):
             return f
 
         end.send, end.send_many, end.recv = rec_send, rec_send_many, rec_recv
+        if end.hands_over:
+            handler = end.handler
+
+            def rec_handler(f):
+                frames.append((f.can_id, f.data))
+                handler(f)
+
+            end.attach(rec_handler)
         dev.arm()
         fbs = run_p_loop(dev, gain, ref)
         dev.disarm()
@@ -115,6 +128,121 @@ def test_both_links_carry_the_same_frames_byte_for_byte(tmp_path, p_gain, fixed_
     ]
     # the sensor noise is seeded: a different seed would send other bytes
     assert len({f.table_acceleration for f in fb_proc}) > 100
+
+
+@pytest.mark.parametrize("seed", [5])
+def test_synchronous_link_sends_the_bytes_of_the_threaded_link_and_the_bus(
+    tmp_path, p_gain, fixed_nonce, seed, monkeypatch
+):
+    ref = _reference(200, seed)
+    on_bus, _ = _virtual_run(tmp_path, seed, p_gain, ref)
+    direct, fb_direct = _inproc_run(seed, p_gain, ref)
+    with monkeypatch.context() as m:
+        m.setattr("sim_backend.server.DirectLink", MemoryLink)
+        threaded, fb_threaded = _inproc_run(seed, p_gain, ref, expect=MemoryLink)
+    assert len(direct) >= 3 * 200
+    assert direct == threaded == on_bus
+    # every Feedback field but the host time of reception
+    assert [replace(f, received=0.0) for f in fb_direct] == [
+        replace(f, received=0.0) for f in fb_threaded
+    ]
+
+
+def test_a_lockstep_device_steps_inside_the_controllers_send(p_gain):
+    # no thread hop: when send_command returns, the tick is done and its feedback waits
+    with open_device("sim:nbut?specimen=nbut-sdof&seed=2") as dev:
+        sim = dev.simulator
+        assert isinstance(dev.link.peer, DirectLink) and sim.lockstep
+        dev.arm()
+        fb = dev.recv_feedback()
+        for _ in range(50):
+            ticks = sim.stats.ticks
+            dev.send_command(fb.cycle, p_gain * (0.001 - fb.table_displacement))
+            assert sim.stats.ticks == ticks + 1 and sim.cycle == fb.cycle + 1
+            assert dev.poll(0.0) >= 2  # both feedback frames already received
+            fb = dev.recv_feedback(fb.cycle + 1, timeout=0.0)
+        assert dev.link.far_seconds > 0  # the device's time in the sends, counted apart
+    with open_device("sim:nbut?clock=realtime") as dev:  # real time keeps its thread
+        assert type(dev.link.peer) is MemoryLink
+
+
+@pytest.mark.parametrize(
+    "fault, check",
+    [
+        ("drop=0.05", lambda dev, sim: dev.stats.lost >= 1 and sim.stats.injected["drop"] >= 1),
+        (
+            "corrupt=0.05",
+            lambda dev, sim: dev.stats.corrupted >= sim.stats.injected["corrupt"] - 2 > 0,
+        ),
+        ("command_drop=0.05", lambda dev, sim: dev.stats.retransmissions >= 1),
+    ],
+)
+def test_device_side_faults_are_detected_through_the_synchronous_link(p_gain, fault, check):
+    url = f"sim:nbut?specimen=nbut-sdof&seed=9&{fault}&max_bad_run=0"
+    with open_device(url, retry_interval=0.005) as dev:
+        assert isinstance(dev.link.peer, DirectLink)
+        dev.arm()
+        fbs = run_p_loop(dev, p_gain, np.zeros(300))
+        assert [f.cycle for f in fbs] == list(range(fbs[0].cycle, fbs[0].cycle + 301))
+        assert check(dev, dev.simulator), (dev.stats, dev.simulator.stats)
+
+
+def test_a_frozen_device_is_detected_through_the_synchronous_link(p_gain):
+    with open_device(
+        "sim:nbut?seed=1&freeze_at=40", retry_interval=0.005, feedback_timeout=0.2
+    ) as dev:
+        assert isinstance(dev.link.peer, DirectLink)
+        dev.arm()
+        fb = dev.recv_feedback()
+        with pytest.raises(DriverTimeoutError, match="no feedback for cycle"):
+            for _ in range(100):
+                dev.send_command(fb.cycle, 0.0)
+                fb = dev.recv_feedback(fb.cycle + 1)
+        assert fb.cycle < 45 and dev.simulator.stats.injected["freeze"] == 1
+        assert dev.stats.retransmissions >= 1
+
+
+def test_a_frame_sent_from_inside_the_handler_is_handed_over_after_it():
+    dev_end, ctl_end = DirectLink.pair("device", "controller")
+    with dev_end, ctl_end:
+        seen, depth = [], [0]
+
+        def handler(f):
+            depth[0] += 1
+            seen.append((f.can_id, depth[0]))
+            if f.can_id == 1:
+                ctl_end.send(2, bytes(8))  # back into this end: no recursion
+            dev_end.send(0x700 + f.can_id, f.data)  # to the controller: queued
+            depth[0] -= 1
+
+        ctl_end.send(9, bytes(8))  # before attach: queued, handed over at attach
+        dev_end.attach(handler)
+        assert ctl_end.send(1, b"a" * 8)
+        assert seen == [(9, 1), (1, 1), (2, 1)]
+        assert [ctl_end.recv(0.0).can_id for _ in range(3)] == [0x709, 0x701, 0x702]
+        assert ctl_end.recv(0.0) is None and dev_end.recv(0.0) is None
+    dev_end.close()  # idempotent
+    assert dev_end.handler is None
+    with pytest.raises(DriverStateError):
+        dev_end.attach(handler)
+    with pytest.raises(DriverStateError):
+        ctl_end.attach(handler)  # a MemoryLink end cannot hand over
+
+
+def test_a_failing_device_goes_silent_instead_of_raising_in_the_controller(p_gain):
+    with open_device("sim:nbut?seed=4", feedback_timeout=0.1, retry_interval=0.02) as dev:
+        dev.arm()
+        fb = dev.recv_feedback()
+        sim = dev.simulator
+
+        def broken(u):
+            raise RuntimeError("plant exploded")
+
+        sim.plant.step = broken
+        with pytest.warns(RuntimeWarning, match="plant exploded"):
+            dev.send_command(fb.cycle, 0.0)  # the device's error is not the sender's
+        with pytest.raises(DriverTimeoutError, match="simulated device stopped: plant exploded"):
+            dev.recv_feedback(fb.cycle + 1)
 
 
 def test_frames_are_checked_on_the_far_side_of_the_in_process_link(p_gain):
