@@ -514,6 +514,7 @@ class BaselineController:
             while True:
                 t = (k_arm + k) * self.T  # run-log time; k indexes the profile
                 w0 = time.perf_counter()  # controller work: reference, PID, limits, encode, log
+                d0 = self.dev.device_seconds  # (an in-process device's tick is not in it)
                 # reference
                 if ramp is None and self._abort.is_set() and state == State.RUNNING:
                     state = State.ABORTING
@@ -566,7 +567,7 @@ class BaselineController:
                 log.append(
                     (t, r, u, x, fb.table_acceleration, fb.load_pressure, fb.spool, float(state))
                 )
-                work.append(time.perf_counter() - w0)
+                work.append(time.perf_counter() - w0 - (self.dev.device_seconds - d0))
                 # publish for the console: plain attribute writes
                 st.state, st.cycle, st.time, st.reference, st.displacement = state, k, t, r, x
                 st.error, st.command, st.spool = r - x, u, fb.spool

@@ -7,13 +7,16 @@ simulated device).
 2. Protocol cost per frame: the encoder (payload + rolling counter + CRC-8) against the
    per-signal loop it replaced (re-implemented below as the same-run baseline), CRC check
    + decode, and cantools' encode/decode beside them.
-3. Lockstep loop, controller thread <-> simulated device thread, every frame encoded,
-   CRC-checked, counted and decoded, over the in-process link of ``sim:`` devices
-   (``transport=inproc``, :class:`drivers.link.MemoryLink`) and over the python-can
-   ``virtual`` bus (``transport=can``, the path ``sim:`` took before), interleaved repeat by
-   repeat: cycles/s, round trip, and the controller thread's CPU time per cycle (send +
-   receive + decode) p50/p99. Targets: in-process >= 2.5x the virtual bus and >= 0.8x the
-   raw ping-pong of step 1, in the same run; the virtual bus against the issue's 5,000
+3. Lockstep loop, every frame encoded, CRC-checked, counted and decoded, over the
+   in-process link of lockstep ``sim:`` devices (``transport=inproc``,
+   :class:`drivers.link.DirectLink`: the device ticks inside the controller's send, one
+   thread, no wake-up), over the threaded in-process link it replaced
+   (:class:`drivers.link.MemoryLink`, controller thread <-> device thread) and over the
+   python-can ``virtual`` bus (``transport=can``, two threads), interleaved repeat by
+   repeat: cycles/s, round trip, and the controller's CPU time per cycle (send + receive +
+   decode; the device's own CPU time inside the send, on the synchronous link, taken out
+   and printed beside it) p50/p99. Targets: in-process >= 2.5x the virtual bus and >= 0.8x
+   the raw ping-pong of step 1, in the same run; the virtual bus against the issue's 5,000
    cycles/s. Run with the real plant (NBUT + SDOF specimen, 10 kHz internal steps) and with
    a trivial plant, to separate the bus and protocol cost from the plant's. The serial
    driver over a pty is printed for comparison.
@@ -35,6 +38,7 @@ Run: python benchmarks/bench_bus.py [--cycles N] [--repeat R] [--quick] [--part 
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import sys
 import threading
@@ -219,13 +223,15 @@ class TrivialPlant:
 
 
 def lockstep(n: int, *, plant=None, transport: str = "can", keep_frames: bool = False):
-    """Cycles/s, round-trip times (s), the frames on the link (with ``keep_frames``) and
-    the controller thread's CPU time per cycle (s).
+    """Cycles/s, round-trip times (s), the frames on the link (with ``keep_frames``), the
+    controller's CPU time per cycle (s) and the device's CPU time inside it (s; nonzero on
+    the synchronous link only, where the device ticks in the controller's send).
 
-    ``transport``: ``inproc`` (the in-process link of ``sim:``), ``can`` (python-can
-    ``virtual``) or ``serial`` (a pty)."""
+    ``transport``: ``inproc`` (the synchronous in-process link of lockstep ``sim:``),
+    ``inproc-threaded`` (the threaded in-process link), ``can`` (python-can ``virtual``)
+    or ``serial`` (a pty)."""
     from drivers.can_driver import CanDevice, CanLink
-    from drivers.link import MemoryLink
+    from drivers.link import DirectLink, MemoryLink
     from drivers.protocol import CONTROLLER_IDS
     from drivers.serial_driver import SerialDevice, SerialLink
     from drivers.stsi_device import LinkDevice
@@ -233,8 +239,9 @@ def lockstep(n: int, *, plant=None, transport: str = "can", keep_frames: bool = 
     from stsi_physics.profiles import load_system
 
     params = load_system("nbut", "nbut-sdof")
-    if transport == "inproc":
-        link, controller_end = MemoryLink.pair("bench (device)", "bench (controller)")
+    if transport in ("inproc", "inproc-threaded"):
+        pair = DirectLink.pair if transport == "inproc" else MemoryLink.pair
+        link, controller_end = pair("bench (device)", "bench (controller)")
         dev = LinkDevice("bench", lambda: controller_end)
     elif transport == "can":
         ch = _channel()
@@ -253,6 +260,17 @@ def lockstep(n: int, *, plant=None, transport: str = "can", keep_frames: bool = 
 
         link.send = recording_send
     sim = SimulatedServoController(link, params, plant=plant).start()
+    cpu = time.thread_time
+    inside = [0.0]  # the device's CPU time in the controller's thread
+    if link.hands_over:
+        handler = link.handler
+
+        def timed(frame, _h=handler):
+            c = cpu()
+            _h(frame)
+            inside[0] += cpu() - c
+
+        link.attach(timed)
     kc = params.CF * params.Gp / params.volts_per_full_opening
     try:
         dev.open()
@@ -263,18 +281,22 @@ def lockstep(n: int, *, plant=None, transport: str = "can", keep_frames: bool = 
             fb = dev.recv_feedback(fb.cycle + 1)
         rtt = np.empty(n)
         work = np.empty(n)
+        device = np.empty(n)
         sent = []
-        clock, cpu = time.perf_counter, time.thread_time
+        clock = time.perf_counter
         t0 = clock()
         for i in range(n):
             t = clock()
             u = kc * (0.002 * np.sin(i * 0.01) - fb.table_displacement)
+            d = inside[0]
             c = cpu()
             dev.send_command(fb.cycle, u)
             if keep_frames:
                 sent.append(dev._last_command)
             fb = dev.recv_feedback(fb.cycle + 1)
-            work[i] = cpu() - c
+            c = cpu() - c
+            device[i] = inside[0] - d
+            work[i] = c - device[i]
             rtt[i] = clock() - t
         total = clock() - t0
         stats = dev.stats
@@ -290,7 +312,7 @@ def lockstep(n: int, *, plant=None, transport: str = "can", keep_frames: bool = 
             (COMMAND.frame_id, COMMAND.pack((c & 0xFFFF, u, 0), i & 15))
             for i, (c, u) in enumerate(sent)
         ]
-    return n / total, rtt, frames, work
+    return n / total, rtt, frames, work, device
 
 
 def plant_step_cost(n: int = 20000) -> float:
@@ -440,12 +462,18 @@ def _ms(x) -> str:
     return f"{x * 1e6:8.1f} us"
 
 
+def _mmm(values) -> str:
+    v = sorted(values)
+    return f"{v[0]:.0f} / {statistics.median(v):.0f} / {v[-1]:.0f}"
+
+
 def _us(values) -> list[float]:
     return [v * 1e6 for v in values]
 
 
 LOCKSTEP_CONFIGS = (
     ("real plant, in-process link", "real", "inproc"),
+    ("real plant, in-process, threaded", "real", "inproc-threaded"),
     ("real plant, CAN virtual", "real", "can"),
     ("trivial plant, in-process link", "trivial", "inproc"),
     ("trivial plant, CAN virtual", "trivial", "can"),
@@ -458,7 +486,9 @@ def lockstep_part(n: int, repeat: int, quick: bool) -> tuple[list[Row], dict]:
     rounds: rows and the runs (label -> list of runs)."""
     runs: dict[str, list] = {label: [] for label, _, _ in LOCKSTEP_CONFIGS}
     pp: list[float] = []
+    loads: list[float] = []
     for _ in range(repeat):
+        loads.append(os.getloadavg()[0])
         pp.append(raw_ping_pong(n)[0])
         for label, plant, transport in LOCKSTEP_CONFIGS:
             runs[label].append(
@@ -469,16 +499,31 @@ def lockstep_part(n: int, repeat: int, quick: bool) -> tuple[list[Row], dict]:
                     keep_frames=label == "real plant, CAN virtual" and not runs[label],
                 )
             )
-    print(f"\n== lockstep loop (command -> 2 feedback frames), {repeat} x {n} cycles ==")
-    print(f"raw python-can ping-pong, same rounds: {' / '.join(f'{r:.0f}' for r in pp)} /s")
+    load = os.getloadavg()[0]
+    print(
+        f"\n== lockstep loop (command -> 2 feedback frames), {repeat} x {n} cycles, "
+        f"load average {min(loads):.1f}-{max(loads[-1], load):.1f} =="
+    )
+    print(f"raw python-can ping-pong, same rounds: {_mmm(pp)} /s (min / median / max)")
     for label, _, _ in LOCKSTEP_CONFIGS:
         rates = [r[0] for r in runs[label]]
         rtt = np.concatenate([r[1] for r in runs[label]])
         work = np.concatenate([r[3] for r in runs[label]])
+        device = np.concatenate([r[4] for r in runs[label]])
+        inside = f"; device in the send p50 {_ms(np.median(device))}" if device.any() else ""
         print(
-            f"{label:32s} {statistics.median(rates):8.0f} cycles/s (median)  round trip "
-            f"median {_ms(np.median(rtt))} p99 {_ms(np.percentile(rtt, 99))}; controller "
-            f"CPU per cycle p50 {_ms(np.median(work))} p99 {_ms(np.percentile(work, 99))}"
+            f"{label:32s} {_mmm(rates):>22s} cycles/s  round trip median "
+            f"{_ms(np.median(rtt))} p99 {_ms(np.percentile(rtt, 99))}; controller CPU per "
+            f"cycle p50 {_ms(np.median(work))} p99 {_ms(np.percentile(work, 99))}{inside}"
+        )
+    pp_med = statistics.median(pp)
+    for plant in ("real", "trivial"):
+        ip = statistics.median(r[0] for r in runs[f"{plant} plant, in-process link"])
+        vb = statistics.median(r[0] for r in runs[f"{plant} plant, CAN virtual"])
+        print(
+            f"{plant} plant: in-process / virtual bus {ip / vb:5.2f}x (target "
+            f"{INPROC_OVER_VIRTUAL}x), in-process / raw ping-pong {ip / pp_med:5.2f}x (target "
+            f"{INPROC_OVER_PING_PONG}x)"
         )
     print(f"plant step alone (NBUT + SDOF, 10 internal RK4 steps): {_ms(plant_step_cost())}")
 
@@ -518,6 +563,17 @@ def lockstep_part(n: int, repeat: int, quick: bool) -> tuple[list[Row], dict]:
                 note=f"target {INPROC_OVER_PING_PONG}x the same-run ping-pong median",
             ),
         ]
+    rows.append(
+        Row(
+            BENCH,
+            "lockstep, in-process link, real plant, against the threaded in-process link",
+            "cycles/s",
+            rates("real plant, in-process link"),
+            higher_is_better=True,
+            baseline=rates("real plant, in-process, threaded"),
+            baseline_name="the threaded in-process link (device thread, 2 wake-ups a cycle)",
+        )
+    )
     rows.append(
         Row(
             BENCH,

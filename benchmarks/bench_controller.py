@@ -4,8 +4,10 @@
    PID, interlock signals and checks, command encode + send, listeners) p50/p99 in µs
    from lockstep runs against the simulated device, against today's loop
    (``benchmarks/_baseline_loop.py``, the inline ``Controller.run`` the engine replaced)
-   measured in the same process, interleaved repeat by repeat on the same profile. Target:
-   engine p99 ≤ 160 µs. Also the feedback decode (two frames: CRC check + unpack).
+   measured in the same process, interleaved repeat by repeat on the same profile, on the
+   ``sim:`` default (the device ticks inside the command's send; that time is the
+   device's, not the loop's). Target: engine p99 < 50 µs (issue 15). Also the feedback
+   decode (two frames: CRC check + unpack).
 2. Real time (skipped with ``--lockstep-only``): per repeat, the host floor (``stsi
    rt-check``'s compiled loop, at SCHED_OTHER and at SCHED_FIFO ``--rt-priority``), a bare
    ``time.sleep``-paced loop, and 1 kHz runs of the engine against ``stsi serve-sim`` as its own
@@ -173,35 +175,76 @@ def controller_run(
     return out
 
 
+#: issue 15: the run engine's work per cycle, p99 (µs)
+WORK_P99_TARGET = 50.0
+
+
 def lockstep_part(folder: Path, seconds: float, repeats: int) -> list[Row]:
-    """The engine against today's loop, interleaved (engine, baseline, engine, …)."""
-    eng, base = [], []
+    """The engine against today's loop, interleaved (engine, baseline, engine, …), on the
+    ``sim:`` default: the synchronous in-process link (the device ticks inside the
+    command's send; its time there, :attr:`~drivers.device.Device.device_seconds`, is
+    the device's and is not counted as the loop's work, in both loops)."""
+    eng, base, bus = [], [], []
+    loads = [os.getloadavg()[0]]
     for _ in range(repeats):
         eng.append(controller_run(seconds, realtime=False, rt_priority=None, folder=folder))
         base.append(
             controller_run(seconds, realtime=False, rt_priority=None, folder=folder, baseline=True)
         )
+        bus.append(
+            controller_run(
+                seconds,
+                realtime=False,
+                rt_priority=None,
+                folder=folder,
+                url="sim:nbut?specimen=nbut-sdof&transport=can",
+            )
+        )
+        loads.append(os.getloadavg()[0])
     dec = decode_cost(2000 if seconds < 5 else 20000)
-    print(f"controller work per cycle (lockstep runs of {seconds:g} s, {repeats} each):")
-    for name, runs in (("run engine", eng), ("today's loop", base)):
+    load = f"load average {min(loads):.1f}–{max(loads):.1f}"
+    print(
+        f"controller work per cycle (lockstep runs of {seconds:g} s, {repeats} each, "
+        f"min / median / max, {load}):"
+    )
+
+    def mmm(values, fmt="{:.1f}"):
+        v = sorted(values)
+        return " / ".join(fmt.format(x) for x in (v[0], statistics.median(v), v[-1]))
+
+    for name, runs in (
+        ("run engine", eng),
+        ("today's loop", base),
+        ("run engine, device on the virtual bus (its own thread)", bus),
+    ):
         p50 = [r["work_p50_us"] for r in runs]
         p99 = [r["work_p99_us"] for r in runs]
         cps = [r["cycles"] / r["wall_s"] for r in runs]
         print(
-            f"  {name:13s} p50 {np.median(p50):6.1f} µs   p99 {np.median(p99):6.1f} µs   "
-            f"{np.median(cps):6.0f} cycles/s incl. device and plant   ({runs[0]['state']})"
+            f"  {name}:\n    p50 {mmm(p50)} µs   p99 {mmm(p99)} µs   "
+            f"{mmm(cps, '{:.0f}')} cycles/s incl. device and plant   ({runs[0]['state']})"
         )
     print(f"  feedback decode (2 frames, CRC + unpack): {dec:.1f} µs")
-    note = "lockstep, simulated device on its in-process link (sim: default), interleaved"
+    note = f"lockstep, sim: default (synchronous in-process link), interleaved; {load}"
     return [
         Row(
             "bench_controller",
             "run engine work per cycle, p99",
             "µs",
             [r["work_p99_us"] for r in eng],
-            target=160.0,
+            target=WORK_P99_TARGET,
             baseline=[r["work_p99_us"] for r in base],
             baseline_name="today's loop",
+            note=note,
+        ),
+        Row(
+            "bench_controller",
+            "run engine work per cycle, p99, against the device on the virtual bus",
+            "µs",
+            [r["work_p99_us"] for r in eng],
+            target=WORK_P99_TARGET,
+            baseline=[r["work_p99_us"] for r in bus],
+            baseline_name="engine, sim: over the virtual bus (device thread)",
             note=note,
         ),
         Row(
@@ -221,6 +264,7 @@ def lockstep_part(folder: Path, seconds: float, repeats: int) -> list[Row]:
             higher_is_better=True,
             baseline=[r["cycles"] / r["wall_s"] for r in base],
             baseline_name="today's loop",
+            note=note,
         ),
     ]
 

@@ -407,6 +407,14 @@ class Device(abc.ABC):
         return mon.accepted
 
     @property
+    def device_seconds(self) -> float:
+        """s an in-process simulated device spent inside this driver's calls, in the
+        caller's thread (a lockstep ``sim:`` device ticks inside the send of the command):
+        the device's work, not the controller's. 0 for a device that runs elsewhere. A
+        loop timing its own work subtracts the change over its cycle."""
+        return 0.0
+
+    @property
     @abc.abstractmethod
     def stats(self):
         """Frame and loop counters (a :class:`~drivers.stats.DeviceStats`)."""

@@ -333,14 +333,15 @@ class FeedbackMonitor:
 
     def _stuck(self, fb: Feedback, period: float, events: list) -> None:
         """Bit-identical channels that physics says must have changed."""
-        raw = self._raw
-        now = (fb.table_displacement, fb.table_acceleration, fb.load_pressure, fb.spool)
-        for ch in range(4):
-            if now[ch] != raw[ch]:
-                self._same[ch] = 0
-                self._stuck_reported[ch] = False
+        raw, same, reported = self._raw, self._same, self._stuck_reported
+        for ch, v in enumerate(
+            (fb.table_displacement, fb.table_acceleration, fb.load_pressure, fb.spool)
+        ):
+            if v != raw[ch]:
+                same[ch] = 0
+                reported[ch] = False
             else:
-                self._same[ch] += 1
+                same[ch] += 1
         n = self.stuck_cycles
         # displacement: an open valve must move the table; a closed one explains a still one
         if self._same[_X] and fb.state == DeviceState.ARMED and abs(fb.spool) >= self.moving_spool:

@@ -293,6 +293,8 @@ class MessageLayout:
             for s in self.payload
         )
         self._pack, self._unpack = _compile_codec(self)
+        # the generated decoder itself, not through the method (one call less per frame)
+        self.unpack = self._unpack
 
     def __repr__(self) -> str:
         return f"MessageLayout({self.name}, 0x{self.frame_id:03X})"
@@ -742,20 +744,34 @@ class FrameAccounting:
         A transport error or a wrong CRC or length counts as corrupted, an identifier
         outside ``ids`` as foreign; ``judge=False`` counts the frame without judging its
         counter (a receiver's own backlog)."""
-        if not frame.ok:
+        cid, data, _, ok = frame
+        if not ok:
             self.corrupted()
             return False
-        cid = frame.can_id
         if cid not in ids:
             self.foreign()
             return False
-        if not check_frame(cid, frame.data):
+        # check_frame, inlined (the receive path's one call per frame it saves)
+        if len(data) != FRAME_LENGTH:
+            self.corrupted()
+            return False
+        word = int.from_bytes(data, "little")
+        if _word_crc(cid, word) != word >> CRC_START:
             self.corrupted()
             return False
         if not judge:
             self.stats.rx_frames += 1
             return True
-        return self.counter(cid, frame.data[6] >> 4) != Verdict.REPEATED
+        counter = (word >> COUNTER_START) & 0xF
+        seq = self._seq.get(cid)
+        if seq is not None and not seq.missing and counter == (seq.last + 1) % COUNTER_MODULO:
+            # the next frame in sequence, nothing missing: what counter() would conclude
+            seq.last = counter
+            st = self.stats
+            st.rx_frames += 1
+            st.bad_run = 0
+            return True
+        return self.counter(cid, counter) != Verdict.REPEATED
 
     def counter(self, can_id: int, counter: int) -> Verdict:
         """Record a frame with a good CRC and judge its rolling counter."""
@@ -776,10 +792,11 @@ class FrameAccounting:
                 st.lost += d - 1
                 seq.missing.update((seq.last + i) % COUNTER_MODULO for i in range(1, d))
             seq.last = counter
-            # counters half a cycle behind are no longer distinguishable: forget them
-            seq.missing = {
-                c for c in seq.missing if (counter - c) % COUNTER_MODULO < COUNTER_MODULO // 2
-            }
+            if seq.missing:
+                # counters half a cycle behind are no longer distinguishable: forget them
+                seq.missing = {
+                    c for c in seq.missing if (counter - c) % COUNTER_MODULO < COUNTER_MODULO // 2
+                }
             if d > 1:
                 self._bad(d - 1)  # the gap may complete a run; this frame itself is good
             st.bad_run = 0

@@ -529,7 +529,7 @@ class StsiDevice(Device):
             Another controller owns the device: nothing is sent.
         """
         u = self._command_value(cycle, u, _VALVE_LIMIT)
-        if self._owned_by_other():
+        if not self._owns and self._owned_by_other():
             raise DriverOwnedError(self._owned_message("commands"))
         self._last_command = (int(cycle), u)
         self._command_time = time.monotonic()
@@ -559,6 +559,23 @@ class StsiDevice(Device):
         """
         if self._closed or not self._opened:
             self._check_open()
+        if self._lockstep and self._link_fault is None:
+            # what has already arrived first (an in-process lockstep device answered
+            # inside the send): no clock, no retry bookkeeping while frames are there
+            fb = self._take(cycle)
+            n = 0
+            while fb is None and n < 64:
+                frame = self._recv_frame(0.0)
+                if frame is None:
+                    break
+                self._handle(frame)
+                if self._link_fault is not None:
+                    break
+                fb = self._take(cycle)
+                n += 1
+            if fb is not None:
+                self._last_look = time.monotonic()
+                return fb
         timeout = self.feedback_timeout if timeout is None else timeout
         now = time.monotonic()
         deadline = now + timeout
@@ -620,6 +637,11 @@ class StsiDevice(Device):
                 ready.clear()
                 return None
             if self._lockstep:
+                if newest.cycle == cycle and len(ready) == 1:  # the one wanted, alone
+                    ready.clear()
+                    self._delivered = cycle
+                    self._last_delivered = newest
+                    return newest
                 i = bisect.bisect_left(ready, cycle, key=_cycle_of)
                 fb = ready[i]
                 self.stats.feedback_skipped += i
@@ -745,48 +767,53 @@ class StsiDevice(Device):
         if self._syncing:
             self.stats.stale += 1
             return
-        cycle = unwrap(values[0], 8, self._reference(t))
+        ref = self._ref_cycle if self._lockstep else self._reference(t)
+        cycle = unwrap(values[0], 8, ref)
         if cycle <= self._delivered:
             self.stats.stale += 1
             return
         if cycle >= self._ref_cycle:
             self._set_reference(cycle, t)
-        slot = self._partial.get(cycle)
+        partial = self._partial
+        slot = partial.get(cycle)
         if slot is None:
-            slot = self._partial[cycle] = [None, None]
+            slot = partial[cycle] = [None, None]
         slot[part] = values
-        if slot[0] is None or slot[1] is None:
+        motion, hydraulic = slot
+        if motion is None or hydraulic is None:
             return
-        del self._partial[cycle]
-        if len(self._partial) > 4:
-            for c in [c for c in self._partial if c < cycle - 4]:
-                del self._partial[c]
+        del partial[cycle]
+        if len(partial) > 4:
+            for c in [c for c in partial if c < cycle - 4]:
+                del partial[c]
                 self.stats.feedback_incomplete += 1
-        _, x, a = slot[0]
-        _, p, s, state, sat, refused, held, low = slot[1]
+        _, x, a = motion
+        _, p, s, state, sat, refused, held, low = hydraulic
+        period = self._period
+        device_state = _STATES.get(state) or DeviceState(state)
         fb = Feedback(
             cycle,
-            cycle * self._period,
+            cycle * period,
             x,
             a,
             p,
             s,
-            _STATES.get(state) or DeviceState(state),
-            bool(sat),
-            bool(refused),
-            bool(held),
-            bool(low),
+            device_state,
+            sat == 1,
+            refused == 1,
+            held == 1,
+            low == 1,
             t,
         )
         if cycle >= self._newest:
             self._newest = cycle
-            self._state = fb.state
-        st = self.stats
-        if held:
-            st.commands_held += 1
-        if refused:
-            st.commands_refused += 1
-        fb = self._check_plausibility(fb, self._period)
+            self._state = device_state
+        if held or refused:
+            st = self.stats
+            st.commands_held += held
+            st.commands_refused += refused
+        if self.monitor is not None:
+            fb = self._check_plausibility(fb, period)
         ready = self._ready
         if not ready or ready[-1].cycle < cycle:
             ready.append(fb)
@@ -797,7 +824,7 @@ class StsiDevice(Device):
             else:
                 ready.insert(i, fb)
         if len(ready) > 256:
-            st.feedback_skipped += len(ready) - 256
+            self.stats.feedback_skipped += len(ready) - 256
             del ready[:-256]
 
     def _on_heartbeat(self, values: tuple, t: float) -> None:
@@ -928,6 +955,11 @@ class LinkDevice(StsiDevice):
     def link(self) -> FrameLink | None:
         """The transport (None before open)."""
         return self._link
+
+    @property
+    def device_seconds(self) -> float:
+        link = self._link
+        return 0.0 if link is None else link.far_seconds
 
     def _open_transport(self) -> None:
         try:

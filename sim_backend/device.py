@@ -101,6 +101,8 @@ CHANNELS = {
     "spool": 0.5,
 }
 _PERIOD = HEARTBEAT.signals["period"]
+#: the states the per-cycle path compares with (an enum member lookup costs more)
+_ARMED, _DISARMED, _ESTOP = DeviceState.ARMED, DeviceState.DISARMED, DeviceState.ESTOP
 
 
 @dataclass(frozen=True)
@@ -310,6 +312,8 @@ class SimulatedServoController:
         self._controller_ids = self.ids.controller
         self._command_id = self.ids["COMMAND"]
         self._control_id = self.ids["CONTROL"]
+        self._motion_id = self.ids["FEEDBACK_MOTION"]
+        self._hydraulic_id = self.ids["FEEDBACK_HYDRAULIC"]
         self.params = params
         self.clock = clock
         self.lockstep = clock == "lockstep"
@@ -376,6 +380,17 @@ class SimulatedServoController:
 
     # ------------------------------------------------------------------ lifecycle
     @property
+    def faults(self) -> FaultInjection:
+        """The faults injected (may be replaced while serving)."""
+        return self._faults
+
+    @faults.setter
+    def faults(self, faults: FaultInjection) -> None:
+        self._faults = faults
+        #: no frame fault declared: feedback goes out without the injection path
+        self._plain_frames = not faults.frame_faults
+
+    @property
     def stats(self) -> DeviceCounters:
         return self._acct.stats  # type: ignore[return-value]
 
@@ -385,7 +400,7 @@ class SimulatedServoController:
         A lockstep device on a link that hands frames over (:attr:`FrameLink.hands_over
         <drivers.link.FrameLink.hands_over>`) handles them in the sender's thread; its own
         thread then only keeps time."""
-        if self._thread is None:
+        if self._thread is None and not self._closed:
             target = self._run
             if self.lockstep and self.link.hands_over:
                 with self._lock:
@@ -470,7 +485,7 @@ class SimulatedServoController:
         if now >= self._next_beat:
             self._send_heartbeat()
             self._next_beat = now + self.heartbeat_interval
-        if self.lockstep and self.state == DeviceState.ARMED:
+        if self.lockstep and self.state == _ARMED:
             if now - self._last_valid > self.lockstep_timeout:
                 missed = int((now - self._last_valid) / self.period)
                 self._fault(FaultCode.WATCHDOG, detail=min(missed, 0xFFFF))
@@ -482,7 +497,11 @@ class SimulatedServoController:
             if self._stop.is_set():
                 return  # closed, or stopped by an error: silent, as a dead device
             try:
-                self._housekeep(time.monotonic())
+                now = time.monotonic()
+                if now >= self._next_beat or (
+                    self.state == _ARMED and now - self._last_valid > self.lockstep_timeout
+                ):
+                    self._housekeep(now)
                 self._on_frame(frame)
             except BaseException as err:  # not the sender's: it sees a silent device
                 self._died(err)
@@ -513,7 +532,7 @@ class SimulatedServoController:
         cmd = self._command
         self._command = None
         held = refused = False
-        if self.state == DeviceState.ARMED:
+        if self.state == _ARMED:
             if cmd is not None:
                 u_next = cmd
                 self._missed = 0
@@ -535,18 +554,19 @@ class SimulatedServoController:
         self.cycle += 1
         st.ticks += 1
         x, a, p, s = m.table_displacement, m.table_acceleration, m.load_pressure, m.spool
-        if not all(map(math.isfinite, (x, a, p, s))):
+        isfinite = math.isfinite
+        if not (isfinite(x) and isfinite(a) and isfinite(p) and isfinite(s)):
             self._fault(FaultCode.INTERNAL)
             x = a = p = s = 0.0
         self._u_held = u_next
-        if self.state == DeviceState.ARMED:
+        if self.state == _ARMED:
             if held and self._missed >= self.watchdog_periods:
                 self._fault(FaultCode.WATCHDOG, detail=min(self._missed, 0xFFFF))
             elif hyd.beyond_stroke(x):
                 self._fault(FaultCode.STROKE_LIMIT, detail=min(int(abs(x) * 1e3), 0xFFFF))
-        if hyd.supply_low and self.state in (DeviceState.ARMED, DeviceState.DISARMED):
+        if hyd.supply_low and self.state in (_ARMED, _DISARMED):
             self._fault(FaultCode.SUPPLY_PRESSURE, detail=min(int(hyd.pressure / 1e5), 0xFFFF))
-        if self.cycle == inj.estop_at and self.state != DeviceState.ESTOP:
+        if self.cycle == inj.estop_at and self.state != _ESTOP:
             self._count("estop")
             self._fault(FaultCode.ESTOP)
         x, a, p, s = self._sensors(x, a, p, s)
@@ -732,22 +752,26 @@ class SimulatedServoController:
         x, a, p, s, sat = self._sample
         refused, held = self._flags
         c8 = self.cycle & 0xFF
+        motion = (c8, x, a)
+        # the flags go in as bools (the encoder rounds them to 0/1: the same bytes)
+        hydraulic = (c8, p, s, int(self.state), sat, refused, held, self.hydraulics.supply_low)
+        if self._plain_frames:
+            # what _emit does for each without faults to inject, once for the pair
+            mid, hid, counters = self._motion_id, self._hydraulic_id, self._tx_counter
+            cm = counters[mid] = (counters.get(mid, -1) + 1) & 0xF
+            ch = counters[hid] = (counters.get(hid, -1) + 1) & 0xF
+            batch = (
+                (mid, FEEDBACK_MOTION.pack(motion, cm, mid)),
+                (hid, FEEDBACK_HYDRAULIC.pack(hydraulic, ch, hid)),
+            )
+            st = self.stats
+            st.tx_frames += 2
+            st.tx_dropped += 2 - self.link.send_many(batch)
+            return
         batch = self._batch = []
         try:
-            self._emit(FEEDBACK_MOTION, (c8, x, a))
-            self._emit(
-                FEEDBACK_HYDRAULIC,
-                (
-                    c8,
-                    p,
-                    s,
-                    int(self.state),
-                    int(sat),
-                    int(refused),
-                    int(held),
-                    int(self.hydraulics.supply_low),
-                ),
-            )
+            self._emit(FEEDBACK_MOTION, motion)
+            self._emit(FEEDBACK_HYDRAULIC, hydraulic)
         finally:
             self._batch = None
         if batch:

@@ -643,6 +643,7 @@ class RunEngine:
         """One control cycle on reference generator ``gen``."""
         fb = self._fb
         w0 = time.perf_counter()
+        d0 = self.dev.device_seconds  # an in-process device ticking in our send: not ours
         r = gen.step()
         x = fb.table_displacement
         a = fb.table_acceleration
@@ -677,7 +678,7 @@ class RunEngine:
         st.acceleration, st.pressure, st.spool, st.error = a, fb.load_pressure, fb.spool, r - x
         st.device_state, st.supply_low = fb.state, fb.supply_low
         if self._record_work:
-            self.timing.work(time.perf_counter() - w0)
+            self.timing.work(time.perf_counter() - w0 - (self.dev.device_seconds - d0))
         if bank.indicated:
             self._indications()
         if self._close_valve:
