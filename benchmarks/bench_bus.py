@@ -262,15 +262,6 @@ def lockstep(n: int, *, plant=None, transport: str = "can", keep_frames: bool = 
     sim = SimulatedServoController(link, params, plant=plant).start()
     cpu = time.thread_time
     inside = [0.0]  # the device's CPU time in the controller's thread
-    if link.hands_over:
-        handler = link.handler
-
-        def timed(frame, _h=handler):
-            c = cpu()
-            _h(frame)
-            inside[0] += cpu() - c
-
-        link.attach(timed)
     kc = params.CF * params.Gp / params.volts_per_full_opening
     try:
         dev.open()
@@ -279,14 +270,35 @@ def lockstep(n: int, *, plant=None, transport: str = "can", keep_frames: bool = 
         for _ in range(200):  # warm up (compiled kernels, caches)
             dev.send_command(fb.cycle, kc * (0.001 - fb.table_displacement))
             fb = dev.recv_feedback(fb.cycle + 1)
+        # pass 1, the rate: nothing but the loop and its round-trip clock (as the
+        # ping-pong); pass 2, a quarter as long: the CPU split (thread_time is a system
+        # call, and the device's share is timed around its handler)
         rtt = np.empty(n)
-        work = np.empty(n)
-        device = np.empty(n)
         sent = []
         clock = time.perf_counter
         t0 = clock()
         for i in range(n):
             t = clock()
+            u = kc * (0.002 * np.sin(i * 0.01) - fb.table_displacement)
+            dev.send_command(fb.cycle, u)
+            if keep_frames:
+                sent.append(dev._last_command)
+            fb = dev.recv_feedback(fb.cycle + 1)
+            rtt[i] = clock() - t
+        total = clock() - t0
+        if link.hands_over:
+            handler = link.handler
+
+            def timed(frame, _h=handler):
+                c = cpu()
+                _h(frame)
+                inside[0] += cpu() - c
+
+            link.attach(timed)
+        m = max(n // 4, 100)
+        work = np.empty(m)
+        device = np.empty(m)
+        for i in range(m):
             u = kc * (0.002 * np.sin(i * 0.01) - fb.table_displacement)
             d = inside[0]
             c = cpu()
@@ -297,8 +309,6 @@ def lockstep(n: int, *, plant=None, transport: str = "can", keep_frames: bool = 
             c = cpu() - c
             device[i] = inside[0] - d
             work[i] = c - device[i]
-            rtt[i] = clock() - t
-        total = clock() - t0
         stats = dev.stats
         assert stats.lost == stats.corrupted == stats.late == 0, stats
         dev.disarm()
