@@ -522,13 +522,13 @@ class SimulatedServoController:
     # ------------------------------------------------------------------ the plant
     def _tick(self, *, on_time: bool = True) -> None:
         """Advance one period: step the plant, send feedback k+1, take command k."""
-        inj = self.faults
+        inj = self._faults
         if inj.freeze_at is not None and self.cycle >= inj.freeze_at:
             if self.cycle == inj.freeze_at:
                 self._count("freeze")
                 self.cycle += 1  # counted once; the device stays silent from here on
             return
-        st = self.stats
+        st = self._acct.stats
         cmd = self._command
         self._command = None
         held = refused = False
@@ -629,7 +629,8 @@ class SimulatedServoController:
             return
         if acct.accept(frame, self._controller_ids, judge=judge):
             if cid == self._command_id:
-                self._on_command(*COMMAND.unpack(data)[:2])
+                cycle16, u, _ = COMMAND.unpack(data)
+                self._on_command(cycle16, u)
             elif cid == self._control_id:
                 self._on_control(*CONTROL.unpack(data))
         if acct.fault:
