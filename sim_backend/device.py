@@ -503,8 +503,9 @@ class SimulatedServoController:
                 ):
                     self._housekeep(now)
                 self._on_frame(frame)
-            except BaseException as err:  # not the sender's: it sees a silent device
+            except Exception as err:  # not the sender's: it sees a silent device
                 self._died(err)
+            # a KeyboardInterrupt (or SystemExit) is the sender's: it goes on up there
 
     def _keep_time(self) -> None:
         """The device's thread beside an attached link: heartbeats and the watchdog."""

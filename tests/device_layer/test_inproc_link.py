@@ -245,6 +245,26 @@ def test_a_failing_device_goes_silent_instead_of_raising_in_the_controller(p_gai
             dev.recv_feedback(fb.cycle + 1)
 
 
+def test_ctrl_c_inside_the_devices_tick_reaches_the_controller_not_the_device():
+    with open_device("sim:nbut?seed=4", feedback_timeout=0.5, retry_interval=0.02) as dev:
+        dev.arm()
+        fb = dev.recv_feedback()
+        sim = dev.simulator
+        step = sim.plant.step
+
+        def interrupted(u):
+            sim.plant.step = step
+            raise KeyboardInterrupt
+
+        sim.plant.step = interrupted
+        with pytest.raises(KeyboardInterrupt):
+            dev.send_command(fb.cycle, 0.0)
+        assert sim.error is None  # the device lives on: the retried command is answered
+        fb = dev.recv_feedback(fb.cycle + 1)
+        dev.send_command(fb.cycle, 0.0)
+        assert dev.recv_feedback(fb.cycle + 1).cycle == fb.cycle + 1
+
+
 def test_frames_are_checked_on_the_far_side_of_the_in_process_link(p_gain):
     # a corrupted bit is caught by the driver's CRC check, not by the link
     with open_device("sim:nbut?specimen=nbut-sdof&seed=5&corrupt=0.05", retry_interval=0.01) as dev:
