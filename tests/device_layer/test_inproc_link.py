@@ -14,6 +14,7 @@ there as on the bus.
 from __future__ import annotations
 
 import threading
+import time
 from dataclasses import replace
 
 import can
@@ -162,6 +163,18 @@ def test_a_lockstep_device_steps_inside_the_controllers_send(p_gain):
             assert dev.poll(0.0) >= 2  # both feedback frames already received
             fb = dev.recv_feedback(fb.cycle + 1, timeout=0.0)
         assert dev.link.far_seconds > 0  # the device's time in the sends, counted apart
+        # what Device.device_seconds says is the device's tick inside the send
+        step = sim.plant.step
+
+        def slow_step(u):
+            time.sleep(0.005)
+            return step(u)
+
+        sim.plant.step = slow_step
+        before = dev.device_seconds
+        dev.send_command(fb.cycle, 0.0)
+        assert dev.device_seconds - before >= 0.005
+        sim.plant.step = step
     with open_device("sim:nbut?clock=realtime") as dev:  # real time keeps its thread
         assert type(dev.link.peer) is MemoryLink
 
