@@ -7,6 +7,15 @@ python-can, serial through pyserial or a pty, or the in-process
 controller. A cycle's two feedback frames go to the link together
 (:meth:`~drivers.link.FrameLink.send_many`: one wake-up of the controller).
 
+Serving
+-------
+On a link that hands frames over in the sender's thread (:attr:`FrameLink.hands_over
+<drivers.link.FrameLink.hands_over>`: the :class:`~drivers.link.DirectLink` of lockstep
+``sim:`` URLs), a lockstep device handles each frame there and then: command k makes tick
+k+1 inside the controller's send, and the device's own thread only keeps time (heartbeats,
+the lockstep watchdog), waking at most every 50 ms. On every other link, and in real
+time, the device's thread receives and handles the frames itself (:meth:`serve`).
+
 Clock modes
 -----------
 ``lockstep``
@@ -92,6 +101,8 @@ CHANNELS = {
     "spool": 0.5,
 }
 _PERIOD = HEARTBEAT.signals["period"]
+#: the states the per-cycle path compares with (an enum member lookup costs more)
+_ARMED, _DISARMED, _ESTOP = DeviceState.ARMED, DeviceState.DISARMED, DeviceState.ESTOP
 
 
 @dataclass(frozen=True)
@@ -301,6 +312,8 @@ class SimulatedServoController:
         self._controller_ids = self.ids.controller
         self._command_id = self.ids["COMMAND"]
         self._control_id = self.ids["CONTROL"]
+        self._motion_id = self.ids["FEEDBACK_MOTION"]
+        self._hydraulic_id = self.ids["FEEDBACK_HYDRAULIC"]
         self.params = params
         self.clock = clock
         self.lockstep = clock == "lockstep"
@@ -320,7 +333,8 @@ class SimulatedServoController:
         self._tx_counter: dict[int, int] = {}
         self._batch: list[tuple[int, bytes]] | None = None  # frames _transmit collects
         self._held: dict[int, list[list]] = {}
-        self._lock = threading.Lock()
+        self._lock = threading.Lock()  # frames handed over vs the time-keeping thread
+        self._next_beat = 0.0
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._closed = False
@@ -366,14 +380,38 @@ class SimulatedServoController:
 
     # ------------------------------------------------------------------ lifecycle
     @property
+    def faults(self) -> FaultInjection:
+        """The faults injected (may be replaced while serving)."""
+        return self._faults
+
+    @faults.setter
+    def faults(self, faults: FaultInjection) -> None:
+        self._faults = faults
+        #: no frame fault declared: feedback goes out without the injection path
+        self._plain_frames = not faults.frame_faults
+
+    @property
     def stats(self) -> DeviceCounters:
         return self._acct.stats  # type: ignore[return-value]
 
     def start(self) -> SimulatedServoController:
-        """Serve on a background thread (the device's one thread) until :meth:`close`."""
-        if self._thread is None:
+        """Serve on a background thread (the device's one thread) until :meth:`close`.
+
+        A lockstep device on a link that hands frames over (:attr:`FrameLink.hands_over
+        <drivers.link.FrameLink.hands_over>`) handles them in the sender's thread; its own
+        thread then only keeps time."""
+        if self._thread is None and not self._closed:
+            target = self._run
+            if self.lockstep and self.link.hands_over:
+                with self._lock:
+                    now = time.monotonic()
+                    self._begin(now)
+                    self._housekeep(now)
+                # frames sent meanwhile were queued: handed over now, in order
+                self.link.attach(self._on_handed_frame)
+                target = self._keep_time
             self._thread = threading.Thread(
-                target=self._run, name=f"stsi-sim {self.link.name}", daemon=True
+                target=target, name=f"stsi-sim {self.link.name}", daemon=True
             )
             self._thread.start()
         return self
@@ -382,9 +420,13 @@ class SimulatedServoController:
         try:
             self.serve(self._stop)
         except BaseException as err:  # kept for the owner: a dead device thread must show
-            self.error = err
-            if not self._stop.is_set():
-                warnings.warn(f"{self!r} stopped: {err}", RuntimeWarning, stacklevel=1)
+            self._died(err)
+
+    def _died(self, err: BaseException) -> None:
+        self.error = err
+        if not self._stop.is_set():
+            self._stop.set()
+            warnings.warn(f"{self!r} stopped: {err}", RuntimeWarning, stacklevel=1)
 
     def stop(self) -> None:
         """Ask :meth:`serve` to return."""
@@ -411,11 +453,8 @@ class SimulatedServoController:
         """Run the device until ``stop`` is set (blocking)."""
         link = self.link
         now = time.monotonic()
-        next_beat = now
         next_tick = now + self.period
-        self._last_valid = now
-        if self.lockstep:
-            self._send_feedback()
+        self._begin(now)
         while not stop.is_set():
             now = time.monotonic()
             if not self.lockstep and now >= next_tick:
@@ -426,32 +465,75 @@ class SimulatedServoController:
                 self._tick(on_time=behind == 0)
                 next_tick += self.period
                 continue
-            if now >= next_beat:
-                self._send_heartbeat()
-                next_beat = now + self.heartbeat_interval
-            if self.lockstep and self.state == DeviceState.ARMED:
-                if now - self._last_valid > self.lockstep_timeout:
-                    missed = int((now - self._last_valid) / self.period)
-                    self._fault(FaultCode.WATCHDOG, detail=min(missed, 0xFFFF))
-            until = next_beat if self.lockstep else min(next_beat, next_tick)
+            self._housekeep(now)
+            until = self._next_beat if self.lockstep else min(self._next_beat, next_tick)
             frame = link.recv(min(max(until - now, 0.0), 0.05))
             if frame is not None:
                 self._on_frame(frame)
 
+    def _begin(self, now: float) -> None:
+        """Serving starts: the first heartbeat is due, the watchdog counts from now, and
+        a lockstep device offers its first sample."""
+        self._next_beat = now
+        self._last_valid = now
+        if self.lockstep:
+            self._send_feedback()
+
+    def _housekeep(self, now: float) -> None:
+        """What is due on the clock rather than on a frame: the periodic heartbeat, and
+        (lockstep) the watchdog of an armed device without a valid command."""
+        if now >= self._next_beat:
+            self._send_heartbeat()
+            self._next_beat = now + self.heartbeat_interval
+        if self.lockstep and self.state == _ARMED:
+            if now - self._last_valid > self.lockstep_timeout:
+                missed = int((now - self._last_valid) / self.period)
+                self._fault(FaultCode.WATCHDOG, detail=min(missed, 0xFFFF))
+
+    def _on_handed_frame(self, frame: RawFrame) -> None:
+        """A frame handed over in the sender's thread (an attached link): handled as
+        :meth:`serve` would, after what fell due on the clock."""
+        with self._lock:
+            if self._stop.is_set():
+                return  # closed, or stopped by an error: silent, as a dead device
+            try:
+                now = time.monotonic()
+                if now >= self._next_beat or (
+                    self.state == _ARMED and now - self._last_valid > self.lockstep_timeout
+                ):
+                    self._housekeep(now)
+                self._on_frame(frame)
+            except Exception as err:  # not the sender's: it sees a silent device
+                self._died(err)
+            # a KeyboardInterrupt (or SystemExit) is the sender's: it goes on up there
+
+    def _keep_time(self) -> None:
+        """The device's thread beside an attached link: heartbeats and the watchdog."""
+        stop = self._stop
+        while not stop.wait(min(max(self._next_beat - time.monotonic(), 0.0), 0.05)):
+            with self._lock:
+                if stop.is_set():
+                    return
+                try:
+                    self._housekeep(time.monotonic())
+                except BaseException as err:
+                    self._died(err)
+                    return
+
     # ------------------------------------------------------------------ the plant
     def _tick(self, *, on_time: bool = True) -> None:
         """Advance one period: step the plant, send feedback k+1, take command k."""
-        inj = self.faults
+        inj = self._faults
         if inj.freeze_at is not None and self.cycle >= inj.freeze_at:
             if self.cycle == inj.freeze_at:
                 self._count("freeze")
                 self.cycle += 1  # counted once; the device stays silent from here on
             return
-        st = self.stats
+        st = self._acct.stats
         cmd = self._command
         self._command = None
         held = refused = False
-        if self.state == DeviceState.ARMED:
+        if self.state == _ARMED:
             if cmd is not None:
                 u_next = cmd
                 self._missed = 0
@@ -473,18 +555,19 @@ class SimulatedServoController:
         self.cycle += 1
         st.ticks += 1
         x, a, p, s = m.table_displacement, m.table_acceleration, m.load_pressure, m.spool
-        if not all(map(math.isfinite, (x, a, p, s))):
+        isfinite = math.isfinite
+        if not (isfinite(x) and isfinite(a) and isfinite(p) and isfinite(s)):
             self._fault(FaultCode.INTERNAL)
             x = a = p = s = 0.0
         self._u_held = u_next
-        if self.state == DeviceState.ARMED:
+        if self.state == _ARMED:
             if held and self._missed >= self.watchdog_periods:
                 self._fault(FaultCode.WATCHDOG, detail=min(self._missed, 0xFFFF))
             elif hyd.beyond_stroke(x):
                 self._fault(FaultCode.STROKE_LIMIT, detail=min(int(abs(x) * 1e3), 0xFFFF))
-        if hyd.supply_low and self.state in (DeviceState.ARMED, DeviceState.DISARMED):
+        if hyd.supply_low and self.state in (_ARMED, _DISARMED):
             self._fault(FaultCode.SUPPLY_PRESSURE, detail=min(int(hyd.pressure / 1e5), 0xFFFF))
-        if self.cycle == inj.estop_at and self.state != DeviceState.ESTOP:
+        if self.cycle == inj.estop_at and self.state != _ESTOP:
             self._count("estop")
             self._fault(FaultCode.ESTOP)
         x, a, p, s = self._sensors(x, a, p, s)
@@ -547,7 +630,8 @@ class SimulatedServoController:
             return
         if acct.accept(frame, self._controller_ids, judge=judge):
             if cid == self._command_id:
-                self._on_command(*COMMAND.unpack(data)[:2])
+                cycle16, u, _ = COMMAND.unpack(data)
+                self._on_command(cycle16, u)
             elif cid == self._control_id:
                 self._on_control(*CONTROL.unpack(data))
         if acct.fault:
@@ -670,22 +754,26 @@ class SimulatedServoController:
         x, a, p, s, sat = self._sample
         refused, held = self._flags
         c8 = self.cycle & 0xFF
+        motion = (c8, x, a)
+        # the flags go in as bools (the encoder rounds them to 0/1: the same bytes)
+        hydraulic = (c8, p, s, int(self.state), sat, refused, held, self.hydraulics.supply_low)
+        if self._plain_frames:
+            # what _emit does for each without faults to inject, once for the pair
+            mid, hid, counters = self._motion_id, self._hydraulic_id, self._tx_counter
+            cm = counters[mid] = (counters.get(mid, -1) + 1) & 0xF
+            ch = counters[hid] = (counters.get(hid, -1) + 1) & 0xF
+            batch = (
+                (mid, FEEDBACK_MOTION.pack(motion, cm, mid)),
+                (hid, FEEDBACK_HYDRAULIC.pack(hydraulic, ch, hid)),
+            )
+            st = self.stats
+            st.tx_frames += 2
+            st.tx_dropped += 2 - self.link.send_many(batch)
+            return
         batch = self._batch = []
         try:
-            self._emit(FEEDBACK_MOTION, (c8, x, a))
-            self._emit(
-                FEEDBACK_HYDRAULIC,
-                (
-                    c8,
-                    p,
-                    s,
-                    int(self.state),
-                    int(sat),
-                    int(refused),
-                    int(held),
-                    int(self.hydraulics.supply_low),
-                ),
-            )
+            self._emit(FEEDBACK_MOTION, motion)
+            self._emit(FEEDBACK_HYDRAULIC, hydraulic)
         finally:
             self._batch = None
         if batch:
