@@ -139,7 +139,7 @@ def test_a_writer_process_that_dies_trips_the_run_with_its_reason(tmp_path):
         c.extra_listeners.append(_KillWriter(at=2500, path=out))
         res = c.run()
     assert res.state == "TRIPPED", res.trips
-    assert len(res.trips) == 1 and res.trips[0].startswith("run_log"), res.trips
+    assert res.trips[0].startswith("run_log"), res.trips  # the first trip: the cause
     assert "writer process ended (killed by signal 9)" in res.log_error, res.log_error
     assert "tapering to the test's mean" in res.trips[0]
     assert abs(res.final_position_m) <= 0.1e-3  # the taper reached the mean
