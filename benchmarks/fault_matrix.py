@@ -425,6 +425,23 @@ def main() -> int:
     add_quick(ap)
     ap.add_argument("--seed", type=int, default=14)
     ap.add_argument("--json", type=Path, help="write every case's figures here")
+    ap.add_argument(
+        "--clock",
+        choices=("lockstep", "realtime"),
+        help="run only the cases of this clock (default: both)",
+    )
+    ap.add_argument(
+        "--fault",
+        action="append",
+        metavar="TEXT",
+        help="run only the faults whose name contains TEXT (repeatable)",
+    )
+    ap.add_argument(
+        "--keep",
+        type=Path,
+        metavar="DIR",
+        help="keep every case's run log in DIR (caseN.h5, numbered as printed)",
+    )
     args = ap.parse_args()
     rng = np.random.default_rng(args.seed)
     duration = 2.5 if args.quick else 4.0
@@ -444,10 +461,19 @@ def main() -> int:
                     if f.special == "kill" and clock == "realtime":
                         continue  # stsi sim's own clock is its lockstep default here
                     plan.append((f, kind, clock))
+    plan = [
+        (f, kind, clock)
+        for f, kind, clock in plan
+        if (args.clock is None or clock == args.clock)
+        and (not args.fault or any(t in f.name for t in args.fault))
+    ]
     rows = []
     t_start = time.monotonic()
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
+        if args.keep is not None:
+            args.keep.mkdir(parents=True, exist_ok=True)
+            folder = args.keep
         profiles, owns = {}, {}
         for kind in KINDS:
             prof = folder / f"{kind}.toml"
@@ -484,7 +510,7 @@ def main() -> int:
             rows.append(r)
             inside = (r.get("excursion_ratio") or 0) <= 1.0
             print(
-                f"{f.name:28s} {kind:10s} {clock:8s} detected {_yn(r['detected'])} "
+                f"#{n:<3d} {f.name:28s} {kind:10s} {clock:8s} detected {_yn(r['detected'])} "
                 f"in {_ms(r.get('detect_ms'))} {r.get('action', '-'):15s} "
                 f"stop |x−x̄| {r.get('stop_excursion_mm', float('nan')):7.3f} mm "
                 f"(ratio {r.get('excursion_ratio', float('nan')):.2f}{'' if inside else ' OUT'}) "

@@ -291,7 +291,7 @@ class Device(abc.ABC):
             self.stats.commands_clamped += 1
             u = math.copysign(limit, u)
         if self.monitor is not None:
-            self.monitor.command(u)  # the spool check follows the valve's lag behind it
+            self.monitor.command(u, cycle)  # the spool check follows the valve's lag
         return u
 
     @abc.abstractmethod

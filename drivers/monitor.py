@@ -28,12 +28,25 @@ channel                   judged by
                           inertia and damping, (Mt·a + Ct·v)/A, spanned over 0.5 MPa.
 ``spool``                 (with a :class:`SensorModel` and the commands sent) *spike*: a
                           sample outside every motion the valve lag allows from the last
-                          one, s[k−1] + α·(u − s[k−1]) for the last eight commands,
-                          α = 1 − e^(−T/Td), or the last step continued.
-                          *stuck*: bit-identical for ``stuck_cycles`` while the commands
-                          would have moved a valve of that lag over 0.5 % of its opening
-                          away from the frozen value.
+                          one, s[k−1] + α·(u − s[k−1]) for the commands the device
+                          *applied* over the last eight samples, α = 1 − e^(−T/Td), or
+                          the last step continued.
+                          *stuck*: bit-identical for ``stuck_cycles`` while the applied
+                          commands would have moved a valve of that lag over 0.5 % of its
+                          opening away from the frozen value.
 ========================  =============================================================
+
+**The applied command.** The device takes command k at tick k+1 and drives the valve with
+it until tick k+2 (docs/protocol.md §5); feedback k+1 says with ``command_held`` whether
+command k came in time. So the spool of feedback c followed D_c, known one feedback
+ahead: D_{c+1} = the command sent for cycle c−1 when feedback c is not ``command_held``,
+else D_c (the device held it), and 0 outside ARMED. A real-time device that held a late
+command therefore applied an older one than the last sent, and the checks judge against
+that one. Where the chain is broken (the first samples after arming, a feedback gap, a
+command the monitor did not see) the applied command is not known: the spike check then
+takes every command sent in the last eight cycles *and* every applied one it still knows
+(the held one may be older than the last eight sent: exactly the uncertainty a held
+command adds), and the stuck check restarts its model valve at the next known one.
 
 Reports are ``(code, message, detail)``: ``IMPLAUSIBLE_FEEDBACK`` (a spike, one report per
 sample judged) or ``STUCK_SENSOR``; ``detail`` is the channel's index in :data:`CHANNELS`,
@@ -162,9 +175,11 @@ class FeedbackMonitor:
         self.model = model
         self.accepted: Feedback | None = None
         self._noise_power = -1.0  # running mean square of the residual; < 0: not started
-        #: the last commands sent (fraction of full opening), newest last: a real-time
-        #: device holds the last one it took, which a burst of late ones may push back
+        #: the last commands sent (fraction of full opening), newest last: the spool
+        #: check's candidates when the applied one is not known
         self._u: collections.deque[float] = collections.deque(maxlen=8)
+        #: cycle -> command sent for it (the device takes command k at tick k+1)
+        self._sent: dict[int, float] = {}
         self.reset()
 
     def reset(self) -> None:
@@ -189,11 +204,47 @@ class FeedbackMonitor:
         self._a_span = [math.inf, -math.inf]  # acceleration while the pressure is frozen
         self._u_sum = 0.0  # the model valve's spool while the reading is frozen
         self._u_gap = 0.0  # how far the model valve got from the frozen reading
+        self._u_model = False  # the model valve runs (the applied commands were known)
         self._u.clear()
+        self._sent.clear()
+        #: the command the device applies up to the next sample (D_{c+1}), None: unknown
+        self._drive: float | None = None
+        #: the applied commands that drove the last samples, newest last (known ones)
+        self._applied: collections.deque[float] = collections.deque(maxlen=8)
 
-    def command(self, u: float) -> None:
-        """Note a command sent (fraction of full opening), for the spool checks."""
+    def command(self, u: float, cycle: int | None = None) -> None:
+        """Note a command sent (fraction of full opening), for the spool checks.
+
+        Parameters
+        ----------
+        u : float
+        cycle : int, optional
+            The feedback cycle it answers (the device takes it at the next tick). Without
+            it the monitor cannot tell which command the device applied, and the spool
+            checks take every recent one.
+        """
         self._u.append(u)
+        if cycle is not None:
+            sent = self._sent
+            sent[int(cycle)] = u
+            if len(sent) > 64:
+                for c in sorted(sent)[:-16]:
+                    del sent[c]
+
+    def _track_applied(self, fb: Feedback) -> float | None:
+        """The command that drove this sample's spool (None: not known), and note the one
+        the device applies up to the next (module docstring, "The applied command")."""
+        now = self._drive
+        if fb.state != DeviceState.ARMED:
+            nxt = 0.0  # outside ARMED the device holds the valve closed
+        elif fb.command_held:
+            nxt = now  # command c−1 did not come in time: the device held its previous one
+        else:
+            nxt = self._sent.get(fb.cycle - 1)  # taken at this tick
+        self._drive = nxt
+        if now is not None:
+            self._applied.append(now)
+        return now
 
     @property
     def residual_rms(self) -> float:
@@ -241,9 +292,10 @@ class FeedbackMonitor:
         self.accepted = fb if x == fb.table_displacement else _with_x(fb, x)
         if self.stuck_cycles > 0 and self._raw is not None:
             self._stuck(fb, period, events)
+        applied = self._track_applied(fb)
         if self.model is not None and period > 0:
             self._pressure(fb, period, events)
-            self._spool(fb, period, events)
+            self._spool(fb, period, events, applied)
         self._raw = [fb.table_displacement, fb.table_acceleration, fb.load_pressure, fb.spool]
         return events
 
@@ -479,14 +531,15 @@ class FeedbackMonitor:
             self._rejected[_P] = 0
             self._p = p
 
-    def _spool(self, fb: Feedback, period: float, events: list) -> None:
+    def _spool(self, fb: Feedback, period: float, events: list, applied: float | None) -> None:
         ss, us = self._s, self._u
         s = fb.spool
-        if fb.state != DeviceState.ARMED or not us or fb.command_held or fb.command_refused:
-            # not armed, or the device did not take our last command: which command the
-            # valve followed is not known; judge from the next sample on
+        if fb.state != DeviceState.ARMED or not us or fb.command_refused:
+            # not armed: the valve is held closed, whatever was sent; judge from the next
+            # sample on
             ss.clear()
             ss.append(s)
+            self._u_model = False
             return
         if not ss:
             ss.append(s)
@@ -494,7 +547,11 @@ class FeedbackMonitor:
         mod = self.model
         s1 = ss[-1]
         alpha = 1.0 - math.exp(-period / mod.valve_lag) if mod.valve_lag > 0 else 1.0
-        cand = [s1 + alpha * (u - s1) for u in us]
+        # the commands the valve followed over the last samples; when this sample's is
+        # not known, every command sent lately and every applied one still known (a held
+        # command may be older than the last eight sent)
+        drove = list(self._applied) if applied is not None else [*us, *self._applied]
+        cand = [s1 + alpha * (u - s1) for u in drove]
         cand.append(s1)
         if len(ss) == 2:
             cand.append(2.0 * s1 - ss[0])  # a valve's own momentum carries the last step on
@@ -502,7 +559,7 @@ class FeedbackMonitor:
         off = max(lo - s, s - hi, 0.0)
         tol = max(SPOOL_TOLERANCE, 20.0 * mod.spool_resolution)
         if self.stuck_cycles > 0:
-            self._stuck_spool(fb, us[-1], s1, alpha, events)
+            self._stuck_spool(fb, applied, alpha, events)
         if off <= tol:
             self._episode[_S] = False
             self._rejected[_S] = 0
@@ -514,7 +571,8 @@ class FeedbackMonitor:
                 (
                     "IMPLAUSIBLE_FEEDBACK",
                     f"cycle {fb.cycle}: spool {s:.4g} after {s1:.4g} with command "
-                    f"{us[-1]:.4g}: the valve's lag allows {lo:.4g} to {hi:.4g}",
+                    f"{_applied_words(applied, us[-1])}: the valve's lag allows {lo:.4g} "
+                    f"to {hi:.4g}",
                     _S,
                 )
             )
@@ -524,12 +582,15 @@ class FeedbackMonitor:
             ss.clear()
             ss.append(s)
 
-    def _stuck_spool(self, fb: Feedback, u: float, s1: float, alpha: float, events) -> None:
-        if self._same[_S] == 0:
-            self._u_sum = fb.spool  # the model valve, started where the reading froze
+    def _stuck_spool(self, fb: Feedback, u: float | None, alpha: float, events) -> None:
+        if u is None or self._same[_S] == 0 or not self._u_model:
+            # the model valve, started where the reading froze (or, where the applied
+            # command was not known, where it stands now: the travel counts from there)
+            self._u_sum = fb.spool
             self._u_gap = 0.0
+            self._u_model = u is not None
             return
-        # a valve of the declared lag driven by the commands sent, from the frozen value
+        # a valve of the declared lag driven by the commands applied, from the frozen value
         self._u_sum += alpha * (u - self._u_sum)
         self._u_gap = max(self._u_gap, abs(self._u_sum - fb.spool))
         if self._same[_S] < self.stuck_cycles or self._stuck_reported[_S]:
@@ -547,6 +608,12 @@ class FeedbackMonitor:
                     _S | PERSISTENT,
                 )
             )
+
+
+def _applied_words(applied: float | None, sent: float) -> str:
+    if applied is None:
+        return f"{sent:.4g} sent (the one the device applied is not known)"
+    return f"{applied:.4g} applied"
 
 
 def _with_x(fb: Feedback, x: float) -> Feedback:

@@ -313,3 +313,103 @@ def test_three_rejected_samples_in_a_row_put_the_displacement_out_of_use():
     x[1500:] += 3e-3  # the transducer jumps and stays: a broken core, a loose magnet
     got = _feed(FeedbackMonitor(resolution=5e-7), x, a, p, s, u)
     assert [(g[0], g[3]) for g in got] == [(1500, 0), (1501, 0), (1502, PERSISTENT)], got
+
+
+def _held_commands_run(rng, n: int = 3000, fs: float = 1000.0, td: float = 1e-3):
+    """A real-time device that holds late commands, written from docs/protocol.md §5 alone
+    (no code of the monitor or the simulator): at tick k it steps a first-order valve of
+    lag ``td`` with the command it held, samples feedback k (spool quantized to 1e-4) and
+    takes command k−1 if it came in time, else holds its previous one and sets
+    ``command_held``. The loop is late in random streaks of 1–80 cycles (its commands
+    come after the tick) and misses a few feedbacks outright (it sends nothing for them).
+    Commands: two random tones up to 20 Hz, up to 0.4 of full opening.
+
+    Returns per cycle the feedback fields (spool, held, seen by the loop) and the
+    commands; the table moves at a constant 1 mm/s with a steady pressure (consistent
+    with themselves: only the spool is judged)."""
+    t = np.arange(n) / fs
+    f = rng.uniform(1.0, 20.0, 2)
+    amp = rng.uniform(0.05, 0.2, 2)
+    u = sum(a * np.sin(2 * np.pi * fi * t + rng.uniform(0, 2 * np.pi)) for a, fi in zip(amp, f))
+    late = np.zeros(n, bool)
+    k = 50
+    while k < n:
+        k += int(rng.integers(20, 300))
+        late[k : k + int(rng.integers(1, 81))] = True
+    seen = rng.random(n) > 0.01
+    seen[:3] = True
+    alpha = 1.0 - math.exp(-1.0 / (fs * td))
+    held_u, s_true = 0.0, 0.0
+    spool, held = np.zeros(n), np.zeros(n, bool)
+    for k in range(1, n):
+        s_true += alpha * (held_u - s_true)
+        spool[k] = round(s_true / 1e-4) * 1e-4
+        taken = seen[k - 1] and not late[k - 1]
+        held[k] = not taken
+        if taken:
+            held_u = float(u[k - 1])
+    return spool, held, seen, u
+
+
+def _feed_held(mon, spool, held, seen, u, fs=1000.0):
+    out = []
+    for k in range(1, len(spool)):
+        if not seen[k]:
+            continue  # the loop never saw this feedback, and sent nothing for it
+        fb = Feedback(
+            k, k / fs, k * 1e-6, 0.0, 1e6, spool[k], DeviceState.ARMED, False, False,
+            bool(held[k]), False, 0.0,
+        )  # fmt: skip
+        out += [(k, *e) for e in mon.check(fb, 1 / fs)]
+        mon.command(float(u[k]), k)
+    return out
+
+
+def _spool_monitor():
+    # the displacement and accelerometer checks off: only the spool (and the steady
+    # pressure) is judged here
+    return FeedbackMonitor(spike_threshold=0.0, resolution=5e-7, model=MODEL)
+
+
+SEEDS_HELD = range(40)
+
+
+def test_held_late_commands_raise_no_spool_alarm_and_a_bad_spool_is_still_caught():
+    """Seeded matrix: a device that held late commands applied older ones than the last
+    sent; the spool checks judge against the applied one (``command_held``, cycles), so a
+    healthy spool raises nothing, while a spool stuck from a random cycle and a one-sample
+    spike (0.3 of full opening) at a random sample are reported on the spool channel."""
+    false_alarms, missed_stuck, missed_spike = [], [], []
+    for seed in SEEDS_HELD:
+        rng = np.random.default_rng(seed)
+        spool, held, seen, u = _held_commands_run(rng)
+        got = _feed_held(_spool_monitor(), spool, held, seen, u)
+        if got:
+            false_alarms.append((seed, got[0]))
+        k0 = int(rng.integers(500, 2000))
+        stuck = spool.copy()
+        stuck[k0:] = stuck[k0]
+        got = _feed_held(_spool_monitor(), stuck, held, seen, u)
+        if not any(g[1] == "STUCK_SENSOR" and g[3] == 3 | PERSISTENT for g in got):
+            missed_stuck.append(seed)
+        # a sample whose applied command is known (no feedback missed just before it)
+        k1 = int(rng.integers(500, 2800))
+        while not seen[k1 - 3 : k1 + 1].all():
+            k1 += 1
+        spiked = spool.copy()
+        spiked[k1] += 0.3 * (1 if rng.random() < 0.5 else -1)
+        got = _feed_held(_spool_monitor(), spiked, held, seen, u)
+        if [(g[0], g[1], g[3]) for g in got] != [(k1, "IMPLAUSIBLE_FEEDBACK", 3)]:
+            missed_spike.append((seed, got[:3]))
+    n = len(SEEDS_HELD)
+    rates = (
+        f"false alarms {len(false_alarms)}/{n}, stuck missed {len(missed_stuck)}/{n}, "
+        f"spike missed {len(missed_spike)}/{n}"
+    )
+    print(rates)
+    assert not false_alarms and not missed_stuck and not missed_spike, (
+        rates,
+        false_alarms[:3],
+        missed_stuck[:5],
+        missed_spike[:3],
+    )
