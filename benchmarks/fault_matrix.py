@@ -57,6 +57,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _report import Row, add_quick, emit  # noqa: E402
+from random_profile import random_profile_toml  # noqa: E402
 
 from drivers.registry import open_device  # noqa: E402
 from stsi_hil.controller import Controller  # noqa: E402
@@ -115,19 +116,7 @@ QUICK_EARTHQUAKE = ("stuck load_pressure", "spike table_acceleration")
 
 def _profile_text(kind: str, rng: np.random.Generator, duration: float) -> str:
     if kind == "random":
-        f_lo = float(rng.uniform(0.5, 5.0))
-        f_hi = float(rng.uniform(2 * f_lo, 40.0))
-        return f"""
-[test]
-kind = "random"
-[signal]
-f_low = {{ value = {f_lo}, unit = "Hz" }}
-f_high = {{ value = {f_hi}, unit = "Hz" }}
-rms = {{ value = {rng.uniform(0.5, 2.0)}, unit = "mm" }}
-duration = {{ value = {duration}, unit = "s" }}
-seed = {int(rng.integers(1, 10_000))}
-ramp_in = {{ value = 0.5, unit = "s" }}
-"""
+        return random_profile_toml(rng, duration)
     if kind == "sine":
         f = float(np.exp(rng.uniform(np.log(1.0), np.log(30.0))))
         w = 2 * np.pi * f

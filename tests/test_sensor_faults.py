@@ -16,7 +16,9 @@ put on it at a random sample is found on the right channel, once.
 """
 
 import math
+import sys
 import zlib
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -29,6 +31,12 @@ from stsi_hil.runlog import read_run
 from stsi_hil.testprofile import load_test_profile
 from stsi_physics.profiles import load_system
 
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+from benchmarks.random_profile import random_profile_toml  # noqa: E402
+
 URL = "sim:nbut?specimen=nbut-sdof&lockstep_timeout=5"
 RUNNING, TRIPPED = 2.0, 5.0
 FAULT_AT = 2500  # device cycle of the injection (the run is RUNNING by then)
@@ -36,19 +44,7 @@ FAULT_AT = 2500  # device cycle of the injection (the run is RUNNING by then)
 
 def _profile(tmp_path, kind: str, rng, duration: float = 4.0, name="t.toml"):
     if kind == "random":
-        f_lo = float(rng.uniform(0.5, 5.0))
-        f_hi = float(rng.uniform(2 * f_lo, 40.0))
-        body = f"""
-[test]
-kind = "random"
-[signal]
-f_low = {{ value = {f_lo}, unit = "Hz" }}
-f_high = {{ value = {f_hi}, unit = "Hz" }}
-rms = {{ value = {rng.uniform(0.5, 2.0)}, unit = "mm" }}
-duration = {{ value = {duration}, unit = "s" }}
-seed = {int(rng.integers(1, 10_000))}
-ramp_in = {{ value = 0.5, unit = "s" }}
-"""
+        body = random_profile_toml(rng, duration)
     elif kind == "sine":
         # up to 10 Hz: above it this loop's tuning barely moves the table (a stuck channel
         # on a table that does not move is neither detectable nor harmful)
