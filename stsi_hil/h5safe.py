@@ -215,4 +215,49 @@ def _in_process(path: Path, read: Callable[[Path], T]) -> T:
         raise
     except (OSError, RuntimeError, KeyError, ValueError, TypeError, IndexError) as err:
         msg = str(err).splitlines()[0][:200] if str(err) else type(err).__name__
+        where = _filter_failure(path) if "filter returned failure" in msg else None
+        if where is not None:
+            raise InputDataError(f"{path}: {where}") from None
         raise InputDataError(f"{path}: HDF5 file is damaged ({msg})") from None
+
+
+def _filter_failure(path: Path) -> str | None:
+    """Which dataset and chunk of ``path`` its filter pipeline refuses, in words (None
+    when no chunk fails on its own: the failure was elsewhere).
+
+    HDF5 says only "filter returned failure during read". A dataset written with the
+    fletcher32 filter verifies the checksum of the stored (compressed) bytes before it
+    decompresses them, so a chunk that fails there was changed after it was written."""
+    found: list[str] = []
+
+    def visit(name: str, obj) -> None:
+        if found or not isinstance(obj, h5py.Dataset) or obj.chunks is None:
+            return
+        if not (obj.compression or obj.fletcher32):
+            return
+        for i in range(obj.id.get_num_chunks()):
+            start = obj.id.get_chunk_info(i).chunk_offset
+            sel = tuple(slice(o, o + c) for o, c in zip(start, obj.chunks, strict=True))
+            try:
+                obj[sel]
+            except OSError:
+                rows = f"rows {start[0]}–{min(start[0] + obj.chunks[0], obj.shape[0]) - 1}"
+                if obj.fletcher32:
+                    what = (
+                        f"checksum failure: the chunk of {rows} does not match its "
+                        "fletcher32 checksum (the file was damaged after it was written)"
+                    )
+                else:
+                    what = (
+                        f"the chunk of {rows} does not decompress ({obj.compression}): "
+                        "the file is damaged"
+                    )
+                found.append(f"/{name}: {what}")
+                return
+
+    try:
+        with open_file(path) as fh:
+            fh.visititems(visit)
+    except (OSError, RuntimeError, KeyError, ValueError, TypeError, IndexError):
+        return None
+    return found[0] if found else None

@@ -261,7 +261,12 @@ class RunLogWriter:
         # events of a run, 1 % of the demo's log); uncompressed, as an event row is
         # written at the flush after it happens, into a chunk a SWMR writer cannot reuse
         self._ev_ds = self._file.create_dataset(
-            "events", shape=(0,), maxshape=(None,), dtype=f"S{EVENT_BYTES}", chunks=(8,)
+            "events",
+            shape=(0,),
+            maxshape=(None,),
+            dtype=f"S{EVENT_BYTES}",
+            chunks=(8,),
+            fletcher32=True,
         )
         self._ev_written = 0
         g = self._file.create_group("cycles")
@@ -282,6 +287,9 @@ class RunLogWriter:
             compression="gzip",
             compression_opts=GZIP_LEVEL,
             shuffle=False,
+            # a checksum of each stored chunk, verified before it is decompressed: gzip's
+            # own check misses damage that still decompresses (docs/reliability.md)
+            fletcher32=True,
         )
         self._ds.attrs["channels"] = json.dumps(list(self.channels))
         self._ds.attrs["units"] = json.dumps([UNITS.get(c, "") for c in self.channels])

@@ -13,7 +13,10 @@ from __future__ import annotations
 import os
 import random
 import signal
+import subprocess
+import sys
 import time
+import zlib
 
 import h5py
 import numpy as np
@@ -22,7 +25,7 @@ import pytest
 from stsi_hil import h5safe
 from stsi_hil.datafiles import read_run_log
 from stsi_hil.errors import InputDataError
-from stsi_hil.runlog import read_run
+from stsi_hil.runlog import RunLogWriter, read_run
 
 from .make_corpus import REPO, RUN_LOG
 
@@ -130,3 +133,93 @@ def test_seeded_bit_flips_and_cuts_give_a_record_or_one_line(tmp_path):
         f"in one line, {len(failures)} failed ({len(failures) / total:.1%})"
     )
     assert not failures, "\n".join(failures[:20])
+
+
+def _write_log(path, rng, rows: int = 3000) -> None:
+    """A run log from the real writer: noisy channels (as a run's are), a few events."""
+    with RunLogWriter(path, attrs={"loop_rate_hz": 1000.0}) as log:
+        walk = np.cumsum(rng.normal(scale=1e-5, size=(rows, 6)), axis=0)
+        for k in range(rows):
+            log.append((k / 1000, *walk[k], 2))
+            if k % 250 == 0:
+                log.event(k / 1000, "indicate", f"event {k} {rng.integers(1 << 30)}")
+
+
+def _quiet_flip(stored: bytes, gz: bool, rng) -> int | None:
+    """A bit of a stored chunk (its 4-byte fletcher32 checksum excluded) that gzip's own
+    stream still accepts unchanged (zlib alone: the referee of "still decompresses"), or
+    any bit of an uncompressed chunk; None when the chunk has none."""
+    body = stored[:-4]
+    if not gz:
+        return int(rng.integers(len(body) * 8))
+    ref = zlib.decompress(body)
+    bits = []
+    for bit in range(max(0, len(body) - 12) * 8, len(body) * 8):  # the stream's end
+        c = bytearray(body)
+        c[bit // 8] ^= 1 << (bit % 8)
+        try:
+            if zlib.decompress(bytes(c)) == ref:
+                bits.append(bit)
+        except zlib.error:
+            pass
+    return int(rng.choice(bits)) if bits else None
+
+
+@pytest.mark.parametrize("dataset", ["cycles/data", "events"])
+@pytest.mark.parametrize("seed", range(4))
+def test_a_flip_gzip_misses_is_a_checksum_failure_naming_file_and_dataset(tmp_path, seed, dataset):
+    """A bit flipped in a stored chunk of a run log the real writer wrote, in /cycles/data
+    where gzip still decompresses it to the same bytes (its padding: invisible to gzip's
+    own check), or anywhere in an uncompressed /events chunk: the fletcher32 checksum of
+    the stored chunk refuses it, in one line naming the file, the dataset and the rows."""
+    rng = np.random.default_rng(seed)
+    path = tmp_path / "log.h5"
+    _write_log(path, rng)
+    raw = bytearray(path.read_bytes())
+    with h5py.File(path, "r") as fh:  # h5py's own view of the layout: the referee of where
+        ds = fh[dataset]
+        assert ds.fletcher32, "the writer must checksum every chunk"
+        gz = ds.compression == "gzip"
+        infos = [ds.id.get_chunk_info(i) for i in range(ds.id.get_num_chunks())]
+        chunk_rows, n_rows = ds.chunks[0], ds.shape[0]
+    for i in rng.permutation(len(infos)):
+        info = infos[i]
+        stored = bytes(raw[info.byte_offset : info.byte_offset + info.size])
+        bit = _quiet_flip(stored, gz, rng)
+        if bit is not None:
+            break
+    else:
+        pytest.fail("no chunk with a bit gzip does not check")
+    raw[info.byte_offset + bit // 8] ^= 1 << (bit % 8)
+    path.write_bytes(bytes(raw))
+    first = info.chunk_offset[0]
+    for reader in (read_run, read_run_log):
+        with pytest.raises(InputDataError) as err:
+            reader(path)
+        msg = str(err.value)
+        assert "\n" not in msg and msg.startswith(f"{path}: /{dataset}: checksum failure"), msg
+        assert f"rows {first}–{min(first + chunk_rows, n_rows) - 1} " in msg, msg
+
+
+def test_the_cli_names_a_checksum_failure_in_one_line_exit_2(tmp_path):
+    rng = np.random.default_rng(99)
+    path = tmp_path / "log.h5"
+    _write_log(path, rng)
+    raw = bytearray(path.read_bytes())
+    with h5py.File(path, "r") as fh:
+        info = fh["events"].id.get_chunk_info(0)
+    raw[info.byte_offset + 3] ^= 0x04
+    path.write_bytes(bytes(raw))
+    before = path.read_bytes()
+    out = subprocess.run(
+        [sys.executable, "-m", "stsi_hil.cli", "frf", str(path)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=tmp_path,
+    )
+    assert out.returncode == 2, out
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and "/events: checksum failure" in lines[0], out.stderr
+    assert str(path) in lines[0] and "Traceback" not in out.stderr
+    assert path.read_bytes() == before and sorted(p.name for p in tmp_path.iterdir()) == ["log.h5"]
