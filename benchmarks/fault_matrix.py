@@ -12,10 +12,12 @@ rows the loop handed to the log. Per case, from the run log with numpy alone:
 * time to detect: the first trip or indication after the injection;
 * action: the tier of the trip (TAPER, CLOSE_VALVE, ESTOP, the device's own stop) or
   INDICATE / retried;
-* the stop: from the detection to the end, peak |v| and peak |x − x̄| against the test's
-  own envelope (a clean run of the same profile: excursion bound max(1.1 × its peak
-  excursion about its mean, 0.5 mm), velocity bound 1.1 × its peak velocity), the safe-stop
-  bounds of benchmarks/safe_stop_matrix.py;
+* the stop: from the first trip (or the device lost) to the end, peak |v| and peak
+  |x − x̄| against the test's own envelope (a clean run of the same profile: excursion
+  bound max(1.1 × its peak excursion about its mean, 0.5 mm), velocity bound 1.1 × its
+  peak velocity), the safe-stop bounds of benchmarks/safe_stop_matrix.py. An indication
+  stops nothing: a run that only indicated (or counted) went on, and its excursion from
+  the detection to the end is reported apart, as the run's (its tracking), not a stop's;
 * data lost: cycles the loop ran against rows in the log, the log's ``complete`` flag and
   ``end_reason``.
 
@@ -392,20 +394,27 @@ def judge(fault: Fault, out: dict, path: Path, own: dict | None) -> dict:
     )
     if own is not None and len(rec) > 2:
         x = rec.channels["table_displacement"]
-        k0 = int(first["time"] * fs) if first is not None else int((t_inj or 0) * fs)
-        k0 = min(max(k0, 0), len(x) - 2)
-        seg = x[k0:]
-        t = rec.channels["time"][k0:]
-        # Δx/Δt: a real-time loop that overran skips cycles, the rows then lie further apart
-        v = np.abs(np.diff(seg)) / np.maximum(np.diff(t), 1.0 / fs)
         exc_bound = max(1.1 * own["excursion"], 0.5e-3)
         v_bound = max(1.1 * own["velocity"], 5e-3)
-        row.update(
-            stop_excursion_mm=float(np.max(np.abs(seg - own["mean"]))) * 1e3,
-            excursion_ratio=float(np.max(np.abs(seg - own["mean"]))) / exc_bound,
-            stop_velocity_mm_s=float(np.max(v)) * 1e3 if v.size else 0.0,
-            velocity_ratio=(float(np.max(v)) / v_bound) if v.size else 0.0,
-        )
+        # the stop begins at the first trip or the device's loss: an indication stops nothing
+        stop = next((e for e in after if e["kind"] in ("trip", "error")), None)
+        if stop is not None:
+            k0 = min(max(int(stop["time"] * fs), 0), len(x) - 2)
+            seg = x[k0:]
+            t = rec.channels["time"][k0:]
+            # Δx/Δt: a real-time loop that overran skips cycles, the rows lie further apart
+            v = np.abs(np.diff(seg)) / np.maximum(np.diff(t), 1.0 / fs)
+            row.update(
+                stop_excursion_mm=float(np.max(np.abs(seg - own["mean"]))) * 1e3,
+                excursion_ratio=float(np.max(np.abs(seg - own["mean"]))) / exc_bound,
+                stop_velocity_mm_s=float(np.max(v)) * 1e3 if v.size else 0.0,
+                velocity_ratio=(float(np.max(v)) / v_bound) if v.size else 0.0,
+            )
+        # the run from the detection on (to the stop, or to its end): how it tracked
+        k0 = int(first["time"] * fs) if first is not None else int((t_inj or 0) * fs)
+        k0 = min(max(k0, 0), len(x) - 2)
+        k1 = len(x) if stop is None else max(k0 + 1, min(int(stop["time"] * fs), len(x)))
+        row["run_excursion_ratio"] = float(np.max(np.abs(x[k0:k1] - own["mean"]))) / exc_bound
     return row
 
 
@@ -498,12 +507,14 @@ def main() -> int:
                 r["traceback_text"] = out["traceback"].strip().splitlines()[-1]
             rows.append(r)
             inside = (r.get("excursion_ratio") or 0) <= 1.0
+            ran = r.get("run_excursion_ratio")
             print(
                 f"#{n:<3d} {f.name:28s} {kind:10s} {clock:8s} detected {_yn(r['detected'])} "
                 f"in {_ms(r.get('detect_ms'))} {r.get('action', '-'):15s} "
                 f"stop |x−x̄| {r.get('stop_excursion_mm', float('nan')):7.3f} mm "
                 f"(ratio {r.get('excursion_ratio', float('nan')):.2f}{'' if inside else ' OUT'}) "
                 f"|v| {r.get('stop_velocity_mm_s', float('nan')):7.2f} mm/s "
+                f"run {float('nan') if ran is None else ran:.2f} "
                 f"rows {r.get('rows_logged')}/{r.get('rows_run')} "
                 f"complete={r.get('complete')} {r.get('end_reason') or ''}"
                 + (f" TRACEBACK {r['traceback_text']}" if out["traceback"] else "")
@@ -516,6 +527,10 @@ def main() -> int:
     n = len(reached)
     det = sum(bool(r["detected"]) for r in reached)
     outside = sum((r.get("excursion_ratio") or 0) > 1.0 for r in rows)
+    # runs that went on (no stop) beyond the clean lockstep run's excursion: tracking
+    tracking = sum(
+        r.get("excursion_ratio") is None and (r.get("run_excursion_ratio") or 0) > 1.0 for r in rows
+    )
     tb = sum(r["traceback"] for r in rows)
     hang = sum(r["hang"] for r in rows)
     lost = sum(
@@ -554,6 +569,13 @@ def main() -> int:
                 "cases",
                 [float(outside)],
                 target=0.0,
+                quick=args.quick,
+            ),
+            Row(
+                "fault_matrix",
+                "runs that went on beyond 1.1 × the clean run (no stop)",
+                "cases",
+                [float(tracking)],
                 quick=args.quick,
             ),
             Row("fault_matrix", "tracebacks", "cases", [float(tb)], target=0.0, quick=args.quick),
@@ -615,7 +637,8 @@ def _summary(rows: list[dict], wall: float, quick: bool) -> None:
     )
     print(
         f"{'fault':28s}{'cases':>6s}{'det.':>6s}{'max detect':>12s}  {'action':22s}"
-        f"{'max exc. ratio':>15s}{'max |v| mm/s':>13s}{'rows lost':>10s}  end_reason"
+        f"{'stops':>6s}{'max exc. ratio':>15s}{'max |v| mm/s':>13s}{'went on, max':>13s}"
+        f"{'rows lost':>10s}  end_reason"
     )
     for f in FAULTS:
         rs = [r for r in rows if r["fault"] == f.name]
@@ -625,12 +648,19 @@ def _summary(rows: list[dict], wall: float, quick: bool) -> None:
         acts = sorted({r.get("action", "-") for r in rs})
         exc = [r["excursion_ratio"] for r in rs if r.get("excursion_ratio") is not None]
         vel = [r["stop_velocity_mm_s"] for r in rs if r.get("stop_velocity_mm_s") is not None]
+        went = [
+            r["run_excursion_ratio"]
+            for r in rs
+            if r.get("excursion_ratio") is None and r.get("run_excursion_ratio") is not None
+        ]
         lost = [max(0, (r.get("rows_run") or 0) - (r.get("rows_logged") or 0)) for r in rs]
         reasons = sorted({str(r.get("end_reason")) for r in rs})
         print(
             f"{f.name:28s}{len(rs):6d}{sum(bool(r['detected']) for r in rs):6d}"
             f"{(max(dt) if dt else float('nan')):10.1f}ms  {'/'.join(acts):22s}"
-            f"{(max(exc) if exc else float('nan')):15.2f}{(max(vel) if vel else float('nan')):13.1f}"
+            f"{len(exc):6d}{(max(exc) if exc else float('nan')):15.2f}"
+            f"{(max(vel) if vel else float('nan')):13.1f}"
+            f"{(max(went) if went else float('nan')):13.2f}"
             f"{max(lost):10d}  {'/'.join(reasons)}"
         )
 

@@ -40,13 +40,15 @@ channel                   judged by
 it until tick k+2 (docs/protocol.md §5); feedback k+1 says with ``command_held`` whether
 command k came in time. So the spool of feedback c followed D_c, known one feedback
 ahead: D_{c+1} = the command sent for cycle c−1 when feedback c is not ``command_held``,
-else D_c (the device held it), and 0 outside ARMED. A real-time device that held a late
-command therefore applied an older one than the last sent, and the checks judge against
-that one. Where the chain is broken (the first samples after arming, a feedback gap, a
-command the monitor did not see) the applied command is not known: the spike check then
-takes every command sent in the last eight cycles *and* every applied one it still knows
-(the held one may be older than the last eight sent: exactly the uncertainty a held
-command adds), and the stuck check restarts its model valve at the next known one.
+and 0 outside ARMED. A command the device did not get is not one of ours: it holds the
+last one it took and then ramps it to zero (protocol §7, command loss), at a pace the
+wire does not carry, so while feedback says ``command_held`` the applied command lies
+between the last one taken and zero, and the spike check takes both ends (the held one
+may be older than the last eight sent). Where the chain is broken (the first samples
+after arming, a feedback gap, a command the monitor did not see) the check takes every
+command sent in the last eight cycles and every applied one it still knows. The stuck
+check drives its model valve only with known applied commands and restarts it after
+an unknown one.
 
 Reports are ``(code, message, detail)``: ``IMPLAUSIBLE_FEEDBACK`` (a spike, one report per
 sample judged) or ``STUCK_SENSOR``; ``detail`` is the channel's index in :data:`CHANNELS`,
@@ -209,6 +211,9 @@ class FeedbackMonitor:
         self._sent.clear()
         #: the command the device applies up to the next sample (D_{c+1}), None: unknown
         self._drive: float | None = None
+        #: while the device holds (and ramps to zero): the last command it took, if known
+        self._held_from: float | None = None
+        self._sample_held_from: float | None = None
         #: the applied commands that drove the last samples, newest last (known ones)
         self._applied: collections.deque[float] = collections.deque(maxlen=8)
 
@@ -235,12 +240,19 @@ class FeedbackMonitor:
         """The command that drove this sample's spool (None: not known), and note the one
         the device applies up to the next (module docstring, "The applied command")."""
         now = self._drive
+        self._sample_held_from = self._held_from  # what bounds this sample's command
         if fb.state != DeviceState.ARMED:
             nxt = 0.0  # outside ARMED the device holds the valve closed
+            self._held_from = None
         elif fb.command_held:
-            nxt = now  # command c−1 did not come in time: the device held its previous one
+            # command c−1 did not come in time: the device holds the last one it took,
+            # then ramps it to zero
+            nxt = None
+            if now is not None:
+                self._held_from = now
         else:
             nxt = self._sent.get(fb.cycle - 1)  # taken at this tick
+            self._held_from = None
         self._drive = nxt
         if now is not None:
             self._applied.append(now)
@@ -550,7 +562,12 @@ class FeedbackMonitor:
         # the commands the valve followed over the last samples; when this sample's is
         # not known, every command sent lately and every applied one still known (a held
         # command may be older than the last eight sent)
-        drove = list(self._applied) if applied is not None else [*us, *self._applied]
+        if applied is not None:
+            drove = list(self._applied)
+        elif self._sample_held_from is not None:  # held, or ramping from it to zero
+            drove = [*self._applied, self._sample_held_from, 0.0]
+        else:
+            drove = [*us, *self._applied, 0.0]
         cand = [s1 + alpha * (u - s1) for u in drove]
         cand.append(s1)
         if len(ss) == 2:

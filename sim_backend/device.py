@@ -26,6 +26,12 @@ Safety (docs/protocol.md, "State machine")
 ------------------------------------------
 * Valve commands are refused unless ARMED: the valve stays closed and the feedback says
   ``command_refused``.
+* Command loss (real time): a tick without a valid command holds the last one taken for
+  ``command_hold_periods`` ticks (a command that is merely late), then ramps the valve
+  command linearly to zero over ``command_ramp_periods`` ticks: a table whose controller
+  stalled stops where it is instead of running on at the last commanded velocity. The
+  feedback says ``command_held`` all the while; the controller's next command in time
+  is taken at once (docs/protocol.md §7).
 * Watchdog: armed and no valid command for ``watchdog_periods`` ticks (real time), or for
   ``lockstep_timeout`` seconds (lockstep) -> valve to zero, FAULT, a FAULT frame.
 * E-stop request -> valve to zero, ESTOP (latched until RESET).
@@ -245,6 +251,10 @@ class SimulatedServoController:
         the period in whole microseconds (245 Hz to 1 MHz).
     watchdog_periods : int
         Real time: armed ticks in a row without a valid command before the watchdog fault.
+    command_hold_periods, command_ramp_periods : int
+        Real time: ticks without a valid command for which the last command taken is held,
+        then ticks over which the valve command ramps from it to zero (0: no ramp, the
+        command is held until the watchdog).
     lockstep_timeout : float
         Lockstep: s armed without a valid command before the watchdog fault.
     heartbeat_interval : float
@@ -273,6 +283,8 @@ class SimulatedServoController:
         clock: str = "lockstep",
         rate: float | None = None,
         watchdog_periods: int = 20,
+        command_hold_periods: int = 2,
+        command_ramp_periods: int = 10,
         lockstep_timeout: float = 1.0,
         heartbeat_interval: float = 0.1,
         max_bad_run: int = 5,
@@ -294,6 +306,8 @@ class SimulatedServoController:
             )
         if watchdog_periods < 1:
             raise ModelError("watchdog_periods must be >= 1")
+        if command_hold_periods < 0 or command_ramp_periods < 0:
+            raise ModelError("command_hold_periods and command_ramp_periods must be >= 0")
         if not lockstep_timeout > 0 or not heartbeat_interval > 0:
             raise ModelError("lockstep_timeout and heartbeat_interval must be positive")
         self.link = link
@@ -307,6 +321,8 @@ class SimulatedServoController:
         self.period = period_us * 1e-6
         self.rate = 1.0 / self.period
         self.watchdog_periods = int(watchdog_periods)
+        self.command_hold_periods = int(command_hold_periods)
+        self.command_ramp_periods = int(command_ramp_periods)
         self.lockstep_timeout = float(lockstep_timeout)
         self.heartbeat_interval = float(heartbeat_interval)
         self.faults = faults or FaultInjection()
@@ -333,6 +349,8 @@ class SimulatedServoController:
         self.fault_code = FaultCode.NONE
         self.cycle = 0
         self._u_held = 0.0
+        self._u_taken = 0.0  # the last valid command taken (the command-loss ramp's start)
+        self._lost = 0  # armed ticks in a row without a valid command (on time or not)
         self._command: float | None = None  # valid command for the current cycle
         self._missed = 0
         self._last_valid = time.monotonic()
@@ -453,10 +471,12 @@ class SimulatedServoController:
         held = refused = False
         if self.state == DeviceState.ARMED:
             if cmd is not None:
-                u_next = cmd
+                u_next = self._u_taken = cmd
                 self._missed = 0
+                self._lost = 0
             else:
-                u_next = self._u_held
+                self._lost += 1
+                u_next = self._u_taken * self._loss_factor(self._lost)
                 held = True
                 if on_time:
                     self._missed += 1
@@ -492,6 +512,16 @@ class SimulatedServoController:
         self._flags = (refused, held)
         self._send_feedback()
 
+    def _loss_factor(self, lost: int) -> float:
+        """Fraction of the last command taken that the valve gets ``lost`` ticks into a
+        command loss (real time): 1 while held, then a linear ramp to 0."""
+        if self.lockstep or self.command_ramp_periods == 0:
+            return 1.0
+        past = lost - self.command_hold_periods
+        if past <= 0:
+            return 1.0
+        return max(0.0, 1.0 - past / self.command_ramp_periods)
+
     def _sensors(self, x: float, a: float, p: float, s: float) -> tuple[float, ...]:
         inj = self.faults
         if inj.stuck is None and inj.spike is None:
@@ -510,7 +540,7 @@ class SimulatedServoController:
 
     def _fault(self, code: FaultCode, *, detail: int = 0) -> None:
         """Latch a fault: valve to zero, FAULT (or ESTOP) state, a FAULT frame."""
-        self._u_held = 0.0
+        self._u_held = self._u_taken = 0.0
         self._command = None
         self._release()
         self.state = DeviceState.ESTOP if code == FaultCode.ESTOP else DeviceState.FAULT
@@ -597,8 +627,9 @@ class SimulatedServoController:
                     result = AckResult.REFUSED_INTERLOCK
                 else:
                     self.state = DeviceState.ARMED
-                    self._u_held = 0.0
+                    self._u_held = self._u_taken = 0.0
                     self._missed = 0
+                    self._lost = 0
                     self._last_valid = time.monotonic()
                     self._own(owner, nonce)
             elif state == DeviceState.ARMED:
@@ -609,7 +640,7 @@ class SimulatedServoController:
         elif request == Request.DISARM:
             if state == DeviceState.ARMED:
                 self.state = DeviceState.DISARMED
-                self._u_held = 0.0
+                self._u_held = self._u_taken = 0.0
                 self._release()
             elif state != DeviceState.DISARMED:
                 result = AckResult.REFUSED_STATE
@@ -623,7 +654,7 @@ class SimulatedServoController:
                 else:
                     self.state = DeviceState.DISARMED
                     self.fault_code = FaultCode.NONE
-                    self._u_held = 0.0
+                    self._u_held = self._u_taken = 0.0
                     self._acct.clear_fault()
             elif state == DeviceState.ARMED:
                 result = AckResult.REFUSED_STATE

@@ -12,6 +12,9 @@ process behind ``stsi serve-sim``.
                           a second controller, a logger) or ``serial`` (a pty)
 ``rate``                  loop rate, Hz (default the table's ``loop_rate`` or 1000)
 ``watchdog``              real-time watchdog, periods (default 20)
+``command_hold``          real time: periods a missing command is held (default 2)
+``command_ramp``          real time: periods the valve then ramps to zero over (default 10;
+                          0: held until the watchdog)
 ``lockstep_timeout``      lockstep watchdog, s (default 1)
 ``heartbeat_interval``    s (default 0.1)
 ``supply_low``            low supply-pressure fault threshold, fraction (default 0.5)
@@ -83,6 +86,8 @@ SIM_OPTIONS = (
         "transport",
         "rate",
         "watchdog",
+        "command_hold",
+        "command_ramp",
         "lockstep_timeout",
         "heartbeat_interval",
         "supply_low",
@@ -112,6 +117,9 @@ def simulator_from_options(u: DeviceUrl, table: str, opts: dict, link_factory):
         kw["rate"] = as_float(u, "rate", opts.pop("rate"), positive=True)
     if "watchdog" in opts:
         kw["watchdog_periods"] = as_int(u, "watchdog", opts.pop("watchdog"), minimum=1)
+    for key in ("command_hold", "command_ramp"):
+        if key in opts:
+            kw[f"{key}_periods"] = as_int(u, key, opts.pop(key), minimum=0)
     for key in ("lockstep_timeout", "heartbeat_interval"):
         if key in opts:
             kw[key] = as_float(u, key, opts.pop(key), positive=True)

@@ -313,10 +313,11 @@ def test_three_rejected_samples_in_a_row_put_the_displacement_out_of_use():
 
 def _held_commands_run(rng, n: int = 3000, fs: float = 1000.0, td: float = 1e-3):
     """A real-time device that holds late commands, written from docs/protocol.md §5 alone
-    (no code of the monitor or the simulator): at tick k it steps a first-order valve of
-    lag ``td`` with the command it held, samples feedback k (spool quantized to 1e-4) and
-    takes command k−1 if it came in time, else holds its previous one and sets
-    ``command_held``. The loop is late in random streaks of 1–80 cycles (its commands
+    and §7 (no code of the monitor or the simulator): at tick k it steps a first-order
+    valve of lag ``td`` with the command it applies, samples feedback k (spool quantized
+    to 1e-4) and takes command k−1 if it came in time; else it sets ``command_held`` and
+    holds the last command it took for ``hold`` ticks, then ramps it to zero over
+    ``ramp`` ticks (both drawn per seed, the monitor is not told; ramp 0: held). The loop is late in random streaks of 1–80 cycles (its commands
     come after the tick) and misses a few feedbacks outright (it sends nothing for them).
     Commands: two random tones up to 20 Hz, up to 0.4 of full opening.
 
@@ -335,15 +336,22 @@ def _held_commands_run(rng, n: int = 3000, fs: float = 1000.0, td: float = 1e-3)
     seen = rng.random(n) > 0.01
     seen[:3] = True
     alpha = 1.0 - math.exp(-1.0 / (fs * td))
-    held_u, s_true = 0.0, 0.0
+    hold, ramp = int(rng.integers(0, 6)), int(rng.choice([0, 1, 5, 10, 30]))
+    applied = taken_u = s_true = 0.0
+    lost = 0
     spool, held = np.zeros(n), np.zeros(n, bool)
     for k in range(1, n):
-        s_true += alpha * (held_u - s_true)
+        s_true += alpha * (applied - s_true)
         spool[k] = round(s_true / 1e-4) * 1e-4
         taken = seen[k - 1] and not late[k - 1]
         held[k] = not taken
         if taken:
-            held_u = float(u[k - 1])
+            applied = taken_u = float(u[k - 1])
+            lost = 0
+        else:
+            lost += 1
+            past = lost - hold
+            applied = taken_u * (1.0 if ramp == 0 or past <= 0 else max(0.0, 1 - past / ramp))
     return spool, held, seen, u
 
 
@@ -371,9 +379,9 @@ SEEDS_HELD = range(40)
 
 
 def test_held_late_commands_raise_no_spool_alarm_and_a_bad_spool_is_still_caught():
-    """Seeded matrix: a device that held late commands applied older ones than the last
-    sent; the spool checks judge against the applied one (``command_held``, cycles), so a
-    healthy spool raises nothing, while a spool stuck from a random cycle and a one-sample
+    """Seeded matrix: a device that held late commands (and ramped them to zero) applied
+    other ones than the last sent; the spool checks judge against the applied one
+    (``command_held``, cycles), so a healthy spool raises nothing, while a spool stuck from a random cycle and a one-sample
     spike (0.3 of full opening) at a random sample are reported on the spool channel."""
     false_alarms, missed_stuck, missed_spike = [], [], []
     for seed in SEEDS_HELD:

@@ -152,3 +152,54 @@ def test_pressure_and_spool_faults_reach_the_feedback(sim_device, p_gain):
     fbs = run_p_loop(dev, p_gain, [0.002] * 200)
     jumps = [f.cycle for a, f in zip(fbs, fbs[1:]) if f.spool - a.spool > 0.4]
     assert jumps == [40, 80, 120, 160, 200]
+
+
+def _after_commands_stop(dev, u: float, n_cmd: int = 40, n_after: int = 320):
+    """Arm, send ``u`` for ``n_cmd`` cycles, then nothing: the feedback of the cycles after
+    the last command (cycle − last command's cycle, spool, displacement, held)."""
+    dev.arm()
+    fb = dev.recv_feedback(timeout=2.0)
+    taken = 0  # feedbacks saying the device took our previous command
+    while taken < n_cmd:
+        dev.send_command(fb.cycle, u)
+        fb = dev.recv_feedback(fb.cycle + 1, timeout=2.0)
+        taken += fb.state == DeviceState.ARMED and not fb.command_held
+    last = fb.cycle - 1
+    out = []
+    while fb.cycle < last + n_after:
+        fb = dev.recv_feedback(fb.cycle + 1, timeout=2.0)
+        out.append((fb.cycle - last, fb.spool, fb.table_displacement, fb.command_held))
+    assert fb.state == DeviceState.ARMED  # the watchdog (500) has not acted
+    return out
+
+
+def _at(out, k):
+    return next(row for row in out if row[0] >= k)
+
+
+def _travel(out, k0):
+    """m the table travelled from ``k0`` cycles after the last command to the end."""
+    return abs(out[-1][2] - _at(out, k0)[2])
+
+
+@pytest.mark.parametrize("hold,ramp", [(2, 10), (0, 5), (5, 20)])
+def test_realtime_command_loss_holds_then_ramps_the_valve_to_centre(sim_device, hold, ramp):
+    """docs/protocol.md §7: commands that stop arriving are held for ``command_hold``
+    ticks, then the valve command ramps linearly to zero over ``command_ramp`` ticks, and
+    the table stops where it is. Judged by kinematics against the same device with no
+    ramp (``command_ramp=0``: held until the watchdog), whose table runs on at the
+    commanded velocity."""
+    u = 0.02
+    held_on = _after_commands_stop(sim_device("clock=realtime&watchdog=500&command_ramp=0"), u)
+    dev = sim_device(f"clock=realtime&watchdog=500&command_hold={hold}&command_ramp={ramp}")
+    out = _after_commands_stop(dev, u)
+    done = hold + ramp + 12  # the ramp, plus the valve's own lag (a few ms) settled
+    _, s_done, _, held = _at(out, done)
+    assert held  # the feedback says the device is not taking our commands
+    assert abs(s_done) < 0.05 * u, out[:done]
+    assert _at(held_on, done)[1] == pytest.approx(u, rel=0.1)  # no ramp: still open
+    # over the next ~0.3 s: held open, the table runs on at ≈ 18 mm/s (≈ 5 mm); centred,
+    # it only settles on the oil column and the specimen (a few tenths of a mm)
+    on, stop = _travel(held_on, done), _travel(out, done)
+    assert on > 2e-3, f"{on * 1e3:.2f} mm"
+    assert stop < 0.15 * on, f"{stop * 1e3:.3f} mm vs {on * 1e3:.3f} mm held open"
