@@ -155,16 +155,18 @@ peak_displacement = {{ value = {rng.uniform(5.0, 25.0)}, unit = "mm" }}
 """
 
 
-STROKE_PROFILE = """
+#: m: the stroke case's declared ``[limits] stroke``
+STROKE_LIMIT = 12e-3
+STROKE_PROFILE = f"""
 [test]
 kind = "sine_dwell"
 [signal]
-frequency = { value = 2.9, unit = "Hz" }
-amplitude = { value = 10, unit = "mm" }
-duration = { value = 4, unit = "s" }
-ramp_in = { value = 1, unit = "s" }
+frequency = {{ value = 2.9, unit = "Hz" }}
+amplitude = {{ value = 10, unit = "mm" }}
+duration = {{ value = 4, unit = "s" }}
+ramp_in = {{ value = 1, unit = "s" }}
 [limits]
-stroke = { value = 12, unit = "mm" }
+stroke = {{ value = {STROKE_LIMIT * 1e3:g}, unit = "mm" }}
 """
 
 
@@ -410,6 +412,11 @@ def judge(fault: Fault, out: dict, path: Path, own: dict | None) -> dict:
                 stop_velocity_mm_s=float(np.max(v)) * 1e3 if v.size else 0.0,
                 velocity_ratio=(float(np.max(v)) / v_bound) if v.size else 0.0,
             )
+        if fault.special == "stroke":
+            # the stroke case's clean run trips too (its sine drives the table beyond the
+            # stroke): its running excursion ends at its own trip, mid-swing, so the
+            # declared stroke (about zero, not the mean) is this test's own envelope too
+            row["stroke_ratio"] = float(np.max(np.abs(x))) / STROKE_LIMIT
         # the run from the detection on (to the stop, or to its end): how it tracked
         k0 = int(first["time"] * fs) if first is not None else int((t_inj or 0) * fs)
         k0 = min(max(k0, 0), len(x) - 2)
@@ -517,6 +524,7 @@ def main() -> int:
                 f"run {float('nan') if ran is None else ran:.2f} "
                 f"rows {r.get('rows_logged')}/{r.get('rows_run')} "
                 f"complete={r.get('complete')} {r.get('end_reason') or ''}"
+                + (f" |x|/stroke {r['stroke_ratio']:.3f}" if "stroke_ratio" in r else "")
                 + (f" TRACEBACK {r['traceback_text']}" if out["traceback"] else "")
                 + (" HANG" if out["hang"] else ""),
                 flush=True,
@@ -577,6 +585,16 @@ def main() -> int:
                 "cases",
                 [float(tracking)],
                 quick=args.quick,
+            ),
+            Row(
+                "fault_matrix",
+                "stroke stops beyond the declared stroke",
+                "cases",
+                [float(sum((r.get("stroke_ratio") or 0) > 1.0 for r in rows))],
+                target=0.0,
+                quick=args.quick,
+                note="worst |x|/stroke "
+                + f"{max([r['stroke_ratio'] for r in rows if 'stroke_ratio' in r] or [0]):.3f}",
             ),
             Row("fault_matrix", "tracebacks", "cases", [float(tb)], target=0.0, quick=args.quick),
             Row(
