@@ -34,6 +34,7 @@ a real-time subset (five faults, one kind each); no process kill. The full mode 
 every fault × every kind × both clocks.
 
 Run: python benchmarks/fault_matrix.py [--quick] [--seed N] [--json FILE]
+     [--clock lockstep|realtime] [--fault TEXT ...] [--keep DIR]
 """
 
 from __future__ import annotations
