@@ -78,16 +78,17 @@ from stsi_hil.errors import ProfileError, StsiError
 from stsi_hil.pid import PID
 from stsi_hil.run import messages
 from stsi_hil.run.interlocks import (
-    BRAKE_ACCELERATION,
     InterlockBank,
     Tier,
     default_checks,
     sensor_model,
+    stroke_brake,
+    stroke_margin,
 )
 from stsi_hil.run.listeners import Listener, LoopTiming
 from stsi_hil.run.pacing import DEFAULT as DEFAULT_PACING
 from stsi_hil.run.pacing import DeadlinePacer, PacingOptions
-from stsi_hil.run.program import Hold, Move, Program
+from stsi_hil.run.program import Brake, Hold, Move, Program
 from stsi_hil.runlog import RunLogWriter
 from stsi_hil.safety import Limits, ReturnLimits, State, Trip, level_ceiling, preflight
 from stsi_hil.testprofile import TestProfile
@@ -388,11 +389,17 @@ class RunEngine:
         self.hold_after = bool(hold_after)
         self.extra_listeners = list(listeners)
         self.checks = default_checks(self.limits, period=self.T)
-        brake = self.limits.acceleration
+        # the stroke stop brakes (program.Brake) at what the actuator can deliver, through
+        # the loop's inverse; the stroke check predicts where that brake comes to rest
+        self.brake_acceleration, self.loop_inverse, self.brake_shortest = stroke_brake(
+            params, profile.gains(params), self.limits
+        )
         self.interlocks = self._bank = InterlockBank(
             self.checks,
             self.T,
-            brake_acceleration=brake if math.isfinite(brake) else BRAKE_ACCELERATION,
+            brake_acceleration=self.brake_acceleration,
+            brake_shortest=self.brake_shortest,
+            brake_margin=stroke_margin(self.loop_inverse),
             device=device,
             model=sensor_model(params),
         )
@@ -748,6 +755,28 @@ class RunEngine:
             action = messages.VALVE_CLOSED
             self._close_valve = True
             u = 0.0
+        elif (
+            self.phase in (Phase.RUN, Phase.STOP)
+            and c.name == "stroke"
+            and self.program is not None
+        ):
+            # a taper lets the table finish its swing: brake it within the predicted stop
+            action = messages.BRAKED.format(acceleration=self.brake_acceleration)
+            prog = self.program
+            r0 = self.status.reference + 2.0 * self.T * prog.rd  # this cycle's, near enough
+            prog.brake(
+                Brake(
+                    fb.table_displacement,
+                    bank.velocity,
+                    r0,
+                    acceleration=self.brake_acceleration,
+                    a0=fb.table_acceleration,
+                    inverse=self.loop_inverse,
+                    shortest=self.brake_shortest,
+                    period=self.T,
+                )
+            )
+            self.phase = Phase.STOP
         elif self.phase in (Phase.RUN, Phase.STOP) and self.program is not None:
             action = messages.TAPER_DONE.format(window=self.trip_window)
             self.program.stop(self.trip_window)

@@ -52,6 +52,7 @@ import math
 from dataclasses import dataclass
 
 from drivers.monitor import CHANNELS, PERSISTENT, SensorModel
+from stsi_hil.run.program import Brake
 
 #: Pa assumed when a table declares no ``[limits] supply_pressure`` (3000 psi, as the
 #: simulated plant assumes)
@@ -68,6 +69,8 @@ __all__ = [
     "COMMANDS_NOT_TAKEN_S",
     "INTERMITTENT_SAMPLES",
     "sensor_model",
+    "stroke_brake",
+    "stroke_margin",
 ]
 
 #: m/s² the stroke check assumes the table can brake with when no acceleration limit is
@@ -139,6 +142,73 @@ def sensor_model(params) -> SensorModel | None:
         valve_lag=lag,
         supply_pressure=float(params.limits.get("supply_pressure") or DEFAULT_SUPPLY_PRESSURE),
     )
+
+
+#: fraction of the supply pressure the brake may ask across the piston: the valve's
+#: maximum-power point (2/3 Ps), the usual sizing rule, which leaves a third for the flow
+#: the valve must still pass while the table decelerates
+BRAKE_PRESSURE_FRACTION = 2.0 / 3.0
+
+
+#: the shortest brake, in loop lags b1 (the inverse's first coefficient, the time the loop
+#: takes to turn an error into velocity): a brake quicker than that asks the valve for
+#: jerk the oil column turns into ringing
+BRAKE_SHORTEST_LAGS = 2.0
+#: the loop's residual at the brake's end, in |v|·b1 (m per m/s·s): what the inverse leaves
+#: out (the valve lag's fourth-derivative term, the specimen's own mode) carries the table
+#: past the planned rest by up to 0.07·|v|·b1 in the sine cases of both tables (measured:
+#: 0.16–1.0 mm); the stroke check adds twice that to the brake's distance
+BRAKE_RESIDUAL_LAGS = 0.15
+
+
+def stroke_brake(
+    params, gains=None, limits=None
+) -> tuple[float, tuple[float, float, float], float]:
+    """The stroke stop's peak deceleration (m/s²) and the loop's inverse (the coefficients
+    b of :class:`stsi_hil.run.program.Brake`) from a table's
+    :class:`~stsi_physics.parameters.SystemParameters`.
+
+    Deceleration: the force the actuator can deliver over the moving mass,
+    (2/3)·Ps·A / (Mt + specimen mass) (:data:`BRAKE_PRESSURE_FRACTION`; Ps the declared
+    ``[limits] supply_pressure`` or :data:`DEFAULT_SUPPLY_PRESSURE`): 4.1 m/s² for NBUT
+    with its 6.5 t SDOF specimen, 3.0 m/s² for EERC with its 31 t one — not the 1 g that
+    was assumed (:data:`BRAKE_ACCELERATION`). A declared acceleration limit
+    (``limits.acceleration``) lowers it.
+
+    Inverse: with the P loop's flow Q = K0·(r − x) (K0 with the run's ``gains.Gp``), the
+    oil column Ka·Ṗ = Q − A·ẋ − Cl·P (thesis Eq. 3.10) and the moving mass as one body,
+    M·ẍ = A·P − Ct·ẋ, the reference that makes the table follow x is
+    r = x + (A/K0)·[ẋ + (Cl·(Mẍ + Ctẋ) + Ka·(Mx⃛ + Ctẍ))/A²], and the valve's lag Td
+    (or 2ζ/ω of a second-order valve) adds Td·ṙ to the command (its term in the fourth
+    derivative is left out: the sin² deceleration steps there)."""
+    mass = float(params.Mt) + float(params.specimen_mass)
+    ps = float(params.limits.get("supply_pressure") or DEFAULT_SUPPLY_PRESSURE)
+    acc = BRAKE_ACCELERATION
+    A = float(params.A)
+    if A > 0 and mass > 0:
+        acc = BRAKE_PRESSURE_FRACTION * ps * A / mass
+    if limits is not None and math.isfinite(limits.acceleration):
+        acc = min(acc, float(limits.acceleration))
+    gp = float(gains.Gp) if gains is not None else float(params.Gp)
+    k0 = float(params.K0) * (gp / float(params.Gp) if params.Gp else 1.0)
+    if not (k0 > 0 and A > 0):
+        return acc, (0.0, 0.0, 0.0), 0.0
+    ka, cl, ct = float(params.Ka), float(params.Cl), float(params.Ct)
+    a2 = A * A
+    c1 = (1.0 + cl * ct / a2) * A / k0
+    c2 = (cl * mass + ka * ct) / a2 * A / k0
+    c3 = ka * mass / a2 * A / k0
+    td = float(params.Td)
+    if params.valve_fn > 0:
+        td = 2.0 * float(params.valve_zeta) / (2.0 * math.pi * float(params.valve_fn))
+    b = (c1 + td, c2 + td * c1, c3 + td * c2)
+    return acc, b, BRAKE_SHORTEST_LAGS * b[0]
+
+
+def stroke_margin(inverse) -> float:
+    """s: the stroke check's allowance for the loop's residual, per m/s of velocity
+    (:data:`BRAKE_RESIDUAL_LAGS` loop lags b1)."""
+    return BRAKE_RESIDUAL_LAGS * float(inverse[0])
 
 
 @dataclass(frozen=True)
@@ -340,7 +410,13 @@ class InterlockBank:
     period : float
         Loop period (s).
     brake_acceleration : float
-        m/s² the stroke check assumes for braking.
+        m/s² the stroke check assumes for braking: a constant deceleration, distance
+        v²/(2a), or with ``brake_shortest`` the peak of the stroke stop's brake
+        (:meth:`stsi_hil.run.program.Brake.distance`).
+    brake_shortest : float, optional
+        s: the brake's shortest duration (:func:`stroke_brake`).
+    brake_margin : float
+        s: the allowance for the loop's residual added per m/s (:func:`stroke_margin`).
     device : drivers.device.Device, optional
         Source of the link and sensor-plausibility signals (its ``stats``, ``faults`` and
         ``link_fault``); without one those signals stay 0.
@@ -356,6 +432,8 @@ class InterlockBank:
         Largest value of each check's signal so far.
     missing : int
         Cycles in a row without fresh feedback (the engine counts them).
+    velocity : float
+        The table's velocity of the last cycle (m/s, signed).
     indicated : list of int
         Indices of ``INDICATE`` checks that crossed their bound and were not yet reported
         (the engine empties it).
@@ -381,15 +459,31 @@ class InterlockBank:
         "_stats",
         "_device",
         "_sensor_seen",
+        "velocity",
+        "_brake",
+        "_margin",
     )
 
     def __init__(
-        self, checks, period: float, *, brake_acceleration: float, device=None, model=None
+        self,
+        checks,
+        period: float,
+        *,
+        brake_acceleration: float,
+        brake_shortest: float | None = None,
+        brake_margin: float = 0.0,
+        device=None,
+        model=None,
     ):
         self.checks = tuple(checks)
         self._T = float(period)
         self._fs = 1.0 / self._T
         self._inv_2a = 1.0 / (2.0 * brake_acceleration)
+        #: (peak deceleration, shortest duration) of the stroke stop's brake, or None
+        self._brake = (
+            None if brake_shortest is None else (float(brake_acceleration), float(brake_shortest))
+        )
+        self._margin = float(brake_margin)
         self.value = [0.0] * len(SIGNALS)
         self.peak = [0.0] * len(self.checks)
         self.indicated: list[int] = []
@@ -421,6 +515,7 @@ class InterlockBank:
         self._sat = 0
         self._held = 0
         self.missing = 0
+        self.velocity = 0.0
         st = self._stats
         self._sensor_seen = (st.stuck + st.implausible) if st is not None else 0
         self.detail.clear()
@@ -448,7 +543,16 @@ class InterlockBank:
             v = (x - self._x_prev) * self._fs / (1 + skipped) if self._primed else 0.0
         self._x_prev = x
         self._primed = True
-        s[0] = (abs(x) + v * v * self._inv_2a) if x * v > 0.0 else abs(x)
+        self.velocity = v
+        if self._brake is not None:
+            # where the stroke stop's brake from here would bring the table to rest (on
+            # the other side, when moving inward fast enough)
+            d = Brake.distance(v, a, *self._brake) + self._margin * abs(v)
+            s[0] = max(abs(x), abs(x + d if v > 0.0 else x - d))
+        elif x * v <= 0.0:
+            s[0] = abs(x)
+        else:
+            s[0] = abs(x) + v * v * self._inv_2a
         s[1] = abs(v)
         s[2] = abs(a)
         s[3] = abs(r - x)

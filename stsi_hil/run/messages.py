@@ -17,6 +17,7 @@ __all__ = [
     "estop_message",
     "log_failed_message",
     "TAPER_DONE",
+    "BRAKED",
     "VALVE_CLOSED",
 ]
 
@@ -24,6 +25,10 @@ __all__ = [
 TAPER_DONE = (
     "The program's amplitude is tapering to the test's mean over {window:.3g} s; the device "
     "then disarms."
+)
+BRAKED = (
+    "The table is braked to rest at up to {acceleration:.3g} m/s² (the actuator's force over "
+    "the moving mass), inside the stroke; the device then disarms."
 )
 VALVE_CLOSED = (
     "The valve was commanded closed and the device disarmed at once (no taper: the loop "

@@ -26,6 +26,12 @@ Past the end of the test the program is extended — periodically for a periodic
 position and velocity continuous — so that a stop near the end, or a test that ends
 moving (a multisine stops mid-period), still fades through motion of its own kind.
 
+:meth:`Program.brake` is the stroke stop (:class:`Brake`): when the table's position plus
+its distance to stop would pass the stroke, a taper of the amplitude would let the table
+finish the swing it is in (the program's own deceleration, and the loop's gain near the
+oil column, carry it beyond); the brake instead replaces the program by a trajectory that
+stops the table within the distance the stroke check predicted.
+
 :class:`Move` is the return to zero or to a named position: the speed rises and falls with
 a sin² acceleration within the table's return velocity and acceleration (and over at least
 :data:`MOVE_RAMP`, so as not to ring the table), and it can be halted the same way at any
@@ -43,7 +49,7 @@ import math
 
 import numpy as np
 
-__all__ = ["Program", "Move", "Hold", "MOVE_RAMP"]
+__all__ = ["Program", "Move", "Hold", "Brake", "MOVE_RAMP"]
 
 _PI = math.pi
 
@@ -126,6 +132,7 @@ class Program:
         "_fading",
         "_freeze",
         "stopping",
+        "_brake",
     )
 
     def __init__(
@@ -169,6 +176,7 @@ class Program:
         self.gd = self.md = self.gdd = self.mdd = 0.0
         self.advancing = True
         self.stopping = False
+        self._brake: Brake | None = None
         self.rd = 0.0
         self.rdd = 0.0
         self._fading = False
@@ -181,6 +189,11 @@ class Program:
     # ------------------------------------------------------------------ per cycle
     def step(self) -> float:
         """The next reference sample (m); ``rd``, ``rdd`` its derivatives."""
+        if self._brake is not None:
+            b = self._brake
+            r = b.step()
+            self.rd, self.rdd = b.rd, b.rdd
+            return r
         k = self.k
         last = len(self.p) - 1
         if k > last:
@@ -231,18 +244,37 @@ class Program:
 
     def stop(self, window: float) -> None:
         """Taper to the test's mean over ``window`` s (a stop, an abort, a trip). A stop
-        already under way is not slowed down."""
+        already under way is not slowed down; a brake is not undone."""
+        if self._brake is not None:
+            return
         if self.stopping and self._fading and (self._len - self._i) * self.T <= window:
             return
         self.stopping = True
         self.fade(0.0, self.mean, window, freeze=not self.advancing)
 
+    def brake(self, brake: Brake) -> None:
+        """Stop by ``brake`` instead of the program (the stroke stop): from now on the
+        reference is the brake's; :attr:`stopped` once it has come to rest."""
+        if self._brake is None:
+            self.stopping = True
+            self._fading = False
+            self._brake = brake
+
+    @property
+    def braking(self) -> bool:
+        """A brake has replaced the program."""
+        return self._brake is not None
+
     def hold(self, window: float) -> None:
         """Settle to the running mean over ``window`` s, then freeze."""
+        if self._brake is not None:
+            return
         self.fade(0.0, self.running_mean(), window, freeze=True)
 
     def resume(self, window: float) -> None:
         """Continue from where the program froze, fading back in over ``window`` s."""
+        if self._brake is not None:
+            return
         self.advancing = True
         self.fade(self.level, self.mean, window)
 
@@ -250,7 +282,7 @@ class Program:
         """A new level (1 = 100 %), reached over ``window`` s (kept for the resume when
         held)."""
         self.level = float(level)
-        if self.advancing and not self.stopping:
+        if self.advancing and not self.stopping and self._brake is None:
             self.fade(self.level, self.m if not self._fading else self._m1, window)
 
     def running_mean(self) -> float:
@@ -278,7 +310,9 @@ class Program:
 
     @property
     def stopped(self) -> bool:
-        """A stop has tapered to the test's mean."""
+        """A stop has tapered to the test's mean (or a brake has come to rest)."""
+        if self._brake is not None:
+            return self._brake.done
         return self.stopping and not self._fading
 
     @property
@@ -393,3 +427,143 @@ class Move:
     def duration(self) -> float:
         """s the whole move takes (as planned)."""
         return self._plan[-1][1]
+
+
+class Brake:
+    """The stroke stop: the table brought to rest from where it is, at a deceleration the
+    actuator can deliver, within a distance known in advance.
+
+    The table's planned motion xd decelerates from (x0, v0) with a sin² deceleration of
+    peak ``acceleration`` (no step of the valve command) over tb = 2|v0|/a, so it comes
+    to rest at x0 + sgn(v0)·v0²/a (:meth:`distance`): twice the distance of a constant
+    deceleration a, the price of a smooth start. A reference equal to xd would be followed
+    late — the displacement loop on a valve is a velocity servo ẋ ≈ ωc·(r − x) behind an
+    oil column and the valve's lag, 44 ms on NBUT, 80 ms on EERC — and the lag is what
+    lets a taper carry the table on. The reference is therefore xd through the loop's
+    inverse (``inverse``: the coefficients b of r = xd + b1·ẋd + b2·ẍd + b3·x⃛d, from
+    :func:`stsi_hil.run.interlocks.stroke_brake`); the difference between the reference
+    of the moment and that inverse at the start fades out over tb (raised cosine), so r
+    is continuous. At rest the reference holds the end position.
+
+    Parameters
+    ----------
+    x0, v0 : float
+        The table's position (m) and velocity (m/s) at the trip.
+    r0 : float
+        The reference of the moment (m).
+    acceleration : float
+        Peak deceleration (m/s²), positive.
+    inverse : tuple of 3 float
+        b1 (s), b2 (s²), b3 (s³); zeros for a loop that follows its reference.
+    period : float
+        Loop period (s).
+    """
+
+    __slots__ = (
+        "r",
+        "rd",
+        "rdd",
+        "x0",
+        "v0",
+        "a0",
+        "peak",
+        "amax",
+        "b",
+        "T",
+        "tb",
+        "end",
+        "done",
+        "_t",
+        "_d0",
+    )
+
+    def __init__(
+        self,
+        x0: float,
+        v0: float,
+        r0: float,
+        *,
+        acceleration: float,
+        a0: float = 0.0,
+        inverse: tuple[float, float, float] = (0.0, 0.0, 0.0),
+        shortest: float = 0.0,
+        period: float,
+    ):
+        if not acceleration > 0:
+            raise ValueError("a brake needs a positive deceleration")
+        self.x0, self.v0 = float(x0), float(v0)
+        self.amax = float(acceleration)
+        sgn = 1.0 if self.v0 >= 0 else -1.0
+        d, self.tb = self.duration(self.v0, float(a0), self.amax, float(shortest))
+        self.tb = max(self.tb, 2.0 * float(period))
+        self.a0 = -d * sgn
+        self.peak = -2.0 * self.v0 / self.tb - self.a0  # signed peak of the sin² part
+        self.b = tuple(float(c) for c in inverse)
+        self.T = float(period)
+        self._t = 0.0
+        self.end = self.x0 + 0.5 * self.v0 * self.tb + self.a0 * self.tb * self.tb / (_PI * _PI)
+        self._d0 = float(r0) - self._reference(0.0)[0]
+        self.done = False
+        self.r, self.rd, self.rdd = float(r0), 0.0, 0.0
+
+    @staticmethod
+    def duration(v: float, a0: float, acceleration: float, shortest: float) -> tuple[float, float]:
+        """The table's own deceleration at the trip the plan starts from (m/s², positive
+        when it is braking already; at most ``acceleration``, at least −half of it) and the
+        brake's duration tb (s): what takes |v| away with the sin² part's peak at
+        ``acceleration``, never shorter than ``shortest``."""
+        sgn = 1.0 if v >= 0 else -1.0
+        d = min(max(-a0 * sgn, -0.5 * acceleration), acceleration)
+        return d, max(2.0 * abs(v) / (acceleration + d), shortest)
+
+    @classmethod
+    def distance(cls, v: float, a0: float, acceleration: float, shortest: float) -> float:
+        """m the table travels in a brake from velocity ``v`` (m/s) and acceleration
+        ``a0`` (m/s²): |v|·tb/2 − d·tb²/π² (the plan's double integral)."""
+        d, tb = cls.duration(v, a0, acceleration, shortest)
+        return 0.5 * abs(v) * tb - d * tb * tb / (_PI * _PI)
+
+    def _plan(self, t: float) -> tuple[float, float, float, float, float]:
+        """Planned position, velocity, acceleration, jerk and snap at ``t`` (s)."""
+        tb, v0, a0, P = self.tb, self.v0, self.a0, self.peak
+        w = 2.0 * _PI / tb
+        h = _PI / tb
+        c, sn = math.cos(w * t), math.sin(w * t)
+        ch, sh = math.cos(h * t), math.sin(h * t)
+        # a0·(1 + cos(h t))/2 + P·(1 − cos(w t))/2
+        a = 0.5 * a0 * (1.0 + ch) + 0.5 * P * (1.0 - c)
+        v = v0 + 0.5 * a0 * (t + sh / h) + 0.5 * P * (t - sn / w)
+        x = (
+            self.x0
+            + v0 * t
+            + 0.5 * a0 * (0.5 * t * t + (1.0 - ch) / (h * h))
+            + 0.5 * P * (0.5 * t * t + (c - 1.0) / (w * w))
+        )
+        j = -0.5 * a0 * h * sh + 0.5 * P * w * sn
+        s = -0.5 * a0 * h * h * ch + 0.5 * P * w * w * c
+        return x, v, a, j, s
+
+    def _reference(self, t: float) -> tuple[float, float, float]:
+        """The planned motion through the loop's inverse at ``t`` (s from the trip):
+        reference, its velocity and acceleration."""
+        if t >= self.tb:
+            return self.end, 0.0, 0.0
+        x, v, a, j, s = self._plan(t)
+        b1, b2, b3 = self.b
+        return x + b1 * v + b2 * a + b3 * j, v + b1 * a + b2 * j + b3 * s, a + b1 * j + b2 * s
+
+    def step(self) -> float:
+        """The next reference sample (m)."""
+        self._t += self.T
+        t = self._t
+        r, rd, rdd = self._reference(t)
+        if t < self.tb:  # the offset of the start, faded out (raised cosine)
+            ph = _PI * t / self.tb
+            w = 0.5 * (1.0 + math.cos(ph))
+            wd = -0.5 * _PI * math.sin(ph) / self.tb
+            wdd = -0.5 * _PI * _PI * math.cos(ph) / (self.tb * self.tb)
+            r, rd, rdd = r + w * self._d0, rd + wd * self._d0, rdd + wdd * self._d0
+        else:
+            self.done = True
+        self.r, self.rd, self.rdd = r, rd, rdd
+        return r
