@@ -151,14 +151,17 @@ BRAKE_PRESSURE_FRACTION = 2.0 / 3.0
 
 
 #: the shortest brake, in loop lags b1 (the inverse's first coefficient, the time the loop
-#: takes to turn an error into velocity): a brake quicker than that asks the valve for
-#: jerk the oil column turns into ringing
-BRAKE_SHORTEST_LAGS = 2.0
+#: takes to turn an error into velocity: 63 ms NBUT, 113 ms EERC): a quicker brake asks
+#: the valve for jerk the oil column turns into ringing; a longer one leaves the SDOF
+#: specimen (2.9 Hz on EERC) time to drag the table on (measured over 40 seeded cases:
+#: 0.5 b1 4 beyond the stroke, 1 b1 0, 2 b1 10, 3 b1 21)
+BRAKE_SHORTEST_LAGS = 1.0
 #: the loop's residual at the brake's end, in |v|·b1 (m per m/s·s): what the inverse leaves
-#: out (the valve lag's fourth-derivative term, the specimen's own mode) carries the table
-#: past the planned rest by up to 0.07·|v|·b1 in the sine cases of both tables (measured:
-#: 0.16–1.0 mm); the stroke check adds twice that to the brake's distance
-BRAKE_RESIDUAL_LAGS = 0.15
+#: out (the valve lag's fourth-derivative term, the specimen's own mode: the moving mass is
+#: taken as one body) carries the table past the planned rest; the stroke check adds
+#: 0.3·|v|·b1 to the brake's distance (0.15 left 4 of 40 seeded cases beyond the stroke,
+#: 0.3 none; tests/test_stroke_stop.py)
+BRAKE_RESIDUAL_LAGS = 0.3
 
 
 def stroke_brake(
@@ -547,7 +550,10 @@ class InterlockBank:
         if self._brake is not None:
             # where the stroke stop's brake from here would bring the table to rest (on
             # the other side, when moving inward fast enough)
-            d = Brake.distance(v, a, *self._brake) + self._margin * abs(v)
+            # (the table's own deceleration of the moment is not counted on: the check
+            # must not jump with the accelerometer; the brake then stops the shorter)
+            d = Brake.distance(v, a if a * v > 0.0 else 0.0, *self._brake)
+            d += self._margin * abs(v)
             s[0] = max(abs(x), abs(x + d if v > 0.0 else x - d))
         elif x * v <= 0.0:
             s[0] = abs(x)
