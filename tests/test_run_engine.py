@@ -249,7 +249,7 @@ _LIMIT_SINE = _sine(2.9, 10.0, 4.0)
             [
                 "the table would reach",
                 "±12.000 mm stroke",
-                "tapering to the test's mean over",
+                "braked to rest",  # the stroke stop brakes: a taper would finish the swing
                 "Lower the test level",
             ],
         ),
