@@ -398,6 +398,11 @@ def judge(fault: Fault, out: dict, path: Path, own: dict | None) -> dict:
     if own is not None and len(rec) > 2:
         x = rec.channels["table_displacement"]
         exc_bound = max(1.1 * own["excursion"], 0.5e-3)
+        centre = own["mean"]
+        if fault.special == "stroke":
+            # its clean run trips too, early in its ramp-in (the brake's prediction): its
+            # running excursion is not the test's envelope; the declared stroke about zero is
+            exc_bound, centre = STROKE_LIMIT, 0.0
         v_bound = max(1.1 * own["velocity"], 5e-3)
         # the stop begins at the first trip or the device's loss: an indication stops nothing
         stop = next((e for e in after if e["kind"] in ("trip", "error")), None)
@@ -408,8 +413,8 @@ def judge(fault: Fault, out: dict, path: Path, own: dict | None) -> dict:
             # Δx/Δt: a real-time loop that overran skips cycles, the rows lie further apart
             v = np.abs(np.diff(seg)) / np.maximum(np.diff(t), 1.0 / fs)
             row.update(
-                stop_excursion_mm=float(np.max(np.abs(seg - own["mean"]))) * 1e3,
-                excursion_ratio=float(np.max(np.abs(seg - own["mean"]))) / exc_bound,
+                stop_excursion_mm=float(np.max(np.abs(seg - centre))) * 1e3,
+                excursion_ratio=float(np.max(np.abs(seg - centre))) / exc_bound,
                 stop_velocity_mm_s=float(np.max(v)) * 1e3 if v.size else 0.0,
                 velocity_ratio=(float(np.max(v)) / v_bound) if v.size else 0.0,
             )
@@ -422,7 +427,7 @@ def judge(fault: Fault, out: dict, path: Path, own: dict | None) -> dict:
         k0 = int(first["time"] * fs) if first is not None else int((t_inj or 0) * fs)
         k0 = min(max(k0, 0), len(x) - 2)
         k1 = len(x) if stop is None else max(k0 + 1, min(int(stop["time"] * fs), len(x)))
-        row["run_excursion_ratio"] = float(np.max(np.abs(x[k0:k1] - own["mean"]))) / exc_bound
+        row["run_excursion_ratio"] = float(np.max(np.abs(x[k0:k1] - centre))) / exc_bound
     return row
 
 
