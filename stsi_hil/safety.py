@@ -12,7 +12,8 @@ States (the run log's ``state`` channel)::
 
 Nothing moves unless armed. A stop never extrapolates the motion of the moment: a program
 stop, an abort and a limit trip taper the program's amplitude to the test's mean through
-its own time history (:mod:`stsi_hil.run.program`); a lost or implausible feedback closes
+its own time history (:mod:`stsi_hil.run.program`), except the stroke trip, which brakes
+the table to rest inside the stroke (:class:`stsi_hil.run.program.Brake`); a lost or implausible feedback closes
 the valve; an e-stop e-stops the device. The interlocks are declarations
 (:mod:`stsi_hil.run.interlocks`) built from :class:`Limits`; :class:`LimitMonitor` checks
 one cycle against them. :func:`preflight` refuses a demand beyond the limits before

@@ -14,6 +14,7 @@ import numpy as np
 
 from drivers.registry import open_device
 from stsi_hil.controller import Controller
+from stsi_hil.run.program import Brake
 from stsi_hil.runlog import read_run
 from stsi_hil.testprofile import load_test_profile
 from stsi_physics.errors import ProfileError
@@ -81,3 +82,22 @@ def test_every_stroke_stop_ends_inside_the_declared_stroke(tmp_path):
     print(f"failure rate {len(fails)}/8; {braked} stroke stops")
     assert braked >= 4, "the set must exercise the stroke stop"
     assert not fails
+
+
+def test_the_brake_rests_where_its_closed_form_says_within_its_deceleration():
+    # referee: x0 + v0²/a (a sin² deceleration of peak a from rest of acceleration) and
+    # the second difference of the reference, not the brake's own arithmetic
+    rng = np.random.default_rng(5)
+    for _ in range(20):
+        x0, v0, a = rng.uniform(-0.02, 0.02), rng.uniform(-0.3, 0.3), rng.uniform(1.0, 10.0)
+        T = 1e-4
+        b = Brake(x0, v0, x0, acceleration=a, period=T)
+        r = [x0]
+        while not b.done:
+            r.append(b.step())
+        r = np.array(r)
+        assert r[-1] == np.float64(b.end)
+        assert abs(r[-1] - (x0 + np.sign(v0) * v0 * v0 / a)) <= 1e-9
+        assert np.max(np.abs(np.diff(r, 2))) / T**2 <= 1.01 * a
+        assert abs((r[1] - r[0]) / T - v0) <= 0.01 * abs(v0) + a * T
+        assert np.all(np.diff(r) * np.sign(v0) >= -1e-12)  # never backs up

@@ -12,7 +12,9 @@ station power off):
     goes on.
 ``TAPER``
     A limit: the program's amplitude tapers fast to the test's mean (the trip window of
-    :meth:`stsi_hil.testprofile.TestProfile.stop_windows`), then the device disarms.
+    :meth:`stsi_hil.testprofile.TestProfile.stop_windows`), then the device disarms. The
+    stroke check brakes instead (:class:`stsi_hil.run.program.Brake`,
+    :func:`stroke_brake`): a taper lets the table finish its swing beyond the stroke.
 ``CLOSE_VALVE``
     The loop cannot be closed (no feedback, implausible feedback, the device left ARMED,
     the link failed): the valve is commanded closed and the device disarmed at once. No

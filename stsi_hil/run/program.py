@@ -433,14 +433,18 @@ class Brake:
     """The stroke stop: the table brought to rest from where it is, at a deceleration the
     actuator can deliver, within a distance known in advance.
 
-    The table's planned motion xd decelerates from (x0, v0) with a sin² deceleration of
-    peak ``acceleration`` (no step of the valve command) over tb = 2|v0|/a, so it comes
-    to rest at x0 + sgn(v0)·v0²/a (:meth:`distance`): twice the distance of a constant
-    deceleration a, the price of a smooth start. A reference equal to xd would be followed
-    late — the displacement loop on a valve is a velocity servo ẋ ≈ ωc·(r − x) behind an
-    oil column and the valve's lag, 44 ms on NBUT, 80 ms on EERC — and the lag is what
-    lets a taper carry the table on. The reference is therefore xd through the loop's
-    inverse (``inverse``: the coefficients b of r = xd + b1·ẋd + b2·ẍd + b3·x⃛d, from
+    The table's planned motion xd starts from its state at the trip (x0, v0 and its own
+    acceleration a0, faded out by a raised cosine) and adds a sin² deceleration (no step
+    of the valve command) whose peak is at most ``acceleration``; together they take v0
+    away over tb = 2|v0|/(a + d0) (d0 the table's own deceleration, positive when it
+    brakes already), never shorter than ``shortest`` (the loop's lag: a quicker brake
+    rings the oil column). It rests at x0 + v0·tb/2 + a0·tb²/π² (:meth:`distance`); from
+    rest of acceleration, |v0|²/a: twice the distance of a constant deceleration a, the
+    price of a smooth start. A reference equal to xd would be followed late — the
+    displacement loop on a valve is a velocity servo ẋ ≈ ωc·(r − x) behind an oil column
+    and the valve's lag, 63 ms on NBUT, 113 ms on EERC — and the lag is what lets a taper
+    carry the table on. The reference is therefore xd through the loop's inverse
+    (``inverse``: the coefficients b of r = xd + b1·ẋd + b2·ẍd + b3·x⃛d, from
     :func:`stsi_hil.run.interlocks.stroke_brake`); the difference between the reference
     of the moment and that inverse at the start fades out over tb (raised cosine), so r
     is continuous. At rest the reference holds the end position.
@@ -453,8 +457,12 @@ class Brake:
         The reference of the moment (m).
     acceleration : float
         Peak deceleration (m/s²), positive.
+    a0 : float
+        The table's acceleration at the trip (m/s²).
     inverse : tuple of 3 float
         b1 (s), b2 (s²), b3 (s³); zeros for a loop that follows its reference.
+    shortest : float
+        Shortest brake (s).
     period : float
         Loop period (s).
     """
