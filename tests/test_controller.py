@@ -84,7 +84,16 @@ def test_each_limit_trips_and_ramps_to_rest(tmp_path, limit, line):
     assert any(e["kind"] == "trip" for e in rec.events)
     assert State.TRIPPED in set(rec.channels["state"].astype(int))
     v_max = 2 * np.pi * 2.9 * 0.010 * 1.5
-    _assert_ramped_to_rest(rec, v_max)
+    if limit == "stroke":
+        # the stroke stop brakes: its reference leads the table through the loop's inverse
+        # (continuous, but faster than the test's own); the table itself never moves
+        # faster than the test did, and the reference no faster than the valve wide open
+        p = load_system("nbut", "nbut-sdof")
+        T = 1.0 / rec.fs
+        assert np.max(np.abs(np.diff(rec.channels["table_displacement"]))) <= v_max * T
+        _assert_ramped_to_rest(rec, p.limits["rated_flow"] / p.A)
+    else:
+        _assert_ramped_to_rest(rec, v_max)
     assert dev_state == "DISARMED"
 
 
@@ -93,7 +102,9 @@ def test_valve_saturation_trips(tmp_path):
     # limit; to isolate the saturation interlock this run sets its limits explicitly.
     p = load_system("nbut", "nbut-sdof")
     lim = Limits(
-        stroke=0.125,
+        # no stroke check: at 1.1 m/s the stroke check's brake (4.1 m/s², the actuator's
+        # force) would need 0.3 m, and it trips first; the table must still stay inside
+        stroke=math.inf,
         velocity=math.inf,
         acceleration=math.inf,
         following_error=math.inf,

@@ -312,7 +312,9 @@ def test_each_trip_says_what_happened_what_the_table_did_and_what_to_do(
 
 
 def test_valve_saturation_and_feedback_timeout_messages(tmp_path):
-    lim = Limits(stroke=0.125, saturation_time=0.05)
+    # no stroke check: at 1.1 m/s its brake (the actuator's 4.1 m/s²) needs 0.3 m, it would
+    # trip first
+    lim = Limits(saturation_time=0.05)
     res, _, _, _ = _run(tmp_path, _profile(tmp_path, _sine(2.9, 60.0, 4.0)), limits=lim)
     msg = res.trips[0]
     assert msg.startswith("valve_saturation at t =") and "fully open for" in msg
