@@ -764,7 +764,7 @@ class RunEngine:
             # a taper lets the table finish its swing: brake it within the predicted stop
             action = messages.BRAKED.format(acceleration=self.brake_acceleration)
             prog = self.program
-            r0 = self.status.reference + 2.0 * self.T * prog.rd  # this cycle's, near enough
+            r0 = self.status.reference + 2.0 * self.T * prog.rd  # the program's next sample
             prog.brake(
                 Brake(
                     fb.table_displacement,
