@@ -12,10 +12,12 @@ rows the loop handed to the log. Per case, from the run log with numpy alone:
 * time to detect: the first trip or indication after the injection;
 * action: the tier of the trip (TAPER, CLOSE_VALVE, ESTOP, the device's own stop) or
   INDICATE / retried;
-* the stop: from the detection to the end, peak |v| and peak |x − x̄| against the test's
-  own envelope (a clean run of the same profile: excursion bound max(1.1 × its peak
-  excursion about its mean, 0.5 mm), velocity bound 1.1 × its peak velocity), the safe-stop
-  bounds of benchmarks/safe_stop_matrix.py;
+* the stop: from the first trip (or the device lost) to the end, peak |v| and peak
+  |x − x̄| against the test's own envelope (a clean run of the same profile: excursion
+  bound max(1.1 × its peak excursion about its mean, 0.5 mm), velocity bound 1.1 × its
+  peak velocity), the safe-stop bounds of benchmarks/safe_stop_matrix.py. An indication
+  stops nothing: a run that only indicated (or counted) went on, and its excursion from
+  the detection to the end is reported apart, as the run's (its tracking), not a stop's;
 * data lost: cycles the loop ran against rows in the log, the log's ``complete`` flag and
   ``end_reason``.
 
@@ -32,6 +34,7 @@ a real-time subset (five faults, one kind each); no process kill. The full mode 
 every fault × every kind × both clocks.
 
 Run: python benchmarks/fault_matrix.py [--quick] [--seed N] [--json FILE]
+     [--clock lockstep|realtime] [--fault TEXT ...] [--keep DIR]
 """
 
 from __future__ import annotations
@@ -57,6 +60,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _report import Row, add_quick, emit  # noqa: E402
+from random_profile import random_profile_toml  # noqa: E402
 
 from drivers.registry import open_device  # noqa: E402
 from stsi_hil.controller import Controller  # noqa: E402
@@ -115,19 +119,7 @@ QUICK_EARTHQUAKE = ("stuck load_pressure", "spike table_acceleration")
 
 def _profile_text(kind: str, rng: np.random.Generator, duration: float) -> str:
     if kind == "random":
-        f_lo = float(rng.uniform(0.5, 5.0))
-        f_hi = float(rng.uniform(2 * f_lo, 40.0))
-        return f"""
-[test]
-kind = "random"
-[signal]
-f_low = {{ value = {f_lo}, unit = "Hz" }}
-f_high = {{ value = {f_hi}, unit = "Hz" }}
-rms = {{ value = {rng.uniform(0.5, 2.0)}, unit = "mm" }}
-duration = {{ value = {duration}, unit = "s" }}
-seed = {int(rng.integers(1, 10_000))}
-ramp_in = {{ value = 0.5, unit = "s" }}
-"""
+        return random_profile_toml(rng, duration)
     if kind == "sine":
         f = float(np.exp(rng.uniform(np.log(1.0), np.log(30.0))))
         w = 2 * np.pi * f
@@ -164,16 +156,18 @@ peak_displacement = {{ value = {rng.uniform(5.0, 25.0)}, unit = "mm" }}
 """
 
 
-STROKE_PROFILE = """
+#: m: the stroke case's declared ``[limits] stroke``
+STROKE_LIMIT = 12e-3
+STROKE_PROFILE = f"""
 [test]
 kind = "sine_dwell"
 [signal]
-frequency = { value = 2.9, unit = "Hz" }
-amplitude = { value = 10, unit = "mm" }
-duration = { value = 4, unit = "s" }
-ramp_in = { value = 1, unit = "s" }
+frequency = {{ value = 2.9, unit = "Hz" }}
+amplitude = {{ value = 10, unit = "mm" }}
+duration = {{ value = 4, unit = "s" }}
+ramp_in = {{ value = 1, unit = "s" }}
 [limits]
-stroke = { value = 12, unit = "mm" }
+stroke = {{ value = {STROKE_LIMIT * 1e3:g}, unit = "mm" }}
 """
 
 
@@ -403,20 +397,37 @@ def judge(fault: Fault, out: dict, path: Path, own: dict | None) -> dict:
     )
     if own is not None and len(rec) > 2:
         x = rec.channels["table_displacement"]
+        exc_bound = max(1.1 * own["excursion"], 0.5e-3)
+        centre = own["mean"]
+        if fault.special == "stroke":
+            # its clean run trips too, early in its ramp-in (the brake's prediction): its
+            # running excursion is not the test's envelope; the declared stroke about zero is
+            exc_bound, centre = STROKE_LIMIT, 0.0
+        v_bound = max(1.1 * own["velocity"], 5e-3)
+        # the stop begins at the first trip or the device's loss: an indication stops nothing
+        stop = next((e for e in after if e["kind"] in ("trip", "error")), None)
+        if stop is not None:
+            k0 = min(max(int(stop["time"] * fs), 0), len(x) - 2)
+            seg = x[k0:]
+            t = rec.channels["time"][k0:]
+            # Δx/Δt: a real-time loop that overran skips cycles, the rows lie further apart
+            v = np.abs(np.diff(seg)) / np.maximum(np.diff(t), 1.0 / fs)
+            row.update(
+                stop_excursion_mm=float(np.max(np.abs(seg - centre))) * 1e3,
+                excursion_ratio=float(np.max(np.abs(seg - centre))) / exc_bound,
+                stop_velocity_mm_s=float(np.max(v)) * 1e3 if v.size else 0.0,
+                velocity_ratio=(float(np.max(v)) / v_bound) if v.size else 0.0,
+            )
+        if fault.special == "stroke":
+            # the stroke case's clean run trips too (its sine drives the table beyond the
+            # stroke): its running excursion ends at its own trip, mid-swing, so the
+            # declared stroke (about zero, not the mean) is this test's own envelope too
+            row["stroke_ratio"] = float(np.max(np.abs(x))) / STROKE_LIMIT
+        # the run from the detection on (to the stop, or to its end): how it tracked
         k0 = int(first["time"] * fs) if first is not None else int((t_inj or 0) * fs)
         k0 = min(max(k0, 0), len(x) - 2)
-        seg = x[k0:]
-        t = rec.channels["time"][k0:]
-        # Δx/Δt: a real-time loop that overran skips cycles, the rows then lie further apart
-        v = np.abs(np.diff(seg)) / np.maximum(np.diff(t), 1.0 / fs)
-        exc_bound = max(1.1 * own["excursion"], 0.5e-3)
-        v_bound = max(1.1 * own["velocity"], 5e-3)
-        row.update(
-            stop_excursion_mm=float(np.max(np.abs(seg - own["mean"]))) * 1e3,
-            excursion_ratio=float(np.max(np.abs(seg - own["mean"]))) / exc_bound,
-            stop_velocity_mm_s=float(np.max(v)) * 1e3 if v.size else 0.0,
-            velocity_ratio=(float(np.max(v)) / v_bound) if v.size else 0.0,
-        )
+        k1 = len(x) if stop is None else max(k0 + 1, min(int(stop["time"] * fs), len(x)))
+        row["run_excursion_ratio"] = float(np.max(np.abs(x[k0:k1] - centre))) / exc_bound
     return row
 
 
@@ -425,6 +436,23 @@ def main() -> int:
     add_quick(ap)
     ap.add_argument("--seed", type=int, default=14)
     ap.add_argument("--json", type=Path, help="write every case's figures here")
+    ap.add_argument(
+        "--clock",
+        choices=("lockstep", "realtime"),
+        help="run only the cases of this clock (default: both)",
+    )
+    ap.add_argument(
+        "--fault",
+        action="append",
+        metavar="TEXT",
+        help="run only the faults whose name contains TEXT (repeatable)",
+    )
+    ap.add_argument(
+        "--keep",
+        type=Path,
+        metavar="DIR",
+        help="keep every case's run log in DIR (caseN.h5, numbered as printed)",
+    )
     args = ap.parse_args()
     rng = np.random.default_rng(args.seed)
     duration = 2.5 if args.quick else 4.0
@@ -444,10 +472,19 @@ def main() -> int:
                     if f.special == "kill" and clock == "realtime":
                         continue  # stsi sim's own clock is its lockstep default here
                     plan.append((f, kind, clock))
+    plan = [
+        (f, kind, clock)
+        for f, kind, clock in plan
+        if (args.clock is None or clock == args.clock)
+        and (not args.fault or any(t in f.name for t in args.fault))
+    ]
     rows = []
     t_start = time.monotonic()
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
+        if args.keep is not None:
+            args.keep.mkdir(parents=True, exist_ok=True)
+            folder = args.keep
         profiles, owns = {}, {}
         for kind in KINDS:
             prof = folder / f"{kind}.toml"
@@ -483,14 +520,17 @@ def main() -> int:
                 r["traceback_text"] = out["traceback"].strip().splitlines()[-1]
             rows.append(r)
             inside = (r.get("excursion_ratio") or 0) <= 1.0
+            ran = r.get("run_excursion_ratio")
             print(
-                f"{f.name:28s} {kind:10s} {clock:8s} detected {_yn(r['detected'])} "
+                f"#{n:<3d} {f.name:28s} {kind:10s} {clock:8s} detected {_yn(r['detected'])} "
                 f"in {_ms(r.get('detect_ms'))} {r.get('action', '-'):15s} "
                 f"stop |x−x̄| {r.get('stop_excursion_mm', float('nan')):7.3f} mm "
                 f"(ratio {r.get('excursion_ratio', float('nan')):.2f}{'' if inside else ' OUT'}) "
                 f"|v| {r.get('stop_velocity_mm_s', float('nan')):7.2f} mm/s "
+                f"run {float('nan') if ran is None else ran:.2f} "
                 f"rows {r.get('rows_logged')}/{r.get('rows_run')} "
                 f"complete={r.get('complete')} {r.get('end_reason') or ''}"
+                + (f" |x|/stroke {r['stroke_ratio']:.3f}" if "stroke_ratio" in r else "")
                 + (f" TRACEBACK {r['traceback_text']}" if out["traceback"] else "")
                 + (" HANG" if out["hang"] else ""),
                 flush=True,
@@ -501,6 +541,10 @@ def main() -> int:
     n = len(reached)
     det = sum(bool(r["detected"]) for r in reached)
     outside = sum((r.get("excursion_ratio") or 0) > 1.0 for r in rows)
+    # runs that went on (no stop) beyond the clean lockstep run's excursion: tracking
+    tracking = sum(
+        r.get("excursion_ratio") is None and (r.get("run_excursion_ratio") or 0) > 1.0 for r in rows
+    )
     tb = sum(r["traceback"] for r in rows)
     hang = sum(r["hang"] for r in rows)
     lost = sum(
@@ -540,6 +584,23 @@ def main() -> int:
                 [float(outside)],
                 target=0.0,
                 quick=args.quick,
+            ),
+            Row(
+                "fault_matrix",
+                "runs that went on beyond 1.1 × the clean run (no stop)",
+                "cases",
+                [float(tracking)],
+                quick=args.quick,
+            ),
+            Row(
+                "fault_matrix",
+                "stroke stops beyond the declared stroke",
+                "cases",
+                [float(sum((r.get("stroke_ratio") or 0) > 1.0 for r in rows))],
+                target=0.0,
+                quick=args.quick,
+                note="worst |x|/stroke "
+                + f"{max([r['stroke_ratio'] for r in rows if 'stroke_ratio' in r] or [0]):.3f}",
             ),
             Row("fault_matrix", "tracebacks", "cases", [float(tb)], target=0.0, quick=args.quick),
             Row(
@@ -600,7 +661,8 @@ def _summary(rows: list[dict], wall: float, quick: bool) -> None:
     )
     print(
         f"{'fault':28s}{'cases':>6s}{'det.':>6s}{'max detect':>12s}  {'action':22s}"
-        f"{'max exc. ratio':>15s}{'max |v| mm/s':>13s}{'rows lost':>10s}  end_reason"
+        f"{'stops':>6s}{'max exc. ratio':>15s}{'max |v| mm/s':>13s}{'went on, max':>13s}"
+        f"{'rows lost':>10s}  end_reason"
     )
     for f in FAULTS:
         rs = [r for r in rows if r["fault"] == f.name]
@@ -610,12 +672,19 @@ def _summary(rows: list[dict], wall: float, quick: bool) -> None:
         acts = sorted({r.get("action", "-") for r in rs})
         exc = [r["excursion_ratio"] for r in rs if r.get("excursion_ratio") is not None]
         vel = [r["stop_velocity_mm_s"] for r in rs if r.get("stop_velocity_mm_s") is not None]
+        went = [
+            r["run_excursion_ratio"]
+            for r in rs
+            if r.get("excursion_ratio") is None and r.get("run_excursion_ratio") is not None
+        ]
         lost = [max(0, (r.get("rows_run") or 0) - (r.get("rows_logged") or 0)) for r in rs]
         reasons = sorted({str(r.get("end_reason")) for r in rs})
         print(
             f"{f.name:28s}{len(rs):6d}{sum(bool(r['detected']) for r in rs):6d}"
             f"{(max(dt) if dt else float('nan')):10.1f}ms  {'/'.join(acts):22s}"
-            f"{(max(exc) if exc else float('nan')):15.2f}{(max(vel) if vel else float('nan')):13.1f}"
+            f"{len(exc):6d}{(max(exc) if exc else float('nan')):15.2f}"
+            f"{(max(vel) if vel else float('nan')):13.1f}"
+            f"{(max(went) if went else float('nan')):13.2f}"
             f"{max(lost):10d}  {'/'.join(reasons)}"
         )
 
