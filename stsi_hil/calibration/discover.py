@@ -52,9 +52,12 @@ from stsi_hil.calibration.fit import (
     FitResult,
     FreeSymbol,
     Problem,
+    degenerate_symbols,
+    held_flags,
     nominal_value,
     parse_free,
     solve,
+    solve_held,
 )
 from stsi_hil.calibration.residual import (
     ALPHA,
@@ -100,6 +103,11 @@ TIME_UNEXPLAINED_RATIO = 2.0
 TIME_PREFERENCE_RATIO = 1.5
 #: Equally good optima of a key frequency further apart than this factor: not identified.
 MULTIMODAL_FACTOR = 1.5
+#: A nonlinear candidate's time-domain share is evidence only when the model without it
+#: leaves the time-domain NRMSE above this multiple of its floor: a share of an excess
+#: within the noise is noise (referee cases ref345, ref355: 1.10 and 1.03 × the floor,
+#: "explains −22 %" and "1 %" of it, while the orifice law fitted P_s within 5 %).
+TIME_EVIDENCE_RATIO = 1.5
 
 METRIC = (
     "RMS over all fitted lines of the relative complex error of the table-displacement "
@@ -133,8 +141,13 @@ class CandidateResult:
     #: output -> (error before, error with the effect, drop of error² noise could give)
     channels: dict = field(default_factory=dict)
     #: nonlinear candidates: share of the excess time-domain error² (above its floor) the
-    #: effect removes when the plant runs it in its own nonlinear form (None: not run)
+    #: effect removes when the plant runs it in its own nonlinear form (None: not run, or
+    #: no time-domain excess above :data:`TIME_EVIDENCE_RATIO` × its floor to explain)
     time_explained: float | None = None
+    #: nominal symbols the effect's parameters are determined only jointly with: the
+    #: nominal model leaves them undetermined (:func:`~stsi_hil.calibration.fit.degenerate_symbols`),
+    #: the effect's own direction is determined with them held at their fitted values
+    joint_with: list[str] = field(default_factory=list)
 
     @property
     def beyond_noise(self) -> bool:
@@ -164,6 +177,7 @@ class CandidateResult:
             "variant": dict(self.variant),
             "variants_tried": self.variants_tried,
             "time_explained": self.time_explained,
+            "determined_jointly_with": list(self.joint_with),
             "channels": {
                 k: {"error_before": b, "error_after": a, "noise_can_lower_squared_by": n}
                 for k, (b, a, n) in self.channels.items()
@@ -465,6 +479,8 @@ class _Stage:
     fit: FitResult
     test: TestResult
     error: float
+    #: free nominal symbols spanning what the data leave undetermined in this model
+    gauge: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -533,22 +549,58 @@ def _verdict(c: CandidateResult, base: _Stage, search: _Search, m: int) -> list[
             f"{c.k_effect} parameter(s) to noise would ({c.channel_text})"
         )
     params = [ep for e, ep in pr.effect_params if e is eff]
+    gauge = [n for n in base.gauge if n in pr.names]
     ok, reason = eff.identified(fit, params)
+    if not ok and gauge:
+        # the nominal model alone leaves a combination undetermined (C_l and C_t on a
+        # bare table); the effect is identified when its own direction is determined with
+        # that gauge held, its value then only jointly with those symbols (K_t with C_l:
+        # the data see the product C_l·K_t, referee case ref262)
+        held = _Flags(held_flags(pr, fit.theta, gauge))
+        if eff.identified(held, params)[0]:
+            ok = True
+            c.joint_with = gauge
     if not ok:
         why.append(reason)
     why += _at_far_bound(pr, fit)
-    for ep in params:
-        if not (ep.frequency and ep.key):
-            continue
+    keys = [ep for ep in params if ep.frequency and ep.key]
+    spread = fit.spread
+    if gauge and any(_multimodal(spread, ep.name) for ep in keys):
+        # equally good optima along the nominal model's own undetermined combination are
+        # one explanation (ref276: K_t 2.3 and 6.6 MN/m with C_l in the inverse ratio)
+        spread = solve_held(pr, fit, gauge).spread
+        if not any(_multimodal(spread, ep.name) for ep in keys):
+            c.joint_with = c.joint_with or gauge
+    for ep in keys:
         n = ep.name
         if "beyond the start grid" in fit.flags.get(n, []):
             why.append(f"{n} = {fit.values[n]:.3g} {ep.unit} beyond its start grid")
-        lo, hi = fit.spread.get(n, (1.0, 1.0))
-        if hi > MULTIMODAL_FACTOR * lo:
+        if _multimodal(spread, n):
+            lo, hi = spread[n]
             why.append(f"equally good optima of {n} from {lo:.3g} to {hi:.3g}")
+    if eff.resonance:
+        f_lo = min(float(b.frequency_hz.min()) for r in search.runs for b in r.blocks)
+        v = fit.values[eff.resonance]
+        if v < f_lo:
+            why.append(
+                f"{eff.resonance} = {v:.3g} Hz below the lowest coherent line "
+                f"({f_lo:.3g} Hz): its resonance is not in the data"
+            )
     if eff.nonlinear and not search.evidence["nonlinearity"]:
         why.append("no evidence of nonlinearity (no amplitude dependence, no distortion)")
     return why
+
+
+@dataclass(frozen=True)
+class _Flags:
+    """Identifiability flags in the shape :meth:`Effect.identified` reads."""
+
+    flags: dict
+
+
+def _multimodal(spread: dict, name: str) -> bool:
+    lo, hi = spread.get(name, (1.0, 1.0))
+    return hi > MULTIMODAL_FACTOR * lo
 
 
 def _fit_variant(eff: Effect, effects: list[Effect], base: _Stage, search: _Search):
@@ -650,8 +702,10 @@ def _time_explained(c: CandidateResult, base: _Stage) -> float | None:
     if before is None or after is None:
         return None
     (e0, fl), (e1, _fl) = before, after
+    if not e0 > TIME_EVIDENCE_RATIO * fl:
+        return None  # nothing above the noise to explain: the FRF's χ² decides
     excess = e0 * e0 - fl * fl
-    return float((e0 * e0 - e1 * e1) / excess) if excess > 0 else None
+    return float((e0 * e0 - e1 * e1) / excess)
 
 
 def _nominal_fit(p0: Problem, theta: np.ndarray, alpha: float) -> tuple[_Stage, float | None]:
@@ -660,7 +714,8 @@ def _nominal_fit(p0: Problem, theta: np.ndarray, alpha: float) -> tuple[_Stage, 
     starts = np.vstack([theta, theta + np.random.default_rng(0).uniform(-1, 1, (6, theta.size))])
     fit = solve(p0, starts, n_local=2, max_nfev=80)
     err, nt = _best_errors(p0, fit.theta)
-    return _Stage(p0, fit, adequacy_test(fit.chi2_norm, fit.n_eff, fit.k, alpha=alpha), err), nt
+    test = adequacy_test(fit.chi2_norm, fit.n_eff, fit.k, alpha=alpha)
+    return _Stage(p0, fit, test, err, tuple(degenerate_symbols(p0, fit.theta))), nt
 
 
 def _library(candidates: Sequence[str] | None, runs) -> dict[str, list[Effect]]:

@@ -121,6 +121,10 @@ class Effect:
     covered_by: str | None = None
     #: groups of parameters of which one must be identified (default: the key ones)
     key_groups: tuple[tuple[str, ...], ...] | None = None
+    #: the parameter that is a resonance frequency (Hz): it must lie within the coherent
+    #: lines, below the lowest one only its quasi-static tail is seen, which a stiffness,
+    #: a damping or a gain change mimics
+    resonance: str | None = None
 
     #: how far above the highest measured line a frequency of the effect is still seen
     #: (a resonance must lie in the band; a corner's phase lag reaches far below it)
@@ -430,6 +434,7 @@ class Friction(Effect):
 class FoundationCompliance(Effect):
     name = "foundation_compliance"
     reach = 3.0
+    resonance = "foundation_hz"
 
     present = ("Mf", "a reaction mass")
 
@@ -459,6 +464,7 @@ class FoundationCompliance(Effect):
 
 class SpecimenMode(Effect):
     name = "specimen_mode"
+    resonance = "mode_hz"
 
     def unavailable(self, runs, free):
         if self.variant.get("attach") == "top" and runs[0].base.n_dof == 0:

@@ -22,6 +22,7 @@ and the observed residual mean square and κ the line-correlation factor.
 
 from __future__ import annotations
 
+import copy
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -47,6 +48,10 @@ __all__ = [
     "Problem",
     "FitResult",
     "solve",
+    "jacobian",
+    "degenerate_symbols",
+    "held_flags",
+    "solve_held",
 ]
 
 _SQRT2 = math.sqrt(2.0)
@@ -531,6 +536,8 @@ class FitResult:
     n_screened: int = 0
     #: frequency-like parameter -> [lowest, highest] over optima as good as the best
     spread: dict[str, list[float]] = field(default_factory=dict)
+    #: θ of each entry of :attr:`optima` (same order)
+    optima_theta: list[np.ndarray] = field(default_factory=list)
 
     @property
     def multimodal(self) -> bool:
@@ -780,7 +787,7 @@ def solve(
     J = jac(theta)
     std, corr, flags, S = _uncertainty(problem, theta, r, J)
     chi, neff = problem.statistics(r)
-    optima, spread = _optima(problem, fulls, chi)
+    optima, spread, optima_theta = _optima(problem, fulls, chi)
     _flag_beyond_start_grid(problem, theta, flags)
     return FitResult(
         theta=theta,
@@ -800,21 +807,23 @@ def solve(
         n_local=len(fulls),
         n_screened=n_screened,
         spread=spread,
+        optima_theta=optima_theta,
     )
 
 
-def _optima(problem: Problem, fulls, chi_best: float) -> tuple[list[dict], dict]:
+def _optima(problem: Problem, fulls, chi_best: float) -> tuple[list[dict], dict, list]:
     """The distinct local optima of the full solves (best first) and the spread of each
     frequency-like parameter over those as good as the best (normalized χ² within
     :data:`EQUAL_CHI2`)."""
     idx = problem.frequency_index
     seen: list[np.ndarray] = []
-    optima = []
+    optima, thetas = [], []
     c_best = max(fulls[0].cost, 1e-300)
     for res in fulls:
         if any(np.max(np.abs(res.x - x)) < 1e-3 for x in seen):
             continue
         seen.append(res.x)
+        thetas.append(np.array(res.x))
         # the normalized χ² scales with the cost (Σ r² = 2·cost)
         chi = chi_best * res.cost / c_best
         optima.append(
@@ -828,4 +837,89 @@ def _optima(problem: Problem, fulls, chi_best: float) -> tuple[list[dict], dict]
         name = problem.names[j]
         vals = [o[name] for o in optima if o["chi2_norm"] - chi_best <= EQUAL_CHI2]
         spread[name] = [min(vals), max(vals)]
-    return optima, spread
+    return optima, spread, thetas
+
+
+# ------------------------------------------------------------------ degenerate directions
+
+
+def jacobian(problem: Problem, theta: np.ndarray, step: float = 1e-5):
+    """(whitened residual, its forward-difference Jacobian in θ) at ``theta``."""
+    ls = _LeastSquares(problem, step)
+    theta = np.asarray(theta, dtype=float)
+    return ls.fun(theta), ls.jac(theta)
+
+
+def _direction_std(problem: Problem, r: np.ndarray, J: np.ndarray):
+    """SVD of J: (Vt, standard deviation in θ along each right singular vector)."""
+    _U, S, Vt = np.linalg.svd(J, full_matrices=False)
+    dof = max(problem.n_residuals - J.shape[1], 1)
+    s2 = max(problem.mean_c(), float(r @ r) / dof)
+    scale = math.sqrt(problem.mean_kappa() * s2)
+    smax = S.max() if S.size else 0.0
+    with np.errstate(divide="ignore"):
+        std = np.where(S > 1e-9 * smax, scale / np.maximum(S, 1e-300), np.inf)
+    return Vt, std
+
+
+def degenerate_symbols(problem: Problem, theta: np.ndarray) -> list[str]:
+    """Free nominal symbols that span the directions the data leave undetermined.
+
+    For each direction of θ whose standard deviation exceeds 1 (an e-fold, the
+    "unidentifiable" threshold of the flags) the symbol with the largest share of it (C_l
+    and C_t on a bare table: only a combination of the two is seen). Holding these at
+    their fitted values changes no prediction the data can tell: they are a gauge of the
+    nominal model.
+    """
+    if problem.n_params == 0:
+        return []
+    r, J = jacobian(problem, theta)
+    Vt, std = _direction_std(problem, r, J)
+    out: list[int] = []
+    for i in np.argsort(-std):
+        if not std[i] > 1.0:
+            break
+        share = np.abs(Vt[i]).copy()
+        share[out] = 0.0
+        out.append(int(np.argmax(share)))
+    return [problem.names[j] for j in out]
+
+
+def _held(problem: Problem, theta: np.ndarray, hold: Sequence[str]) -> Problem:
+    """A view of ``problem`` with the symbols ``hold`` pinned at their values in θ."""
+    view = copy.copy(problem)
+    view.lower, view.upper = problem.lower.copy(), problem.upper.copy()
+    for n in hold:
+        j = problem.names.index(n)
+        view.lower[j], view.upper[j] = theta[j] - 1e-6, theta[j] + 1e-6
+    return view
+
+
+def held_flags(problem: Problem, theta: np.ndarray, hold: Sequence[str]) -> dict[str, list[str]]:
+    """Identifiability flags of the parameters other than ``hold`` with those held at
+    their values in θ (:func:`degenerate_symbols`): what the data determine beyond the
+    nominal model's own undetermined combination."""
+    keep = [j for j, n in enumerate(problem.names) if n not in hold]
+    r, J = jacobian(problem, theta)
+    view = copy.copy(problem)
+    view.names = [problem.names[j] for j in keep]
+    view.lower, view.upper = problem.lower[keep], problem.upper[keep]
+    _std, _corr, flags, _S = _uncertainty(view, np.asarray(theta)[keep], r, J[:, keep])
+    return flags
+
+
+def solve_held(problem: Problem, fit: FitResult, hold: Sequence[str]) -> FitResult:
+    """Re-solve from every optimum of ``fit`` as good as the best with the symbols
+    ``hold`` pinned at the best fit's values: optima that were one model seen through the
+    nominal model's undetermined combination (:func:`degenerate_symbols`) collapse onto
+    one, distinct explanations stay apart (in the result's :attr:`FitResult.spread`)."""
+    view = _held(problem, fit.theta, hold)
+    idx = [problem.names.index(n) for n in hold]
+    starts = []
+    for o, th in zip(fit.optima, fit.optima_theta):
+        if o["chi2_norm"] - fit.chi2_norm <= EQUAL_CHI2:
+            x = np.array(th)
+            x[idx] = fit.theta[idx]
+            starts.append(x)
+    starts = starts or [fit.theta]
+    return solve(view, np.array(starts), n_local=len(starts), screen=0)
