@@ -181,3 +181,45 @@ def test_the_time_history_separates_equal_frf_explanations(tmp_path):
     assert v["valve_fn"] == pytest.approx(case.effect_params["fn"], rel=0.1)
     td = cal.time_domain
     assert td["nrmse_after"] < 1.5 * td["noise_floor"], td
+
+
+def test_a_table_spring_on_a_bare_table_is_named_with_the_leakage_it_trades_with(tmp_path):
+    """A table-to-ground spring on the bare EERC table at about 1 Hz, C_l and C_t free:
+    the data see only C_l·K_t and a combination of C_l and C_t (which the nominal model
+    leaves undetermined already), so K_t's own value is not determined — but its direction
+    is, with C_l or C_t held. The one-parameter spring is named (by the fewer-parameters
+    rule over a three-parameter low specimen mode, matrix cases ref262, ref276) and
+    reported as determined jointly with the held symbol."""
+    case = make_case(
+        table="eerc",
+        effect="table_stiffness",
+        effect_params={"Kt": 2.0e6},
+        declared_errors={"Cl": 0.2, "Ct": -0.2},
+        duration=40.0,
+        seed=209,
+        name="bare-spring",
+    )
+    runs = prepare_runs(case_runs(case, tmp_path)[0])
+    cal = calibrate(runs, free=list(case.declared["free"]), time_check=False)
+    ts = next(c for c in cal.candidates if c.name == "table_stiffness")
+    assert cal.effect == "table_stiffness", [(c.name, c.reason) for c in cal.candidates]
+    assert set(ts.joint_with) & {"Cl", "Ct"}, ts.as_dict()["parameters"]
+    assert ts.as_dict()["determined_jointly_with"] == ts.joint_with
+    assert cal.error_after <= 1.5 * cal.noise_floor
+
+
+def test_a_resonance_below_the_lowest_coherent_line_is_not_named(tmp_path):
+    """The orifice law at one level on a rigid specimen (matrix case ref347): a 0.31 Hz
+    reaction-mass mode explained 99 % of the excess χ² and was named, but the lowest
+    coherent line is 0.375 Hz — only the mode's quasi-static tail is in the data, which a
+    stiffness, damping or gain change mimics. It is rejected for that reason."""
+    from benchmarks.referee import validation_matrix
+
+    case = next(c for c in validation_matrix(seed=2026) if c.name.startswith("ref347-"))
+    runs = prepare_runs(case_runs(case, tmp_path)[0])
+    cal = calibrate(runs, free=list(case.declared["free"]), time_check=False)
+    fc = next(c for c in cal.candidates if c.name == "foundation_compliance")
+    f_lo = min(float(b.frequency_hz.min()) for r in runs for b in r.blocks)
+    assert fc.fit.values["foundation_hz"] < f_lo
+    assert "below the lowest coherent line" in fc.reason
+    assert cal.effect != "foundation_compliance"
