@@ -209,17 +209,54 @@ def test_a_table_spring_on_a_bare_table_is_named_with_the_leakage_it_trades_with
 
 
 def test_a_resonance_below_the_lowest_coherent_line_is_not_named(tmp_path):
-    """The orifice law at one level on a rigid specimen (matrix case ref347): a 0.31 Hz
-    reaction-mass mode explained 99 % of the excess χ² and was named, but the lowest
-    coherent line is 0.375 Hz — only the mode's quasi-static tail is in the data, which a
-    stiffness, damping or gain change mimics. It is rejected for that reason."""
-    from benchmarks.referee import validation_matrix
+    """Below the lowest coherent line only a mode's quasi-static tail is in the data, which
+    a stiffness, damping or gain change mimics: a 0.31 Hz reaction-mass mode under the
+    lowest line at 0.375 Hz explained 99 % of the excess χ² of an orifice law recorded at
+    one level and was named (matrix case ref347). Held below the lowest line fitted (here
+    1 Hz), a mode is rejected for that reason, whatever else it explains."""
+    case = make_case(table="eerc", band=(1.0, 40.0), duration=30.0, seed=211, name="low-mode")
+    # the user's lower frequency limit (``stsi calibrate --fmin``) sets the lowest line
+    runs = prepare_runs(case_runs(case, tmp_path)[0], fmin=1.0)
+    f_lo = min(float(b.frequency_hz.min()) for r in runs for b in r.blocks)
+    assert f_lo >= 1.0, f_lo
+    cal = calibrate(
+        runs,
+        free=list(case.declared["free"]),
+        candidates=[
+            f"foundation_compliance:foundation_hz=0.3:{0.9 * f_lo}",
+            f"specimen_mode:mode_hz=0.3:{0.9 * f_lo}",
+        ],
+        time_check=False,
+    )
+    assert cal.effect is None
+    for c in cal.candidates:
+        assert "below the lowest coherent line" in c.reason, (c.name, c.reason)
 
-    case = next(c for c in validation_matrix(seed=2026) if c.name.startswith("ref347-"))
+
+def test_a_time_history_within_its_noise_does_not_veto_a_nonlinear_effect(tmp_path):
+    """The orifice law at two levels recorded at 25 dB: the linear model already leaves the
+    time-domain NRMSE within 1.5 × its floor, so the share of that excess the effect
+    removes is a ratio of noise (matrix cases ref345, ref355: "−22 %" and "1 %", which
+    vetoed a flow law fitted to P_s within 5 %); the FRF's χ² decides, and the orifice
+    law is named with P_s near the truth."""
+    from stsi_hil.calibration.discover import TIME_EVIDENCE_RATIO
+    from stsi_hil.calibration.timecheck import plant_nrmse
+
+    case = make_case(
+        table="eerc",
+        effect="flow_nonlinearity",
+        effect_params={"Ps": 12e6},
+        levels=[2e-3, 4e-3],
+        snr_db=25.0,
+        duration=40.0,
+        seed=210,
+        name="orifice-noisy",
+    )
     runs = prepare_runs(case_runs(case, tmp_path)[0])
     cal = calibrate(runs, free=list(case.declared["free"]), time_check=False)
-    fc = next(c for c in cal.candidates if c.name == "foundation_compliance")
-    f_lo = min(float(b.frequency_hz.min()) for r in runs for b in r.blocks)
-    assert fc.fit.values["foundation_hz"] < f_lo
-    assert "below the lowest coherent line" in fc.reason
-    assert cal.effect != "foundation_compliance"
+    nt, floor = plant_nrmse(cal.problem_before, cal.fit_before.theta)
+    assert nt <= TIME_EVIDENCE_RATIO * floor, (nt, floor)
+    fn = next(c for c in cal.candidates if c.name == "flow_nonlinearity")
+    assert fn.time_explained is None
+    assert cal.effect == "flow_nonlinearity", [(c.name, c.reason) for c in cal.candidates]
+    assert cal.fit_after.values["supply_pressure"] == pytest.approx(12e6, rel=0.15)
