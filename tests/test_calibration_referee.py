@@ -205,6 +205,8 @@ def test_a_table_spring_on_a_bare_table_is_named_with_the_leakage_it_trades_with
     assert cal.effect == "table_stiffness", [(c.name, c.reason) for c in cal.candidates]
     assert set(ts.joint_with) & {"Cl", "Ct"}, ts.as_dict()["parameters"]
     assert ts.as_dict()["determined_jointly_with"] == ts.joint_with
+    flags = cal.as_dict()["effect_parameters"]["Kt"]["flags"]
+    assert any(f.startswith("determined only jointly with") for f in flags), flags
     assert cal.error_after <= 1.5 * cal.noise_floor
 
 

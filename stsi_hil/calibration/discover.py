@@ -578,6 +578,13 @@ def _verdict(c: CandidateResult, base: _Stage, search: _Search, m: int) -> list[
         if _multimodal(spread, n):
             lo, hi = spread[n]
             why.append(f"equally good optima of {n} from {lo:.3g} to {hi:.3g}")
+    for ep in params if c.joint_with else ():
+        if ep.key:
+            held = ", ".join(c.joint_with)
+            fit.flags.setdefault(ep.name, []).append(
+                f"determined only jointly with {held} (held at its fitted value: the "
+                "nominal model alone leaves it undetermined)"
+            )
     if eff.resonance:
         f_lo = min(float(b.frequency_hz.min()) for r in search.runs for b in r.blocks)
         v = fit.values[eff.resonance]
