@@ -238,9 +238,9 @@ def test_a_resonance_below_the_lowest_coherent_line_is_not_named(tmp_path):
 def test_a_time_history_within_its_noise_does_not_veto_a_nonlinear_effect(tmp_path):
     """The orifice law at two levels recorded at 25 dB: the linear model already leaves the
     time-domain NRMSE within 1.5 × its floor, so the share of that excess the effect
-    removes is a ratio of noise (matrix cases ref345, ref355: "−22 %" and "1 %", which
-    vetoed a flow law fitted to P_s within 5 %); the FRF's χ² decides, and the orifice
-    law is named with P_s near the truth."""
+    removes may be a ratio of noise (matrix cases ref345, ref355: "−22 %" and "1 %", which
+    vetoed a flow law fitted to P_s within 5 %); there the FRF's χ² share counts too, and
+    the orifice law is named with P_s near the truth."""
     from stsi_hil.calibration.discover import TIME_EVIDENCE_RATIO
     from stsi_hil.calibration.timecheck import plant_nrmse
 
@@ -259,6 +259,7 @@ def test_a_time_history_within_its_noise_does_not_veto_a_nonlinear_effect(tmp_pa
     nt, floor = plant_nrmse(cal.problem_before, cal.fit_before.theta)
     assert nt <= TIME_EVIDENCE_RATIO * floor, (nt, floor)
     fn = next(c for c in cal.candidates if c.name == "flow_nonlinearity")
-    assert fn.time_explained is None
+    assert fn.time_explained is not None and not fn.time_excess
+    assert fn.explained >= 0.5
     assert cal.effect == "flow_nonlinearity", [(c.name, c.reason) for c in cal.candidates]
     assert cal.fit_after.values["supply_pressure"] == pytest.approx(12e6, rel=0.15)

@@ -103,10 +103,12 @@ TIME_UNEXPLAINED_RATIO = 2.0
 TIME_PREFERENCE_RATIO = 1.5
 #: Equally good optima of a key frequency further apart than this factor: not identified.
 MULTIMODAL_FACTOR = 1.5
-#: A nonlinear candidate's time-domain share is evidence only when the model without it
-#: leaves the time-domain NRMSE above this multiple of its floor: a share of an excess
-#: within the noise is noise (referee cases ref345, ref355: 1.10 and 1.03 × the floor,
-#: "explains −22 %" and "1 %" of it, while the orifice law fitted P_s within 5 %).
+#: A nonlinear candidate's time-domain share alone decides only when the model without it
+#: leaves the time-domain NRMSE above this multiple of its floor; below it the excess is
+#: small enough for its share to be a ratio of noise (referee cases ref345, ref355: 1.10
+#: and 1.03 × the floor, "explains −22 %" and "1 %" of it, while the orifice law fitted
+#: P_s within 5 % and explained 92 % and 82 % of the FRF's excess χ²), and the candidate
+#: passes when either the time-domain share or the FRF's share is at least half.
 TIME_EVIDENCE_RATIO = 1.5
 
 METRIC = (
@@ -141,9 +143,11 @@ class CandidateResult:
     #: output -> (error before, error with the effect, drop of error² noise could give)
     channels: dict = field(default_factory=dict)
     #: nonlinear candidates: share of the excess time-domain error² (above its floor) the
-    #: effect removes when the plant runs it in its own nonlinear form (None: not run, or
-    #: no time-domain excess above :data:`TIME_EVIDENCE_RATIO` × its floor to explain)
+    #: effect removes when the plant runs it in its own nonlinear form (None: not run)
     time_explained: float | None = None
+    #: the model without it leaves the time-domain NRMSE above :data:`TIME_EVIDENCE_RATIO`
+    #: × its floor (then the time-domain share alone decides)
+    time_excess: bool = False
     #: nominal symbols the effect's parameters are determined only jointly with: the
     #: nominal model leaves them undetermined (:func:`~stsi_hil.calibration.fit.degenerate_symbols`),
     #: the effect's own direction is determined with them held at their fitted values
@@ -177,6 +181,7 @@ class CandidateResult:
             "variant": dict(self.variant),
             "variants_tried": self.variants_tried,
             "time_explained": self.time_explained,
+            "time_excess": self.time_excess,
             "determined_jointly_with": list(self.joint_with),
             "channels": {
                 k: {"error_before": b, "error_after": a, "noise_can_lower_squared_by": n}
@@ -532,14 +537,17 @@ def _verdict(c: CandidateResult, base: _Stage, search: _Search, m: int) -> list[
     if not c.p_value < search.alpha / m:
         why.append(f"F-test p = {c.p_value:.2g} not below α/m = {search.alpha / m:.2g}")
     partial = base.test.significant and (c.explained is None or c.explained < MIN_EXPLAINED)
-    if partial and not (eff.nonlinear and c.time_explained is not None):
-        share = 0 if c.explained is None else 100 * c.explained
+    timed = eff.nonlinear and c.time_explained is not None
+    time_short = timed and c.time_explained < MIN_EXPLAINED
+    share = 0 if c.explained is None else 100 * c.explained
+    if partial and not timed:
         why.append(f"explains {share:.0f} % of the excess χ² (< {100 * MIN_EXPLAINED:.0f} %)")
-    if eff.nonlinear and c.time_explained is not None and c.time_explained < MIN_EXPLAINED:
+    if time_short and (c.time_excess or partial):
         why.append(
             f"in the time domain (the plant with the effect in its nonlinear form) it "
             f"explains {100 * c.time_explained:.0f} % of the excess error (< "
             f"{100 * MIN_EXPLAINED:.0f} %)"
+            + ("" if c.time_excess else f", and {share:.0f} % of the FRF's excess χ²")
         )
     if not c.error <= MAX_ERROR_RATIO * base.error:
         why.append(f"FRF error {c.error:.3g} above {MAX_ERROR_RATIO:g} × {base.error:.3g}")
@@ -691,7 +699,7 @@ def _try(name, options: list[Effect], named: list[Effect], base: _Stage, search:
         channels=channels,
     )
     if eff.nonlinear and search.evidence["nonlinearity"]:
-        c.time_explained = _time_explained(c, base)
+        c.time_explained, c.time_excess = _time_explained(c, base)
     why = _verdict(c, base, search, m)
     if why:
         c.status, c.reason = "rejected", "; ".join(why)
@@ -699,20 +707,20 @@ def _try(name, options: list[Effect], named: list[Effect], base: _Stage, search:
     return c
 
 
-def _time_explained(c: CandidateResult, base: _Stage) -> float | None:
+def _time_explained(c: CandidateResult, base: _Stage) -> tuple[float | None, bool]:
     """Share of the excess time-domain error² the candidate removes, the plant running the
     effect in its own nonlinear form (equivalent linearization is an approximation, so the
-    FRF χ² understates what a nonlinear effect explains)."""
+    FRF χ² understates what a nonlinear effect explains), and whether the model without it
+    leaves the time-domain NRMSE above :data:`TIME_EVIDENCE_RATIO` × its floor."""
     own = {n: c.fit.values[n] for n in c.problem.effect_names(c.name)}
     before = plant_nrmse(base.problem, base.fit.theta)
     after = plant_nrmse(c.problem, c.fit.theta, [(c.name, own, c.variant)])
     if before is None or after is None:
-        return None
+        return None, False
     (e0, fl), (e1, _fl) = before, after
-    if not e0 > TIME_EVIDENCE_RATIO * fl:
-        return None  # nothing above the noise to explain: the FRF's χ² decides
     excess = e0 * e0 - fl * fl
-    return float((e0 * e0 - e1 * e1) / excess)
+    share = float((e0 * e0 - e1 * e1) / excess) if excess > 0 else None
+    return share, bool(e0 > TIME_EVIDENCE_RATIO * fl)
 
 
 def _nominal_fit(p0: Problem, theta: np.ndarray, alpha: float) -> tuple[_Stage, float | None]:
