@@ -291,7 +291,7 @@ class Device(abc.ABC):
             self.stats.commands_clamped += 1
             u = math.copysign(limit, u)
         if self.monitor is not None:
-            self.monitor.command(u)  # the spool check follows the valve's lag behind it
+            self.monitor.command(u, cycle)  # the spool check follows the valve's lag
         return u
 
     @abc.abstractmethod
@@ -405,6 +405,14 @@ class Device(abc.ABC):
                 st.implausible += 1
             self._report(FaultReport("driver", code, fb.cycle, detail, message, fb.received))
         return mon.accepted
+
+    @property
+    def device_seconds(self) -> float:
+        """s an in-process simulated device spent inside this driver's calls, in the
+        caller's thread (a lockstep ``sim:`` device ticks inside the send of the command):
+        the device's work, not the controller's. 0 for a device that runs elsewhere. A
+        loop timing its own work subtracts the change over its cycle."""
+        return 0.0
 
     @property
     @abc.abstractmethod

@@ -28,12 +28,27 @@ channel                   judged by
                           inertia and damping, (Mt·a + Ct·v)/A, spanned over 0.5 MPa.
 ``spool``                 (with a :class:`SensorModel` and the commands sent) *spike*: a
                           sample outside every motion the valve lag allows from the last
-                          one, s[k−1] + α·(u − s[k−1]) for the last eight commands,
-                          α = 1 − e^(−T/Td), or the last step continued.
-                          *stuck*: bit-identical for ``stuck_cycles`` while the commands
-                          would have moved a valve of that lag over 0.5 % of its opening
-                          away from the frozen value.
+                          one, s[k−1] + α·(u − s[k−1]) for the commands the device
+                          *applied* over the last eight samples, α = 1 − e^(−T/Td), or
+                          the last step continued.
+                          *stuck*: bit-identical for ``stuck_cycles`` while the applied
+                          commands would have moved a valve of that lag over 0.5 % of its
+                          opening away from the frozen value.
 ========================  =============================================================
+
+**The applied command.** The device takes command k at tick k+1 and drives the valve with
+it until tick k+2 (docs/protocol.md §5); feedback k+1 says with ``command_held`` whether
+command k came in time. So the spool of feedback c followed D_c, known one feedback
+ahead: D_{c+1} = the command sent for cycle c−1 when feedback c is not ``command_held``,
+and 0 outside ARMED. A command the device did not get is not one of ours: it holds the
+last one it took and then ramps it to zero (protocol §7, command loss), at a pace the
+wire does not carry, so while feedback says ``command_held`` the applied command lies
+between the last one taken and zero, and the spike check takes both ends (the held one
+may be older than the last eight sent). Where the chain is broken (the first samples
+after arming, a feedback gap, a command the monitor did not see) the check takes every
+command sent in the last eight cycles and every applied one it still knows. The stuck
+check drives its model valve only with known applied commands and restarts it after
+an unknown one.
 
 Reports are ``(code, message, detail)``: ``IMPLAUSIBLE_FEEDBACK`` (a spike, one report per
 sample judged) or ``STUCK_SENSOR``; ``detail`` is the channel's index in :data:`CHANNELS`,
@@ -162,9 +177,11 @@ class FeedbackMonitor:
         self.model = model
         self.accepted: Feedback | None = None
         self._noise_power = -1.0  # running mean square of the residual; < 0: not started
-        #: the last commands sent (fraction of full opening), newest last: a real-time
-        #: device holds the last one it took, which a burst of late ones may push back
+        #: the last commands sent (fraction of full opening), newest last: the spool
+        #: check's candidates when the applied one is not known
         self._u: collections.deque[float] = collections.deque(maxlen=8)
+        #: cycle -> command sent for it (the device takes command k at tick k+1)
+        self._sent: dict[int, float] = {}
         self.reset()
 
     def reset(self) -> None:
@@ -189,11 +206,57 @@ class FeedbackMonitor:
         self._a_span = [math.inf, -math.inf]  # acceleration while the pressure is frozen
         self._u_sum = 0.0  # the model valve's spool while the reading is frozen
         self._u_gap = 0.0  # how far the model valve got from the frozen reading
+        self._u_model = False  # the model valve runs (the applied commands were known)
         self._u.clear()
+        self._sent.clear()
+        #: the command the device applies up to the next sample (D_{c+1}), None: unknown
+        self._drive: float | None = None
+        #: while the device holds (and ramps to zero): the last command it took, if known
+        self._held_from: float | None = None
+        self._sample_held_from: float | None = None
+        #: the applied commands that drove the last samples, newest last (known ones)
+        self._applied: collections.deque[float] = collections.deque(maxlen=8)
 
-    def command(self, u: float) -> None:
-        """Note a command sent (fraction of full opening), for the spool checks."""
+    def command(self, u: float, cycle: int | None = None) -> None:
+        """Note a command sent (fraction of full opening), for the spool checks.
+
+        Parameters
+        ----------
+        u : float
+        cycle : int, optional
+            The feedback cycle it answers (the device takes it at the next tick). Without
+            it the monitor cannot tell which command the device applied, and the spool
+            checks take every recent one.
+        """
         self._u.append(u)
+        if cycle is not None:
+            sent = self._sent
+            sent[int(cycle)] = u
+            if len(sent) > 64:
+                for c in sorted(sent)[:-16]:
+                    del sent[c]
+
+    def _track_applied(self, fb: Feedback) -> float | None:
+        """The command that drove this sample's spool (None: not known), and note the one
+        the device applies up to the next (module docstring, "The applied command")."""
+        now = self._drive
+        self._sample_held_from = self._held_from  # what bounds this sample's command
+        if fb.state != DeviceState.ARMED:
+            nxt = 0.0  # outside ARMED the device holds the valve closed
+            self._held_from = None
+        elif fb.command_held:
+            # command c−1 did not come in time: the device holds the last one it took,
+            # then ramps it to zero
+            nxt = None
+            if now is not None:
+                self._held_from = now
+        else:
+            nxt = self._sent.get(fb.cycle - 1)  # taken at this tick
+            self._held_from = None
+        self._drive = nxt
+        if now is not None:
+            self._applied.append(now)
+        return now
 
     @property
     def residual_rms(self) -> float:
@@ -241,9 +304,10 @@ class FeedbackMonitor:
         self.accepted = fb if x == fb.table_displacement else _with_x(fb, x)
         if self.stuck_cycles > 0 and self._raw is not None:
             self._stuck(fb, period, events)
+        applied = self._track_applied(fb)
         if self.model is not None and period > 0:
             self._pressure(fb, period, events)
-            self._spool(fb, period, events)
+            self._spool(fb, period, events, applied)
         self._raw = [fb.table_displacement, fb.table_acceleration, fb.load_pressure, fb.spool]
         return events
 
@@ -333,14 +397,15 @@ class FeedbackMonitor:
 
     def _stuck(self, fb: Feedback, period: float, events: list) -> None:
         """Bit-identical channels that physics says must have changed."""
-        raw = self._raw
-        now = (fb.table_displacement, fb.table_acceleration, fb.load_pressure, fb.spool)
-        for ch in range(4):
-            if now[ch] != raw[ch]:
-                self._same[ch] = 0
-                self._stuck_reported[ch] = False
+        raw, same, reported = self._raw, self._same, self._stuck_reported
+        for ch, v in enumerate(
+            (fb.table_displacement, fb.table_acceleration, fb.load_pressure, fb.spool)
+        ):
+            if v != raw[ch]:
+                same[ch] = 0
+                reported[ch] = False
             else:
-                self._same[ch] += 1
+                same[ch] += 1
         n = self.stuck_cycles
         # displacement: an open valve must move the table; a closed one explains a still one
         if self._same[_X] and fb.state == DeviceState.ARMED and abs(fb.spool) >= self.moving_spool:
@@ -479,14 +544,15 @@ class FeedbackMonitor:
             self._rejected[_P] = 0
             self._p = p
 
-    def _spool(self, fb: Feedback, period: float, events: list) -> None:
+    def _spool(self, fb: Feedback, period: float, events: list, applied: float | None) -> None:
         ss, us = self._s, self._u
         s = fb.spool
-        if fb.state != DeviceState.ARMED or not us or fb.command_held or fb.command_refused:
-            # not armed, or the device did not take our last command: which command the
-            # valve followed is not known; judge from the next sample on
+        if fb.state != DeviceState.ARMED or not us or fb.command_refused:
+            # not armed: the valve is held closed, whatever was sent; judge from the next
+            # sample on
             ss.clear()
             ss.append(s)
+            self._u_model = False
             return
         if not ss:
             ss.append(s)
@@ -494,7 +560,16 @@ class FeedbackMonitor:
         mod = self.model
         s1 = ss[-1]
         alpha = 1.0 - math.exp(-period / mod.valve_lag) if mod.valve_lag > 0 else 1.0
-        cand = [s1 + alpha * (u - s1) for u in us]
+        # the commands the valve followed over the last samples; when this sample's is
+        # not known, every command sent lately and every applied one still known (a held
+        # command may be older than the last eight sent)
+        if applied is not None:
+            drove = list(self._applied)
+        elif self._sample_held_from is not None:  # held, or ramping from it to zero
+            drove = [*self._applied, self._sample_held_from, 0.0]
+        else:
+            drove = [*us, *self._applied, 0.0]
+        cand = [s1 + alpha * (u - s1) for u in drove]
         cand.append(s1)
         if len(ss) == 2:
             cand.append(2.0 * s1 - ss[0])  # a valve's own momentum carries the last step on
@@ -502,7 +577,7 @@ class FeedbackMonitor:
         off = max(lo - s, s - hi, 0.0)
         tol = max(SPOOL_TOLERANCE, 20.0 * mod.spool_resolution)
         if self.stuck_cycles > 0:
-            self._stuck_spool(fb, us[-1], s1, alpha, events)
+            self._stuck_spool(fb, applied, alpha, events)
         if off <= tol:
             self._episode[_S] = False
             self._rejected[_S] = 0
@@ -514,7 +589,8 @@ class FeedbackMonitor:
                 (
                     "IMPLAUSIBLE_FEEDBACK",
                     f"cycle {fb.cycle}: spool {s:.4g} after {s1:.4g} with command "
-                    f"{us[-1]:.4g}: the valve's lag allows {lo:.4g} to {hi:.4g}",
+                    f"{_applied_words(applied, us[-1])}: the valve's lag allows {lo:.4g} "
+                    f"to {hi:.4g}",
                     _S,
                 )
             )
@@ -524,12 +600,15 @@ class FeedbackMonitor:
             ss.clear()
             ss.append(s)
 
-    def _stuck_spool(self, fb: Feedback, u: float, s1: float, alpha: float, events) -> None:
-        if self._same[_S] == 0:
-            self._u_sum = fb.spool  # the model valve, started where the reading froze
+    def _stuck_spool(self, fb: Feedback, u: float | None, alpha: float, events) -> None:
+        if u is None or self._same[_S] == 0 or not self._u_model:
+            # the model valve, started where the reading froze (or, where the applied
+            # command was not known, where it stands now: the travel counts from there)
+            self._u_sum = fb.spool
             self._u_gap = 0.0
+            self._u_model = u is not None
             return
-        # a valve of the declared lag driven by the commands sent, from the frozen value
+        # a valve of the declared lag driven by the commands applied, from the frozen value
         self._u_sum += alpha * (u - self._u_sum)
         self._u_gap = max(self._u_gap, abs(self._u_sum - fb.spool))
         if self._same[_S] < self.stuck_cycles or self._stuck_reported[_S]:
@@ -547,6 +626,12 @@ class FeedbackMonitor:
                     _S | PERSISTENT,
                 )
             )
+
+
+def _applied_words(applied: float | None, sent: float) -> str:
+    if applied is None:
+        return f"{sent:.4g} sent (the one the device applied is not known)"
+    return f"{applied:.4g} applied"
 
 
 def _with_x(fb: Feedback, x: float) -> Feedback:

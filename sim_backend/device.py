@@ -7,6 +7,15 @@ python-can, serial through pyserial or a pty, or the in-process
 controller. A cycle's two feedback frames go to the link together
 (:meth:`~drivers.link.FrameLink.send_many`: one wake-up of the controller).
 
+Serving
+-------
+On a link that hands frames over in the sender's thread (:attr:`FrameLink.hands_over
+<drivers.link.FrameLink.hands_over>`: the :class:`~drivers.link.DirectLink` of lockstep
+``sim:`` URLs), a lockstep device handles each frame there and then: command k makes tick
+k+1 inside the controller's send, and the device's own thread only keeps time (heartbeats,
+the lockstep watchdog), waking at most every 50 ms. On every other link, and in real
+time, the device's thread receives and handles the frames itself (:meth:`serve`).
+
 Clock modes
 -----------
 ``lockstep``
@@ -26,6 +35,12 @@ Safety (docs/protocol.md, "State machine")
 ------------------------------------------
 * Valve commands are refused unless ARMED: the valve stays closed and the feedback says
   ``command_refused``.
+* Command loss (real time): a tick without a valid command holds the last one taken for
+  ``command_hold_periods`` ticks (a command that is merely late), then ramps the valve
+  command linearly to zero over ``command_ramp_periods`` ticks: a table whose controller
+  stalled stops where it is instead of running on at the last commanded velocity. The
+  feedback says ``command_held`` all the while; the controller's next command in time
+  is taken at once (docs/protocol.md §7).
 * Watchdog: armed and no valid command for ``watchdog_periods`` ticks (real time), or for
   ``lockstep_timeout`` seconds (lockstep) -> valve to zero, FAULT, a FAULT frame.
 * E-stop request -> valve to zero, ESTOP (latched until RESET).
@@ -92,6 +107,8 @@ CHANNELS = {
     "spool": 0.5,
 }
 _PERIOD = HEARTBEAT.signals["period"]
+#: the states the per-cycle path compares with (an enum member lookup costs more)
+_ARMED, _DISARMED, _ESTOP = DeviceState.ARMED, DeviceState.DISARMED, DeviceState.ESTOP
 
 
 @dataclass(frozen=True)
@@ -245,6 +262,10 @@ class SimulatedServoController:
         the period in whole microseconds (245 Hz to 1 MHz).
     watchdog_periods : int
         Real time: armed ticks in a row without a valid command before the watchdog fault.
+    command_hold_periods, command_ramp_periods : int
+        Real time: ticks without a valid command for which the last command taken is held,
+        then ticks over which the valve command ramps from it to zero (0: no ramp, the
+        command is held until the watchdog).
     lockstep_timeout : float
         Lockstep: s armed without a valid command before the watchdog fault.
     heartbeat_interval : float
@@ -273,6 +294,8 @@ class SimulatedServoController:
         clock: str = "lockstep",
         rate: float | None = None,
         watchdog_periods: int = 20,
+        command_hold_periods: int = 2,
+        command_ramp_periods: int = 10,
         lockstep_timeout: float = 1.0,
         heartbeat_interval: float = 0.1,
         max_bad_run: int = 5,
@@ -294,6 +317,8 @@ class SimulatedServoController:
             )
         if watchdog_periods < 1:
             raise ModelError("watchdog_periods must be >= 1")
+        if command_hold_periods < 0 or command_ramp_periods < 0:
+            raise ModelError("command_hold_periods and command_ramp_periods must be >= 0")
         if not lockstep_timeout > 0 or not heartbeat_interval > 0:
             raise ModelError("lockstep_timeout and heartbeat_interval must be positive")
         self.link = link
@@ -301,12 +326,16 @@ class SimulatedServoController:
         self._controller_ids = self.ids.controller
         self._command_id = self.ids["COMMAND"]
         self._control_id = self.ids["CONTROL"]
+        self._motion_id = self.ids["FEEDBACK_MOTION"]
+        self._hydraulic_id = self.ids["FEEDBACK_HYDRAULIC"]
         self.params = params
         self.clock = clock
         self.lockstep = clock == "lockstep"
         self.period = period_us * 1e-6
         self.rate = 1.0 / self.period
         self.watchdog_periods = int(watchdog_periods)
+        self.command_hold_periods = int(command_hold_periods)
+        self.command_ramp_periods = int(command_ramp_periods)
         self.lockstep_timeout = float(lockstep_timeout)
         self.heartbeat_interval = float(heartbeat_interval)
         self.faults = faults or FaultInjection()
@@ -320,7 +349,8 @@ class SimulatedServoController:
         self._tx_counter: dict[int, int] = {}
         self._batch: list[tuple[int, bytes]] | None = None  # frames _transmit collects
         self._held: dict[int, list[list]] = {}
-        self._lock = threading.Lock()
+        self._lock = threading.Lock()  # frames handed over vs the time-keeping thread
+        self._next_beat = 0.0
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._closed = False
@@ -333,6 +363,8 @@ class SimulatedServoController:
         self.fault_code = FaultCode.NONE
         self.cycle = 0
         self._u_held = 0.0
+        self._u_taken = 0.0  # the last valid command taken (the command-loss ramp's start)
+        self._lost = 0  # armed ticks in a row without a valid command (on time or not)
         self._command: float | None = None  # valid command for the current cycle
         self._missed = 0
         self._last_valid = time.monotonic()
@@ -366,14 +398,38 @@ class SimulatedServoController:
 
     # ------------------------------------------------------------------ lifecycle
     @property
+    def faults(self) -> FaultInjection:
+        """The faults injected (may be replaced while serving)."""
+        return self._faults
+
+    @faults.setter
+    def faults(self, faults: FaultInjection) -> None:
+        self._faults = faults
+        #: no frame fault declared: feedback goes out without the injection path
+        self._plain_frames = not faults.frame_faults
+
+    @property
     def stats(self) -> DeviceCounters:
         return self._acct.stats  # type: ignore[return-value]
 
     def start(self) -> SimulatedServoController:
-        """Serve on a background thread (the device's one thread) until :meth:`close`."""
-        if self._thread is None:
+        """Serve on a background thread (the device's one thread) until :meth:`close`.
+
+        A lockstep device on a link that hands frames over (:attr:`FrameLink.hands_over
+        <drivers.link.FrameLink.hands_over>`) handles them in the sender's thread; its own
+        thread then only keeps time."""
+        if self._thread is None and not self._closed:
+            target = self._run
+            if self.lockstep and self.link.hands_over:
+                with self._lock:
+                    now = time.monotonic()
+                    self._begin(now)
+                    self._housekeep(now)
+                # frames sent meanwhile were queued: handed over now, in order
+                self.link.attach(self._on_handed_frame)
+                target = self._keep_time
             self._thread = threading.Thread(
-                target=self._run, name=f"stsi-sim {self.link.name}", daemon=True
+                target=target, name=f"stsi-sim {self.link.name}", daemon=True
             )
             self._thread.start()
         return self
@@ -382,9 +438,13 @@ class SimulatedServoController:
         try:
             self.serve(self._stop)
         except BaseException as err:  # kept for the owner: a dead device thread must show
-            self.error = err
-            if not self._stop.is_set():
-                warnings.warn(f"{self!r} stopped: {err}", RuntimeWarning, stacklevel=1)
+            self._died(err)
+
+    def _died(self, err: BaseException) -> None:
+        self.error = err
+        if not self._stop.is_set():
+            self._stop.set()
+            warnings.warn(f"{self!r} stopped: {err}", RuntimeWarning, stacklevel=1)
 
     def stop(self) -> None:
         """Ask :meth:`serve` to return."""
@@ -411,11 +471,8 @@ class SimulatedServoController:
         """Run the device until ``stop`` is set (blocking)."""
         link = self.link
         now = time.monotonic()
-        next_beat = now
         next_tick = now + self.period
-        self._last_valid = now
-        if self.lockstep:
-            self._send_feedback()
+        self._begin(now)
         while not stop.is_set():
             now = time.monotonic()
             if not self.lockstep and now >= next_tick:
@@ -426,37 +483,82 @@ class SimulatedServoController:
                 self._tick(on_time=behind == 0)
                 next_tick += self.period
                 continue
-            if now >= next_beat:
-                self._send_heartbeat()
-                next_beat = now + self.heartbeat_interval
-            if self.lockstep and self.state == DeviceState.ARMED:
-                if now - self._last_valid > self.lockstep_timeout:
-                    missed = int((now - self._last_valid) / self.period)
-                    self._fault(FaultCode.WATCHDOG, detail=min(missed, 0xFFFF))
-            until = next_beat if self.lockstep else min(next_beat, next_tick)
+            self._housekeep(now)
+            until = self._next_beat if self.lockstep else min(self._next_beat, next_tick)
             frame = link.recv(min(max(until - now, 0.0), 0.05))
             if frame is not None:
                 self._on_frame(frame)
 
+    def _begin(self, now: float) -> None:
+        """Serving starts: the first heartbeat is due, the watchdog counts from now, and
+        a lockstep device offers its first sample."""
+        self._next_beat = now
+        self._last_valid = now
+        if self.lockstep:
+            self._send_feedback()
+
+    def _housekeep(self, now: float) -> None:
+        """What is due on the clock rather than on a frame: the periodic heartbeat, and
+        (lockstep) the watchdog of an armed device without a valid command."""
+        if now >= self._next_beat:
+            self._send_heartbeat()
+            self._next_beat = now + self.heartbeat_interval
+        if self.lockstep and self.state == _ARMED:
+            if now - self._last_valid > self.lockstep_timeout:
+                missed = int((now - self._last_valid) / self.period)
+                self._fault(FaultCode.WATCHDOG, detail=min(missed, 0xFFFF))
+
+    def _on_handed_frame(self, frame: RawFrame) -> None:
+        """A frame handed over in the sender's thread (an attached link): handled as
+        :meth:`serve` would, after what fell due on the clock."""
+        with self._lock:
+            if self._stop.is_set():
+                return  # closed, or stopped by an error: silent, as a dead device
+            try:
+                now = time.monotonic()
+                if now >= self._next_beat or (
+                    self.state == _ARMED and now - self._last_valid > self.lockstep_timeout
+                ):
+                    self._housekeep(now)
+                self._on_frame(frame)
+            except Exception as err:  # not the sender's: it sees a silent device
+                self._died(err)
+            # a KeyboardInterrupt (or SystemExit) is the sender's: it goes on up there
+
+    def _keep_time(self) -> None:
+        """The device's thread beside an attached link: heartbeats and the watchdog."""
+        stop = self._stop
+        while not stop.wait(min(max(self._next_beat - time.monotonic(), 0.0), 0.05)):
+            with self._lock:
+                if stop.is_set():
+                    return
+                try:
+                    self._housekeep(time.monotonic())
+                except BaseException as err:
+                    self._died(err)
+                    return
+
     # ------------------------------------------------------------------ the plant
     def _tick(self, *, on_time: bool = True) -> None:
         """Advance one period: step the plant, send feedback k+1, take command k."""
-        inj = self.faults
+        inj = self._faults
         if inj.freeze_at is not None and self.cycle >= inj.freeze_at:
             if self.cycle == inj.freeze_at:
                 self._count("freeze")
                 self.cycle += 1  # counted once; the device stays silent from here on
             return
-        st = self.stats
+        st = self._acct.stats
         cmd = self._command
         self._command = None
         held = refused = False
-        if self.state == DeviceState.ARMED:
+        if self.state == _ARMED:
             if cmd is not None:
-                u_next = cmd
+                u_next = self._u_taken = cmd
                 self._missed = 0
+                self._lost = 0
             else:
-                u_next = self._u_held
+                self._lost += 1
+                u_next = self._u_taken * self._loss_factor(self._lost)
                 held = True
                 if on_time:
                     self._missed += 1
@@ -473,24 +575,35 @@ class SimulatedServoController:
         self.cycle += 1
         st.ticks += 1
         x, a, p, s = m.table_displacement, m.table_acceleration, m.load_pressure, m.spool
-        if not all(map(math.isfinite, (x, a, p, s))):
+        isfinite = math.isfinite
+        if not (isfinite(x) and isfinite(a) and isfinite(p) and isfinite(s)):
             self._fault(FaultCode.INTERNAL)
             x = a = p = s = 0.0
         self._u_held = u_next
-        if self.state == DeviceState.ARMED:
+        if self.state == _ARMED:
             if held and self._missed >= self.watchdog_periods:
                 self._fault(FaultCode.WATCHDOG, detail=min(self._missed, 0xFFFF))
             elif hyd.beyond_stroke(x):
                 self._fault(FaultCode.STROKE_LIMIT, detail=min(int(abs(x) * 1e3), 0xFFFF))
-        if hyd.supply_low and self.state in (DeviceState.ARMED, DeviceState.DISARMED):
+        if hyd.supply_low and self.state in (_ARMED, _DISARMED):
             self._fault(FaultCode.SUPPLY_PRESSURE, detail=min(int(hyd.pressure / 1e5), 0xFFFF))
-        if self.cycle == inj.estop_at and self.state != DeviceState.ESTOP:
+        if self.cycle == inj.estop_at and self.state != _ESTOP:
             self._count("estop")
             self._fault(FaultCode.ESTOP)
         x, a, p, s = self._sensors(x, a, p, s)
         self._sample = (x, a, p, s, bool(m.saturated))
         self._flags = (refused, held)
         self._send_feedback()
+
+    def _loss_factor(self, lost: int) -> float:
+        """Fraction of the last command taken that the valve gets ``lost`` ticks into a
+        command loss (real time): 1 while held, then a linear ramp to 0."""
+        if self.lockstep or self.command_ramp_periods == 0:
+            return 1.0
+        past = lost - self.command_hold_periods
+        if past <= 0:
+            return 1.0
+        return max(0.0, 1.0 - past / self.command_ramp_periods)
 
     def _sensors(self, x: float, a: float, p: float, s: float) -> tuple[float, ...]:
         inj = self.faults
@@ -510,7 +623,7 @@ class SimulatedServoController:
 
     def _fault(self, code: FaultCode, *, detail: int = 0) -> None:
         """Latch a fault: valve to zero, FAULT (or ESTOP) state, a FAULT frame."""
-        self._u_held = 0.0
+        self._u_held = self._u_taken = 0.0
         self._command = None
         self._release()
         self.state = DeviceState.ESTOP if code == FaultCode.ESTOP else DeviceState.FAULT
@@ -547,7 +660,8 @@ class SimulatedServoController:
             return
         if acct.accept(frame, self._controller_ids, judge=judge):
             if cid == self._command_id:
-                self._on_command(*COMMAND.unpack(data)[:2])
+                cycle16, u, _ = COMMAND.unpack(data)
+                self._on_command(cycle16, u)
             elif cid == self._control_id:
                 self._on_control(*CONTROL.unpack(data))
         if acct.fault:
@@ -597,8 +711,9 @@ class SimulatedServoController:
                     result = AckResult.REFUSED_INTERLOCK
                 else:
                     self.state = DeviceState.ARMED
-                    self._u_held = 0.0
+                    self._u_held = self._u_taken = 0.0
                     self._missed = 0
+                    self._lost = 0
                     self._last_valid = time.monotonic()
                     self._own(owner, nonce)
             elif state == DeviceState.ARMED:
@@ -609,7 +724,7 @@ class SimulatedServoController:
         elif request == Request.DISARM:
             if state == DeviceState.ARMED:
                 self.state = DeviceState.DISARMED
-                self._u_held = 0.0
+                self._u_held = self._u_taken = 0.0
                 self._release()
             elif state != DeviceState.DISARMED:
                 result = AckResult.REFUSED_STATE
@@ -623,7 +738,7 @@ class SimulatedServoController:
                 else:
                     self.state = DeviceState.DISARMED
                     self.fault_code = FaultCode.NONE
-                    self._u_held = 0.0
+                    self._u_held = self._u_taken = 0.0
                     self._acct.clear_fault()
             elif state == DeviceState.ARMED:
                 result = AckResult.REFUSED_STATE
@@ -670,22 +785,26 @@ class SimulatedServoController:
         x, a, p, s, sat = self._sample
         refused, held = self._flags
         c8 = self.cycle & 0xFF
+        motion = (c8, x, a)
+        # the flags go in as bools (the encoder rounds them to 0/1: the same bytes)
+        hydraulic = (c8, p, s, int(self.state), sat, refused, held, self.hydraulics.supply_low)
+        if self._plain_frames:
+            # what _emit does for each without faults to inject, once for the pair
+            mid, hid, counters = self._motion_id, self._hydraulic_id, self._tx_counter
+            cm = counters[mid] = (counters.get(mid, -1) + 1) & 0xF
+            ch = counters[hid] = (counters.get(hid, -1) + 1) & 0xF
+            batch = (
+                (mid, FEEDBACK_MOTION.pack(motion, cm, mid)),
+                (hid, FEEDBACK_HYDRAULIC.pack(hydraulic, ch, hid)),
+            )
+            st = self.stats
+            st.tx_frames += 2
+            st.tx_dropped += 2 - self.link.send_many(batch)
+            return
         batch = self._batch = []
         try:
-            self._emit(FEEDBACK_MOTION, (c8, x, a))
-            self._emit(
-                FEEDBACK_HYDRAULIC,
-                (
-                    c8,
-                    p,
-                    s,
-                    int(self.state),
-                    int(sat),
-                    int(refused),
-                    int(held),
-                    int(self.hydraulics.supply_low),
-                ),
-            )
+            self._emit(FEEDBACK_MOTION, motion)
+            self._emit(FEEDBACK_HYDRAULIC, hydraulic)
         finally:
             self._batch = None
         if batch:

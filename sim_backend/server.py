@@ -6,12 +6,17 @@ process behind ``stsi serve-sim``.
 ========================  ================================================================
 ``specimen``              specimen profile (default bare table)
 ``clock``                 ``lockstep`` (default) or ``realtime``
-``transport``             ``inproc`` (default: an in-process :class:`~drivers.link.MemoryLink`,
-                          the same frames, CRCs and counters without a bus), ``can`` (a
+``transport``             ``inproc`` (default: an in-process link, the same frames, CRCs and
+                          counters without a bus: lockstep, a :class:`~drivers.link.DirectLink`
+                          (the device steps in the controller's send); real time, a
+                          :class:`~drivers.link.MemoryLink` to the device's thread), ``can`` (a
                           python-can ``virtual`` bus other python-can users can join:
                           a second controller, a logger) or ``serial`` (a pty)
 ``rate``                  loop rate, Hz (default the table's ``loop_rate`` or 1000)
 ``watchdog``              real-time watchdog, periods (default 20)
+``command_hold``          real time: periods a missing command is held (default 2)
+``command_ramp``          real time: periods the valve then ramps to zero over (default 10;
+                          0: held until the watchdog)
 ``lockstep_timeout``      lockstep watchdog, s (default 1)
 ``heartbeat_interval``    s (default 0.1)
 ``supply_low``            low supply-pressure fault threshold, fraction (default 0.5)
@@ -36,7 +41,7 @@ import uuid
 
 from drivers.can_driver import CanDevice, CanLink
 from drivers.errors import DriverUrlError
-from drivers.link import MemoryLink
+from drivers.link import DirectLink, MemoryLink
 from drivers.protocol import ProtocolIds
 from drivers.registry import (
     DeviceUrl,
@@ -83,6 +88,8 @@ SIM_OPTIONS = (
         "transport",
         "rate",
         "watchdog",
+        "command_hold",
+        "command_ramp",
         "lockstep_timeout",
         "heartbeat_interval",
         "supply_low",
@@ -112,6 +119,9 @@ def simulator_from_options(u: DeviceUrl, table: str, opts: dict, link_factory):
         kw["rate"] = as_float(u, "rate", opts.pop("rate"), positive=True)
     if "watchdog" in opts:
         kw["watchdog_periods"] = as_int(u, "watchdog", opts.pop("watchdog"), minimum=1)
+    for key in ("command_hold", "command_ramp"):
+        if key in opts:
+            kw[f"{key}_periods"] = as_int(u, key, opts.pop(key), minimum=0)
     for key in ("lockstep_timeout", "heartbeat_interval"):
         if key in opts:
             kw[key] = as_float(u, key, opts.pop(key), positive=True)
@@ -185,7 +195,10 @@ def open_sim(u: DeviceUrl, overrides: dict):
     def link_factory(transport: str):
         chosen["transport"] = transport
         if transport == "inproc":
-            device_end, chosen["controller_end"] = MemoryLink.pair(
+            # the option was checked before the link is made; lockstep: no thread hop
+            lockstep = u.options.get("clock", "lockstep") == "lockstep"
+            pair = DirectLink.pair if lockstep else MemoryLink.pair
+            device_end, chosen["controller_end"] = pair(
                 f"{u.url} (device)", f"{u.url} (controller)"
             )
             return device_end
