@@ -52,9 +52,12 @@ from stsi_hil.calibration.fit import (
     FitResult,
     FreeSymbol,
     Problem,
+    degenerate_symbols,
+    held_flags,
     nominal_value,
     parse_free,
     solve,
+    solve_held,
 )
 from stsi_hil.calibration.residual import (
     ALPHA,
@@ -100,6 +103,13 @@ TIME_UNEXPLAINED_RATIO = 2.0
 TIME_PREFERENCE_RATIO = 1.5
 #: Equally good optima of a key frequency further apart than this factor: not identified.
 MULTIMODAL_FACTOR = 1.5
+#: A nonlinear candidate's time-domain share alone decides only when the model without it
+#: leaves the time-domain NRMSE above this multiple of its floor; below it the excess is
+#: small enough for its share to be a ratio of noise (referee cases ref345, ref355: 1.10
+#: and 1.03 × the floor, "explains −22 %" and "1 %" of it, while the orifice law fitted
+#: P_s within 5 % and explained 92 % and 82 % of the FRF's excess χ²), and the candidate
+#: passes when either the time-domain share or the FRF's share is at least half.
+TIME_EVIDENCE_RATIO = 1.5
 
 METRIC = (
     "RMS over all fitted lines of the relative complex error of the table-displacement "
@@ -135,6 +145,13 @@ class CandidateResult:
     #: nonlinear candidates: share of the excess time-domain error² (above its floor) the
     #: effect removes when the plant runs it in its own nonlinear form (None: not run)
     time_explained: float | None = None
+    #: the model without it leaves the time-domain NRMSE above :data:`TIME_EVIDENCE_RATIO`
+    #: × its floor (then the time-domain share alone decides)
+    time_excess: bool = False
+    #: nominal symbols the effect's parameters are determined only jointly with: the
+    #: nominal model leaves them undetermined (:func:`~stsi_hil.calibration.fit.degenerate_symbols`),
+    #: the effect's own direction is determined with them held at their fitted values
+    joint_with: list[str] = field(default_factory=list)
 
     @property
     def beyond_noise(self) -> bool:
@@ -164,6 +181,8 @@ class CandidateResult:
             "variant": dict(self.variant),
             "variants_tried": self.variants_tried,
             "time_explained": self.time_explained,
+            "time_excess": self.time_excess,
+            "determined_jointly_with": list(self.joint_with),
             "channels": {
                 k: {"error_before": b, "error_after": a, "noise_can_lower_squared_by": n}
                 for k, (b, a, n) in self.channels.items()
@@ -465,6 +484,8 @@ class _Stage:
     fit: FitResult
     test: TestResult
     error: float
+    #: free nominal symbols spanning what the data leave undetermined in this model
+    gauge: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -516,14 +537,17 @@ def _verdict(c: CandidateResult, base: _Stage, search: _Search, m: int) -> list[
     if not c.p_value < search.alpha / m:
         why.append(f"F-test p = {c.p_value:.2g} not below α/m = {search.alpha / m:.2g}")
     partial = base.test.significant and (c.explained is None or c.explained < MIN_EXPLAINED)
-    if partial and not (eff.nonlinear and c.time_explained is not None):
-        share = 0 if c.explained is None else 100 * c.explained
+    timed = eff.nonlinear and c.time_explained is not None
+    time_short = timed and c.time_explained < MIN_EXPLAINED
+    share = 0 if c.explained is None else 100 * c.explained
+    if partial and not timed:
         why.append(f"explains {share:.0f} % of the excess χ² (< {100 * MIN_EXPLAINED:.0f} %)")
-    if eff.nonlinear and c.time_explained is not None and c.time_explained < MIN_EXPLAINED:
+    if time_short and (c.time_excess or partial):
         why.append(
             f"in the time domain (the plant with the effect in its nonlinear form) it "
             f"explains {100 * c.time_explained:.0f} % of the excess error (< "
             f"{100 * MIN_EXPLAINED:.0f} %)"
+            + ("" if c.time_excess else f", and {share:.0f} % of the FRF's excess χ²")
         )
     if not c.error <= MAX_ERROR_RATIO * base.error:
         why.append(f"FRF error {c.error:.3g} above {MAX_ERROR_RATIO:g} × {base.error:.3g}")
@@ -533,22 +557,65 @@ def _verdict(c: CandidateResult, base: _Stage, search: _Search, m: int) -> list[
             f"{c.k_effect} parameter(s) to noise would ({c.channel_text})"
         )
     params = [ep for e, ep in pr.effect_params if e is eff]
+    gauge = [n for n in base.gauge if n in pr.names]
     ok, reason = eff.identified(fit, params)
+    if not ok and gauge:
+        # the nominal model alone leaves a combination undetermined (C_l and C_t on a
+        # bare table); the effect is identified when its own direction is determined with
+        # that gauge held, its value then only jointly with those symbols (K_t with C_l:
+        # the data see the product C_l·K_t, referee case ref262)
+        held = _Flags(held_flags(pr, fit.theta, gauge))
+        if eff.identified(held, params)[0]:
+            ok = True
+            c.joint_with = gauge
     if not ok:
         why.append(reason)
     why += _at_far_bound(pr, fit)
-    for ep in params:
-        if not (ep.frequency and ep.key):
-            continue
+    keys = [ep for ep in params if ep.frequency and ep.key]
+    spread = fit.spread
+    if gauge and any(_multimodal(spread, ep.name) for ep in keys):
+        # equally good optima along the nominal model's own undetermined combination are
+        # one explanation (ref276: K_t 2.3 and 6.6 MN/m with C_l in the inverse ratio)
+        spread = solve_held(pr, fit, gauge).spread
+        if not any(_multimodal(spread, ep.name) for ep in keys):
+            c.joint_with = c.joint_with or gauge
+    for ep in keys:
         n = ep.name
         if "beyond the start grid" in fit.flags.get(n, []):
             why.append(f"{n} = {fit.values[n]:.3g} {ep.unit} beyond its start grid")
-        lo, hi = fit.spread.get(n, (1.0, 1.0))
-        if hi > MULTIMODAL_FACTOR * lo:
+        if _multimodal(spread, n):
+            lo, hi = spread[n]
             why.append(f"equally good optima of {n} from {lo:.3g} to {hi:.3g}")
+    for ep in params if c.joint_with else ():
+        if ep.key:
+            held = ", ".join(c.joint_with)
+            fit.flags.setdefault(ep.name, []).append(
+                f"determined only jointly with {held} (held at its fitted value: the "
+                "nominal model alone leaves it undetermined)"
+            )
+    if eff.resonance:
+        f_lo = min(float(b.frequency_hz.min()) for r in search.runs for b in r.blocks)
+        v = fit.values[eff.resonance]
+        if v < f_lo:
+            why.append(
+                f"{eff.resonance} = {v:.3g} Hz below the lowest coherent line "
+                f"({f_lo:.3g} Hz): its resonance is not in the data"
+            )
     if eff.nonlinear and not search.evidence["nonlinearity"]:
         why.append("no evidence of nonlinearity (no amplitude dependence, no distortion)")
     return why
+
+
+@dataclass(frozen=True)
+class _Flags:
+    """Identifiability flags in the shape :meth:`Effect.identified` reads."""
+
+    flags: dict
+
+
+def _multimodal(spread: dict, name: str) -> bool:
+    lo, hi = spread.get(name, (1.0, 1.0))
+    return hi > MULTIMODAL_FACTOR * lo
 
 
 def _fit_variant(eff: Effect, effects: list[Effect], base: _Stage, search: _Search):
@@ -632,7 +699,7 @@ def _try(name, options: list[Effect], named: list[Effect], base: _Stage, search:
         channels=channels,
     )
     if eff.nonlinear and search.evidence["nonlinearity"]:
-        c.time_explained = _time_explained(c, base)
+        c.time_explained, c.time_excess = _time_explained(c, base)
     why = _verdict(c, base, search, m)
     if why:
         c.status, c.reason = "rejected", "; ".join(why)
@@ -640,18 +707,20 @@ def _try(name, options: list[Effect], named: list[Effect], base: _Stage, search:
     return c
 
 
-def _time_explained(c: CandidateResult, base: _Stage) -> float | None:
+def _time_explained(c: CandidateResult, base: _Stage) -> tuple[float | None, bool]:
     """Share of the excess time-domain error² the candidate removes, the plant running the
     effect in its own nonlinear form (equivalent linearization is an approximation, so the
-    FRF χ² understates what a nonlinear effect explains)."""
+    FRF χ² understates what a nonlinear effect explains), and whether the model without it
+    leaves the time-domain NRMSE above :data:`TIME_EVIDENCE_RATIO` × its floor."""
     own = {n: c.fit.values[n] for n in c.problem.effect_names(c.name)}
     before = plant_nrmse(base.problem, base.fit.theta)
     after = plant_nrmse(c.problem, c.fit.theta, [(c.name, own, c.variant)])
     if before is None or after is None:
-        return None
+        return None, False
     (e0, fl), (e1, _fl) = before, after
     excess = e0 * e0 - fl * fl
-    return float((e0 * e0 - e1 * e1) / excess) if excess > 0 else None
+    share = float((e0 * e0 - e1 * e1) / excess) if excess > 0 else None
+    return share, bool(e0 > TIME_EVIDENCE_RATIO * fl)
 
 
 def _nominal_fit(p0: Problem, theta: np.ndarray, alpha: float) -> tuple[_Stage, float | None]:
@@ -660,7 +729,8 @@ def _nominal_fit(p0: Problem, theta: np.ndarray, alpha: float) -> tuple[_Stage, 
     starts = np.vstack([theta, theta + np.random.default_rng(0).uniform(-1, 1, (6, theta.size))])
     fit = solve(p0, starts, n_local=2, max_nfev=80)
     err, nt = _best_errors(p0, fit.theta)
-    return _Stage(p0, fit, adequacy_test(fit.chi2_norm, fit.n_eff, fit.k, alpha=alpha), err), nt
+    test = adequacy_test(fit.chi2_norm, fit.n_eff, fit.k, alpha=alpha)
+    return _Stage(p0, fit, test, err, tuple(degenerate_symbols(p0, fit.theta))), nt
 
 
 def _library(candidates: Sequence[str] | None, runs) -> dict[str, list[Effect]]:
