@@ -14,7 +14,9 @@
    process on a pty given SCHED_FIFO (as a hardware controller, which does not wait for
    the host's CPU), once per step of :class:`stsi_hil.run.pacing.PacingOptions`; then the
    default against the device at default scheduling, with the loop at SCHED_FIFO, and
-   in-process. Share of all deadlines met within 100 µs (skipped ones missed), lateness
+   in-process; then, against a fresh device process, the default and the loop at
+   SCHED_FIFO each with the run log's writer process (:class:`stsi_hil.runlog.RunLogProcess`,
+   a real-time run's default) and with the writer thread it replaced, in turn. Share of all deadlines met within 100 µs (skipped ones missed), lateness
    p99, the spin's CPU share, cycles whose feedback came > 100 µs after the deadline;
    min / median / max over the repeats with the load average. Targets: the loop's share
    ≥ 0.9× the floor's in the same repeat, and ≥ 99.5 %.
@@ -143,8 +145,10 @@ def controller_run(
     url: str = "sim:nbut?specimen=nbut-sdof",
     baseline: bool = False,
     pacing=None,
+    log_writer: str | None = None,
 ) -> dict:
-    """One run of the engine (or, with ``baseline``, of today's loop); its loop figures."""
+    """One run of the engine (or, with ``baseline``, of today's loop); its loop figures
+    (``log_writer``: the engine's, None for its default)."""
     from drivers.registry import open_device
     from stsi_hil.controller import Controller
     from stsi_hil.testprofile import load_test_profile
@@ -165,11 +169,15 @@ def controller_run(
             rt_priority=rt_priority,
             **({"pacing": pacing} if pacing is not None else {}),
         )
+        if log_writer is not None:
+            c.log_writer = log_writer
         t0 = time.perf_counter()
         res = c.run()
         wall = time.perf_counter() - t0
     out = dict(res.loop)
     out["state"] = res.state
+    why = [*res.trips, *res.errors, getattr(res, "log_error", None) or ""]
+    out["why"] = str(why[0])[:160]
     out["wall_s"] = wall
     out["cycles"] = res.samples
     return out
@@ -327,6 +335,10 @@ def realtime_part(folder: Path, seconds: float, rt_priority: int, repeats: int) 
     steps = _steps()
     default = steps[DEFAULT_STEP][1]
     extra = [
+        ("default again (run log by the writer process), fresh device", "log-process"),
+        ("  the same, run log by a writer thread (before)", "log-thread"),
+        (f"  writer process, loop at SCHED_FIFO {rt_priority}", "log-process-fifo"),
+        (f"  writer thread, loop at SCHED_FIFO {rt_priority}", "log-thread-fifo"),
         ("default, device process at default scheduling", "dev-other"),
         (f"default, loop at SCHED_FIFO {rt_priority}", "loop-fifo"),
         ("default, device in-process (one interpreter)", "in-process"),
@@ -341,7 +353,7 @@ def realtime_part(folder: Path, seconds: float, rt_priority: int, repeats: int) 
         runs["sleep"].append(sleep_paced_loop(seconds, 1e-3))
         dev = DeviceProcess()
 
-        def run(opts, prio=None, key=None, _dev=dev):
+        def run(opts, prio=None, key=None, _dev=dev, writer=None):
             return controller_run(
                 seconds,
                 realtime=True,
@@ -349,6 +361,7 @@ def realtime_part(folder: Path, seconds: float, rt_priority: int, repeats: int) 
                 folder=folder,
                 url=_dev.url,
                 pacing=opts,
+                log_writer=writer,
             )
 
         try:
@@ -365,12 +378,21 @@ def realtime_part(folder: Path, seconds: float, rt_priority: int, repeats: int) 
             runs["dev-other"].append(run(default, _dev=dev))
         finally:
             dev.close()
+        dev = DeviceProcess()  # the run log's writer process against its thread, in turn
+        try:
+            _set_fifo(dev.proc.pid, max(1, rt_priority - 10))
+            runs["log-process"].append(run(default, _dev=dev))
+            runs["log-thread"].append(run(default, _dev=dev, writer="thread"))
+            runs["log-process-fifo"].append(run(default, rt_priority, _dev=dev))
+            runs["log-thread-fifo"].append(run(default, rt_priority, _dev=dev, writer="thread"))
+        finally:
+            dev.close()
         runs["in-process"].append(
             controller_run(seconds, realtime=True, rt_priority=None, folder=folder, pacing=default)
         )
         loads.append(os.getloadavg()[0])
         bad = [
-            f"{k}: {v[-1]['state']}"
+            f"{k}: {v[-1]['state']} ({v[-1].get('why', '')})"
             for k, v in runs.items()
             if v and v[-1].get("state") not in (None, "COMPLETE")
         ]
@@ -453,6 +475,28 @@ def realtime_part(folder: Path, seconds: float, rt_priority: int, repeats: int) 
             target=0.9,
             higher_is_better=True,
             note=f"{load}; {runs['loop-fifo'][0].get('scheduler')}",
+        ),
+        Row(
+            "bench_controller",
+            "real-time 1 kHz: loop's share / floor's, run log by the writer process",
+            "×",
+            [a / b for a, b in zip(share("log-process"), floor)],
+            target=0.9,
+            higher_is_better=True,
+            baseline=[a / b for a, b in zip(share("log-thread"), floor)],
+            baseline_name="writer thread (before) / floor",
+            note=load,
+        ),
+        Row(
+            "bench_controller",
+            f"real-time 1 kHz, SCHED_FIFO {rt_priority}: loop / floor, writer process",
+            "×",
+            [a / b for a, b in zip(share("log-process-fifo"), share("floor-fifo"))],
+            target=0.9,
+            higher_is_better=True,
+            baseline=[a / b for a, b in zip(share("log-thread-fifo"), share("floor-fifo"))],
+            baseline_name="writer thread (before) / floor",
+            note=load,
         ),
         Row(
             "bench_controller",
