@@ -71,7 +71,9 @@ def abort_on_signals(controller: RunEngine):
         if len(seen) == 1:
             controller.request_abort(f"signal {name}")
         elif len(seen) == 2:
-            controller.request_estop(f"second signal {name}")
+            # recorded only: the handler may have interrupted a driver send (the loop's
+            # tick holds the driver's lock), so the loop thread sends the ESTOP
+            controller.request_estop(f"second signal {name}", defer=True)
         else:
             raise KeyboardInterrupt
 

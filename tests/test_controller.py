@@ -246,3 +246,57 @@ def test_two_runs_in_a_row_on_one_lockstep_device(tmp_path):
     rec = read_run(tmp_path / "run1.h5")
     x = rec.channels["table_displacement"]
     assert np.ptp(x) > 0.5e-3, np.ptp(x)  # it moved (a 0.5 mm sine, peak to peak 1 mm)
+
+
+# ------------------------------------------------------------------ the second Ctrl-C
+_TWO_SIGINTS = """
+import sys
+import sim_backend.server as server
+from drivers.link import MemoryLink
+if sys.argv[1] == "threaded":  # the device's own thread behind a queue, not in our send
+    server.DirectLink = MemoryLink
+sys.argv = ["stsi", "run", "nbut-sweep", "--device", "sim:nbut?specimen=nbut-sdof",
+            "--yes", "--no-console", "--quiet", "--out", sys.argv[2]]
+from stsi_hil.cli import main
+sys.exit(main())
+"""
+
+
+@pytest.mark.parametrize("link", ["direct", "threaded"])
+def test_a_second_sigint_estops_the_lockstep_device_and_the_run_ends(tmp_path, link):
+    # the second signal's handler ran in the main thread while that thread was inside the
+    # lockstep device's tick (in the driver's send, under its lock): an e-stop sent from
+    # the handler deadlocked on that lock and left the device ARMED (7 of 10 CLI runs hung
+    # with the in-process link, 2 of 10 with the threaded one). Gaps of 20-70 ms between
+    # the two signals land them at different points of the cycle.
+    import signal
+    import subprocess
+    import sys
+
+    for trial, gap in enumerate((0.02, 0.07)):
+        out = tmp_path / f"run-{trial}.h5"
+        p = subprocess.Popen(
+            [sys.executable, "-c", _TWO_SIGINTS, link, str(out)],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        try:
+            deadline = time.monotonic() + 60
+            while not out.exists() and time.monotonic() < deadline:
+                time.sleep(0.02)
+            time.sleep(0.3)  # armed and running
+            p.send_signal(signal.SIGINT)
+            time.sleep(gap)
+            p.send_signal(signal.SIGINT)
+            so, se = p.communicate(timeout=10)  # hung: TimeoutExpired
+        finally:
+            if p.poll() is None:
+                p.kill()
+                p.communicate()
+        assert p.returncode == 1, (link, trial, so, se)
+        rec = read_run(out)
+        estop = [e["message"] for e in rec.events if e["kind"] == "estop"]
+        assert len(estop) == 1 and "second signal SIGINT" in estop[0], rec.events
+        assert "the device confirmed the e-stop" in estop[0]  # its heartbeat said ESTOP
+        assert rec.events[-1]["message"].startswith("ESTOPPED")

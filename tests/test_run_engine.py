@@ -628,3 +628,47 @@ def test_a_stall_of_the_loop_counts_as_held_commands_and_no_false_speed():
     assert c.name == "commands_not_taken" and c.tier == Tier.CLOSE_VALVE
     assert bank.signal("velocity") == pytest.approx(0.004 / 0.4)
     assert bank.signal("stroke") < 0.005  # 4 mm plus 5 µm of braking distance
+
+
+@pytest.mark.parametrize("link", ["direct", "threaded"])
+def test_an_estop_from_another_thread_while_the_loop_is_in_the_devices_tick(
+    tmp_path, monkeypatch, link
+):
+    # the console's key E: request_estop from the operator's thread while the loop thread
+    # is inside the lockstep device's tick (in the driver's send, holding its lock): it
+    # must wait for that tick, not deadlock, and the device must end in ESTOP
+    import threading
+
+    import sim_backend.server as server
+    from drivers.link import MemoryLink
+
+    if link == "threaded":
+        monkeypatch.setattr(server, "DirectLink", MemoryLink)
+    tp = _profile(tmp_path, _sine(duration_s=20.0))
+    p = load_system("nbut", "nbut-sdof")
+    with open_device(URL) as dev:
+        c = Controller(dev, p, tp, run_path=tmp_path / "run.h5")
+        plant = dev.simulator.plant
+        step, in_tick, n = plant.step, threading.Event(), [0]
+
+        def slow_step(u):  # the tick, long enough for the other thread to arrive in it
+            n[0] += 1
+            if n[0] == 500:
+                in_tick.set()
+                time.sleep(0.05)
+            return step(u)
+
+        plant.step = slow_step
+        out = {}
+        th = threading.Thread(target=lambda: out.update(res=c.run()), name="control-loop")
+        th.start()
+        assert in_tick.wait(30)
+        t = time.monotonic()
+        c.request_estop("operator e-stop (test)")
+        took = time.monotonic() - t
+        th.join(10)
+        assert not th.is_alive(), "the loop thread hung"
+        assert took < 2.0
+        assert dev.simulator.state.name == "ESTOP"
+    assert out["res"].state == "ESTOPPED"
+    assert any("confirmed the e-stop" in e["message"] for e in out["res"].events)

@@ -457,6 +457,7 @@ class RunEngine:
         self._abort_reason: str | None = None
         self._estop: tuple[str, bool] | None = None
         self._estop_sent = False
+        self._loop_ident: int | None = None  # the thread running run()
         #: the refusal, when the device was armed by another controller (nothing ran)
         self.arm_refused: DriverOwnedError | None = None
         self._skipped = 0  # device cycles the last receive skipped (a stall)
@@ -508,16 +509,32 @@ class RunEngine:
         self._requests.append(("abort", reason))
         return None
 
-    def request_estop(self, reason: str = "operator e-stop") -> str | None:
-        """Emergency stop: the device is e-stopped at once from this thread (no taper); the
-        loop then closes the valve and ends the run."""
-        confirmed = False
+    def request_estop(self, reason: str = "operator e-stop", *, defer: bool = False) -> str | None:
+        """Emergency stop (no taper): the valve closes and the run ends. From an operator's
+        thread the device is e-stopped at once from that thread. With ``defer`` (a signal
+        handler: it may have interrupted a send that holds the driver's lock, so no driver
+        I/O there) or on the loop's own thread, the request is only recorded: the loop sends
+        the ESTOP at its next step (within one cycle or its feedback timeout)."""
         self._estop_sent = True  # before the device hears it: its ESTOP is then no trip
-        with contextlib.suppress(DriverError):
-            confirmed = bool(self.dev.estop())
-        self._estop = (reason, confirmed)
+        if defer or threading.get_ident() == self._loop_ident:
+            if self._estop is None:
+                self._estop = (reason, None)  # None: not sent yet (the loop sends it)
+        else:
+            confirmed = False
+            with contextlib.suppress(DriverError):
+                confirmed = bool(self.dev.estop())
+            self._estop = (reason, confirmed)
         self._requests.append(("estop", reason))
         return None
+
+    def _send_estop(self) -> None:
+        """Send a recorded e-stop request not sent yet (loop thread)."""
+        est = self._estop
+        if est is not None and est[1] is None:
+            confirmed = False
+            with contextlib.suppress(DriverError):
+                confirmed = bool(self.dev.estop())
+            self._estop = (est[0], confirmed)
 
     def request_hold(self) -> str | None:
         """Hold the program: its amplitude settles to the running mean, its clock stops."""
@@ -812,13 +829,7 @@ class RunEngine:
         while self._requests:
             name, arg = self._requests.popleft()
             if name == "estop":
-                reason, confirmed = self._estop or (arg, False)
-                self._set_state(State.ESTOPPED)
-                x = self._fb.table_displacement if self._fb is not None else None
-                text = messages.estop_message(reason, self._k * self.T, x, confirmed=confirmed)
-                self._trips.append(Trip("estop", self._k * self.T, 0.0, 0.0, detail=text))
-                self._event("estop", text)
-                self._close_valve = True
+                self._record_estop(arg)
                 continue
             if name == "abort":
                 self._abort(arg)
@@ -830,6 +841,17 @@ class RunEngine:
             getattr(self, f"_do_{name}")(arg)
         if self._close_valve:
             raise _Leave
+
+    def _record_estop(self, reason: str) -> None:
+        """Send the e-stop if a signal handler only recorded it, then log it (loop thread)."""
+        self._send_estop()
+        reason, confirmed = self._estop or (reason, False)
+        self._set_state(State.ESTOPPED)
+        x = self._fb.table_displacement if self._fb is not None else None
+        text = messages.estop_message(reason, self._k * self.T, x, confirmed=bool(confirmed))
+        self._trips.append(Trip("estop", self._k * self.T, 0.0, 0.0, detail=text))
+        self._event("estop", text)
+        self._close_valve = True
 
     def _abort(self, reason: str) -> None:
         t = self._k * self.T
@@ -899,6 +921,7 @@ class RunEngine:
             :meth:`request_start` (the operator console). Otherwise arm and start at once.
         """
         self._gated = bool(gated)
+        self._loop_ident = threading.get_ident()  # an e-stop asked on it is sent by the loop
         if not gated:
             self._arm_req.set()
             self._start_req.set()
@@ -1021,6 +1044,8 @@ class RunEngine:
         fb = self.dev.recv_feedback()
         # feedback sampled before the arm took effect still says DISARMED: wait for ARMED
         for _ in range(max(10, int(0.5 * self.fs))):
+            if self._estop is not None:  # asked while arming: sent now, the run ends
+                self._requests_pending()
             if fb.state == _ARMED:
                 break
             self.dev.send_command(fb.cycle, 0.0)
@@ -1211,6 +1236,8 @@ class RunEngine:
 
     def _phase_disarm(self) -> None:
         self.phase = self.status.phase = Phase.DISARM
+        if self._estop is not None and self._state != State.ESTOPPED:
+            self._record_estop(self._estop[0])  # asked after the loop's last step
         with contextlib.suppress(DriverError):
             # the last commanded cycle again, valve closed (then the disarm closes it): a
             # command for a cycle the loop did not run would be a row the log lacks
