@@ -514,7 +514,9 @@ class BaselineController:
             while True:
                 t = (k_arm + k) * self.T  # run-log time; k indexes the profile
                 w0 = time.perf_counter()  # controller work: reference, PID, limits, encode, log
-                d0 = self.dev.device_seconds  # (an in-process device's tick is not in it)
+                # (an in-process device's tick is not in it: its CPU in this thread's sends,
+                # as the engine subtracts it)
+                d0 = self.dev.device_seconds
                 # reference
                 if ramp is None and self._abort.is_set() and state == State.RUNNING:
                     state = State.ABORTING

@@ -408,9 +408,10 @@ class Device(abc.ABC):
 
     @property
     def device_seconds(self) -> float:
-        """s an in-process simulated device spent inside this driver's calls, in the
-        caller's thread (a lockstep ``sim:`` device ticks inside the send of the command):
-        the device's work, not the controller's. 0 for a device that runs elsewhere. A
+        """CPU s an in-process simulated device spent inside this driver's calls made from
+        the calling thread (a lockstep ``sim:`` device ticks inside the send of the
+        command): the device's work, not the controller's; waits for the GIL or the CPU
+        and other threads' sends are not in it. 0 for a device that runs elsewhere. A
         loop timing its own work subtracts the change over its cycle."""
         return 0.0
 

@@ -64,10 +64,12 @@ class FrameLink(abc.ABC):
     def __init__(self, name: str):
         self.name = name
         self.tx_dropped = 0
-        #: s the far end's frame handler ran inside this end's sends (a
-        #: :class:`DirectLink` device stepping in the sender's thread: its work, not the
-        #: sender's); 0 on links whose far end runs elsewhere
+        #: CPU s (``time.thread_time``) the far end's frame handler used inside this end's
+        #: sends, from every thread (a :class:`DirectLink` device stepping in the sender's
+        #: thread: its work, not the sender's; waits for the GIL or the CPU are not in
+        #: it); 0 on links whose far end runs elsewhere
         self.far_seconds = 0.0
+        self._far_by_thread: dict[int, float] = {}
         self._closed = False
 
     def __repr__(self) -> str:
@@ -76,6 +78,16 @@ class FrameLink(abc.ABC):
     @property
     def closed(self) -> bool:
         return self._closed
+
+    def far_seconds_of(self, thread: int | None = None) -> float:
+        """:attr:`far_seconds` of the sends made from one thread (its
+        ``threading.get_ident()``; default the calling thread)."""
+        return self._far_by_thread.get(threading.get_ident() if thread is None else thread, 0.0)
+
+    def _add_far(self, thread: int, seconds: float) -> None:
+        self.far_seconds += seconds
+        by = self._far_by_thread
+        by[thread] = by.get(thread, 0.0) + seconds
 
     def send(self, can_id: int, data: bytes) -> bool:
         """Queue one frame; False (and ``tx_dropped`` + 1) if the transport is full."""
@@ -281,7 +293,8 @@ class DirectLink(MemoryLink):
     Handler calls are serialized (one at a time, whichever thread sends). A frame sent to
     this end from inside its own handler (the same thread) does not recurse: it is
     queued and handed over when the handler returns, in order. Time spent in the handler
-    is added to the sender's :attr:`~FrameLink.far_seconds`. Before a handler is
+    (its CPU time in that thread) is added to the sender's :attr:`~FrameLink.far_seconds`
+    and to that thread's :meth:`~FrameLink.far_seconds_of`. Before a handler is
     attached, and after :meth:`close`, the end behaves as a :class:`MemoryLink` end
     (frames queue for :meth:`recv`; to a closed end they are lost).
     """
@@ -324,7 +337,7 @@ class DirectLink(MemoryLink):
                 self._pending.append(frame)
                 return
             self._depth = 1
-            clock = time.perf_counter
+            clock = time.thread_time  # the handler's CPU in this thread, not GIL waits
             t = clock()
             try:
                 handler(frame)
@@ -335,7 +348,7 @@ class DirectLink(MemoryLink):
                 self._depth = 0
                 self._pending.clear()
                 if sender is not None:
-                    sender.far_seconds += clock() - t
+                    sender._add_far(threading.get_ident(), clock() - t)
 
     def _deliver(self, sender: MemoryLink, can_id: int, data: bytes) -> bool:
         handler = self._handler

@@ -401,7 +401,8 @@ class StsiDevice(Device):
         device to confirm. Never raises for a missing answer; returns True if confirmed.
 
         Callable from any thread; on the loop thread it also processes frames while
-        waiting.
+        waiting. Not from a signal handler: the handler may have interrupted a send on
+        its thread that holds the transmit lock (an in-process device ticking in it).
         """
         if self._closed or not self._opened:
             raise DriverStateError(f"{self.url}: device is not open")
@@ -959,7 +960,7 @@ class LinkDevice(StsiDevice):
     @property
     def device_seconds(self) -> float:
         link = self._link
-        return 0.0 if link is None else link.far_seconds
+        return 0.0 if link is None else link.far_seconds_of()
 
     def _open_transport(self) -> None:
         try:

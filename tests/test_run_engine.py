@@ -672,3 +672,30 @@ def test_an_estop_from_another_thread_while_the_loop_is_in_the_devices_tick(
         assert dev.simulator.state.name == "ESTOP"
     assert out["res"].state == "ESTOPPED"
     assert any("confirmed the e-stop" in e["message"] for e in out["res"].events)
+
+
+def test_the_devices_tick_in_our_send_is_recorded_apart_from_the_loops_work(tmp_path):
+    # a lockstep sim device ticks inside the loop's send: its CPU there (the referee: the
+    # tick's own time.thread_time) goes to the device_* figures, not into work_*
+    tp = _profile(tmp_path, _sine(duration_s=1.0))
+    p = load_system("nbut", "nbut-sdof")
+    with open_device(URL) as dev:
+        c = Controller(dev, p, tp, run_path=tmp_path / "run.h5")
+        plant = dev.simulator.plant
+        step, spent = plant.step, []
+
+        def busy_step(u):  # 1 ms of the device's own CPU per tick
+            t = time.thread_time()
+            while time.thread_time() - t < 1e-3:
+                pass
+            spent.append(time.thread_time() - t)
+            return step(u)
+
+        plant.step = busy_step
+        res = c.run()
+    loop = res.loop
+    assert res.state == "COMPLETE"
+    own = np.percentile(np.asarray(spent) * 1e6, 50)
+    assert own <= loop["device_p50_us"] <= own + 500
+    assert loop["device_p99_us"] >= loop["device_p50_us"]
+    assert loop["work_p50_us"] < loop["device_p50_us"]  # the tick is not the loop's work

@@ -695,7 +695,11 @@ class RunEngine:
         st.acceleration, st.pressure, st.spool, st.error = a, fb.load_pressure, fb.spool, r - x
         st.device_state, st.supply_low = fb.state, fb.supply_low
         if self._record_work:
-            self.timing.work(time.perf_counter() - w0 - (self.dev.device_seconds - d0))
+            # the device's CPU in our send is its work: recorded apart, not in ours
+            dev_s = self.dev.device_seconds - d0
+            self.timing.work(time.perf_counter() - w0 - dev_s)
+            if dev_s > 0:
+                self.timing.add("device", dev_s)
         if bank.indicated:
             self._indications()
         if self._close_valve:
@@ -1330,6 +1334,12 @@ class RunEngine:
                 work_p50_us=tm.percentile("work", 50),
                 work_p99_us=tm.percentile("work", 99),
                 work_max_us=tm.maximum("work"),
+            )
+        if tm.count("device"):  # an in-process device's tick in our send (CPU)
+            out.update(
+                device_p50_us=tm.percentile("device", 50),
+                device_p99_us=tm.percentile("device", 99),
+                device_max_us=tm.maximum("device"),
             )
         if tm.count("response"):  # device-paced: time from feedback arrival to command sent
             out.update(

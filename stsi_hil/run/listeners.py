@@ -77,20 +77,22 @@ class EventLog(Listener):
 
 class LoopTiming:
     """Histograms (1 µs bins up to ``max_us``) of the loop's work per cycle, response time
-    (device-paced) and lateness (host-paced): constant memory whatever the run's length.
+    (device-paced), lateness (host-paced) and the CPU an in-process device's tick took
+    inside the loop's send (``device``, not in ``work``): constant memory whatever the
+    run's length.
     """
 
     __slots__ = ("_h", "_max", "_n", "max_us", "_work_h")
 
     def __init__(self, max_us: int = 50_000):
         self.max_us = int(max_us)
-        self._h = {k: [0] * (self.max_us + 1) for k in ("work", "response", "late")}
+        self._h = {k: [0] * (self.max_us + 1) for k in ("work", "response", "late", "device")}
         self._max = {k: 0.0 for k in self._h}
         self._n = {k: 0 for k in self._h}
         self._work_h = self._h["work"]
 
     def add(self, kind: str, seconds: float) -> None:
-        """One sample (s) of ``kind`` (``work``, ``response``, ``late``)."""
+        """One sample (s) of ``kind`` (``work``, ``response``, ``late``, ``device``)."""
         us = seconds * 1e6
         i = int(us) if us > 0 else 0
         h = self._h[kind]

@@ -163,17 +163,39 @@ def test_a_lockstep_device_steps_inside_the_controllers_send(p_gain):
             assert dev.poll(0.0) >= 2  # both feedback frames already received
             fb = dev.recv_feedback(fb.cycle + 1, timeout=0.0)
         assert dev.link.far_seconds > 0  # the device's time in the sends, counted apart
-        # what Device.device_seconds says is the device's tick inside the send
+        # what Device.device_seconds says is the device's tick inside the send: its CPU
+        # in this thread (time.thread_time, the referee), not a wait nor another thread's
         step = sim.plant.step
+        spent = []
 
-        def slow_step(u):
-            time.sleep(0.005)
+        def busy_step(u):  # 5 ms of the device's own CPU
+            t = time.thread_time()
+            while time.thread_time() - t < 0.005:
+                pass
+            spent.append(time.thread_time() - t)
             return step(u)
 
-        sim.plant.step = slow_step
+        def idle_step(u):  # 20 ms waiting (the CPU, the GIL, a sleep): not device work
+            time.sleep(0.02)
+            return step(u)
+
+        sim.plant.step = busy_step
         before = dev.device_seconds
         dev.send_command(fb.cycle, 0.0)
-        assert dev.device_seconds - before >= 0.005
+        assert spent[0] <= dev.device_seconds - before <= spent[0] + 0.003
+        fb = dev.recv_feedback(fb.cycle + 1, timeout=0.0)
+        sim.plant.step = idle_step
+        before = dev.device_seconds
+        dev.send_command(fb.cycle, 0.0)
+        assert dev.device_seconds - before < 0.01
+        fb = dev.recv_feedback(fb.cycle + 1, timeout=0.0)
+        sim.plant.step = busy_step
+        before, total = dev.device_seconds, dev.link.far_seconds
+        other = threading.Thread(target=dev.send_command, args=(fb.cycle, 0.0))
+        other.start()
+        other.join()
+        assert dev.link.far_seconds - total >= 0.005  # the other thread's send ticked it
+        assert dev.device_seconds == before  # but it is not this thread's
         sim.plant.step = step
     with open_device("sim:nbut?clock=realtime") as dev:  # real time keeps its thread
         assert type(dev.link.peer) is MemoryLink
