@@ -51,8 +51,10 @@ Fault injection is declared with :class:`FaultInjection`.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import random
+import signal
 import threading
 import time
 import warnings
@@ -239,6 +241,27 @@ class DeviceCounters(LinkStats):
     requests_refused_owned: int = 0
     overruns: int = 0
     injected: dict = field(default_factory=dict)
+
+
+def _raised_by_signal_handler(err: BaseException) -> bool:
+    """True if ``err`` came out of a Python signal handler installed now (it ran in the
+    sender's thread while the device ticked there: the sender's error, not the
+    device's)."""
+    codes = set()
+    for sig in signal.valid_signals():
+        try:
+            h = signal.getsignal(sig)
+        except (OSError, ValueError):
+            continue
+        code = getattr(getattr(h, "__func__", h), "__code__", None)
+        if code is not None:
+            codes.add(code)
+    tb = err.__traceback__
+    while tb is not None:
+        if tb.tb_frame.f_code in codes:
+            return True
+        tb = tb.tb_next
+    return False
 
 
 class SimulatedServoController:
@@ -503,8 +526,10 @@ class SimulatedServoController:
                 ):
                     self._housekeep(now)
                 self._on_frame(frame)
-            except Exception as err:  # not the sender's: it sees a silent device
-                self._died(err)
+            except Exception as err:
+                if _raised_by_signal_handler(err):
+                    raise  # the sender's (its SIGALRM timeout ...), as a KeyboardInterrupt
+                self._died(err)  # the device's own: the sender sees a silent device
             # a KeyboardInterrupt (or SystemExit) is the sender's: it goes on up there
 
     def _keep_time(self) -> None:
@@ -531,35 +556,65 @@ class SimulatedServoController:
             return
         st = self._acct.stats
         cmd = self._command
-        self._command = None
         held = refused = False
         if self.state == _ARMED:
             if cmd is not None:
                 u_next = cmd
-                self._missed = 0
             else:
                 u_next = self._u_held
                 held = True
+        else:
+            u_next = 0.0
+            refused = cmd is not None and cmd != 0.0
+        hyd = self.hydraulics
+        # nothing changed before the plant steps (a KeyboardInterrupt there leaves the
+        # device as it was: the command repeated ticks it); from the step on, the tick
+        # completes, or the device latches INTERNAL with its valve closed
+        m = None
+        cycle = self.cycle + 1
+        try:
+            m = self.plant.step(self._u_held * hyd.flow_factor(self.cycle))
+            x, a, p, s = m.table_displacement, m.table_acceleration, m.load_pressure, m.spool
+            isfinite = math.isfinite
+            finite = isfinite(x) and isfinite(a) and isfinite(p) and isfinite(s)
+            if not finite:
+                x = a = p = s = 0.0
+            sample = (*self._sensors(x, a, p, s, cycle=cycle), bool(m.saturated))
+            # commit: cycle, command taken, counters, sample and flags together
+            self.cycle = cycle
+            self._command = None
+            st.ticks += 1
+            if held:
                 if on_time:
                     self._missed += 1
                     st.commands_missed += 1
                 else:
                     st.overruns += 1
-        else:
-            u_next = 0.0
-            if cmd is not None and cmd != 0.0:
-                refused = True
+            elif cmd is not None and self.state == _ARMED:
+                self._missed = 0
+            if refused:
                 st.commands_refused += 1
-        hyd = self.hydraulics
-        m = self.plant.step(self._u_held * hyd.flow_factor(self.cycle))
-        self.cycle += 1
-        st.ticks += 1
-        x, a, p, s = m.table_displacement, m.table_acceleration, m.load_pressure, m.spool
-        isfinite = math.isfinite
-        if not (isfinite(x) and isfinite(a) and isfinite(p) and isfinite(s)):
+            self._u_held = u_next
+            self._sample = sample
+            self._flags = (refused, held)
+        except BaseException:
+            with contextlib.suppress(Exception):
+                if m is not None and self.cycle != cycle:
+                    # the plant moved: its cycle counts, sampled as the plant stands
+                    self.cycle = cycle
+                    self._command = None
+                    self._u_held = u_next
+                    self._sample = (
+                        *(m.table_displacement, m.table_acceleration, m.load_pressure),
+                        m.spool,
+                        bool(m.saturated),
+                    )
+                    self._flags = (refused, held)
+                self._fault(FaultCode.INTERNAL)  # a torn tick: the valve closes
+                self._send_feedback()
+            raise
+        if not finite:
             self._fault(FaultCode.INTERNAL)
-            x = a = p = s = 0.0
-        self._u_held = u_next
         if self.state == _ARMED:
             if held and self._missed >= self.watchdog_periods:
                 self._fault(FaultCode.WATCHDOG, detail=min(self._missed, 0xFFFF))
@@ -570,22 +625,20 @@ class SimulatedServoController:
         if self.cycle == inj.estop_at and self.state != _ESTOP:
             self._count("estop")
             self._fault(FaultCode.ESTOP)
-        x, a, p, s = self._sensors(x, a, p, s)
-        self._sample = (x, a, p, s, bool(m.saturated))
-        self._flags = (refused, held)
         self._send_feedback()
 
-    def _sensors(self, x: float, a: float, p: float, s: float) -> tuple[float, ...]:
+    def _sensors(self, x: float, a: float, p: float, s: float, *, cycle: int) -> tuple[float, ...]:
+        """The sensors' readings of cycle ``cycle`` (stuck, spiked as injected)."""
         inj = self.faults
         if inj.stuck is None and inj.spike is None:
             return x, a, p, s
         values = dict(zip(CHANNELS, (x, a, p, s), strict=True))
-        if inj.stuck is not None and self.cycle >= inj.stuck_at:
+        if inj.stuck is not None and cycle >= inj.stuck_at:
             if self._stuck_value is None:
                 self._stuck_value = values[inj.stuck]
                 self._count("stuck")
             values[inj.stuck] = self._stuck_value
-        if inj.spike is not None and self.cycle % inj.spike_every == 0:
+        if inj.spike is not None and cycle % inj.spike_every == 0:
             size = inj.spike_size if inj.spike_size is not None else CHANNELS[inj.spike]
             values[inj.spike] += size
             self._count("spike")

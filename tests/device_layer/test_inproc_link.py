@@ -389,3 +389,83 @@ def test_transport_option_chooses_the_link():
         assert isinstance(dev.link, MemoryLink)
     with open_device("sim:nbut?transport=can") as dev:
         assert dev.link.channel and not isinstance(dev.link, MemoryLink)
+
+
+def _twin_run(seed: int, torn_at: int | None):
+    """A lockstep open loop of 30 cycles; at step ``torn_at`` a KeyboardInterrupt lands
+    late inside the device's tick: after the plant stepped, in the sensor stage."""
+    url = f"sim:nbut?specimen=nbut-sdof&seed={seed}&lockstep_timeout=60"
+    out = []
+    with open_device(url, retry_interval=0.02) as dev:
+        sim = dev.simulator
+        dev.arm()
+        fb = dev.recv_feedback()
+        sensors = sim._sensors
+        for k in range(30):
+            u = 0.3 if k < 15 else -0.3
+            if k == torn_at:
+
+                def torn(*a, **kw):
+                    sim._sensors = sensors
+                    raise KeyboardInterrupt
+
+                sim._sensors = torn
+                with pytest.raises(KeyboardInterrupt):
+                    dev.send_command(fb.cycle, u)
+                assert sim.error is None
+                torn_state = (sim.state, sim.fault_code, sim.cycle)
+            else:
+                dev.send_command(fb.cycle, u)
+            fb = dev.recv_feedback(fb.cycle + 1)
+            out.append((fb.cycle, fb.table_displacement, fb.state))
+        return out, sim.stats.repeats_answered, (torn_state if torn_at is not None else None)
+
+
+@pytest.mark.parametrize("seed", [7, 8])
+def test_ctrl_c_late_in_the_tick_leaves_a_whole_cycle_and_a_closed_valve(seed):
+    # the referee: an uninterrupted twin of the same seed. The torn tick's cycle is the
+    # twin's (the plant stepped once, its sample stored with it, no repeat answered);
+    # the device then latched INTERNAL (valve closed): it never ran on half-updated
+    rng = np.random.default_rng(seed)
+    at = int(rng.integers(3, 20))
+    twin, _, _ = _twin_run(seed, None)
+    torn, repeats, (state, code, cycle) = _twin_run(seed, at)
+    assert state.name == "FAULT" and code.name == "INTERNAL"
+    assert cycle == twin[at][0]  # the cycle advanced with the plant
+    assert torn[:at] == twin[:at]
+    assert torn[at][:2] == twin[at][:2]  # the torn tick's own sample, whole
+    assert repeats == 0
+    assert all(s.name == "FAULT" for _, _, s in torn[at:])
+
+
+def test_an_exception_from_a_signal_handler_in_the_tick_reaches_the_controller():
+    # SIGALRM's handler (a caller's timeout) runs in the main thread while the device
+    # ticks there: its exception is the caller's, not a device failure to go silent on
+    import signal
+
+    def on_alarm(signum, frame):
+        raise TimeoutError("caller's alarm")
+
+    old = signal.signal(signal.SIGALRM, on_alarm)
+    try:
+        with open_device("sim:nbut?seed=4", feedback_timeout=0.5, retry_interval=0.02) as dev:
+            dev.arm()
+            fb = dev.recv_feedback()
+            sim = dev.simulator
+            step = sim.plant.step
+
+            def alarmed(u):
+                sim.plant.step = step
+                m = step(u)
+                signal.raise_signal(signal.SIGALRM)  # the handler runs here, in the tick
+                return m
+
+            sim.plant.step = alarmed
+            with pytest.raises(TimeoutError, match="caller's alarm"):
+                dev.send_command(fb.cycle, 0.2)
+            assert sim.error is None  # alive, and not half-updated: INTERNAL, valve closed
+            assert sim.state.name == "FAULT" and sim.fault_code.name == "INTERNAL"
+            fb = dev.recv_feedback(fb.cycle + 1)
+            assert fb.state.name == "FAULT"
+    finally:
+        signal.signal(signal.SIGALRM, old)
