@@ -345,6 +345,9 @@ class SimulatedServoController:
         self.watchdog_periods = int(watchdog_periods)
         self.lockstep_timeout = float(lockstep_timeout)
         self.heartbeat_interval = float(heartbeat_interval)
+        # frames handed over vs the time-keeping thread; re-entrant: the faults may be
+        # replaced from inside a tick (a test's plant hook)
+        self._lock = threading.RLock()
         self.faults = faults or FaultInjection()
         self.hydraulics = Hydraulics(
             params, self.period, self.faults, supply_low, effects=effects, seed=seed, plant=plant
@@ -356,7 +359,6 @@ class SimulatedServoController:
         self._tx_counter: dict[int, int] = {}
         self._batch: list[tuple[int, bytes]] | None = None  # frames _transmit collects
         self._held: dict[int, list[list]] = {}
-        self._lock = threading.Lock()  # frames handed over vs the time-keeping thread
         self._next_beat = 0.0
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -409,9 +411,12 @@ class SimulatedServoController:
 
     @faults.setter
     def faults(self, faults: FaultInjection) -> None:
-        self._faults = faults
-        #: no frame fault declared: feedback goes out without the injection path
-        self._plain_frames = not faults.frame_faults
+        # between ticks, never inside one (a handed-over frame or the time-keeping thread)
+        with self._lock:
+            self._faults = faults
+            #: no frame fault declared: feedback goes out without the injection path (once
+            #: the frames a delay fault held back have gone out: see _send_feedback)
+            self._plain_frames = not faults.frame_faults
 
     @property
     def stats(self) -> DeviceCounters:
@@ -810,8 +815,9 @@ class SimulatedServoController:
         motion = (c8, x, a)
         # the flags go in as bools (the encoder rounds them to 0/1: the same bytes)
         hydraulic = (c8, p, s, int(self.state), sat, refused, held, self.hydraulics.supply_low)
-        if self._plain_frames:
-            # what _emit does for each without faults to inject, once for the pair
+        if self._plain_frames and not self._held:
+            # what _emit does for each without faults to inject, once for the pair (frames
+            # a delay fault still holds go out through _emit's path, which releases them)
             mid, hid, counters = self._motion_id, self._hydraulic_id, self._tx_counter
             cm = counters[mid] = (counters.get(mid, -1) + 1) & 0xF
             ch = counters[hid] = (counters.get(hid, -1) + 1) & 0xF
@@ -884,3 +890,5 @@ class SimulatedServoController:
                     batch.append((can_id, item[1]))
                 else:
                     self.link.send(can_id, item[1])
+            if not held:
+                del self._held[can_id]  # nothing held: the plain path may serve again

@@ -469,3 +469,34 @@ def test_an_exception_from_a_signal_handler_in_the_tick_reaches_the_controller()
             assert fb.state.name == "FAULT"
     finally:
         signal.signal(signal.SIGALRM, old)
+
+
+@pytest.mark.parametrize("link", ["direct", "threaded"])
+def test_frames_a_delay_fault_held_go_out_after_the_faults_are_cleared(monkeypatch, link):
+    # the plain feedback path (no frame faults) skipped the release of frames a delay
+    # fault still held: replaced while serving, they were stranded for good. The
+    # referee is the driver's own count of the late frames it received.
+    import sim_backend.server as server
+    from drivers.errors import DriverError
+    from sim_backend.device import FaultInjection
+
+    if link == "threaded":
+        monkeypatch.setattr(server, "DirectLink", MemoryLink)
+    url = "sim:nbut?seed=2&lockstep_timeout=60&heartbeat_interval=1000"
+    with open_device(url, retry_interval=1.0) as dev:
+        sim = dev.simulator
+        dev.arm()
+        fb = dev.recv_feedback()
+        sim.faults = FaultInjection(delay=1.0, delay_frames=3)
+        dev.send_command(fb.cycle, 0.0)  # both feedback frames held back
+        with pytest.raises(DriverError):
+            dev.recv_feedback(fb.cycle + 1, timeout=0.1)
+        held = sim.stats.injected.get("delay", 0)
+        assert held == 2
+        sim.faults = FaultInjection()  # cleared while serving
+        dev.send_command(fb.cycle, 0.0)  # the retry is answered
+        fb = dev.recv_feedback(fb.cycle + 1, timeout=1.0)
+        for _ in range(20):
+            dev.send_command(fb.cycle, 0.0)
+            fb = dev.recv_feedback(fb.cycle + 1, timeout=1.0)
+        assert dev.stats.late == held  # the held frames arrived, late
