@@ -72,6 +72,17 @@ def _virtual_run(tmp_path, seed, gain, ref):
     return frames, fbs
 
 
+def _by_id(frames) -> dict[int, list[bytes]]:
+    """Each identifier's frames in their order. On the virtual bus the order *across*
+    senders (the controller's commands, the device's feedback) is not defined: python-can's
+    VirtualBus copies a frame into each listener's queue without a lock, so a logger may
+    take the two senders' frames interleaved either way; each sender's own order holds."""
+    out: dict[int, list[bytes]] = {}
+    for cid, data in frames:
+        out.setdefault(cid, []).append(data)
+    return out
+
+
 def _inproc_run(seed, gain, ref, *, expect=DirectLink):
     """The run on the in-process link; every frame either way recorded where the device
     end sends and receives (or, handed over, takes) it."""
@@ -118,12 +129,17 @@ def test_both_links_carry_the_same_frames_byte_for_byte(tmp_path, p_gain, fixed_
     # the loop itself: 300 commands, and each answered by two feedback frames
     assert sum(1 for cid, _ in on_bus if cid == LAYOUTS["COMMAND"].frame_id) >= 300
     assert len(on_bus) == len(in_proc)
-    mismatches = [i for i, (a, b) in enumerate(zip(on_bus, in_proc, strict=True)) if a != b]
-    assert not mismatches, (len(mismatches), on_bus[mismatches[0]], in_proc[mismatches[0]])
+    bus_ids, proc_ids = _by_id(on_bus), _by_id(in_proc)
+    assert bus_ids.keys() == proc_ids.keys() == LOOP_FRAMES
+    for cid, seq in bus_ids.items():  # byte for byte, in order, per identifier
+        other = proc_ids[cid]
+        mismatches = [i for i, (a, b) in enumerate(zip(seq, other, strict=True)) if a != b]
+        assert not mismatches, (hex(cid), len(mismatches), seq[mismatches[0]])
     # cantools (not the project's decoder) reads the same values from both
     db = load_database()
-    for (cid, data), (cid2, data2) in zip(on_bus[:60], in_proc[:60], strict=True):
-        assert db.decode_message(cid, data) == db.decode_message(cid2, data2)
+    for cid, seq in bus_ids.items():
+        for data, data2 in zip(seq[:20], proc_ids[cid][:20], strict=True):
+            assert db.decode_message(cid, data) == db.decode_message(cid, data2)
     assert [(f.cycle, f.table_displacement) for f in fb_bus] == [
         (f.cycle, f.table_displacement) for f in fb_proc
     ]
@@ -142,7 +158,8 @@ def test_synchronous_link_sends_the_bytes_of_the_threaded_link_and_the_bus(
         m.setattr("sim_backend.server.DirectLink", MemoryLink)
         threaded, fb_threaded = _inproc_run(seed, p_gain, ref, expect=MemoryLink)
     assert len(direct) >= 3 * 200
-    assert direct == threaded == on_bus
+    assert direct == threaded  # both recorded at the device's end: one order
+    assert _by_id(direct) == _by_id(on_bus)  # the bus: each sender's order (see _by_id)
     # every Feedback field but the host time of reception
     assert [replace(f, received=0.0) for f in fb_direct] == [
         replace(f, received=0.0) for f in fb_threaded
