@@ -699,3 +699,34 @@ def test_the_devices_tick_in_our_send_is_recorded_apart_from_the_loops_work(tmp_
     assert own <= loop["device_p50_us"] <= own + 500
     assert loop["device_p99_us"] >= loop["device_p50_us"]
     assert loop["work_p50_us"] < loop["device_p50_us"]  # the tick is not the loop's work
+
+
+@pytest.mark.parametrize("when", ["idle", "armed"])
+def test_a_deferred_estop_is_sent_by_the_loop_thread(tmp_path, when):
+    # a signal handler only records the e-stop (no driver I/O there); the loop sends it at
+    # its next step: before arming (idle) and while holding armed
+    import threading
+
+    tp = _profile(tmp_path, _sine())
+    p = load_system("nbut", "nbut-sdof")
+    with open_device(URL) as dev:
+        c = Controller(dev, p, tp, run_path=tmp_path / "run.h5")
+        out = {}
+        th = threading.Thread(target=lambda: out.update(res=c.run(gated=True)))
+        if when == "idle":
+            c.request_estop("deferred", defer=True)
+            assert dev.simulator.state.name == "DISARMED"  # nothing sent by the call
+            th.start()
+        else:
+            th.start()
+            c.request_arm()
+            deadline = time.monotonic() + 10
+            while c.status.state != State.ARMED and time.monotonic() < deadline:
+                time.sleep(0.01)
+            c.request_estop("deferred", defer=True)
+        th.join(10)
+        assert not th.is_alive()
+        assert dev.simulator.state.name == "ESTOP"
+    res = out["res"]
+    assert res.state == "ESTOPPED"
+    assert any("deferred" in t and "confirmed the e-stop" in t for t in res.trips), res.trips

@@ -534,6 +534,12 @@ class RunEngine:
             confirmed = False
             with contextlib.suppress(DriverError):
                 confirmed = bool(self.dev.estop())
+                # a device opened on another thread (the console's) leaves its frames to
+                # this loop thread, the estop's wait included: the answer is read here
+                t_end = time.monotonic() + 0.2
+                while not confirmed and time.monotonic() < t_end:
+                    self.dev.poll(0.01)
+                    confirmed = self.dev.state == DeviceState.ESTOP
             self._estop = (est[0], confirmed)
 
     def request_hold(self) -> str | None:
@@ -1263,6 +1269,8 @@ class RunEngine:
                 )
                 with contextlib.suppress(DriverError):
                     self.dev.estop()
+        if self._estop is not None and self._state != State.ESTOPPED:
+            self._record_estop(self._estop[0])  # asked while the device disarmed
         final = _final_name(self._state)
         st = self.status
         st.final_state = final
