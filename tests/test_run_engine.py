@@ -630,3 +630,105 @@ def test_a_stall_of_the_loop_counts_as_held_commands_and_no_false_speed():
     assert c.name == "commands_not_taken" and c.tier == Tier.CLOSE_VALVE
     assert bank.signal("velocity") == pytest.approx(0.004 / 0.4)
     assert bank.signal("stroke") < 0.005  # 4 mm plus 5 µm of braking distance
+
+
+@pytest.mark.parametrize("link", ["direct", "threaded"])
+def test_an_estop_from_another_thread_while_the_loop_is_in_the_devices_tick(
+    tmp_path, monkeypatch, link
+):
+    # the console's key E: request_estop from the operator's thread while the loop thread
+    # is inside the lockstep device's tick (in the driver's send, holding its lock): it
+    # must wait for that tick, not deadlock, and the device must end in ESTOP
+    import threading
+
+    import sim_backend.server as server
+    from drivers.link import MemoryLink
+
+    if link == "threaded":
+        monkeypatch.setattr(server, "DirectLink", MemoryLink)
+    tp = _profile(tmp_path, _sine(duration_s=20.0))
+    p = load_system("nbut", "nbut-sdof")
+    with open_device(URL) as dev:
+        c = Controller(dev, p, tp, run_path=tmp_path / "run.h5")
+        plant = dev.simulator.plant
+        step, in_tick, n = plant.step, threading.Event(), [0]
+
+        def slow_step(u):  # the tick, long enough for the other thread to arrive in it
+            n[0] += 1
+            if n[0] == 500:
+                in_tick.set()
+                time.sleep(0.05)
+            return step(u)
+
+        plant.step = slow_step
+        out = {}
+        th = threading.Thread(target=lambda: out.update(res=c.run()), name="control-loop")
+        th.start()
+        assert in_tick.wait(30)
+        t = time.monotonic()
+        c.request_estop("operator e-stop (test)")
+        took = time.monotonic() - t
+        th.join(10)
+        assert not th.is_alive(), "the loop thread hung"
+        assert took < 2.0
+        assert dev.simulator.state.name == "ESTOP"
+    assert out["res"].state == "ESTOPPED"
+    assert any("confirmed the e-stop" in e["message"] for e in out["res"].events)
+
+
+def test_the_devices_tick_in_our_send_is_recorded_apart_from_the_loops_work(tmp_path):
+    # a lockstep sim device ticks inside the loop's send: its CPU there (the referee: the
+    # tick's own time.thread_time) goes to the device_* figures, not into work_*
+    tp = _profile(tmp_path, _sine(duration_s=1.0))
+    p = load_system("nbut", "nbut-sdof")
+    with open_device(URL) as dev:
+        c = Controller(dev, p, tp, run_path=tmp_path / "run.h5")
+        plant = dev.simulator.plant
+        step, spent = plant.step, []
+
+        def busy_step(u):  # 1 ms of the device's own CPU per tick
+            t = time.thread_time()
+            while time.thread_time() - t < 1e-3:
+                pass
+            spent.append(time.thread_time() - t)
+            return step(u)
+
+        plant.step = busy_step
+        res = c.run()
+    loop = res.loop
+    assert res.state == "COMPLETE"
+    own = np.percentile(np.asarray(spent) * 1e6, 50)
+    assert own <= loop["device_p50_us"] <= own + 500
+    assert loop["device_p99_us"] >= loop["device_p50_us"]
+    assert loop["work_p50_us"] < loop["device_p50_us"]  # the tick is not the loop's work
+
+
+@pytest.mark.parametrize("when", ["idle", "armed"])
+def test_a_deferred_estop_is_sent_by_the_loop_thread(tmp_path, when):
+    # a signal handler only records the e-stop (no driver I/O there); the loop sends it at
+    # its next step: before arming (idle) and while holding armed
+    import threading
+
+    tp = _profile(tmp_path, _sine())
+    p = load_system("nbut", "nbut-sdof")
+    with open_device(URL) as dev:
+        c = Controller(dev, p, tp, run_path=tmp_path / "run.h5")
+        out = {}
+        th = threading.Thread(target=lambda: out.update(res=c.run(gated=True)))
+        if when == "idle":
+            c.request_estop("deferred", defer=True)
+            assert dev.simulator.state.name == "DISARMED"  # nothing sent by the call
+            th.start()
+        else:
+            th.start()
+            c.request_arm()
+            deadline = time.monotonic() + 10
+            while c.status.state != State.ARMED and time.monotonic() < deadline:
+                time.sleep(0.01)
+            c.request_estop("deferred", defer=True)
+        th.join(10)
+        assert not th.is_alive()
+        assert dev.simulator.state.name == "ESTOP"
+    res = out["res"]
+    assert res.state == "ESTOPPED"
+    assert any("deferred" in t and "confirmed the e-stop" in t for t in res.trips), res.trips

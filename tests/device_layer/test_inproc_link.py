@@ -72,6 +72,17 @@ def _virtual_run(tmp_path, seed, gain, ref):
     return frames, fbs
 
 
+def _by_id(frames) -> dict[int, list[bytes]]:
+    """Each identifier's frames in their order. On the virtual bus the order *across*
+    senders (the controller's commands, the device's feedback) is not defined: python-can's
+    VirtualBus copies a frame into each listener's queue without a lock, so a logger may
+    take the two senders' frames interleaved either way; each sender's own order holds."""
+    out: dict[int, list[bytes]] = {}
+    for cid, data in frames:
+        out.setdefault(cid, []).append(data)
+    return out
+
+
 def _inproc_run(seed, gain, ref, *, expect=DirectLink):
     """The run on the in-process link; every frame either way recorded where the device
     end sends and receives (or, handed over, takes) it."""
@@ -118,12 +129,17 @@ def test_both_links_carry_the_same_frames_byte_for_byte(tmp_path, p_gain, fixed_
     # the loop itself: 300 commands, and each answered by two feedback frames
     assert sum(1 for cid, _ in on_bus if cid == LAYOUTS["COMMAND"].frame_id) >= 300
     assert len(on_bus) == len(in_proc)
-    mismatches = [i for i, (a, b) in enumerate(zip(on_bus, in_proc, strict=True)) if a != b]
-    assert not mismatches, (len(mismatches), on_bus[mismatches[0]], in_proc[mismatches[0]])
+    bus_ids, proc_ids = _by_id(on_bus), _by_id(in_proc)
+    assert bus_ids.keys() == proc_ids.keys() == LOOP_FRAMES
+    for cid, seq in bus_ids.items():  # byte for byte, in order, per identifier
+        other = proc_ids[cid]
+        mismatches = [i for i, (a, b) in enumerate(zip(seq, other, strict=True)) if a != b]
+        assert not mismatches, (hex(cid), len(mismatches), seq[mismatches[0]])
     # cantools (not the project's decoder) reads the same values from both
     db = load_database()
-    for (cid, data), (cid2, data2) in zip(on_bus[:60], in_proc[:60], strict=True):
-        assert db.decode_message(cid, data) == db.decode_message(cid2, data2)
+    for cid, seq in bus_ids.items():
+        for data, data2 in zip(seq[:20], proc_ids[cid][:20], strict=True):
+            assert db.decode_message(cid, data) == db.decode_message(cid, data2)
     assert [(f.cycle, f.table_displacement) for f in fb_bus] == [
         (f.cycle, f.table_displacement) for f in fb_proc
     ]
@@ -142,7 +158,8 @@ def test_synchronous_link_sends_the_bytes_of_the_threaded_link_and_the_bus(
         m.setattr("sim_backend.server.DirectLink", MemoryLink)
         threaded, fb_threaded = _inproc_run(seed, p_gain, ref, expect=MemoryLink)
     assert len(direct) >= 3 * 200
-    assert direct == threaded == on_bus
+    assert direct == threaded  # both recorded at the device's end: one order
+    assert _by_id(direct) == _by_id(on_bus)  # the bus: each sender's order (see _by_id)
     # every Feedback field but the host time of reception
     assert [replace(f, received=0.0) for f in fb_direct] == [
         replace(f, received=0.0) for f in fb_threaded
@@ -163,17 +180,39 @@ def test_a_lockstep_device_steps_inside_the_controllers_send(p_gain):
             assert dev.poll(0.0) >= 2  # both feedback frames already received
             fb = dev.recv_feedback(fb.cycle + 1, timeout=0.0)
         assert dev.link.far_seconds > 0  # the device's time in the sends, counted apart
-        # what Device.device_seconds says is the device's tick inside the send
+        # what Device.device_seconds says is the device's tick inside the send: its CPU
+        # in this thread (time.thread_time, the referee), not a wait nor another thread's
         step = sim.plant.step
+        spent = []
 
-        def slow_step(u):
-            time.sleep(0.005)
+        def busy_step(u):  # 5 ms of the device's own CPU
+            t = time.thread_time()
+            while time.thread_time() - t < 0.005:
+                pass
+            spent.append(time.thread_time() - t)
             return step(u)
 
-        sim.plant.step = slow_step
+        def idle_step(u):  # 20 ms waiting (the CPU, the GIL, a sleep): not device work
+            time.sleep(0.02)
+            return step(u)
+
+        sim.plant.step = busy_step
         before = dev.device_seconds
         dev.send_command(fb.cycle, 0.0)
-        assert dev.device_seconds - before >= 0.005
+        assert spent[0] <= dev.device_seconds - before <= spent[0] + 0.003
+        fb = dev.recv_feedback(fb.cycle + 1, timeout=0.0)
+        sim.plant.step = idle_step
+        before = dev.device_seconds
+        dev.send_command(fb.cycle, 0.0)
+        assert dev.device_seconds - before < 0.01
+        fb = dev.recv_feedback(fb.cycle + 1, timeout=0.0)
+        sim.plant.step = busy_step
+        before, total = dev.device_seconds, dev.link.far_seconds
+        other = threading.Thread(target=dev.send_command, args=(fb.cycle, 0.0))
+        other.start()
+        other.join()
+        assert dev.link.far_seconds - total >= 0.005  # the other thread's send ticked it
+        assert dev.device_seconds == before  # but it is not this thread's
         sim.plant.step = step
     with open_device("sim:nbut?clock=realtime") as dev:  # real time keeps its thread
         assert type(dev.link.peer) is MemoryLink
@@ -367,3 +406,114 @@ def test_transport_option_chooses_the_link():
         assert isinstance(dev.link, MemoryLink)
     with open_device("sim:nbut?transport=can") as dev:
         assert dev.link.channel and not isinstance(dev.link, MemoryLink)
+
+
+def _twin_run(seed: int, torn_at: int | None):
+    """A lockstep open loop of 30 cycles; at step ``torn_at`` a KeyboardInterrupt lands
+    late inside the device's tick: after the plant stepped, in the sensor stage."""
+    url = f"sim:nbut?specimen=nbut-sdof&seed={seed}&lockstep_timeout=60"
+    out = []
+    with open_device(url, retry_interval=0.02) as dev:
+        sim = dev.simulator
+        dev.arm()
+        fb = dev.recv_feedback()
+        sensors = sim._sensors
+        for k in range(30):
+            u = 0.3 if k < 15 else -0.3
+            if k == torn_at:
+
+                def torn(*a, **kw):
+                    sim._sensors = sensors
+                    raise KeyboardInterrupt
+
+                sim._sensors = torn
+                with pytest.raises(KeyboardInterrupt):
+                    dev.send_command(fb.cycle, u)
+                assert sim.error is None
+                torn_state = (sim.state, sim.fault_code, sim.cycle)
+            else:
+                dev.send_command(fb.cycle, u)
+            fb = dev.recv_feedback(fb.cycle + 1)
+            out.append((fb.cycle, fb.table_displacement, fb.state))
+        return out, sim.stats.repeats_answered, (torn_state if torn_at is not None else None)
+
+
+@pytest.mark.parametrize("seed", [7, 8])
+def test_ctrl_c_late_in_the_tick_leaves_a_whole_cycle_and_a_closed_valve(seed):
+    # the referee: an uninterrupted twin of the same seed. The torn tick's cycle is the
+    # twin's (the plant stepped once, its sample stored with it, no repeat answered);
+    # the device then latched INTERNAL (valve closed): it never ran on half-updated
+    rng = np.random.default_rng(seed)
+    at = int(rng.integers(3, 20))
+    twin, _, _ = _twin_run(seed, None)
+    torn, repeats, (state, code, cycle) = _twin_run(seed, at)
+    assert state.name == "FAULT" and code.name == "INTERNAL"
+    assert cycle == twin[at][0]  # the cycle advanced with the plant
+    assert torn[:at] == twin[:at]
+    assert torn[at][:2] == twin[at][:2]  # the torn tick's own sample, whole
+    assert repeats == 0
+    assert all(s.name == "FAULT" for _, _, s in torn[at:])
+
+
+def test_an_exception_from_a_signal_handler_in_the_tick_reaches_the_controller():
+    # SIGALRM's handler (a caller's timeout) runs in the main thread while the device
+    # ticks there: its exception is the caller's, not a device failure to go silent on
+    import signal
+
+    def on_alarm(signum, frame):
+        raise TimeoutError("caller's alarm")
+
+    old = signal.signal(signal.SIGALRM, on_alarm)
+    try:
+        with open_device("sim:nbut?seed=4", feedback_timeout=0.5, retry_interval=0.02) as dev:
+            dev.arm()
+            fb = dev.recv_feedback()
+            sim = dev.simulator
+            step = sim.plant.step
+
+            def alarmed(u):
+                sim.plant.step = step
+                m = step(u)
+                signal.raise_signal(signal.SIGALRM)  # the handler runs here, in the tick
+                return m
+
+            sim.plant.step = alarmed
+            with pytest.raises(TimeoutError, match="caller's alarm"):
+                dev.send_command(fb.cycle, 0.2)
+            assert sim.error is None  # alive, and not half-updated: INTERNAL, valve closed
+            assert sim.state.name == "FAULT" and sim.fault_code.name == "INTERNAL"
+            fb = dev.recv_feedback(fb.cycle + 1)
+            assert fb.state.name == "FAULT"
+    finally:
+        signal.signal(signal.SIGALRM, old)
+
+
+@pytest.mark.parametrize("link", ["direct", "threaded"])
+def test_frames_a_delay_fault_held_go_out_after_the_faults_are_cleared(monkeypatch, link):
+    # the plain feedback path (no frame faults) skipped the release of frames a delay
+    # fault still held: replaced while serving, they were stranded for good. The
+    # referee is the driver's own count of the late frames it received.
+    import sim_backend.server as server
+    from drivers.errors import DriverError
+    from sim_backend.device import FaultInjection
+
+    if link == "threaded":
+        monkeypatch.setattr(server, "DirectLink", MemoryLink)
+    url = "sim:nbut?seed=2&lockstep_timeout=60&heartbeat_interval=1000"
+    with open_device(url, retry_interval=1.0) as dev:
+        sim = dev.simulator
+        dev.arm()
+        fb = dev.recv_feedback()
+        sim.faults = FaultInjection(delay=1.0, delay_frames=3)
+        dev.send_command(fb.cycle, 0.0)  # both feedback frames held back
+        with pytest.raises(DriverError):
+            dev.recv_feedback(fb.cycle + 1, timeout=0.1)
+        held = sim.stats.injected.get("delay", 0)
+        assert held == 2
+        sim.faults = FaultInjection()  # cleared while serving
+        dev.send_command(fb.cycle, 0.0)  # the retry is answered
+        fb = dev.recv_feedback(fb.cycle + 1, timeout=1.0)
+        for _ in range(20):
+            dev.send_command(fb.cycle, 0.0)
+            fb = dev.recv_feedback(fb.cycle + 1, timeout=1.0)
+        assert dev.stats.late == held  # the held frames arrived, late
