@@ -221,6 +221,10 @@ def _run_case(url: str, tp, path: Path, special: str = "", at: int | None = None
             watch = Watch(dev, at)
             c.extra_listeners.append(watch)
             if special in ("enospc", "eio"):
+                # the error is injected into h5py's flush in this process, so the log is
+                # written here by the writer thread; a real-time run's writer process meets
+                # real ENOSPC and EFBIG in tests/test_storage_faults.py instead
+                c.log_writer = "thread"
                 stack.enter_context(
                     failing_flush(
                         errno.ENOSPC if special == "enospc" else errno.EIO,
