@@ -182,7 +182,32 @@ def _event_row(event: dict) -> bytes:
     return row
 
 
-class RunLogWriter:
+class _RunLogLifecycle:
+    """The lifecycle both run-log writers share: ``with``, :meth:`finish`, and a warning
+    for a log that was never closed. Subclasses set ``path``, ``failure``, ``_closed`` and
+    implement ``close(final_state=...)``."""
+
+    def finish(self, *, final_state: str | None = None) -> str | None:
+        """:meth:`close`, but a failed write is returned (one line), not raised: the run
+        engine reports it in the run's summary."""
+        try:
+            self.close(final_state=final_state)
+        except RunLogError:
+            return self.failure
+        return None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def __del__(self):
+        if not getattr(self, "_closed", True):
+            warnings.warn(f"run log {self.path} was not closed", ResourceWarning, stacklevel=1)
+
+
+class RunLogWriter(_RunLogLifecycle):
     """Append control cycles to an HDF5 run log from a background thread.
 
     Parameters
@@ -474,25 +499,6 @@ class RunLogWriter:
         if self._error is not None:
             raise RunLogError(f"{self.path}: writing the run log failed: {self.failure}")
 
-    def finish(self, *, final_state: str | None = None) -> str | None:
-        """:meth:`close`, but a failed write is returned (one line), not raised: the run
-        engine reports it in the run's summary."""
-        try:
-            self.close(final_state=final_state)
-        except RunLogError:
-            return self.failure
-        return None
-
-    def __enter__(self) -> RunLogWriter:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
-
-    def __del__(self):
-        if not getattr(self, "_closed", True):
-            warnings.warn(f"run log {self.path} was not closed", ResourceWarning, stacklevel=1)
-
 
 # ---------------------------------------------------------------- the writer process
 #: seconds of cycles the shared-memory ring holds (at the loop rate) before it drops one:
@@ -518,7 +524,7 @@ _STARTING, _WRITING, _FAILED, _DONE = 0, 1, 2, 3
 _LOST = {"lost": True}
 
 
-class RunLogProcess:
+class RunLogProcess(_RunLogLifecycle):
     """The run log written by a writer process fed through a lock-free shared-memory ring:
     the same interface as :class:`RunLogWriter` (the run engine's listener), no HDF5 call
     in the controller's process while it runs.
@@ -828,24 +834,6 @@ class RunLogProcess:
             self._shm.close()
         with contextlib.suppress(Exception):
             self._shm.unlink()
-
-    def finish(self, *, final_state: str | None = None) -> str | None:
-        """:meth:`close`, a failed write returned (one line), not raised."""
-        try:
-            self.close(final_state=final_state)
-        except RunLogError:
-            return self.failure
-        return None
-
-    def __enter__(self) -> RunLogProcess:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
-
-    def __del__(self):
-        if not getattr(self, "_closed", True):
-            warnings.warn(f"run log {self.path} was not closed", ResourceWarning, stacklevel=1)
 
 
 def _writer_process(
