@@ -58,6 +58,7 @@ from stsi_hil.calibration.fit import (
     parse_free,
     solve,
     solve_held,
+    solve_pinned,
 )
 from stsi_hil.calibration.residual import (
     ALPHA,
@@ -69,7 +70,12 @@ from stsi_hil.calibration.residual import (
     time_nrmse,
 )
 from stsi_hil.calibration.runs import Run
-from stsi_hil.calibration.timecheck import plant_nrmse, time_domain_check
+from stsi_hil.calibration.timecheck import (
+    WORSE_MARGIN,
+    fit_in_time,
+    plant_nrmse,
+    time_domain_check,
+)
 from stsi_hil.calibration.trace import Trace, trace
 from stsi_hil.errors import ProfileError
 from stsi_physics.units import SI_UNITS
@@ -110,6 +116,13 @@ MULTIMODAL_FACTOR = 1.5
 #: P_s within 5 % and explained 92 % and 82 % of the FRF's excess χ²), and the candidate
 #: passes when either the time-domain share or the FRF's share is at least half.
 TIME_EVIDENCE_RATIO = 1.5
+#: A hard nonlinearity's parameter is fitted to the first this many seconds of the time
+#: histories together (split evenly over the runs: on referee case ref332 the error's
+#: landscape in the stop on 15 s of each run matches the whole 184 s record's to within
+#: 0.1 × its floor) ...
+TIME_FIT_SECONDS = 40.0
+#: ... and at least this many seconds of each run.
+TIME_FIT_MIN_RUN_SECONDS = 10.0
 
 METRIC = (
     "RMS over all fitted lines of the relative complex error of the table-displacement "
@@ -152,6 +165,9 @@ class CandidateResult:
     #: nominal model leaves them undetermined (:func:`~stsi_hil.calibration.fit.degenerate_symbols`),
     #: the effect's own direction is determined with them held at their fitted values
     joint_with: list[str] = field(default_factory=list)
+    #: a hard nonlinearity's parameter fitted to the time history (:func:`_fit_in_time`):
+    #: the FRF fit's value, the time-domain one, their NRMSE, whether it was adopted
+    time_fit: dict | None = None
 
     @property
     def beyond_noise(self) -> bool:
@@ -183,6 +199,7 @@ class CandidateResult:
             "time_explained": self.time_explained,
             "time_excess": self.time_excess,
             "determined_jointly_with": list(self.joint_with),
+            "time_fit": self.time_fit,
             "channels": {
                 k: {"error_before": b, "error_after": a, "noise_can_lower_squared_by": n}
                 for k, (b, a, n) in self.channels.items()
@@ -661,6 +678,9 @@ def _try(name, options: list[Effect], named: list[Effect], base: _Stage, search:
         return CandidateResult(name, "not applicable", reason)
     tried = [(v, *_fit_variant(v, named, base, search)) for v in vs]
     eff, pr, fit = min(tried, key=lambda t: t[2].bic)
+    time_fit = None
+    if eff.time_fitted and search.evidence["nonlinearity"]:
+        fit, time_fit = _fit_in_time(eff, pr, fit)
     pf, tf = _best(pr, fit.theta, "frf")
     err, _ = _errors(pf, tf)
     F, p = f_test(base.fit.chi2_norm, base.fit.k, fit.chi2_norm, fit.k, fit.n_eff)
@@ -697,6 +717,7 @@ def _try(name, options: list[Effect], named: list[Effect], base: _Stage, search:
         error_drop_needed=noise_drop(search.floor, k_eff, kappa, lines),
         variants_tried=len(tried),
         channels=channels,
+        time_fit=time_fit,
     )
     if eff.nonlinear and search.evidence["nonlinearity"]:
         c.time_explained, c.time_excess = _time_explained(c, base)
@@ -705,6 +726,101 @@ def _try(name, options: list[Effect], named: list[Effect], base: _Stage, search:
         c.status, c.reason = "rejected", "; ".join(why)
     c.seconds = time.perf_counter() - t0
     return c
+
+
+def _fit_in_time(eff: Effect, pr: Problem, fit: FitResult) -> tuple[FitResult, dict | None]:
+    """The FRF fit of a hard nonlinearity with its :attr:`~Effect.time_fitted` parameters
+    fitted to the time history instead (§7 of docs/calibration.md).
+
+    The FRF fit sees a spool stop only through its equivalent gain, a second-order
+    statistic the nominal gains and the orifice law can trade against; the plant running
+    the stop in its own form clips the flow where the valve did. Each parameter in turn
+    is searched (:func:`~stsi_hil.calibration.timecheck.fit_in_time`) over the effect's
+    :meth:`~Effect.time_range`, on the first :data:`TIME_FIT_SECONDS` of the runs (split
+    evenly, at least :data:`TIME_FIT_MIN_RUN_SECONDS` of each), the others at their
+    current values; it takes the value the time history prefers when its NRMSE there is
+    lower by more than :data:`~stsi_hil.calibration.timecheck.WORSE_MARGIN` (a best value
+    at the range's upper end — a stop that clips nothing, a supply pressure no load
+    reaches — switches that part off: its null). When anything moved, the parameters
+    searched are held and every other one is refitted to the FRFs
+    (:func:`~stsi_hil.calibration.fit.solve_pinned`). Not run when the FRF fit's first
+    parameter is out of the time range already (a stop beyond the operating spool).
+
+    Returns
+    -------
+    (FitResult, dict or None)
+        The fit to judge, and what the time-domain fit found (None: not run).
+    """
+    pars = eff.time_fitted
+    if not pars or eff.time_range(pr.runs, fit.values, pars[0]) is None:
+        return fit, None
+    t0 = time.perf_counter()
+    n = sum(1 for r in pr.runs if r.time is not None and r.base.loop_rate > 0)
+    seconds = max(TIME_FIT_MIN_RUN_SECONDS, TIME_FIT_SECONDS / max(n, 1))
+    own = {k: fit.values[k] for k in pr.effect_names(eff.name)}
+    at_frf = plant_nrmse(pr, fit.theta, [(eff.name, own, eff.variant)], seconds=seconds)
+    if at_frf is None:
+        return fit, None
+    vals, current, evaluations, steps = dict(own), at_frf[0], 1, []
+    for par in pars:
+        rng = eff.time_range(pr.runs, vals, par)
+        if rng is None:
+            continue
+        res = fit_in_time(pr, fit.theta, (eff.name, vals, eff.variant), par, *rng, seconds=seconds)
+        if res is None:
+            break
+        evaluations += res["evaluations"]
+        ep = next(ep for e, ep in pr.effect_params if e is eff and ep.name == par)
+        step = {
+            "parameter": par,
+            "frf_value": own[par],
+            "range": [float(v) for v in rng],
+            "best": res["value"],
+            "nrmse_at_best": res["nrmse"],
+            "edge": res["edge"],
+            "value": vals[par],
+            "notes": [],
+        }
+        if res["nrmse"] < (1 - WORSE_MARGIN) * current:
+            off = res["edge"] == "upper" and ep.null is not None
+            vals[par] = step["value"] = ep.null if off else res["value"]
+            current = res["nrmse"]
+            if off:
+                step["notes"].append(
+                    "unidentifiable: the time history shows none within the operating range "
+                    f"(best at its end, {res['value']:.3g} {ep.unit}): switched off"
+                )
+            elif res["edge"] == "lower":
+                step["notes"].append("poorly identified: at the lower end of its time search")
+            elif res["margin"] < WORSE_MARGIN:
+                step["notes"].append(
+                    f"poorly identified: the time-domain NRMSE rises by "
+                    f"{100 * res['margin']:.1f} % only at the search's neighbouring values"
+                )
+        steps.append(step)
+    info = {
+        "seconds_per_run": seconds,
+        "nrmse_at_frf_values": at_frf[0],
+        "nrmse": current,
+        "noise_floor": at_frf[1],
+        "evaluations": evaluations,
+        "steps": steps,
+        "adopted": any(st["value"] != st["frf_value"] for st in steps),
+    }
+    if info["adopted"]:
+        theta = fit.theta.copy()
+        for st in steps:
+            theta[pr.names.index(st["parameter"])] = math.log(st["value"])
+        fit = solve_pinned(pr, theta, [st["parameter"] for st in steps])
+        for st in steps:
+            fit.flags[st["parameter"]] = [
+                f"fitted to the time history: NRMSE {current:.3g} (floor {at_frf[1]:.3g}) "
+                f"on the first {seconds:g} s of each run, {at_frf[0]:.3g} at the FRF fit's "
+                f"values ({st['parameter']} = {st['frf_value']:.3g})",
+                *st["notes"],
+            ]
+    info["seconds"] = time.perf_counter() - t0
+    return fit, info
 
 
 def _time_explained(c: CandidateResult, base: _Stage) -> tuple[float | None, bool]:

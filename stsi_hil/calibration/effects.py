@@ -125,6 +125,11 @@ class Effect:
     #: lines, below the lowest one only its quasi-static tail is seen, which a stiffness,
     #: a damping or a gain change mimics
     resonance: str | None = None
+    #: parameters of a hard nonlinearity that the time history, not the FRF, determines:
+    #: once the FRF fit proposes the first, they are fitted in turn to the time-domain
+    #: error of the plant running the effect in its own form (:meth:`time_range` gives
+    #: where to look)
+    time_fitted: tuple[str, ...] = ()
 
     #: how far above the highest measured line a frequency of the effect is still seen
     #: (a resonance must lie in the band; a corner's phase lag reaches far below it)
@@ -207,6 +212,11 @@ class Effect:
             return f"the model already has {self.present[1]}"
         if self.covered_by in free:
             return f"{self.covered_by} is already a free parameter"
+        return None
+
+    def time_range(self, runs, values: dict, name: str) -> tuple[float, float] | None:
+        """Where to fit parameter ``name`` of :attr:`time_fitted` in the time domain, given
+        the current ``values`` (SI); None when there is nothing to fit there."""
         return None
 
     def apply(self, p: SystemParameters, values: dict, run) -> tuple[SystemParameters, dict]:
@@ -346,6 +356,28 @@ class FlowNonlinearity(Effect):
     nonlinear = True
     #: the orifice law, the spool stop, or both: one of the two must be identified
     key_groups = (("supply_pressure",), ("max_opening",))
+    #: a stop clips the valve flow in time: its equivalent gain is a second-order statistic
+    #: that G_p, T_d, C_t and the orifice law can trade against at two levels (referee case
+    #: ref332: a stop at 2.2 σ of the spool changes the top level's gain by 3 %, and the
+    #: FRF fit put it at 0.161 for a true 0.234), while the clipped samples show in the time
+    #: history; the supply pressure is refitted there with it (they share the gain drop)
+    time_fitted = ("max_opening", "supply_pressure")
+
+    def time_range(self, runs, values, name):
+        """The stop: from half its current value to the largest operating spool |s| (a
+        stop beyond it clips nothing; None when it lies there already). The supply
+        pressure: from just above the largest operating |P_L| (the orifice law needs
+        P_s > |P_L|) to its null (no pressure drop)."""
+        key = {"max_opening": "s", "supply_pressure": "P"}[name]
+        reach = max(
+            (float(np.max(np.abs(r.samples[key]))) for r in runs if r.samples is not None),
+            default=0.0,
+        )
+        if name == "max_opening":
+            stop = values[name]
+            return (max(0.5 * stop, 1e-4), reach) if 0 < stop < reach else None
+        lo = max(1.05 * reach, 5e5)
+        return (lo, 10 * FLOW_LAW_OFF) if lo < 10 * FLOW_LAW_OFF else None
 
     def parameters(self, runs, trace=None):
         sig = max(

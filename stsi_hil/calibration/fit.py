@@ -25,7 +25,7 @@ from __future__ import annotations
 import copy
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from scipy.optimize import least_squares
@@ -52,6 +52,7 @@ __all__ = [
     "degenerate_symbols",
     "held_flags",
     "solve_held",
+    "solve_pinned",
 ]
 
 _SQRT2 = math.sqrt(2.0)
@@ -923,3 +924,17 @@ def solve_held(problem: Problem, fit: FitResult, hold: Sequence[str]) -> FitResu
             starts.append(x)
     starts = starts or [fit.theta]
     return solve(view, np.array(starts), n_local=len(starts), screen=0)
+
+
+def solve_pinned(problem: Problem, theta: np.ndarray, hold: Sequence[str]) -> FitResult:
+    """One local solve from ``theta`` with the parameters ``hold`` pinned at their values
+    there (a parameter determined elsewhere, e.g. a spool stop fitted to the time
+    history); the flags of the others are computed with those held
+    (:func:`held_flags`), those of ``hold`` are left empty for the caller to state."""
+    theta = np.clip(np.asarray(theta, dtype=float), problem.lower, problem.upper)
+    view = _held(problem, theta, hold)
+    fit = solve(view, theta[None, :], n_local=1, screen=0)
+    flags = held_flags(problem, fit.theta, hold)
+    for n in hold:
+        flags[n] = []
+    return replace(fit, flags=flags)

@@ -27,13 +27,13 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy import signal
+from scipy import optimize, signal
 
 from sim_backend.plant import PlantEffects, apply_effect, simulate_closed_loop
 from stsi_hil.errors import ModelError, ProfileError
 from stsi_physics.parameters import SystemParameters
 
-__all__ = ["time_domain_check", "WORSE_MARGIN", "INTERNAL_RATE"]
+__all__ = ["time_domain_check", "plant_nrmse", "fit_in_time", "WORSE_MARGIN", "INTERNAL_RATE"]
 
 #: Relative increase of the NRMSE that counts as worse.
 WORSE_MARGIN = 0.02
@@ -154,10 +154,16 @@ def time_domain_check(cal) -> dict | None:
     return out
 
 
-def plant_nrmse(problem, theta: np.ndarray, effects=()) -> tuple[float, float] | None:
+def plant_nrmse(
+    problem, theta: np.ndarray, effects=(), *, seconds: float | None = None
+) -> tuple[float, float] | None:
     """Time-domain NRMSE of ``problem``'s nominal model at ``theta`` with ``effects``
     ((name, values, variant) each, switched on in the plant by the effect table), and its
-    noise floor; None when the runs have no time history or the plant cannot run it."""
+    noise floor; None when the runs have no time history or the plant cannot run it.
+
+    ``seconds`` limits the comparison to the first ``seconds`` of each run (the plant
+    started from rest at the record's start, as for the whole record): a cheaper error
+    for a search, the whole record for a verdict."""
     idx = [i for i, r in enumerate(problem.runs) if r.time is not None and r.base.loop_rate > 0]
     if not idx:
         return None
@@ -166,6 +172,9 @@ def plant_nrmse(problem, theta: np.ndarray, effects=()) -> tuple[float, float] |
         for i in idx:
             run = problem.runs[i]
             r, x = _signals(run)
+            if seconds is not None:
+                m = max(2, min(x.size, int(round(seconds * run.time.fs))))
+                r, x = r[:m], x[:m]
             p, eff = problem.nominal_system(theta, i), PlantEffects()
             for name, values, variant in effects:
                 p, eff = apply_effect(p, eff, name, values, **variant)
@@ -173,9 +182,82 @@ def plant_nrmse(problem, theta: np.ndarray, effects=()) -> tuple[float, float] |
             e, d = x - xs, x - x.mean()
             num += float(e @ e)
             ss += float(d @ d)
-            noise += run.time.noise_var * run.time.n
+            noise += run.time.noise_var * x.size
     except (ModelError, ProfileError, FloatingPointError):
         return None
     if ss <= 0:
         return None
     return math.sqrt(num / ss), math.sqrt(noise / ss)
+
+
+def fit_in_time(
+    problem,
+    theta: np.ndarray,
+    effect: tuple[str, dict, dict],
+    parameter: str,
+    lower: float,
+    upper: float,
+    *,
+    seconds: float | None = None,
+    n_grid: int = 6,
+    xatol: float = 0.02,
+) -> dict | None:
+    """One effect parameter fitted to the time history: the value in [``lower``,
+    ``upper``] that minimizes the time-domain NRMSE of ``problem``'s nominal model at
+    ``theta`` with ``effect`` ((name, values, variant), ``parameter`` varied) switched on
+    in the plant, on the first ``seconds`` of each run (:func:`plant_nrmse`).
+
+    A hard nonlinearity (a spool stop) clips the signal at its level: the error is sharp
+    in it where an equivalent gain is not. The search: ``n_grid`` log-spaced values, then a
+    bounded scalar minimization (in log) between the best one's neighbours, to ``xatol``
+    (≈ relative).
+
+    Returns
+    -------
+    dict or None
+        ``value``, ``nrmse`` and ``floor`` at it, ``edge`` (``"lower"``/``"upper"`` when the
+        best value lies at that end of the range, else None), ``margin`` (relative NRMSE
+        rise from the best value to the better of its grid neighbours), ``evaluations``;
+        None when the plant cannot run it.
+    """
+    name, values, variant = effect
+    floor = [None]
+    count = [0]
+
+    def err(logv: float) -> float:
+        count[0] += 1
+        out = plant_nrmse(
+            problem,
+            theta,
+            [(name, {**values, parameter: math.exp(logv)}, variant)],
+            seconds=seconds,
+        )
+        if out is None:
+            return math.inf
+        floor[0] = out[1]
+        return out[0]
+
+    grid = np.linspace(math.log(lower), math.log(upper), max(3, n_grid))
+    errs = np.array([err(g) for g in grid])
+    if not np.isfinite(errs).any():
+        return None
+    i = int(np.argmin(errs))
+    a, b = grid[max(i - 1, 0)], grid[min(i + 1, grid.size - 1)]
+    res = optimize.minimize_scalar(
+        err, bounds=(a, b), method="bounded", options={"xatol": xatol, "maxiter": 8}
+    )
+    best_x, best_e = (float(res.x), float(res.fun)) if res.fun < errs[i] else (grid[i], errs[i])
+    nb = [errs[j] for j in (i - 1, i + 1) if 0 <= j < grid.size]
+    edge = None
+    if best_x - grid[0] < 0.5 * (grid[1] - grid[0]):
+        edge = "lower"
+    elif grid[-1] - best_x < 0.5 * (grid[1] - grid[0]):
+        edge = "upper"
+    return {
+        "value": math.exp(best_x),
+        "nrmse": best_e,
+        "floor": floor[0],
+        "edge": edge,
+        "margin": float(min(nb) / best_e - 1.0) if best_e > 0 else math.inf,
+        "evaluations": count[0],
+    }
