@@ -85,6 +85,15 @@ def main() -> int:
             f"  candidate {c.name:22s} {c.seconds:7.3f} s  {solves:36s} ({c.variants_tried} "
             f"variant{'s' if c.variants_tried > 1 else ''})  {c.status}"
         )
+    fits = [c for c in cal.candidates if c.time_fit]
+    print(
+        f"time-domain fits of a hard stop: {len(fits)}"
+        + "".join(
+            f"; {c.name}: {c.time_fit['evaluations']} plant runs, {c.time_fit['seconds']:.2f} s"
+            for c in fits
+        )
+        + (" (no evidence of nonlinearity, or no stop within the spool)" if not fits else "")
+    )
     print(
         f"named: {cal.effect}, tau = {1e3 * cal.fit_after.values.get('tau', float('nan')):.3f} ms "
         f"(truth 3 ms); {n_local} local solves in all"
