@@ -61,7 +61,7 @@ def test_a_hard_stop_is_found_where_the_referee_clipped_the_spool(stopped):
     assert res["edge"] is None and res["evaluations"] <= 20
     # at the stop the plant follows the referee to near its noise; at the start it does not
     assert res["nrmse"] < 1.3 * res["floor"], res
-    far = plant_nrmse(pr, theta, [(eff.name, start, {})])
+    far = plant_nrmse(pr, theta, [(eff.name, start, {})], seconds=10.0)
     assert far[0] > 3 * res["nrmse"], (far, res)
 
 
