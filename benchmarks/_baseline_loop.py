@@ -679,6 +679,9 @@ class BaselineController:
             out.update(
                 work_p50_us=float(np.percentile(wk, 50) * 1e6),
                 work_p99_us=float(np.percentile(wk, 99) * 1e6),
+                work_p999_us=float(np.percentile(wk, 99.9) * 1e6),
+                work_max_us=float(wk.max() * 1e6),
+                work_cycles=len(wk),
             )
         if response:  # device-paced: time from feedback arrival to command sent
             rs = np.asarray(response)

@@ -41,6 +41,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _report import Row, add_quick, emit  # noqa: E402
 
+from stsi_hil.runlog import INLINE_CHUNKS  # noqa: E402
+
 
 def sleep_paced_loop(seconds: float, period: float) -> dict:
     """The baseline: sleep to each deadline with time.sleep and nothing else."""
@@ -227,13 +229,24 @@ def lockstep_part(folder: Path, seconds: float, repeats: int) -> list[Row]:
     ):
         p50 = [r["work_p50_us"] for r in runs]
         p99 = [r["work_p99_us"] for r in runs]
+        p999 = [r.get("work_p999_us", nan) for r in runs]
+        top = [r.get("work_max_us", nan) for r in runs]
         cps = [r["cycles"] / r["wall_s"] for r in runs]
         print(
-            f"  {name}:\n    p50 {mmm(p50)} µs   p99 {mmm(p99)} µs   "
-            f"{mmm(cps, '{:.0f}')} cycles/s incl. device and plant   ({runs[0]['state']})"
+            f"  {name}:\n    p50 {mmm(p50)} µs   p99 {mmm(p99)} µs   p99.9 {mmm(p999)} µs   "
+            f"max {mmm(top, '{:.0f}')} µs\n    {mmm(cps, '{:.0f}')} cycles/s incl. device "
+            f"and plant   ({runs[0]['state']}; cycles timed {runs[0].get('work_cycles', '?')})"
         )
-    print(f"  feedback decode (2 frames, CRC + unpack): {dec:.1f} µs")
-    note = f"lockstep, sim: default (synchronous in-process link), interleaved; {load}"
+    print(
+        f"  feedback decode (2 frames, CRC + unpack): {dec:.1f} µs\n"
+        "  the engine's run log in lockstep: written inline, one cycle in "
+        f"{INLINE_CHUNKS} chunks' rows (1,024 at 1 kHz) writes a block (in its p99.9 and max); "
+        "today's loop: a writer thread"
+    )
+    note = (
+        f"lockstep, sim: default (synchronous in-process link), interleaved; {load}; "
+        "engine log inline (1 cycle in 1,024 writes a block)"
+    )
     return [
         Row(
             "bench_controller",
@@ -253,6 +266,24 @@ def lockstep_part(folder: Path, seconds: float, repeats: int) -> list[Row]:
             target=WORK_P99_TARGET,
             baseline=[r["work_p99_us"] for r in bus],
             baseline_name="engine, sim: over the virtual bus (device thread)",
+            note=note,
+        ),
+        Row(
+            "bench_controller",
+            "run engine work per cycle, p99.9",
+            "µs",
+            [r["work_p999_us"] for r in eng],
+            baseline=[r["work_p999_us"] for r in base],
+            baseline_name="today's loop",
+            note=note,
+        ),
+        Row(
+            "bench_controller",
+            "run engine work per cycle, max",
+            "µs",
+            [r["work_max_us"] for r in eng],
+            baseline=[r["work_max_us"] for r in base],
+            baseline_name="today's loop",
             note=note,
         ),
         Row(

@@ -29,6 +29,11 @@ from drivers.lifecycle import close_forgotten
 
 __all__ = ["RawFrame", "FrameLink", "MemoryLink", "DirectLink", "EXTENDED_FLAG"]
 
+_thread_time = time.thread_time
+_monotonic = time.monotonic
+_get_ident = threading.get_ident
+_new_frame = tuple.__new__
+
 #: Added to the identifier of 29-bit frames so they can never match a protocol identifier.
 EXTENDED_FLAG = 1 << 31
 
@@ -232,7 +237,7 @@ class MemoryLink(FrameLink):
         inbox = self._inbox
         if len(inbox) >= self.capacity:
             return False
-        inbox.append(RawFrame(can_id, data, time.monotonic()))
+        inbox.append(_new_frame(RawFrame, (can_id, data, _monotonic(), True)))
         self._give(self._wake)
         return True
 
@@ -242,7 +247,7 @@ class MemoryLink(FrameLink):
         taken = dropped = 0
         for can_id, data in frames:
             if taken < room:
-                inbox.append(RawFrame(can_id, data, now))
+                inbox.append(_new_frame(RawFrame, (can_id, data, now, True)))
                 taken += 1
             else:
                 dropped += 1
@@ -337,24 +342,28 @@ class DirectLink(MemoryLink):
                 self._pending.append(frame)
                 return
             self._depth = 1
-            clock = time.thread_time  # the handler's CPU in this thread, not GIL waits
-            t = clock()
+            t = _thread_time()  # the handler's CPU in this thread, not GIL waits
             try:
                 handler(frame)
                 pending = self._pending
                 while pending:
                     handler(pending.popleft())
             finally:
+                far = _thread_time() - t  # read first: what follows is the sender's
                 self._depth = 0
-                self._pending.clear()
-                if sender is not None:
-                    sender._add_far(threading.get_ident(), clock() - t)
+                if self._pending:
+                    self._pending.clear()
+                if sender is not None:  # FrameLink._add_far, inline (once a cycle)
+                    sender.far_seconds += far
+                    by, thread = sender._far_by_thread, _get_ident()
+                    by[thread] = by.get(thread, 0.0) + far
 
     def _deliver(self, sender: MemoryLink, can_id: int, data: bytes) -> bool:
         handler = self._handler
         if handler is None:
             return super()._deliver(sender, can_id, data)
-        self._hand_over(handler, RawFrame(can_id, data, time.monotonic()), sender)
+        # the tuple made directly: a NamedTuple's own __new__ is a Python call
+        self._hand_over(handler, _new_frame(RawFrame, (can_id, data, _monotonic(), True)), sender)
         return True
 
     def _deliver_many(self, sender: MemoryLink, frames: Iterable[tuple[int, bytes]]) -> int:

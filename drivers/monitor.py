@@ -232,9 +232,9 @@ class FeedbackMonitor:
         if cycle is not None:
             sent = self._sent
             sent[int(cycle)] = u
-            if len(sent) > 64:
-                for c in sorted(sent)[:-16]:
-                    del sent[c]
+            if len(sent) > 64:  # the oldest out, one a call (a dict keeps insertion order;
+                # pruning 48 at once every 48th call made that call 5 µs longer)
+                del sent[next(iter(sent))]
 
     def _track_applied(self, fb: Feedback) -> float | None:
         """The command that drove this sample's spool (None: not known), and note the one

@@ -558,7 +558,7 @@ class SimulatedServoController:
     def _keep_time(self) -> None:
         """The device's thread beside an attached link: heartbeats and the watchdog."""
         stop = self._stop
-        while not stop.wait(min(max(self._next_beat - time.monotonic(), 0.0), 0.05)):
+        while not stop.wait(self._keeper_wait(time.monotonic())):
             with self._lock:
                 if stop.is_set():
                     return
@@ -567,6 +567,17 @@ class SimulatedServoController:
                 except BaseException as err:
                     self._died(err)
                     return
+
+    def _keeper_wait(self, now: float) -> float:
+        """s until the clock is due (the next heartbeat; armed, the watchdog), at most
+        ``lockstep_timeout``. While the sender's frames come, the housekeeping runs in its
+        thread and moves both on, so this thread wakes about once a heartbeat interval:
+        each wake takes the GIL from the sender's loop (a fixed 50 ms poll woke it twice
+        as often)."""
+        due = self._next_beat
+        if self.state == _ARMED:  # 1 ms past it: the watchdog's test is strict
+            due = min(due, self._last_valid + self.lockstep_timeout + 1e-3)
+        return min(max(due - now, 0.0), self.lockstep_timeout)
 
     # ------------------------------------------------------------------ the plant
     def _tick(self, *, on_time: bool = True) -> None:

@@ -89,6 +89,7 @@ from stsi_hil.errors import InputDataError, StsiError
 __all__ = [
     "CHANNELS",
     "RunLogWriter",
+    "RunLogInline",
     "RunLogProcess",
     "chunk_rows",
     "RunRecord",
@@ -135,8 +136,10 @@ HOLD_S = 0.032
 #: loop rate (Hz) assumed for the chunk size when the attributes do not give one
 DEFAULT_RATE_HZ = 1000.0
 
-#: gzip level of the cycle chunks: on 2 KB chunks 1..9 differ by < 1 % in size
-GZIP_LEVEL = 6
+#: gzip level of the cycle chunks: on 2 KB chunks 1..9 differ by < 1 % in size; level 1
+#: writes a block of 32 chunks in about half level 6's time (3 ms against 4.4–6.5 ms
+#: here, a file 0.3 % larger), and every write is a cycle's (inline) or the GIL's (thread)
+GZIP_LEVEL = 1
 
 
 def chunk_rows(loop_rate_hz: float) -> int:
@@ -498,6 +501,79 @@ class RunLogWriter(_RunLogLifecycle):
             self._abandon()
         if self._error is not None:
             raise RunLogError(f"{self.path}: writing the run log failed: {self.failure}")
+
+
+#: chunks the inline writer (:class:`RunLogInline`) writes at once: 1,024 rows at 1 kHz,
+#: so at most one cycle in 1,024 (< 0.1 %) pays a write
+INLINE_CHUNKS = 32
+
+
+class RunLogInline(RunLogWriter):
+    """The run log written by the loop thread itself, in blocks of whole chunks: no
+    writer thread, so no HDF5 call ever holds the GIL while the loop runs (a lockstep
+    run's default, ``RunEngine.log_writer``).
+
+    :meth:`append` queues the row; every ``write_every`` rows (:data:`INLINE_CHUNKS`
+    chunks) that same call writes them, with the new events, in one block of whole
+    chunks and flushes: one cycle in ``write_every`` pays the write (about a millisecond),
+    the others a list append. The file, its chunks, its failures and :meth:`close` are
+    those of :class:`RunLogWriter`; a write error is kept in :attr:`failed` (never raised
+    into the loop) and nothing is written after it. A SIGKILL loses at most the rows of
+    one block (``write_every`` cycles, 1.024 s of cycles at 1 kHz): meant for a lockstep
+    run, whose device is not a table in real time; a real-time loop keeps the writer
+    process (:class:`RunLogProcess`).
+
+    Parameters
+    ----------
+    path, attrs, channels, loop_rate_hz, chunk
+        As :class:`RunLogWriter`.
+    write_every : int, optional
+        Rows per write, rounded up to whole chunks (default :data:`INLINE_CHUNKS` chunks).
+    """
+
+    def __init__(
+        self,
+        path: str | Path,
+        *,
+        attrs: dict | None = None,
+        channels: tuple[str, ...] = CHANNELS,
+        loop_rate_hz: float | None = None,
+        chunk: int | None = None,
+        write_every: int | None = None,
+    ) -> None:
+        self._setup(path, attrs, channels, 0.0, loop_rate_hz, chunk)
+        every = INLINE_CHUNKS * self.chunk if write_every is None else int(write_every)
+        if every < 1:
+            raise ValueError(f"write_every must be at least 1 row, not {write_every!r}")
+        #: rows per write: whole chunks
+        self.write_every = -(-every // self.chunk) * self.chunk
+        self._create_file(attrs)
+
+    def append(self, row: tuple) -> None:
+        """Queue one cycle; every :attr:`write_every`-th call also writes the block."""
+        q = self._pending
+        q.append(row)
+        if len(q) >= self.write_every:
+            self._write()
+
+    on_cycle = append
+
+    def _write(self, *, last: bool = False) -> None:
+        if self._error is not None:  # the disk failed: the engine trips; keep no rows
+            self._pending.clear()
+            return
+        try:
+            self._drain(last=last)
+        except BaseException as err:  # reported by close() and failed; never raised here
+            self._error = err
+            self._abandon()
+
+    def close(self, *, final_state: str | None = None) -> None:
+        """Write the rows and events still queued (the partial last chunk too), then as
+        :meth:`RunLogWriter.close` (idempotent)."""
+        if not self._closed:
+            self._write(last=True)
+        super().close(final_state=final_state)
 
 
 # ---------------------------------------------------------------- the writer process

@@ -544,11 +544,16 @@ def test_recent_cycles_and_loop_timing_against_numpy():
     np.testing.assert_array_equal(ring.window(), np.asarray(rows[-100:]))
     tm = LoopTiming()
     s = rng.gamma(2.0, 20e-6, size=5000)
-    for v in s:
-        tm.work(v)
+    dev = rng.gamma(3.0, 8e-6, size=5000) * (rng.random(5000) < 0.7)  # 0: no device tick
+    for v, d in zip(s, dev):
+        tm.work(v, d)
     for q in (50, 99):
         ref = np.percentile(s * 1e6, q, method="inverted_cdf")
         assert abs(tm.percentile("work", q) - ref) <= 1.0  # 1 µs bins
+        ref = np.percentile(dev[dev > 0] * 1e6, q, method="inverted_cdf")
+        assert abs(tm.percentile("device", q) - ref) <= 1.0
+    assert tm.count("device") == np.count_nonzero(dev)
+    assert tm.maximum("device") == pytest.approx(dev.max() * 1e6)
     assert tm.maximum("work") == pytest.approx(s.max() * 1e6)
     assert tm.fraction_below("work", 40.0) == pytest.approx(np.mean(s * 1e6 < 40.0), abs=2e-3)
 

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from stsi_hil.errors import InputDataError
-from stsi_hil.runlog import CHANNELS, RunLogError, RunLogWriter, read_run
+from stsi_hil.runlog import CHANNELS, RunLogError, RunLogInline, RunLogWriter, read_run
 
 
 def test_round_trip_with_attributes_and_events(tmp_path):
@@ -178,3 +178,60 @@ def test_a_log_flushed_often_stays_within_1_5_times_a_compact_copy(tmp_path):
     print(f"run log {size} B, compact copy {compact} B: {size / compact:.2f}x")
     np.testing.assert_array_equal(np.column_stack(list(read_run(path).channels.values())), rows)
     assert size <= 1.5 * compact
+
+
+# ---------------------------------------------------------------- the inline writer
+def test_the_inline_writer_writes_whole_blocks_in_the_appending_call_and_every_row_at_close(
+    tmp_path,
+):
+    # seeded loop rates and row counts: the block is whole chunks, the last one partial
+    rng = np.random.default_rng(11)
+    rate = float(rng.uniform(100.0, 4000.0))
+    path = tmp_path / "inline.h5"
+    log = RunLogInline(path, attrs={"loop_rate_hz": rate}, write_every=int(rng.integers(40, 90)))
+    every = log.write_every
+    assert every % log.chunk == 0 and every >= 40
+    n = int(rng.integers(2 * every + 1, 3 * every - 1))
+    try:
+        for k in range(n):
+            log.append((k / rate, 0.0, 0.0, float(k), 0.0, 0.0, 0.0, 2.0))
+            if k == 5:
+                log.on_event({"time": k / rate, "kind": "state", "message": "RUNNING"})
+        # no thread: the rows a reader in another process sees are the two blocks the
+        # appends themselves wrote, whole and in order (a SIGKILL now loses < one block)
+        seen, in_order = _live_rows(path)
+        assert (seen, in_order) == (2 * every, True)
+        assert log.samples == 2 * every
+    finally:
+        log.close(final_state="COMPLETE")
+    rec = read_run(path)
+    assert rec.complete and rec.final_state == "COMPLETE" and len(rec) == n
+    np.testing.assert_array_equal(rec.channels["table_displacement"], np.arange(n, dtype=float))
+    assert [e["kind"] for e in rec.events] == ["state"]
+
+
+def test_an_inline_write_error_is_kept_not_raised_and_the_file_keeps_the_blocks_before(
+    tmp_path, monkeypatch
+):
+    path = tmp_path / "inline.h5"
+    log = RunLogInline(path, attrs={"loop_rate_hz": 1000.0})
+    every = log.write_every
+    for k in range(every):
+        log.append((k * 1e-3, 0.0, 0.0, float(k), 0.0, 0.0, 0.0, 2.0))
+    orig = h5py.Dataset.flush
+
+    def flush(ds):
+        raise OSError(5, os.strerror(5))
+
+    monkeypatch.setattr(h5py.Dataset, "flush", flush)
+    for k in range(every, 3 * every):  # the loop goes on: nothing raised into it
+        log.append((k * 1e-3, 0.0, 0.0, float(k), 0.0, 0.0, 0.0, 2.0))
+    monkeypatch.setattr(h5py.Dataset, "flush", orig)
+    assert log.failed is not None and "Input/output error" in log.failure
+    with pytest.raises(RunLogError, match="Input/output error"):
+        log.close()
+    with h5py.File(path, "r", swmr=True) as fh:  # a plain reader: the first block, whole
+        assert not fh.attrs["complete"]
+        data = fh["cycles/data"][()]
+    assert data.shape[0] == log.samples == every
+    np.testing.assert_array_equal(data[:, 3], np.arange(every, dtype=float))

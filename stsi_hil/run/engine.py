@@ -89,7 +89,7 @@ from stsi_hil.run.listeners import Listener, LoopTiming
 from stsi_hil.run.pacing import DEFAULT as DEFAULT_PACING
 from stsi_hil.run.pacing import DeadlinePacer, PacingOptions
 from stsi_hil.run.program import Brake, Hold, Move, Program
-from stsi_hil.runlog import RunLogProcess, RunLogWriter
+from stsi_hil.runlog import RunLogInline, RunLogProcess, RunLogWriter
 from stsi_hil.safety import Limits, ReturnLimits, State, Trip, level_ceiling, preflight
 from stsi_hil.testprofile import TestProfile
 from stsi_physics.parameters import SystemParameters
@@ -129,6 +129,7 @@ NAMED_POSITIONS = ("zero", "start")
 
 _ARMED = DeviceState.ARMED
 _LEVEL_EPS = 1e-9
+_sched_yield = getattr(os, "sched_yield", None)  # POSIX
 
 
 class _Cancelled(Exception):
@@ -331,9 +332,10 @@ class RunEngine:
     """
 
     #: who writes the run log: "process" (:class:`RunLogProcess`, no HDF5 call in this
-    #: process while the loop runs), "thread" (:class:`RunLogWriter`), None: the process
-    #: for a real-time run, the thread for a lockstep one (its start costs more than the
-    #: thread's GIL time saves there: docs/controller.md)
+    #: process while the loop runs), "thread" (:class:`RunLogWriter`), "inline"
+    #: (:class:`RunLogInline`: the loop thread writes a block of whole chunks every 1,024
+    #: cycles, no other thread to take the GIL), None: the process for a real-time run,
+    #: inline for a lockstep one (no deadline to protect: docs/controller.md)
     log_writer: str | None = None
 
     def __init__(
@@ -498,6 +500,8 @@ class RunEngine:
         self._record_work = False
         self._gated = False
         self._armed_at = math.inf
+        # a lockstep loop without a deadline grid never sleeps: it yields between cycles
+        self._yield_cpu = self.dev.lockstep and not self.realtime and _sched_yield is not None
 
     # ------------------------------------------------------------------ requests (any thread)
     def request_arm(self) -> str | None:
@@ -716,9 +720,7 @@ class RunEngine:
         if self._record_work:
             # the device's CPU in our send is its work: recorded apart, not in ours
             dev_s = self.dev.device_seconds - d0
-            self.timing.work(time.perf_counter() - w0 - dev_s)
-            if dev_s > 0:
-                self.timing.add("device", dev_s)
+            self.timing.work(time.perf_counter() - w0 - dev_s, dev_s)
         if bank.indicated:
             self._indications()
         if self._close_valve:
@@ -730,6 +732,10 @@ class RunEngine:
         also the wait for the next deadline."""
         pacer = self._pacer if self._pace_rt else None
         if pacer is None:
+            if self._yield_cpu:
+                # lockstep: give the CPU up here, between cycles, so that the kernel runs
+                # the host's other jobs now rather than preempting a later cycle's work
+                _sched_yield()
             return self._next_feedback()
         if pacer.opt.feedback_first:
             # a lockstep device answers the command just sent: take its answer in the
@@ -970,11 +976,13 @@ class RunEngine:
         if not gated:
             self._arm_req.set()
             self._start_req.set()
-        writer = self.log_writer or ("process" if self.realtime else "thread")
+        writer = self.log_writer or ("process" if self.realtime else "inline")
         if writer == "process":  # a lockstep loop waits for room in a full ring
             log = RunLogProcess(
                 self.run_path, attrs=self._attrs(), wait_when_full=not self.realtime
             )
+        elif writer == "inline":
+            log = RunLogInline(self.run_path, attrs=self._attrs())
         else:
             log = RunLogWriter(self.run_path, attrs=self._attrs())
         self._log = log
@@ -1382,7 +1390,9 @@ class RunEngine:
             out.update(
                 work_p50_us=tm.percentile("work", 50),
                 work_p99_us=tm.percentile("work", 99),
+                work_p999_us=tm.percentile("work", 99.9),
                 work_max_us=tm.maximum("work"),
+                work_cycles=tm.count("work"),
             )
         if tm.count("device"):  # an in-process device's tick in our send (CPU)
             out.update(

@@ -82,7 +82,7 @@ class LoopTiming:
     run's length.
     """
 
-    __slots__ = ("_h", "_max", "_n", "max_us", "_work_h")
+    __slots__ = ("_h", "_max", "_n", "max_us", "_work_h", "_device_h")
 
     def __init__(self, max_us: int = 50_000):
         self.max_us = int(max_us)
@@ -90,6 +90,7 @@ class LoopTiming:
         self._max = {k: 0.0 for k in self._h}
         self._n = {k: 0 for k in self._h}
         self._work_h = self._h["work"]
+        self._device_h = self._h["device"]
 
     def add(self, kind: str, seconds: float) -> None:
         """One sample (s) of ``kind`` (``work``, ``response``, ``late``, ``device``)."""
@@ -101,14 +102,23 @@ class LoopTiming:
             self._max[kind] = us
         self._n[kind] += 1
 
-    def work(self, seconds: float) -> None:
-        """One cycle's work (s): :meth:`add` for ``work``, without the lookups."""
+    def work(self, seconds: float, device: float = 0.0) -> None:
+        """One cycle's work (s) and, when > 0, the in-process device's CPU in it
+        (``device``, s): :meth:`add` for both, in one call, without the lookups."""
+        top, mx, n = self.max_us, self._max, self._n
         us = seconds * 1e6
         i = int(us) if us > 0 else 0
-        self._work_h[i if i < self.max_us else self.max_us] += 1
-        if us > self._max["work"]:
-            self._max["work"] = us
-        self._n["work"] += 1
+        self._work_h[i if i < top else top] += 1
+        if us > mx["work"]:
+            mx["work"] = us
+        n["work"] += 1
+        if device > 0.0:
+            us = device * 1e6
+            i = int(us)
+            self._device_h[i if i < top else top] += 1
+            if us > mx["device"]:
+                mx["device"] = us
+            n["device"] += 1
 
     def count(self, kind: str) -> int:
         return self._n[kind]
