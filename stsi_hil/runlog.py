@@ -1,4 +1,4 @@
-"""Run logs: every control cycle to HDF5, written off the loop thread.
+"""Run logs: every control cycle to HDF5, written off the loop thread (lockstep: by it, in blocks).
 
 Layout (one file per run)::
 
@@ -31,13 +31,15 @@ calls per flush, not the bytes, bounds how far the file can lag. Files are pinne
 read them. A finished run sets ``complete = True``. Logs written before the spool channel
 got its name call it ``valve``; :func:`read_run` hands it out as ``spool``.
 
-Two writers, one interface: :class:`RunLogWriter` writes from a thread of the caller's
+Three writers, one interface: :class:`RunLogWriter` writes from a thread of the caller's
 process; :class:`RunLogProcess` from a writer process fed through a lock-free ring in
-shared memory, with the same file, the same chunks and flushes, the same failures. h5py
-holds the GIL through each HDF5 call (0.6 ms median, 47 ms p99 on a busy host), which a
-writer thread takes from the loop thread at its deadline; a real-time run therefore
-writes through the process (the run engine's choice, ``RunEngine.log_writer``), while a
-lockstep run, a capture or a simulation keeps the thread, whose start costs nothing.
+shared memory; :class:`RunLogInline` from the appending thread itself, a block of whole
+chunks every 1,024 cycles (at 1 kHz) — the same file, the same chunks, the same failures.
+h5py holds the GIL through each HDF5 call (0.6 ms median, 47 ms p99 on a busy host), which
+a writer thread takes from the loop thread whenever it writes; a real-time run therefore
+writes through the process and a lockstep run inline (the run engine's choice,
+``RunEngine.log_writer``: no deadline there, so one cycle in 1,024 paying a block beats
+every cycle risking a wait for the GIL), while a capture or a simulation keeps the thread.
 A controller killed with SIGKILL loses nothing the ring held: the writer process sees
 its pipe end, writes every row and marks the log ``end_reason = controller_lost``.
 
