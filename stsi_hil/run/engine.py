@@ -40,8 +40,9 @@ device disarmed at once), ``INDICATE`` (reported, the run goes on). An e-stop
 taper, and says so. Every exit path ends disarmed (or e-stopped) with the listeners
 finished (the run log closed).
 
-Clocks: with a lockstep device the loop runs as fast as the device answers (CI); with
-``realtime=True`` the host paces itself with a deadline scheduler on the monotonic clock
+Clocks: with a lockstep device the loop runs as fast as the device answers (CI), giving
+the CPU up between cycles (``os.sched_yield``: the host's other jobs run there, not inside a
+cycle's work); with ``realtime=True`` the host paces itself with a deadline scheduler on the monotonic clock
 (:mod:`stsi_hil.run.pacing`: the lockstep device's answer read in the slack, then a sleep
 to just before the deadline and a spin holding the GIL; deadlines t0 + j·T, no drift; a
 stall longer than a period skips the deadlines it missed, as cyclictest does) and counts
