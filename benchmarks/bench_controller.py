@@ -231,16 +231,21 @@ def lockstep_part(folder: Path, seconds: float, repeats: int) -> list[Row]:
         p99 = [r["work_p99_us"] for r in runs]
         p999 = [r.get("work_p999_us", nan) for r in runs]
         top = [r.get("work_max_us", nan) for r in runs]
+        mean = [r.get("work_mean_us", nan) for r in runs]
+        slow = [r.get("work_over_1ms", nan) for r in runs]
         cps = [r["cycles"] / r["wall_s"] for r in runs]
         print(
             f"  {name}:\n    p50 {mmm(p50)} µs   p99 {mmm(p99)} µs   p99.9 {mmm(p999)} µs   "
-            f"max {mmm(top, '{:.0f}')} µs\n    {mmm(cps, '{:.0f}')} cycles/s incl. device "
-            f"and plant   ({runs[0]['state']}; cycles timed {runs[0].get('work_cycles', '?')})"
+            f"max {mmm(top, '{:.0f}')} µs   mean {mmm(mean)} µs\n"
+            f"    cycles over 1 ms {mmm(slow, '{:.0f}')} of {runs[0].get('work_cycles', '?')} "
+            f"timed   {mmm(cps, '{:.0f}')} cycles/s incl. device and plant   "
+            f"({runs[0]['state']})"
         )
     print(
         f"  feedback decode (2 frames, CRC + unpack): {dec:.1f} µs\n"
         "  the engine's run log in lockstep: written inline, one cycle in "
-        f"{INLINE_CHUNKS} chunks' rows (1,024 at 1 kHz) writes a block (in its p99.9 and max); "
+        f"{INLINE_CHUNKS} chunks' rows (1,024 at 1 kHz) writes a block (< 0.1 % of the "
+        "cycles: in the max, the mean and the cycles over 1 ms, below p99.9); "
         "today's loop: a writer thread"
     )
     note = (

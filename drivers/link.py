@@ -89,11 +89,6 @@ class FrameLink(abc.ABC):
         ``threading.get_ident()``; default the calling thread)."""
         return self._far_by_thread.get(threading.get_ident() if thread is None else thread, 0.0)
 
-    def _add_far(self, thread: int, seconds: float) -> None:
-        self.far_seconds += seconds
-        by = self._far_by_thread
-        by[thread] = by.get(thread, 0.0) + seconds
-
     def send(self, can_id: int, data: bytes) -> bool:
         """Queue one frame; False (and ``tx_dropped`` + 1) if the transport is full."""
         if self._closed:
@@ -353,7 +348,7 @@ class DirectLink(MemoryLink):
                 self._depth = 0
                 if self._pending:
                     self._pending.clear()
-                if sender is not None:  # FrameLink._add_far, inline (once a cycle)
+                if sender is not None:  # the sender's far_seconds, total and per thread
                     sender.far_seconds += far
                     by, thread = sender._far_by_thread, _get_ident()
                     by[thread] = by.get(thread, 0.0) + far

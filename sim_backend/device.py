@@ -13,7 +13,7 @@ On a link that hands frames over in the sender's thread (:attr:`FrameLink.hands_
 <drivers.link.FrameLink.hands_over>`: the :class:`~drivers.link.DirectLink` of lockstep
 ``sim:`` URLs), a lockstep device handles each frame there and then: command k makes tick
 k+1 inside the controller's send, and the device's own thread only keeps time (heartbeats,
-the lockstep watchdog), waking at most every 50 ms. On every other link, and in real
+the lockstep watchdog), sleeping until the next heartbeat or watchdog deadline. On every other link, and in real
 time, the device's thread receives and handles the frames itself (:meth:`serve`).
 
 Clock modes

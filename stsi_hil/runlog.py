@@ -566,9 +566,12 @@ class RunLogInline(RunLogWriter):
             return
         try:
             self._drain(last=last)
-        except BaseException as err:  # reported by close() and failed; never raised here
+        except Exception as err:  # a disk error: reported by close() and failed
             self._error = err
             self._abandon()
+        # A KeyboardInterrupt (or SystemExit) in the write is the caller's to handle: the
+        # file stays open and the rows not yet written stay held, so close() writes them
+        # (a block interrupted mid-write is rewritten at the same rows).
 
     def close(self, *, final_state: str | None = None) -> None:
         """Write the rows and events still queued (the partial last chunk too), then as

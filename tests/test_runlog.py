@@ -235,3 +235,33 @@ def test_an_inline_write_error_is_kept_not_raised_and_the_file_keeps_the_blocks_
         data = fh["cycles/data"][()]
     assert data.shape[0] == log.samples == every
     np.testing.assert_array_equal(data[:, 3], np.arange(every, dtype=float))
+
+
+def test_a_ctrl_c_inside_an_inline_write_is_raised_and_loses_no_row(tmp_path, monkeypatch):
+    # A KeyboardInterrupt in the block's write (a library caller's Ctrl-C, a test's alarm)
+    # is the caller's to handle, not a disk error: the log is not abandoned, and close()
+    # writes every row, the interrupted block included, once each and in order.
+    path = tmp_path / "inline.h5"
+    log = RunLogInline(path, attrs={"loop_rate_hz": 1000.0}, write_every=64)
+    orig = h5py.Dataset.flush
+    calls = []
+
+    def flush(ds):
+        calls.append(1)
+        if len(calls) == 2:  # the second block, after its rows are in the dataset
+            raise KeyboardInterrupt
+        return orig(ds)
+
+    monkeypatch.setattr(h5py.Dataset, "flush", flush)
+    n, interrupted = 300, 0
+    for k in range(n):
+        try:
+            log.append((k * 1e-3, 0.0, 0.0, float(k), 0.0, 0.0, 0.0, 2.0))
+        except KeyboardInterrupt:
+            interrupted += 1
+    monkeypatch.setattr(h5py.Dataset, "flush", orig)
+    assert interrupted == 1 and log.failed is None
+    log.close(final_state="ABORTED")
+    rec = read_run(path)
+    assert rec.complete and len(rec) == n
+    np.testing.assert_array_equal(rec.channels["table_displacement"], np.arange(n, dtype=float))

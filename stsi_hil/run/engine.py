@@ -1393,6 +1393,8 @@ class RunEngine:
                 work_p99_us=tm.percentile("work", 99),
                 work_p999_us=tm.percentile("work", 99.9),
                 work_max_us=tm.maximum("work"),
+                work_mean_us=tm.mean("work"),
+                work_over_1ms=tm.count_above("work", 1000.0),
                 work_cycles=tm.count("work"),
             )
         if tm.count("device"):  # an in-process device's tick in our send (CPU)

@@ -82,13 +82,14 @@ class LoopTiming:
     run's length.
     """
 
-    __slots__ = ("_h", "_max", "_n", "max_us", "_work_h", "_device_h")
+    __slots__ = ("_h", "_max", "_n", "_sum", "max_us", "_work_h", "_device_h")
 
     def __init__(self, max_us: int = 50_000):
         self.max_us = int(max_us)
         self._h = {k: [0] * (self.max_us + 1) for k in ("work", "response", "late", "device")}
         self._max = {k: 0.0 for k in self._h}
         self._n = {k: 0 for k in self._h}
+        self._sum = {k: 0.0 for k in self._h}  # µs, for the mean
         self._work_h = self._h["work"]
         self._device_h = self._h["device"]
 
@@ -101,6 +102,7 @@ class LoopTiming:
         if us > self._max[kind]:
             self._max[kind] = us
         self._n[kind] += 1
+        self._sum[kind] += us
 
     def work(self, seconds: float, device: float = 0.0) -> None:
         """One cycle's work (s) and, when > 0, the in-process device's CPU in it
@@ -112,6 +114,8 @@ class LoopTiming:
         if us > mx["work"]:
             mx["work"] = us
         n["work"] += 1
+        sm = self._sum
+        sm["work"] += us
         if device > 0.0:
             us = device * 1e6
             i = int(us)
@@ -119,6 +123,7 @@ class LoopTiming:
             if us > mx["device"]:
                 mx["device"] = us
             n["device"] += 1
+            sm["device"] += us
 
     def count(self, kind: str) -> int:
         return self._n[kind]
@@ -134,6 +139,12 @@ class LoopTiming:
 
     def maximum(self, kind: str) -> float:
         return self._max[kind]
+
+    def mean(self, kind: str) -> float:
+        """The mean (µs): what the rare slow cycles cost on average, which no percentile
+        below them shows."""
+        n = self._n[kind]
+        return self._sum[kind] / n if n else float("nan")
 
     def fraction_below(self, kind: str, us: float) -> float:
         """Share of samples below ``us`` µs (to the bin)."""
