@@ -29,6 +29,11 @@ from drivers.lifecycle import close_forgotten
 
 __all__ = ["RawFrame", "FrameLink", "MemoryLink", "DirectLink", "EXTENDED_FLAG"]
 
+_thread_time = time.thread_time
+_monotonic = time.monotonic
+_get_ident = threading.get_ident
+_new_frame = tuple.__new__
+
 #: Added to the identifier of 29-bit frames so they can never match a protocol identifier.
 EXTENDED_FLAG = 1 << 31
 
@@ -83,11 +88,6 @@ class FrameLink(abc.ABC):
         """:attr:`far_seconds` of the sends made from one thread (its
         ``threading.get_ident()``; default the calling thread)."""
         return self._far_by_thread.get(threading.get_ident() if thread is None else thread, 0.0)
-
-    def _add_far(self, thread: int, seconds: float) -> None:
-        self.far_seconds += seconds
-        by = self._far_by_thread
-        by[thread] = by.get(thread, 0.0) + seconds
 
     def send(self, can_id: int, data: bytes) -> bool:
         """Queue one frame; False (and ``tx_dropped`` + 1) if the transport is full."""
@@ -232,7 +232,7 @@ class MemoryLink(FrameLink):
         inbox = self._inbox
         if len(inbox) >= self.capacity:
             return False
-        inbox.append(RawFrame(can_id, data, time.monotonic()))
+        inbox.append(_new_frame(RawFrame, (can_id, data, _monotonic(), True)))
         self._give(self._wake)
         return True
 
@@ -242,7 +242,7 @@ class MemoryLink(FrameLink):
         taken = dropped = 0
         for can_id, data in frames:
             if taken < room:
-                inbox.append(RawFrame(can_id, data, now))
+                inbox.append(_new_frame(RawFrame, (can_id, data, now, True)))
                 taken += 1
             else:
                 dropped += 1
@@ -337,24 +337,28 @@ class DirectLink(MemoryLink):
                 self._pending.append(frame)
                 return
             self._depth = 1
-            clock = time.thread_time  # the handler's CPU in this thread, not GIL waits
-            t = clock()
+            t = _thread_time()  # the handler's CPU in this thread, not GIL waits
             try:
                 handler(frame)
                 pending = self._pending
                 while pending:
                     handler(pending.popleft())
             finally:
+                far = _thread_time() - t  # read first: what follows is the sender's
                 self._depth = 0
-                self._pending.clear()
-                if sender is not None:
-                    sender._add_far(threading.get_ident(), clock() - t)
+                if self._pending:
+                    self._pending.clear()
+                if sender is not None:  # the sender's far_seconds, total and per thread
+                    sender.far_seconds += far
+                    by, thread = sender._far_by_thread, _get_ident()
+                    by[thread] = by.get(thread, 0.0) + far
 
     def _deliver(self, sender: MemoryLink, can_id: int, data: bytes) -> bool:
         handler = self._handler
         if handler is None:
             return super()._deliver(sender, can_id, data)
-        self._hand_over(handler, RawFrame(can_id, data, time.monotonic()), sender)
+        # the tuple made directly: a NamedTuple's own __new__ is a Python call
+        self._hand_over(handler, _new_frame(RawFrame, (can_id, data, _monotonic(), True)), sender)
         return True
 
     def _deliver_many(self, sender: MemoryLink, frames: Iterable[tuple[int, bytes]]) -> int:
