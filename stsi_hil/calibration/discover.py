@@ -741,7 +741,8 @@ def _fit_in_time(eff: Effect, pr: Problem, fit: FitResult) -> tuple[FitResult, d
     current values; it takes the value the time history prefers when its NRMSE there is
     lower by more than :data:`~stsi_hil.calibration.timecheck.WORSE_MARGIN` (a best value
     at the range's upper end — a stop that clips nothing, a supply pressure no load
-    reaches — switches that part off: its null). When anything moved, the parameters
+    reaches — switches that part off: its null; one at the lower end is a bound, not an
+    estimate, and is not adopted). The range lies within the parameter's bounds. When anything moved, the parameters
     searched are held and every other one is refitted to the FRFs
     (:func:`~stsi_hil.calibration.fit.solve_pinned`). Not run when the FRF fit's first
     parameter is out of the time range already (a stop beyond the operating spool).
@@ -763,14 +764,16 @@ def _fit_in_time(eff: Effect, pr: Problem, fit: FitResult) -> tuple[FitResult, d
         return fit, None
     vals, current, evaluations, steps = dict(own), at_frf[0], 1, []
     for par in pars:
+        ep = next(ep for e, ep in pr.effect_params if e is eff and ep.name == par)
         rng = eff.time_range(pr.runs, vals, par)
-        if rng is None:
+        if rng is not None:  # within the parameter's bounds (the user's --candidates too)
+            rng = (max(rng[0], ep.lower), min(rng[1], ep.upper))
+        if rng is None or not rng[0] < rng[1]:
             continue
         res = fit_in_time(pr, fit.theta, (eff.name, vals, eff.variant), par, *rng, seconds=seconds)
         if res is None:
             break
         evaluations += res["evaluations"]
-        ep = next(ep for e, ep in pr.effect_params if e is eff and ep.name == par)
         step = {
             "parameter": par,
             "frf_value": own[par],
@@ -781,7 +784,15 @@ def _fit_in_time(eff: Effect, pr: Problem, fit: FitResult) -> tuple[FitResult, d
             "value": vals[par],
             "notes": [],
         }
-        if res["nrmse"] < (1 - WORSE_MARGIN) * current:
+        better = res["nrmse"] < (1 - WORSE_MARGIN) * current
+        if better and res["edge"] == "lower":
+            # a best at the lower end is a bound, not an estimate (the parameters held at
+            # the FRF fit's values, biased by the stop, can drive it there): kept as fitted
+            step["notes"].append(
+                f"poorly identified: the time history's best, {res['value']:.3g} {ep.unit}, "
+                "lies at the lower end of its search (not adopted)"
+            )
+        elif better:
             off = res["edge"] == "upper" and ep.null is not None
             vals[par] = step["value"] = ep.null if off else res["value"]
             current = res["nrmse"]
@@ -790,8 +801,6 @@ def _fit_in_time(eff: Effect, pr: Problem, fit: FitResult) -> tuple[FitResult, d
                     "unidentifiable: the time history shows none within the operating range "
                     f"(best at its end, {res['value']:.3g} {ep.unit}): switched off"
                 )
-            elif res["edge"] == "lower":
-                step["notes"].append("poorly identified: at the lower end of its time search")
             elif res["margin"] < WORSE_MARGIN:
                 step["notes"].append(
                     f"poorly identified: the time-domain NRMSE rises by "
@@ -812,13 +821,16 @@ def _fit_in_time(eff: Effect, pr: Problem, fit: FitResult) -> tuple[FitResult, d
         for st in steps:
             theta[pr.names.index(st["parameter"])] = math.log(st["value"])
         fit = solve_pinned(pr, theta, [st["parameter"] for st in steps])
-        for st in steps:
+    for st in steps:
+        if st["value"] != st["frf_value"]:
             fit.flags[st["parameter"]] = [
                 f"fitted to the time history: NRMSE {current:.3g} (floor {at_frf[1]:.3g}) "
                 f"on the first {seconds:g} s of each run, {at_frf[0]:.3g} at the FRF fit's "
                 f"values ({st['parameter']} = {st['frf_value']:.3g})",
                 *st["notes"],
             ]
+        elif st["notes"]:  # kept at the FRF fit's value: what the time history said stands
+            fit.flags[st["parameter"]] = [*fit.flags.get(st["parameter"], []), *st["notes"]]
     info["seconds"] = time.perf_counter() - t0
     return fit, info
 
