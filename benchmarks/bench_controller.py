@@ -273,32 +273,21 @@ def lockstep_part(folder: Path, seconds: float, repeats: int) -> list[Row]:
             baseline_name="engine, sim: over the virtual bus (device thread)",
             note=note,
         ),
-        Row(
-            "bench_controller",
-            "run engine work per cycle, p99.9",
-            "µs",
-            [r["work_p999_us"] for r in eng],
-            baseline=[r["work_p999_us"] for r in base],
-            baseline_name="today's loop",
-            note=note,
-        ),
-        Row(
-            "bench_controller",
-            "run engine work per cycle, max",
-            "µs",
-            [r["work_max_us"] for r in eng],
-            baseline=[r["work_max_us"] for r in base],
-            baseline_name="today's loop",
-            note=note,
-        ),
-        Row(
-            "bench_controller",
-            "run engine work per cycle, p50",
-            "µs",
-            [r["work_p50_us"] for r in eng],
-            baseline=[r["work_p50_us"] for r in base],
-            baseline_name="today's loop",
-            note=note,
+        *(
+            Row(
+                "bench_controller",
+                f"run engine work per cycle, {what}",
+                "µs",
+                [r[key] for r in eng],
+                baseline=[r[key] for r in base],
+                baseline_name="today's loop",
+                note=note,
+            )
+            for what, key in (
+                ("p99.9", "work_p999_us"),
+                ("max", "work_max_us"),
+                ("p50", "work_p50_us"),
+            )
         ),
         Row(
             "bench_controller",
