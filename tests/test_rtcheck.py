@@ -285,6 +285,16 @@ def test_cpu_dma_latency_request_is_held_only_while_measuring():
 # stalls injected from outside
 
 
+def _wait_stopped(pid: int, timeout: float = 2.0) -> None:
+    """Return once ``/proc/PID/stat`` shows the process stopped (state T)."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        with open(f"/proc/{pid}/stat") as fh:
+            if fh.read().rsplit(")", 1)[1].split()[0] in ("T", "t"):
+                return
+    raise AssertionError(f"process {pid} not stopped {timeout} s after SIGSTOP")
+
+
 def test_sigstop_stalls_show_up_where_and_as_long_as_they_were():
     """SIGSTOP/SIGCONT the measuring process at seeded random times for 50–90 ms each."""
     rng = np.random.default_rng(15)
@@ -299,6 +309,9 @@ def test_sigstop_stalls_show_up_where_and_as_long_as_they_were():
         time.sleep(max(0.0, t_ref + at - time.monotonic()))
         t_before = time.monotonic()
         os.kill(proc.pid, signal.SIGSTOP)
+        # the stop takes effect when the process next runs (on a busy host it may wait
+        # for a CPU for milliseconds): t_after is once the kernel shows it stopped
+        _wait_stopped(proc.pid)
         t_after = time.monotonic()  # the stop took effect between the two readings
         time.sleep(hold)
         t_cont = time.monotonic()  # the process cannot run again before this
