@@ -468,6 +468,10 @@ def realtime_part(folder: Path, seconds: float, rt_priority: int, repeats: int) 
     def share(key):
         return [100 * r.get("within_100us", nan) for r in runs[key]]
 
+    def per_floor(key, floor_key="floor"):
+        """Each repeat's share over the host floor's share in the same repeat."""
+        return [a / b for a, b in zip(share(key), share(floor_key))]
+
     loop, floor = share(steps[DEFAULT_STEP][0]), share("floor")
     return [
         Row(
@@ -485,10 +489,10 @@ def realtime_part(folder: Path, seconds: float, rt_priority: int, repeats: int) 
             "bench_controller",
             "real-time 1 kHz: loop's share / host floor's share, same repeat",
             "×",
-            [a / b for a, b in zip(loop, floor)],
+            per_floor(steps[DEFAULT_STEP][0]),
             target=0.9,
             higher_is_better=True,
-            baseline=[a / b for a, b in zip(share("sleep"), floor)],
+            baseline=per_floor("sleep"),
             baseline_name="bare sleep loop / floor",
             note=load,
         ),
@@ -496,7 +500,7 @@ def realtime_part(folder: Path, seconds: float, rt_priority: int, repeats: int) 
             "bench_controller",
             f"real-time 1 kHz: loop at SCHED_FIFO {rt_priority} / floor at SCHED_FIFO",
             "×",
-            [a / b for a, b in zip(share("loop-fifo"), share("floor-fifo"))],
+            per_floor("loop-fifo", "floor-fifo"),
             target=0.9,
             higher_is_better=True,
             note=f"{load}; {runs['loop-fifo'][0].get('scheduler')}",
@@ -505,10 +509,10 @@ def realtime_part(folder: Path, seconds: float, rt_priority: int, repeats: int) 
             "bench_controller",
             "real-time 1 kHz: loop's share / floor's, run log by the writer process",
             "×",
-            [a / b for a, b in zip(share("log-process"), floor)],
+            per_floor("log-process"),
             target=0.9,
             higher_is_better=True,
-            baseline=[a / b for a, b in zip(share("log-thread"), floor)],
+            baseline=per_floor("log-thread"),
             baseline_name="writer thread (before) / floor",
             note=load,
         ),
@@ -516,10 +520,10 @@ def realtime_part(folder: Path, seconds: float, rt_priority: int, repeats: int) 
             "bench_controller",
             f"real-time 1 kHz, SCHED_FIFO {rt_priority}: loop / floor, writer process",
             "×",
-            [a / b for a, b in zip(share("log-process-fifo"), share("floor-fifo"))],
+            per_floor("log-process-fifo", "floor-fifo"),
             target=0.9,
             higher_is_better=True,
-            baseline=[a / b for a, b in zip(share("log-thread-fifo"), share("floor-fifo"))],
+            baseline=per_floor("log-thread-fifo", "floor-fifo"),
             baseline_name="writer thread (before) / floor",
             note=load,
         ),
