@@ -215,6 +215,35 @@ class MemoryLink(FrameLink):
             except RuntimeError:  # another sender gave it first
                 pass
 
+    # send, send_many and recv: FrameLink's, with the transport's part written in (one
+    # Python call less per frame on the in-process path; the same checks and results)
+    def send(self, can_id: int, data: bytes) -> bool:
+        if self._closed:
+            raise DriverStateError(f"{self.name}: link is closed")
+        peer = self._peer
+        if peer is None or peer._closed:
+            return True  # nobody listening: the frame is lost, the sender does not know
+        if peer._deliver(self, can_id, data):
+            return True
+        self.tx_dropped += 1
+        return False
+
+    def send_many(self, frames: Iterable[tuple[int, bytes]]) -> int:
+        if self._closed:
+            raise DriverStateError(f"{self.name}: link is closed")
+        peer = self._peer
+        if peer is None or peer._closed:
+            return sum(1 for _ in frames)
+        return peer._deliver_many(self, frames)
+
+    def recv(self, timeout: float | None) -> RawFrame | None:
+        if self._closed:
+            raise DriverStateError(f"{self.name}: link is closed")
+        inbox = self._inbox
+        if inbox:
+            return inbox.popleft()
+        return self._recv(timeout)
+
     def _send(self, can_id: int, data: bytes) -> bool:
         peer = self._peer
         if peer is None or peer._closed:
@@ -233,22 +262,26 @@ class MemoryLink(FrameLink):
         if len(inbox) >= self.capacity:
             return False
         inbox.append(_new_frame(RawFrame, (can_id, data, _monotonic(), True)))
-        self._give(self._wake)
+        wake = self._wake
+        if wake.locked():
+            self._give(wake)
         return True
 
     def _deliver_many(self, sender: MemoryLink, frames: Iterable[tuple[int, bytes]]) -> int:
-        inbox, room = self._inbox, self.capacity - len(self._inbox)
-        now = time.monotonic()
-        taken = dropped = 0
+        inbox = self._inbox
+        room = self.capacity - len(inbox)
+        now = _monotonic()
+        taken = 0
         for can_id, data in frames:
             if taken < room:
                 inbox.append(_new_frame(RawFrame, (can_id, data, now, True)))
                 taken += 1
             else:
-                dropped += 1
-        sender.tx_dropped += dropped
+                sender.tx_dropped += 1
         if taken:
-            self._give(self._wake)
+            wake = self._wake
+            if wake.locked():  # a receiver may be waiting: wake it
+                self._give(wake)
         return taken
 
     def _recv(self, timeout: float | None) -> RawFrame | None:

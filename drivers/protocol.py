@@ -44,6 +44,7 @@ __all__ = [
     "AckResult",
     "SignalLayout",
     "MessageLayout",
+    "fused_packer",
     "LAYOUTS",
     "CONTROL",
     "FAULT",
@@ -380,6 +381,62 @@ def _compile_codec(layout: MessageLayout):
     scope = {"_P": _CRC8_PAIRS, "_T": CRC8_TABLE}
     exec("\n".join(pack) + "\n\n" + "\n".join(unpack), scope)  # noqa: S102 - own constants
     return scope["pack"], scope["unpack"]
+
+
+def fused_packer(*layouts: MessageLayout):
+    """One function that encodes and seals a frame of each layout: ``pack(values of the
+    first layout..., counter, frame_id, values of the second..., counter, frame_id, ...)``
+    returns ``((frame_id, data), ...)`` in layout order, ready for
+    :meth:`~drivers.link.FrameLink.send_many`. The bytes are those of each layout's
+    :meth:`MessageLayout.pack` (the same expressions, generated the same way), for the
+    price of one call (a device's feedback frames of one cycle); values it cannot encode
+    raise the :class:`ProtocolError` that :meth:`MessageLayout.pack` raises."""
+    params, body, out = [], ["    try:"], []
+    for j, layout in enumerate(layouts):
+        terms = []
+        for i, (start, mask, scale, offset, lo, hi) in enumerate(layout._enc):
+            v = f"v{j}_{i}"
+            params.append(v)
+            if scale == 1 and offset == 0:
+                expr = f"round({v})"
+            elif offset == 0:
+                expr = f"round({v} / {scale!r})"
+            else:
+                expr = f"round(({v} - {offset!r}) / {scale!r})"
+            body.append(f"        r = {expr}")
+            body.append(f"        r{i} = {lo} if r < {lo} else {hi} if r > {hi} else r")
+            terms.append(f"(r{i} & {mask}) << {start}" if start else f"(r{i} & {mask})")
+        n, f = f"counter{j}", f"frame_id{j}"
+        params += [n, f]
+        terms.append(f"({n} & 15) << {COUNTER_START}")
+        body += [
+            f"        word = {' | '.join(terms)}",
+            f"        c = _P[({f} & 255) << 8 | (255 ^ (({f} >> 8) & 255))]",
+            "        c = _P[(word & 65535) ^ c]",
+            "        c = _P[((word >> 16) & 65535) ^ c]",
+            "        c = _P[((word >> 32) & 65535) ^ c]",
+            "        c = _T[((word >> 48) & 255) ^ c] ^ 255",
+            f"        d{j} = (word | c << {CRC_START}).to_bytes(8, 'little')",
+        ]
+        out.append(f"({f}, d{j})")
+    body += [
+        "    except (ValueError, OverflowError, TypeError):",
+        f"        return _slow({', '.join(params)})",
+        f"    return ({', '.join(out)},)",
+    ]
+
+    def slow(*args):
+        frames, k = [], 0
+        for layout in layouts:
+            n = len(layout._enc)
+            values, counter, frame_id = args[k : k + n], args[k + n], args[k + n + 1]
+            frames.append((frame_id, layout.pack(values, counter, frame_id)))
+            k += n + 2
+        return tuple(frames)
+
+    scope = {"_P": _CRC8_PAIRS, "_T": CRC8_TABLE, "_slow": slow}
+    exec(f"def pack({', '.join(params)}):\n" + "\n".join(body), scope)  # noqa: S102
+    return scope["pack"]
 
 
 def load_database(path: str | Path = DBC_PATH):

@@ -85,6 +85,7 @@ from drivers.protocol import (
     check_frame,
     command_session,
     control_owner,
+    fused_packer,
     unwrap,
 )
 from drivers.stats import LinkStats
@@ -109,6 +110,10 @@ CHANNELS = {
     "spool": 0.5,
 }
 _PERIOD = HEARTBEAT.signals["period"]
+_monotonic = time.monotonic
+#: a cycle's two feedback frames, encoded and sealed in one call
+_pack_feedback = fused_packer(FEEDBACK_MOTION, FEEDBACK_HYDRAULIC)
+_isfinite = math.isfinite
 #: the states the per-cycle path compares with (an enum member lookup costs more)
 _ARMED, _DISARMED, _ESTOP = DeviceState.ARMED, DeviceState.DISARMED, DeviceState.ESTOP
 
@@ -608,10 +613,12 @@ class SimulatedServoController:
         m = None
         cycle = self.cycle + 1
         try:
-            m = self.plant.step(self._u_held * hyd.flow_factor(self.cycle))
+            u = self._u_held
+            if hyd.loss_at is not None:  # else the flow factor is 1 (no supply collapse)
+                u *= hyd.flow_factor(self.cycle)
+            m = self.plant.step(u)
             x, a, p, s = m.table_displacement, m.table_acceleration, m.load_pressure, m.spool
-            isfinite = math.isfinite
-            finite = isfinite(x) and isfinite(a) and isfinite(p) and isfinite(s)
+            finite = _isfinite(x) and _isfinite(a) and _isfinite(p) and _isfinite(s)
             if not finite:
                 x = a = p = s = 0.0
             sample = (*self._sensors(x, a, p, s, cycle=cycle), bool(m.saturated))
@@ -656,7 +663,7 @@ class SimulatedServoController:
         if self.state == _ARMED:
             if held and self._missed >= self.watchdog_periods:
                 self._fault(FaultCode.WATCHDOG, detail=min(self._missed, 0xFFFF))
-            elif hyd.beyond_stroke(x):
+            elif hyd.stroke and abs(x) > hyd.stroke:  # hyd.beyond_stroke(x), written out
                 self._fault(FaultCode.STROKE_LIMIT, detail=min(int(abs(x) * 1e3), 0xFFFF))
         if hyd.supply_low and self.state in (_ARMED, _DISARMED):
             self._fault(FaultCode.SUPPLY_PRESSURE, detail=min(int(hyd.pressure / 1e5), 0xFFFF))
@@ -677,7 +684,7 @@ class SimulatedServoController:
 
     def _sensors(self, x: float, a: float, p: float, s: float, *, cycle: int) -> tuple[float, ...]:
         """The sensors' readings of cycle ``cycle`` (stuck, spiked as injected)."""
-        inj = self.faults
+        inj = self._faults
         if inj.stuck is None and inj.spike is None:
             return x, a, p, s
         values = dict(zip(CHANNELS, (x, a, p, s), strict=True))
@@ -704,7 +711,7 @@ class SimulatedServoController:
 
     # ------------------------------------------------------------------ frames in
     def _on_frame(self, frame: RawFrame) -> None:
-        inj = self.faults
+        inj = self._faults
         if (
             inj.command_drop
             and self.cycle >= inj.frames_from
@@ -713,16 +720,16 @@ class SimulatedServoController:
             self._count("command_drop")
             return
         acct = self._acct
-        cid, data = frame.can_id, frame.data
+        cid, data, _, ok = frame
         # the rolling counters are judged for the owner's frames only: another
         # controller's frames interleave with counters of their own
         judge = True
         if cid == self._control_id:
-            judge = self.owner != 0 and frame.ok and control_owner(data) == self.owner
+            judge = self.owner != 0 and ok and control_owner(data) == self.owner
         elif (
             cid == self._command_id
             and self.owner
-            and frame.ok
+            and ok
             and command_session(data) != self._session
             and check_frame(cid, data)
         ):
@@ -732,12 +739,21 @@ class SimulatedServoController:
         if acct.accept(frame, self._controller_ids, judge=judge):
             if cid == self._command_id:
                 cycle16, u, _ = COMMAND.unpack(data)
-                self._on_command(cycle16, u)
+                if cycle16 == self.cycle & 0xFFFF:
+                    # the command of the current cycle (what _on_command does first, with
+                    # unwrap(cycle16, 16, cycle) == cycle written out): one call less
+                    acct.stats.commands += 1
+                    self._last_valid = _monotonic()
+                    self._command = u
+                    if self.lockstep:
+                        self._tick()
+                else:
+                    self._on_command(cycle16, u)
             elif cid == self._control_id:
                 self._on_control(*CONTROL.unpack(data))
         if acct.fault:
             acct.clear_fault()
-            if self.state == DeviceState.ARMED:
+            if self.state == _ARMED:
                 self._fault(FaultCode.LINK, detail=min(acct.stats.longest_bad_run, 0xFFFF))
 
     def _on_command(self, cycle16: int, u: float) -> None:
@@ -856,23 +872,24 @@ class SimulatedServoController:
         x, a, p, s, sat = self._sample
         refused, held = self._flags
         c8 = self.cycle & 0xFF
-        motion = (c8, x, a)
-        # the flags go in as bools (the encoder rounds them to 0/1: the same bytes)
-        hydraulic = (c8, p, s, int(self.state), sat, refused, held, self.hydraulics.supply_low)
         if self._plain_frames and not self._held:
             # what _emit does for each without faults to inject, once for the pair (frames
-            # a delay fault still holds go out through _emit's path, which releases them)
+            # a delay fault still holds go out through _emit's path, which releases them);
+            # the state goes in as the enum (an int: the same bytes as int(state))
             mid, hid, counters = self._motion_id, self._hydraulic_id, self._tx_counter
             cm = counters[mid] = (counters.get(mid, -1) + 1) & 0xF
             ch = counters[hid] = (counters.get(hid, -1) + 1) & 0xF
-            batch = (
-                (mid, FEEDBACK_MOTION.pack(motion, cm, mid)),
-                (hid, FEEDBACK_HYDRAULIC.pack(hydraulic, ch, hid)),
-            )
-            st = self.stats
+            batch = _pack_feedback(
+                c8, x, a, cm, mid,
+                c8, p, s, self.state, sat, refused, held, self.hydraulics.supply_low, ch, hid,
+            )  # fmt: skip
+            st = self._acct.stats
             st.tx_frames += 2
             st.tx_dropped += 2 - self.link.send_many(batch)
             return
+        motion = (c8, x, a)
+        # the flags go in as bools (the encoder rounds them to 0/1: the same bytes)
+        hydraulic = (c8, p, s, int(self.state), sat, refused, held, self.hydraulics.supply_low)
         batch = self._batch = []
         try:
             self._emit(FEEDBACK_MOTION, motion)
