@@ -383,20 +383,33 @@ def _compile_codec(layout: MessageLayout):
     return scope["pack"], scope["unpack"]
 
 
-def fused_packer(*layouts: MessageLayout):
-    """One function that encodes and seals a frame of each layout: ``pack(values of the
-    first layout..., counter, frame_id, values of the second..., counter, frame_id, ...)``
-    returns ``((frame_id, data), ...)`` in layout order, ready for
-    :meth:`~drivers.link.FrameLink.send_many`. The bytes are those of each layout's
-    :meth:`MessageLayout.pack` (the same expressions, generated the same way), for the
-    price of one call (a device's feedback frames of one cycle); values it cannot encode
-    raise the :class:`ProtocolError` that :meth:`MessageLayout.pack` raises."""
+def fused_packer(frames, exact=()):
+    """One function that encodes and seals a frame of each ``(layout, frame_id)`` of
+    ``frames``: ``pack(values of the first frame..., its counter, values of the
+    second..., its counter, ...)`` returns ``((frame_id, data), ...)`` in that order,
+    ready for :meth:`~drivers.link.FrameLink.send_many` (a device's feedback frames of
+    one cycle, for the price of one call).
+
+    The bytes are those of each layout's :meth:`MessageLayout.pack` (the same
+    expressions, generated the same way); values it cannot encode raise the
+    :class:`ProtocolError` that :meth:`MessageLayout.pack` raises. ``exact`` names
+    integer signals (scale 1, offset 0) the caller passes as ints (or bools) within the
+    signal's range: they go in without the rounding and saturation, which would leave
+    them as they are."""
+    exact = frozenset(exact)
     params, body, out = [], ["    try:"], []
-    for j, layout in enumerate(layouts):
+    for j, (layout, frame_id) in enumerate(frames):
         terms = []
-        for i, (start, mask, scale, offset, lo, hi) in enumerate(layout._enc):
+        for i, ((start, mask, scale, offset, lo, hi), name) in enumerate(
+            zip(layout._enc, layout.names, strict=True)
+        ):
             v = f"v{j}_{i}"
             params.append(v)
+            if name in exact:
+                if not (scale == 1 and offset == 0):
+                    raise ProtocolError(f"{layout.name}.{name}: not an integer signal")
+                terms.append(f"({v} & {mask}) << {start}" if start else f"({v} & {mask})")
+                continue
             if scale == 1 and offset == 0:
                 expr = f"round({v})"
             elif offset == 0:
@@ -406,33 +419,32 @@ def fused_packer(*layouts: MessageLayout):
             body.append(f"        r = {expr}")
             body.append(f"        r{i} = {lo} if r < {lo} else {hi} if r > {hi} else r")
             terms.append(f"(r{i} & {mask}) << {start}" if start else f"(r{i} & {mask})")
-        n, f = f"counter{j}", f"frame_id{j}"
-        params += [n, f]
+        n = f"counter{j}"
+        params.append(n)
         terms.append(f"({n} & 15) << {COUNTER_START}")
-        body += [
+        init = _CRC8_PAIRS[(frame_id & 0xFF) << 8 | (0xFF ^ ((frame_id >> 8) & 0xFF))]
+        body += [  # _word_crc, inlined, its first step folded
             f"        word = {' | '.join(terms)}",
-            f"        c = _P[({f} & 255) << 8 | (255 ^ (({f} >> 8) & 255))]",
-            "        c = _P[(word & 65535) ^ c]",
+            f"        c = _P[(word & 65535) ^ {init}]",
             "        c = _P[((word >> 16) & 65535) ^ c]",
             "        c = _P[((word >> 32) & 65535) ^ c]",
             "        c = _T[((word >> 48) & 255) ^ c] ^ 255",
             f"        d{j} = (word | c << {CRC_START}).to_bytes(8, 'little')",
         ]
-        out.append(f"({f}, d{j})")
+        out.append(f"({frame_id}, d{j})")
     body += [
         "    except (ValueError, OverflowError, TypeError):",
         f"        return _slow({', '.join(params)})",
         f"    return ({', '.join(out)},)",
     ]
 
-    def slow(*args):
-        frames, k = [], 0
-        for layout in layouts:
+    def slow(*args):  # each layout's own pack: its error
+        done, k = [], 0
+        for layout, frame_id in frames:
             n = len(layout._enc)
-            values, counter, frame_id = args[k : k + n], args[k + n], args[k + n + 1]
-            frames.append((frame_id, layout.pack(values, counter, frame_id)))
-            k += n + 2
-        return tuple(frames)
+            done.append((frame_id, layout.pack(args[k : k + n], args[k + n], frame_id)))
+            k += n + 1
+        return tuple(done)
 
     scope = {"_P": _CRC8_PAIRS, "_T": CRC8_TABLE, "_slow": slow}
     exec(f"def pack({', '.join(params)}):\n" + "\n".join(body), scope)  # noqa: S102

@@ -111,9 +111,25 @@ CHANNELS = {
 }
 _PERIOD = HEARTBEAT.signals["period"]
 _monotonic = time.monotonic
-#: a cycle's two feedback frames, encoded and sealed in one call
-_pack_feedback = fused_packer(FEEDBACK_MOTION, FEEDBACK_HYDRAULIC)
 _isfinite = math.isfinite
+#: the feedback signals the device always gives as ints in range (cycle & 0xFF, the
+#: DeviceState, bools): encoded without rounding and saturation (fused_packer's ``exact``)
+_EXACT_FEEDBACK = ("cycle", "state", "saturated", "command_refused", "command_held", "supply_low")
+_feedback_packers: dict[tuple[int, int], object] = {}
+
+
+def _feedback_packer(motion_id: int, hydraulic_id: int):
+    """A cycle's two feedback frames, encoded and sealed in one call (one per node)."""
+    key = (motion_id, hydraulic_id)
+    packer = _feedback_packers.get(key)
+    if packer is None:
+        packer = _feedback_packers[key] = fused_packer(
+            ((FEEDBACK_MOTION, motion_id), (FEEDBACK_HYDRAULIC, hydraulic_id)),
+            exact=_EXACT_FEEDBACK,
+        )
+    return packer
+
+
 #: the states the per-cycle path compares with (an enum member lookup costs more)
 _ARMED, _DISARMED, _ESTOP = DeviceState.ARMED, DeviceState.DISARMED, DeviceState.ESTOP
 
@@ -356,6 +372,7 @@ class SimulatedServoController:
         self._control_id = self.ids["CONTROL"]
         self._motion_id = self.ids["FEEDBACK_MOTION"]
         self._hydraulic_id = self.ids["FEEDBACK_HYDRAULIC"]
+        self._pack_feedback = _feedback_packer(self._motion_id, self._hydraulic_id)
         self.params = params
         self.clock = clock
         self.lockstep = clock == "lockstep"
@@ -875,13 +892,14 @@ class SimulatedServoController:
         if self._plain_frames and not self._held:
             # what _emit does for each without faults to inject, once for the pair (frames
             # a delay fault still holds go out through _emit's path, which releases them);
-            # the state goes in as the enum (an int: the same bytes as int(state))
+            # the state goes in as the enum, the flags as bools (ints in range: the same
+            # bytes as int(state) and the rounded flags)
             mid, hid, counters = self._motion_id, self._hydraulic_id, self._tx_counter
             cm = counters[mid] = (counters.get(mid, -1) + 1) & 0xF
             ch = counters[hid] = (counters.get(hid, -1) + 1) & 0xF
-            batch = _pack_feedback(
-                c8, x, a, cm, mid,
-                c8, p, s, self.state, sat, refused, held, self.hydraulics.supply_low, ch, hid,
+            batch = self._pack_feedback(
+                c8, x, a, cm,
+                c8, p, s, self.state, sat, refused, held, self.hydraulics.supply_low, ch,
             )  # fmt: skip
             st = self._acct.stats
             st.tx_frames += 2

@@ -156,6 +156,44 @@ def test_fast_encoder_matches_cantools_byte_for_byte(name, data, counter):
     assert layout.encode(values, counter=counter) == ours
 
 
+def _frame_at(name: str, values: dict, counter: int, frame_id: int) -> bytes:
+    """:func:`_cantools_frame` sealed for another node's identifier (catalogue CRC)."""
+    data = bytearray(_cantools_frame(name, values, counter))
+    data[7] = Crc8Autosar.calc(frame_id.to_bytes(2, "big") + bytes(data[:7]))
+    return bytes(data)
+
+
+@pytest.mark.parametrize("names", [("FEEDBACK_MOTION", "FEEDBACK_HYDRAULIC"), ("HEARTBEAT",)])
+@settings(max_examples=40)
+@given(data=st.data(), counters=st.lists(st.integers(0, 15), min_size=2, max_size=2))
+def test_fused_packer_makes_the_frames_cantools_makes(names, data, counters):
+    node = data.draw(st.integers(1, P.MAX_NODE))
+    frames = [(P.LAYOUTS[n], P.LAYOUTS[n].frame_id + P.NODE_STRIDE * (node - 1)) for n in names]
+    # integer signals as the caller's ints ("exact"), or through the rounding
+    exact = [s.name for lay, _ in frames for s in lay.payload if s.is_integer]
+    exact = data.draw(st.lists(st.sampled_from(exact), unique=True)) if exact else []
+    args, expected = [], []
+    for (lay, fid), counter in zip(frames, counters, strict=False):
+        values = data.draw(message_values(lay.name))
+        args += [values[n] for n in lay.names] + [counter]
+        expected.append((fid, _frame_at(lay.name, values, counter, fid)))
+    assert P.fused_packer(frames, exact=exact)(*args) == tuple(expected)
+
+
+def test_fused_packer_saturates_as_pack_and_refuses_what_pack_refuses():
+    frames = ((P.FEEDBACK_MOTION, 0x683), (P.FEEDBACK_HYDRAULIC, 0x684))
+    pack = P.fused_packer(frames, exact=("cycle", "state"))
+    big = (7, 1e9, -1e9, 3, 7, -1e12, 99.0, 4, 1.4, 0.6, -3, 2, 11)
+    assert pack(*big) == (
+        (0x683, P.FEEDBACK_MOTION.pack(big[:3], 3, 0x683)),
+        (0x684, P.FEEDBACK_HYDRAULIC.pack(big[4:12], 11, 0x684)),
+    )
+    with pytest.raises(ProtocolError, match="FEEDBACK_HYDRAULIC"):
+        pack(7, 0.0, 0.0, 3, 7, math.nan, 0.0, 4, 0, 0, 0, 0, 11)
+    with pytest.raises(ProtocolError, match="not an integer signal"):
+        P.fused_packer(frames, exact=("spool",))
+
+
 @pytest.mark.parametrize("name", MESSAGES)
 @settings(max_examples=60)
 @given(raw=st.binary(min_size=8, max_size=8))
