@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import enum
 import math
+import struct
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -390,16 +391,17 @@ def fused_packer(frames, exact=()):
     ready for :meth:`~drivers.link.FrameLink.send_many` (a device's feedback frames of
     one cycle, for the price of one call).
 
-    The bytes are those of each layout's :meth:`MessageLayout.pack` (the same
-    expressions, generated the same way); values it cannot encode raise the
-    :class:`ProtocolError` that :meth:`MessageLayout.pack` raises. ``exact`` names
-    integer signals (scale 1, offset 0) the caller passes as ints (or bools) within the
-    signal's range: they go in without the rounding and saturation, which would leave
-    them as they are."""
+    The bytes are those of each layout's :meth:`MessageLayout.pack`: each signal's raw
+    value by the same expression, then the payload assembled and the CRC-8 taken two
+    bytes at a time as there, but in 16-bit pieces (small integers: no 64-bit
+    arithmetic). Values it cannot encode raise the :class:`ProtocolError` that
+    :meth:`MessageLayout.pack` raises. ``exact`` names integer signals (scale 1, offset
+    0) the caller passes as ints (or bools) within the signal's range: they go in
+    without the rounding and saturation, which would leave them as they are."""
     exact = frozenset(exact)
     params, body, out = [], ["    try:"], []
     for j, (layout, frame_id) in enumerate(frames):
-        terms = []
+        pieces: list[list[str]] = [[], [], [], []]  # bits 0-15, 16-31, 32-47, 48-55
         for i, ((start, mask, scale, offset, lo, hi), name) in enumerate(
             zip(layout._enc, layout.names, strict=True)
         ):
@@ -408,28 +410,37 @@ def fused_packer(frames, exact=()):
             if name in exact:
                 if not (scale == 1 and offset == 0):
                     raise ProtocolError(f"{layout.name}.{name}: not an integer signal")
-                terms.append(f"({v} & {mask}) << {start}" if start else f"({v} & {mask})")
-                continue
-            if scale == 1 and offset == 0:
-                expr = f"round({v})"
-            elif offset == 0:
-                expr = f"round({v} / {scale!r})"
+                body.append(f"        m{i} = {v} & {mask}")
             else:
-                expr = f"round(({v} - {offset!r}) / {scale!r})"
-            body.append(f"        r = {expr}")
-            body.append(f"        r{i} = {lo} if r < {lo} else {hi} if r > {hi} else r")
-            terms.append(f"(r{i} & {mask}) << {start}" if start else f"(r{i} & {mask})")
+                if scale == 1 and offset == 0:
+                    expr = f"round({v})"
+                elif offset == 0:
+                    expr = f"round({v} / {scale!r})"
+                else:
+                    expr = f"round(({v} - {offset!r}) / {scale!r})"
+                body.append(f"        r = {expr}")
+                body.append(
+                    f"        m{i} = ({lo} if r < {lo} else {hi} if r > {hi} else r) & {mask}"
+                )
+            length = mask.bit_length()
+            for q, piece in enumerate(pieces):  # the signal's bits that fall in piece q
+                a, b = max(start, 16 * q), min(start + length, 16 * q + 16, COUNTER_START)
+                if a < b:
+                    e = f"(m{i} >> {a - start})" if a > start else f"m{i}"
+                    if b - start < length:
+                        e = f"({e} & {(1 << (b - a)) - 1})"
+                    piece.append(f"{e} << {a - 16 * q}" if a > 16 * q else e)
         n = f"counter{j}"
         params.append(n)
-        terms.append(f"({n} & 15) << {COUNTER_START}")
+        pieces[3].append(f"({n} & 15) << {COUNTER_START - 48}")
+        body += [f"        k{q} = {' | '.join(piece) or '0'}" for q, piece in enumerate(pieces)]
         init = _CRC8_PAIRS[(frame_id & 0xFF) << 8 | (0xFF ^ ((frame_id >> 8) & 0xFF))]
-        body += [  # _word_crc, inlined, its first step folded
-            f"        word = {' | '.join(terms)}",
-            f"        c = _P[(word & 65535) ^ {init}]",
-            "        c = _P[((word >> 16) & 65535) ^ c]",
-            "        c = _P[((word >> 32) & 65535) ^ c]",
-            "        c = _T[((word >> 48) & 255) ^ c] ^ 255",
-            f"        d{j} = (word | c << {CRC_START}).to_bytes(8, 'little')",
+        body += [  # _word_crc on the pieces, its first step folded
+            f"        c = _P[k0 ^ {init}]",
+            "        c = _P[k1 ^ c]",
+            "        c = _P[k2 ^ c]",
+            "        c = _T[k3 ^ c] ^ 255",
+            f"        d{j} = _S(k0, k1, k2, k3, c)",
         ]
         out.append(f"({frame_id}, d{j})")
     body += [
@@ -438,7 +449,7 @@ def fused_packer(frames, exact=()):
         f"    return ({', '.join(out)},)",
     ]
 
-    def slow(*args):  # each layout's own pack: its error
+    def slow(*args):  # each layout's own pack: its frame, or its error
         done, k = [], 0
         for layout, frame_id in frames:
             n = len(layout._enc)
@@ -446,7 +457,7 @@ def fused_packer(frames, exact=()):
             k += n + 1
         return tuple(done)
 
-    scope = {"_P": _CRC8_PAIRS, "_T": CRC8_TABLE, "_slow": slow}
+    scope = {"_P": _CRC8_PAIRS, "_T": CRC8_TABLE, "_S": struct.Struct("<HHHBB").pack, "_slow": slow}
     exec(f"def pack({', '.join(params)}):\n" + "\n".join(body), scope)  # noqa: S102
     return scope["pack"]
 

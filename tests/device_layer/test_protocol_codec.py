@@ -163,8 +163,10 @@ def _frame_at(name: str, values: dict, counter: int, frame_id: int) -> bytes:
     return bytes(data)
 
 
-@pytest.mark.parametrize("names", [("FEEDBACK_MOTION", "FEEDBACK_HYDRAULIC"), ("HEARTBEAT",)])
-@settings(max_examples=40)
+@pytest.mark.parametrize(
+    "names", [("FEEDBACK_MOTION", "FEEDBACK_HYDRAULIC")] + [(n,) for n in MESSAGES]
+)
+@settings(max_examples=30)
 @given(data=st.data(), counters=st.lists(st.integers(0, 15), min_size=2, max_size=2))
 def test_fused_packer_makes_the_frames_cantools_makes(names, data, counters):
     node = data.draw(st.integers(1, P.MAX_NODE))
