@@ -565,12 +565,37 @@ class SimulatedServoController:
             if self._stop.is_set():
                 return  # closed, or stopped by an error: silent, as a dead device
             try:
-                now = time.monotonic()
+                now = _monotonic()
                 if now >= self._next_beat or (
                     self.state == _ARMED and now - self._last_valid > self.lockstep_timeout
                 ):
                     self._housekeep(now)
-                self._on_frame(frame)
+                cid, data, _, ok = frame
+                if (
+                    cid != self._command_id
+                    or not ok
+                    or self._faults.command_drop
+                    or (self.owner and command_session(data) != self._session)
+                ):
+                    self._on_frame(frame)
+                    return
+                # what _on_frame does with a command of the owner's session (or of anyone
+                # while nobody owns the device) on a link without command drops, written
+                # out here: the path of every lockstep cycle
+                acct = self._acct
+                if acct.accept(frame, self._controller_ids):
+                    cycle16, u, _ = COMMAND.unpack(data)
+                    if cycle16 == self.cycle & 0xFFFF:
+                        acct.stats.commands += 1
+                        self._last_valid = _monotonic()
+                        self._command = u
+                        self._tick()
+                    else:
+                        self._on_command(cycle16, u)
+                if acct.fault:
+                    acct.clear_fault()
+                    if self.state == _ARMED:
+                        self._fault(FaultCode.LINK, detail=min(acct.stats.longest_bad_run, 0xFFFF))
             except Exception as err:
                 if _raised_by_signal_handler(err):
                     raise  # the sender's (its SIGALRM timeout ...), as a KeyboardInterrupt
@@ -638,7 +663,8 @@ class SimulatedServoController:
             finite = _isfinite(x) and _isfinite(a) and _isfinite(p) and _isfinite(s)
             if not finite:
                 x = a = p = s = 0.0
-            sample = (*self._sensors(x, a, p, s, cycle=cycle), bool(m.saturated))
+            xs, as_, ps, ss = self._sensors(x, a, p, s, cycle=cycle)
+            sample = (xs, as_, ps, ss, bool(m.saturated))
             # commit: cycle, command taken, counters, sample and flags together
             self.cycle = cycle
             self._command = None
@@ -894,7 +920,8 @@ class SimulatedServoController:
             # a delay fault still holds go out through _emit's path, which releases them);
             # the state goes in as the enum, the flags as bools (ints in range: the same
             # bytes as int(state) and the rounded flags)
-            mid, hid, counters = self._motion_id, self._hydraulic_id, self._tx_counter
+            counters = self._tx_counter
+            mid, hid = self._motion_id, self._hydraulic_id
             cm = counters[mid] = (counters.get(mid, -1) + 1) & 0xF
             ch = counters[hid] = (counters.get(hid, -1) + 1) & 0xF
             batch = self._pack_feedback(
@@ -903,7 +930,9 @@ class SimulatedServoController:
             )  # fmt: skip
             st = self._acct.stats
             st.tx_frames += 2
-            st.tx_dropped += 2 - self.link.send_many(batch)
+            taken = self.link.send_many(batch)
+            if taken != 2:
+                st.tx_dropped += 2 - taken
             return
         motion = (c8, x, a)
         # the flags go in as bools (the encoder rounds them to 0/1: the same bytes)
