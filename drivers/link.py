@@ -123,6 +123,10 @@ class FrameLink(abc.ABC):
     #: (:meth:`attach`; :class:`DirectLink`). A bus or a serial line cannot: its sender
     #: runs elsewhere
     hands_over = False
+    #: the re-entrant lock held around every handler call (links that hand over): the
+    #: handler's owner may take it to keep its other threads' work from running between
+    #: them, and need not take a lock of its own inside the handler; None here
+    handler_lock: threading.RLock | None = None
 
     def attach(self, handler) -> None:
         """Hand every frame received from now on to ``handler(frame)`` in the sender's
@@ -335,7 +339,7 @@ class DirectLink(MemoryLink):
     def __init__(self, name: str, *, capacity: int = 65536):
         super().__init__(name, capacity=capacity)
         self._handler = None
-        self._serial = threading.RLock()  # one handler call at a time
+        self._serial = self.handler_lock = threading.RLock()  # one handler call at a time
         self._depth = 0  # > 0 inside the handler (on the thread that holds _serial)
         self._pending: deque[RawFrame] = deque()
 

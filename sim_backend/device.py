@@ -471,12 +471,18 @@ class SimulatedServoController:
         if self._thread is None and not self._closed:
             target = self._run
             if self.lockstep and self.link.hands_over:
+                handler = self._on_handed_frame
+                if self.link.handler_lock is not None:
+                    # the link's lock around its handler calls is the device's from now
+                    # on: a handed-over frame holds it already (one lock per frame)
+                    self._lock = self.link.handler_lock
+                    handler = self._on_handed_frame_held
                 with self._lock:
                     now = time.monotonic()
                     self._begin(now)
                     self._housekeep(now)
                 # frames sent meanwhile were queued: handed over now, in order
-                self.link.attach(self._on_handed_frame)
+                self.link.attach(handler)
                 target = self._keep_time
             self._thread = threading.Thread(
                 target=target, name=f"stsi-sim {self.link.name}", daemon=True
@@ -562,45 +568,50 @@ class SimulatedServoController:
         """A frame handed over in the sender's thread (an attached link): handled as
         :meth:`serve` would, after what fell due on the clock."""
         with self._lock:
-            if self._stop.is_set():
-                return  # closed, or stopped by an error: silent, as a dead device
-            try:
-                now = _monotonic()
-                if now >= self._next_beat or (
-                    self.state == _ARMED and now - self._last_valid > self.lockstep_timeout
-                ):
-                    self._housekeep(now)
-                cid, data, _, ok = frame
-                if (
-                    cid != self._command_id
-                    or not ok
-                    or self._faults.command_drop
-                    or (self.owner and command_session(data) != self._session)
-                ):
-                    self._on_frame(frame)
-                    return
-                # what _on_frame does with a command of the owner's session (or of anyone
-                # while nobody owns the device) on a link without command drops, written
-                # out here: the path of every lockstep cycle
-                acct = self._acct
-                if acct.accept(frame, self._controller_ids):
-                    cycle16, u, _ = COMMAND.unpack(data)
-                    if cycle16 == self.cycle & 0xFFFF:
-                        acct.stats.commands += 1
-                        self._last_valid = _monotonic()
-                        self._command = u
-                        self._tick()
-                    else:
-                        self._on_command(cycle16, u)
-                if acct.fault:
-                    acct.clear_fault()
-                    if self.state == _ARMED:
-                        self._fault(FaultCode.LINK, detail=min(acct.stats.longest_bad_run, 0xFFFF))
-            except Exception as err:
-                if _raised_by_signal_handler(err):
-                    raise  # the sender's (its SIGALRM timeout ...), as a KeyboardInterrupt
-                self._died(err)  # the device's own: the sender sees a silent device
-            # a KeyboardInterrupt (or SystemExit) is the sender's: it goes on up there
+            self._on_handed_frame_held(frame)
+
+    def _on_handed_frame_held(self, frame: RawFrame) -> None:
+        """:meth:`_on_handed_frame` with the device's lock held (by the link, whose
+        handler lock it is, or by :meth:`_on_handed_frame`)."""
+        if self._stop.is_set():
+            return  # closed, or stopped by an error: silent, as a dead device
+        try:
+            now = _monotonic()
+            if now >= self._next_beat or (
+                self.state == _ARMED and now - self._last_valid > self.lockstep_timeout
+            ):
+                self._housekeep(now)
+            cid, data, _, ok = frame
+            if (
+                cid != self._command_id
+                or not ok
+                or self._faults.command_drop
+                or (self.owner and command_session(data) != self._session)
+            ):
+                self._on_frame(frame)
+                return
+            # what _on_frame does with a command of the owner's session (or of anyone
+            # while nobody owns the device) on a link without command drops, written
+            # out here: the path of every lockstep cycle
+            acct = self._acct
+            if acct.accept(frame, self._controller_ids):
+                cycle16, u, _ = COMMAND.unpack(data)
+                if cycle16 == self.cycle & 0xFFFF:
+                    acct.stats.commands += 1
+                    self._last_valid = _monotonic()
+                    self._command = u
+                    self._tick()
+                else:
+                    self._on_command(cycle16, u)
+            if acct.fault:
+                acct.clear_fault()
+                if self.state == _ARMED:
+                    self._fault(FaultCode.LINK, detail=min(acct.stats.longest_bad_run, 0xFFFF))
+        except Exception as err:
+            if _raised_by_signal_handler(err):
+                raise  # the sender's (its SIGALRM timeout ...), as a KeyboardInterrupt
+            self._died(err)  # the device's own: the sender sees a silent device
+        # a KeyboardInterrupt (or SystemExit) is the sender's: it goes on up there
 
     def _keep_time(self) -> None:
         """The device's thread beside an attached link: heartbeats and the watchdog."""
