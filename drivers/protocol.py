@@ -773,6 +773,51 @@ class FrameAccounting:
             return True
         return self.counter(cid, counter) != Verdict.REPEATED
 
+    def accept_pair(self, first, second, ids) -> bool:
+        """Account for two received frames of two different identifiers at once, if both
+        are good frames of ``ids`` next in their sequences with nothing missing: True, and
+        the counts are those two :meth:`accept` calls (judged) would make. Otherwise
+        False and nothing is counted: the caller hands each frame to :meth:`accept`.
+
+        The receive path's common case (a lockstep cycle's two feedback frames) in one
+        call instead of two."""
+        cid1, data1, _, ok1 = first
+        cid2, data2, _, ok2 = second
+        if not (ok1 and ok2) or cid1 == cid2 or cid1 not in ids or cid2 not in ids:
+            return False
+        if len(data1) != FRAME_LENGTH or len(data2) != FRAME_LENGTH:
+            return False
+        seqs = self._seq
+        seq1, seq2 = seqs.get(cid1), seqs.get(cid2)
+        if seq1 is None or seq2 is None or seq1.missing or seq2.missing:
+            return False
+        w1 = int.from_bytes(data1, "little")
+        w2 = int.from_bytes(data2, "little")
+        c1 = (w1 >> COUNTER_START) & 0xF
+        c2 = (w2 >> COUNTER_START) & 0xF
+        if c1 != (seq1.last + 1) & 0xF or c2 != (seq2.last + 1) & 0xF:
+            return False
+        # _word_crc of both, inlined
+        pairs, table = _CRC8_PAIRS, CRC8_TABLE
+        k = pairs[(cid1 & 0xFF) << 8 | (0xFF ^ ((cid1 >> 8) & 0xFF))]
+        k = pairs[(w1 & 0xFFFF) ^ k]
+        k = pairs[((w1 >> 16) & 0xFFFF) ^ k]
+        k = pairs[((w1 >> 32) & 0xFFFF) ^ k]
+        if table[((w1 >> 48) & 0xFF) ^ k] ^ 0xFF != w1 >> CRC_START:
+            return False
+        k = pairs[(cid2 & 0xFF) << 8 | (0xFF ^ ((cid2 >> 8) & 0xFF))]
+        k = pairs[(w2 & 0xFFFF) ^ k]
+        k = pairs[((w2 >> 16) & 0xFFFF) ^ k]
+        k = pairs[((w2 >> 32) & 0xFFFF) ^ k]
+        if table[((w2 >> 48) & 0xFF) ^ k] ^ 0xFF != w2 >> CRC_START:
+            return False
+        seq1.last = c1
+        seq2.last = c2
+        st = self.stats
+        st.rx_frames += 2
+        st.bad_run = 0
+        return True
+
     def counter(self, can_id: int, counter: int) -> Verdict:
         """Record a frame with a good CRC and judge its rolling counter."""
         st = self.stats

@@ -563,17 +563,11 @@ class StsiDevice(Device):
         if self._lockstep and self._link_fault is None:
             # what has already arrived first (an in-process lockstep device answered
             # inside the send): no clock, no retry bookkeeping while frames are there
-            fb = self._take(cycle)
-            n = 0
-            while fb is None and n < 64:
+            fb = self._take(cycle) if self._ready else None
+            if fb is None:
                 frame = self._recv_frame(0.0)
-                if frame is None:
-                    break
-                self._handle(frame)
-                if self._link_fault is not None:
-                    break
-                fb = self._take(cycle)
-                n += 1
+                if frame is not None:
+                    fb = self._take_arrived(cycle, frame)
             if fb is not None:
                 self._last_look = time.monotonic()
                 return fb
@@ -607,6 +601,84 @@ class StsiDevice(Device):
             frame = self._recv_frame(min(deadline, retry_at) - now)
             if frame is not None:
                 self._handle(frame)
+
+    def _take_arrived(self, cycle: int | None, frame: RawFrame) -> Feedback | None:
+        """Lockstep, nothing ready: handle ``frame`` and what arrived after it (at most 64
+        frames) until the feedback wanted is complete; it, or None.
+
+        The common case, a cycle's two feedback frames in order and in sequence, is
+        accounted and assembled at once (:meth:`FrameAccounting.accept_pair`, no
+        :attr:`_partial` slot); the first frame of anything else, and both of a pair
+        whose cycles are not the next one's, take :meth:`_handle`'s path frame by frame,
+        in the same order, with the same counts."""
+        n = 0
+        if (
+            frame[0] == self._motion_id
+            and not self._partial
+            and not self._syncing
+            and not self._draining
+            and not self._acct.fault
+        ):
+            second = self._recv_frame(0.0)
+            if second is not None and second[0] == self._hydraulic_id:
+                if self._acct.accept_pair(frame, second, self._device_ids):
+                    motion = FEEDBACK_MOTION.unpack(frame[1])
+                    hydraulic = FEEDBACK_HYDRAULIC.unpack(second[1])
+                    t = second[2]
+                    ref = self._ref_cycle
+                    # unwrap(motion[0], 8, ref), inlined
+                    cycle_m = ref + ((motion[0] - ref + 128) & 0xFF) - 128
+                    if cycle_m > self._delivered and cycle_m >= ref:
+                        if hydraulic[0] == motion[0]:  # the same cycle (unwrapped alike)
+                            # what _on_feedback does for the two frames in a row: the
+                            # reference moves to the cycle at the second's time
+                            self._ref_cycle = cycle_m
+                            self._ref_time = t
+                            self._ref_known = True
+                            self._assemble(cycle_m, motion, hydraulic, t)
+                        else:
+                            # the pair is not one cycle's: _handle's path for each (the
+                            # accounting is done)
+                            self._on_feedback(0, motion, frame[2])
+                            self._on_feedback(1, hydraulic, t)
+                    else:
+                        self._on_feedback(0, motion, frame[2])
+                        self._on_feedback(1, hydraulic, t)
+                    # (the motion frame alone completes nothing: no take between them)
+                    fb = self._take(cycle)
+                    if fb is not None:
+                        return fb
+                    n = 2
+                    frame = self._recv_frame(0.0)
+                else:
+                    # the first on its own, then the second as the next frame
+                    self._handle(frame)
+                    if self._link_fault is not None:
+                        return None
+                    fb = self._take(cycle)
+                    if fb is not None:
+                        return fb  # not reached: the motion frame alone completes nothing
+                    n = 1
+                    frame = second
+            else:
+                self._handle(frame)
+                if self._link_fault is not None:
+                    return None
+                fb = self._take(cycle)
+                if fb is not None:
+                    return fb
+                n = 1
+                frame = second
+        while frame is not None:
+            self._handle(frame)
+            if self._link_fault is not None:
+                return None
+            fb = self._take(cycle)
+            n += 1
+            if fb is not None or n >= 64:
+                return fb
+            frame = self._recv_frame(0.0)
+        return None
 
     def _timeout_message(self, cycle: int | None, timeout: float) -> str:
         what = "new feedback" if cycle is None else f"feedback for cycle {cycle}"
@@ -788,11 +860,16 @@ class StsiDevice(Device):
             for c in [c for c in partial if c < cycle - 4]:
                 del partial[c]
                 self.stats.feedback_incomplete += 1
+        self._assemble(cycle, motion, hydraulic, t)
+
+    def _assemble(self, cycle: int, motion: tuple, hydraulic: tuple, t: float) -> None:
+        """A cycle's feedback complete: the :class:`Feedback` (judged by the monitor)
+        into :attr:`_ready`, in cycle order."""
         _, x, a = motion
         _, p, s, state, sat, refused, held, low = hydraulic
         period = self._period
         device_state = _STATES.get(state) or DeviceState(state)
-        fb = Feedback(
+        fb = _new_feedback(
             cycle,
             cycle * period,
             x,
@@ -926,6 +1003,24 @@ class StsiDevice(Device):
 
 def _cycle_of(fb: Feedback) -> int:
     return fb.cycle
+
+
+def _feedback_maker():
+    """``Feedback(...)`` at half the cost: the frozen dataclass's ``__init__`` sets each
+    field through ``object.__setattr__``; this sets the same slots through their
+    descriptors (the same object, equal to one the constructor makes)."""
+    names = Feedback.__slots__
+    setters = [getattr(Feedback, name).__set__ for name in names]
+    args = ", ".join(names)
+    body = "\n".join(f"    _s{i}(fb, {name})" for i, name in enumerate(names))
+    src = f"def new_feedback({args}):\n    fb = _new(Feedback)\n{body}\n    return fb\n"
+    scope = {"_new": object.__new__, "Feedback": Feedback}
+    scope.update({f"_s{i}": f for i, f in enumerate(setters)})
+    exec(src, scope)  # noqa: S102 - own constants
+    return scope["new_feedback"]
+
+
+_new_feedback = _feedback_maker()
 
 
 #: DeviceState by value, for the feedback path (a dict lookup costs less than the enum
