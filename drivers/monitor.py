@@ -71,6 +71,7 @@ CHANNELS = ("table_displacement", "table_acceleration", "load_pressure", "spool"
 #: bit of a report's ``detail``: the channel is out of use, not one bad sample
 PERSISTENT = 0x10
 _X, _A, _P, _S = range(4)
+_ARMED = DeviceState.ARMED
 
 #: Pa: the smallest one-sample pressure change taken as implausible (25 × the 10 kPa noise
 #: of a typical transducer; the oil-column bound adds to it)
@@ -191,7 +192,7 @@ class FeedbackMonitor:
         self._a: collections.deque[float] = collections.deque(maxlen=2)  # accepted a
         self._p: float | None = None  # accepted pressure
         self._s: collections.deque[float] = collections.deque(maxlen=2)  # accepted spool
-        self._raw: list[float] | None = None  # the previous raw sample of each channel
+        self._raw: tuple[float, ...] | None = None  # the previous raw sample of each channel
         self._same = [0, 0, 0, 0]  # bit-identical samples in a row, per channel
         self._stuck_reported = [False] * 4
         self._episode = [False] * 4  # inside a run of implausible samples
@@ -236,28 +237,6 @@ class FeedbackMonitor:
                 # pruning 48 at once every 48th call made that call 5 µs longer)
                 del sent[next(iter(sent))]
 
-    def _track_applied(self, fb: Feedback) -> float | None:
-        """The command that drove this sample's spool (None: not known), and note the one
-        the device applies up to the next (module docstring, "The applied command")."""
-        now = self._drive
-        self._sample_held_from = self._held_from  # what bounds this sample's command
-        if fb.state != DeviceState.ARMED:
-            nxt = 0.0  # outside ARMED the device holds the valve closed
-            self._held_from = None
-        elif fb.command_held:
-            # command c−1 did not come in time: the device holds the last one it took,
-            # then ramps it to zero
-            nxt = None
-            if now is not None:
-                self._held_from = now
-        else:
-            nxt = self._sent.get(fb.cycle - 1)  # taken at this tick
-            self._held_from = None
-        self._drive = nxt
-        if now is not None:
-            self._applied.append(now)
-        return now
-
     @property
     def residual_rms(self) -> float:
         """Running rms of the displacement–acceleration residual (m/s²)."""
@@ -295,20 +274,108 @@ class FeedbackMonitor:
     # ------------------------------------------------------------------ per feedback
     def check(self, fb: Feedback, period: float) -> list[tuple[str, str, int]]:
         """Feed the next feedback; returns new reports as ``(code, message, detail)`` and
-        sets :attr:`accepted`."""
-        if self._cycle is not None and fb.cycle != self._cycle + 1:
+        sets :attr:`accepted`.
+
+        Every check runs on every sample; the common outcome of each (a sample accepted,
+        a channel that changed) is worked out here, and the judgement proper of a
+        suspect sample in the methods below, which take it from the start."""
+        cycle = fb.cycle
+        if self._cycle is not None and cycle != self._cycle + 1:
             self.reset()
-        self._cycle = fb.cycle
+        self._cycle = cycle
         events: list[tuple[str, str, int]] = []
-        x = self._displacement(fb, period, events)
-        self.accepted = fb if x == fb.table_displacement else _with_x(fb, x)
-        if self.stuck_cycles > 0 and self._raw is not None:
-            self._stuck(fb, period, events)
-        applied = self._track_applied(fb)
+        x = fb.table_displacement
+        a = fb.table_acceleration
+        # the displacement against the accelerometer (_displacement), an accepted sample
+        # inline: the residual and the limit are _displacement's, term by term
+        xs = self._x
+        if self._out or not (self.spike_threshold > 0 and len(xs) == 2 and period > 0):
+            xs.append(x)
+            self._a.append(a)
+            self.accepted = fb if x == x else _with_x(fb, x)
+        else:
+            t2 = period * period
+            x0, x1 = xs
+            residual = (x - 2.0 * x1 + x0) / t2 - self._a[-1]
+            q = self.resolution or 0.0
+            if self._noise_power < 0:
+                # start from the wire's own quantization of the second difference
+                self._noise_power = (q / t2) ** 2
+            limit = self.spike_threshold + 2.0 * q / t2
+            sigma = self.spike_sigma * math.sqrt(self._noise_power)
+            if sigma > limit:  # max(), in its order
+                limit = sigma
+            if abs(residual) <= limit:
+                self._rejected[_X] = 0
+                self._noise_power += 0.01 * (residual * residual - self._noise_power)
+                xs.append(x)
+                self._a.append(a)
+                self.accepted = fb  # (a NaN sample is not within the limit)
+            else:
+                xh = self._displacement(fb, period, events)
+                self.accepted = fb if xh == x else _with_x(fb, xh)
+        p = fb.load_pressure
+        s = fb.spool
+        raw = self._raw
+        if self.stuck_cycles > 0 and raw is not None:
+            # bit-identical channels that physics says must have changed (_stuck)
+            same, reported = self._same, self._stuck_reported
+            if x != raw[_X]:
+                same[_X] = 0
+                reported[_X] = False
+            else:
+                same[_X] += 1
+            if a != raw[_A]:
+                same[_A] = 0
+                reported[_A] = False
+            else:
+                same[_A] += 1
+            if p != raw[_P]:
+                same[_P] = 0
+                reported[_P] = False
+            else:
+                same[_P] += 1
+            if s != raw[_S]:
+                same[_S] = 0
+                reported[_S] = False
+            else:
+                same[_S] += 1
+            if same[_X]:
+                self._stuck_displacement(fb, period, events)
+            else:  # a displacement that changed is neither stuck nor open-valve still
+                self._open = 0
+                self._acc.append(a)
+            # the accelerometer against the displacement's velocity (_stuck_acceleration)
+            if not (len(xs) < 2 or period <= 0 or self.spike_threshold <= 0):
+                vs = self._v
+                vs.append((xs[-1] - xs[-2]) / period)
+                w = self.stuck_cycles
+                if same[_A] >= w and not reported[_A] and len(vs) > w:
+                    self._stuck_acceleration(fb, period, events)
+            if self.model is not None:
+                self._stuck_pressure(fb, period, events)
+        # the command that drove this sample's spool (None: not known), and the one the
+        # device applies up to the next (module docstring, "The applied command")
+        applied = self._drive
+        self._sample_held_from = self._held_from  # what bounds this sample's command
+        if fb.state != _ARMED:
+            self._drive = 0.0  # outside ARMED the device holds the valve closed
+            self._held_from = None
+        elif fb.command_held:
+            # command c−1 did not come in time: the device holds the last one it took,
+            # then ramps it to zero
+            self._drive = None
+            if applied is not None:
+                self._held_from = applied
+        else:
+            self._drive = self._sent.get(cycle - 1)  # taken at this tick
+            self._held_from = None
+        if applied is not None:
+            self._applied.append(applied)
         if self.model is not None and period > 0:
             self._pressure(fb, period, events)
             self._spool(fb, period, events, applied)
-        self._raw = [fb.table_displacement, fb.table_acceleration, fb.load_pressure, fb.spool]
+        self._raw = (x, a, p, s)
         return events
 
     def _displacement(self, fb: Feedback, period: float, events: list) -> float:
@@ -395,17 +462,9 @@ class FeedbackMonitor:
         acc.append(a)
         return x
 
-    def _stuck(self, fb: Feedback, period: float, events: list) -> None:
-        """Bit-identical channels that physics says must have changed."""
-        raw, same, reported = self._raw, self._same, self._stuck_reported
-        for ch, v in enumerate(
-            (fb.table_displacement, fb.table_acceleration, fb.load_pressure, fb.spool)
-        ):
-            if v != raw[ch]:
-                same[ch] = 0
-                reported[ch] = False
-            else:
-                same[ch] += 1
+    def _stuck_displacement(self, fb: Feedback, period: float, events: list) -> None:
+        """A displacement bit-identical to the last sample (:meth:`check` counted the
+        channels): stuck if the valve is open, or the accelerometer's velocity changed."""
         n = self.stuck_cycles
         # displacement: an open valve must move the table; a closed one explains a still one
         if self._same[_X] and fb.state == DeviceState.ARMED and abs(fb.spool) >= self.moving_spool:
@@ -435,9 +494,6 @@ class FeedbackMonitor:
                     _X | PERSISTENT,
                 )
             )
-        self._stuck_acceleration(fb, period, events)
-        if self.model is not None:
-            self._stuck_pressure(fb, period, events)
 
     def _dv_tolerance(self, period: float) -> float:
         """m/s: what a velocity change over ``stuck_cycles`` may differ between the
@@ -450,15 +506,13 @@ class FeedbackMonitor:
         )
 
     def _stuck_acceleration(self, fb: Feedback, period: float, events: list) -> None:
-        xs, vs = self._x, self._v
-        if len(xs) < 2 or period <= 0 or self.spike_threshold <= 0:
-            return
-        v = (xs[-1] - xs[-2]) / period
-        vs.append(v)
+        """An accelerometer bit-identical for ``stuck_cycles`` (and not yet reported;
+        :meth:`check` appended this cycle's velocity): stuck if the displacement's
+        velocity changed by more than the frozen value explains."""
+        vs = self._v
+        v = vs[-1]
         m = self._same[_A]
         w = self.stuck_cycles
-        if m < w or self._stuck_reported[_A] or len(vs) <= w:
-            return
         # the velocity change over the last w cycles (all frozen) the displacement shows,
         # against the one the frozen value implies; both ends carry the displacement
         # noise (≈ 0.8·rms·T) and quantization (q/T), and a real accelerometer's bias
@@ -547,7 +601,7 @@ class FeedbackMonitor:
     def _spool(self, fb: Feedback, period: float, events: list, applied: float | None) -> None:
         ss, us = self._s, self._u
         s = fb.spool
-        if fb.state != DeviceState.ARMED or not us or fb.command_refused:
+        if fb.state != _ARMED or not us or fb.command_refused:
             # not armed: the valve is held closed, whatever was sent; judge from the next
             # sample on
             ss.clear()
