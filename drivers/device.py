@@ -397,14 +397,21 @@ class Device(abc.ABC):
         mon = self.monitor
         if mon is None:
             return fb
+        events = mon.check(fb, period)
+        if events:
+            self._report_findings(fb, events)
+        return mon.accepted
+
+    def _report_findings(self, fb: Feedback, events: list[tuple[str, str, int]]) -> None:
+        """The monitor's findings on ``fb`` (:meth:`FeedbackMonitor.check`'s reports) as
+        driver faults and counts (:meth:`_check_plausibility`)."""
         st = self.stats
-        for code, message, detail in mon.check(fb, period):
+        for code, message, detail in events:
             if code == "STUCK_SENSOR":
                 st.stuck += 1
             else:
                 st.implausible += 1
             self._report(FaultReport("driver", code, fb.cycle, detail, message, fb.received))
-        return mon.accepted
 
     @property
     def device_seconds(self) -> float:

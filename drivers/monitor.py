@@ -72,6 +72,8 @@ CHANNELS = ("table_displacement", "table_acceleration", "load_pressure", "spool"
 PERSISTENT = 0x10
 _X, _A, _P, _S = range(4)
 _ARMED = DeviceState.ARMED
+#: the identical-sample counts of four channels that all changed
+_NONE_SAME = [0, 0, 0, 0]
 
 #: Pa: the smallest one-sample pressure change taken as implausible (25 × the 10 kPa noise
 #: of a typical transducer; the oil-column bound adds to it)
@@ -289,6 +291,7 @@ class FeedbackMonitor:
         # the displacement against the accelerometer (_displacement), an accepted sample
         # inline: the residual and the limit are _displacement's, term by term
         xs = self._x
+        judged = False  # two samples, a period and a threshold: the velocity is known too
         if self._out or not (self.spike_threshold > 0 and len(xs) == 2 and period > 0):
             xs.append(x)
             self._a.append(a)
@@ -311,6 +314,7 @@ class FeedbackMonitor:
                 xs.append(x)
                 self._a.append(a)
                 self.accepted = fb  # (a NaN sample is not within the limit)
+                judged = True
             else:
                 xh = self._displacement(fb, period, events)
                 self.accepted = fb if xh == x else _with_x(fb, xh)
@@ -319,38 +323,52 @@ class FeedbackMonitor:
         raw = self._raw
         if self.stuck_cycles > 0 and raw is not None:
             # bit-identical channels that physics says must have changed (_stuck)
-            same, reported = self._same, self._stuck_reported
-            if x != raw[_X]:
-                same[_X] = 0
-                reported[_X] = False
-            else:
-                same[_X] += 1
-            if a != raw[_A]:
-                same[_A] = 0
-                reported[_A] = False
-            else:
-                same[_A] += 1
-            if p != raw[_P]:
-                same[_P] = 0
-                reported[_P] = False
-            else:
-                same[_P] += 1
-            if s != raw[_S]:
-                same[_S] = 0
-                reported[_S] = False
-            else:
-                same[_S] += 1
-            if same[_X]:
-                self._stuck_displacement(fb, period, events)
-            else:  # a displacement that changed is neither stuck nor open-valve still
+            same = self._same
+            rx, ra, rp, rs = raw
+            if x != rx and a != ra and p != rp and s != rs and same == _NONE_SAME:
+                # every channel changed and none had stayed: the counts stay 0 (and no
+                # channel is reported: a report takes a run of identical samples)
                 self._open = 0
                 self._acc.append(a)
+            else:
+                reported = self._stuck_reported
+                if x != rx:
+                    same[_X] = 0
+                    reported[_X] = False
+                else:
+                    same[_X] += 1
+                if a != ra:
+                    same[_A] = 0
+                    reported[_A] = False
+                else:
+                    same[_A] += 1
+                if p != rp:
+                    same[_P] = 0
+                    reported[_P] = False
+                else:
+                    same[_P] += 1
+                if s != rs:
+                    same[_S] = 0
+                    reported[_S] = False
+                else:
+                    same[_S] += 1
+                if same[_X]:
+                    self._stuck_displacement(fb, period, events)
+                else:  # a displacement that changed is neither stuck nor open-valve still
+                    self._open = 0
+                    self._acc.append(a)
             # the accelerometer against the displacement's velocity (_stuck_acceleration)
-            if not (len(xs) < 2 or period <= 0 or self.spike_threshold <= 0):
+            if judged:  # xs[-2], xs[-1] are x1, x: the velocity below, known
+                vs = self._v
+                vs.append((x - x1) / period)
+                w = self.stuck_cycles
+                if same[_A] >= w and not self._stuck_reported[_A] and len(vs) > w:
+                    self._stuck_acceleration(fb, period, events)
+            elif not (len(xs) < 2 or period <= 0 or self.spike_threshold <= 0):
                 vs = self._v
                 vs.append((xs[-1] - xs[-2]) / period)
                 w = self.stuck_cycles
-                if same[_A] >= w and not reported[_A] and len(vs) > w:
+                if same[_A] >= w and not self._stuck_reported[_A] and len(vs) > w:
                     self._stuck_acceleration(fb, period, events)
             if self.model is not None:
                 self._stuck_pressure(fb, period, events)

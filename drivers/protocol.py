@@ -156,6 +156,8 @@ def _crc8_pair_table(table: tuple[int, ...]) -> bytes:
 
 
 _CRC8_PAIRS = _crc8_pair_table(CRC8_TABLE)
+#: the CRC state after an 11-bit identifier's two bytes, by identifier
+_ID_CRC = tuple(_CRC8_PAIRS[(i & 0xFF) << 8 | (0xFF ^ (i >> 8))] for i in range(0x800))
 
 
 def _word_crc(can_id: int, word: int) -> int:
@@ -293,7 +295,9 @@ class MessageLayout:
             for s in self.payload
         )
         self._pack, self._unpack = _compile_codec(self)
-        # the generated decoder itself, not through the method (one call less per frame)
+        # the generated encoder and decoder themselves, not through the methods (one call
+        # less per frame; the encoder translates its errors as :meth:`pack` says)
+        self.pack = self._pack
         self.unpack = self._unpack
 
     def __repr__(self) -> str:
@@ -301,14 +305,20 @@ class MessageLayout:
 
     def pack(self, values: tuple | list, counter: int, frame_id: int | None = None) -> bytes:
         """Encode the payload signals (in :attr:`names` order) and seal the frame (the CRC
-        covers ``frame_id``, default the DBC's: node 1, see :class:`ProtocolIds`)."""
-        try:
-            return self._pack(values, counter, self.frame_id if frame_id is None else frame_id)
-        except (ValueError, OverflowError, TypeError) as err:
-            why = str(err)
-            if len(values) != len(self._enc):  # the generated unpacking's words say less
-                why = f"{len(values)} values for {len(self._enc)} signals"
-            raise ProtocolError(f"{self.name}: cannot encode {values!r}: {why}") from err
+        covers ``frame_id``, default the DBC's: node 1, see :class:`ProtocolIds`).
+
+        Raises
+        ------
+        ProtocolError
+            A value that cannot be encoded, or not one per signal."""
+        return self._pack(values, counter, frame_id)
+
+    def _encode_error(self, values, err: Exception) -> ProtocolError:
+        """The error of :meth:`pack` for values the generated encoder could not take."""
+        why = str(err)
+        if len(values) != len(self._enc):  # the generated unpacking's words say less
+            why = f"{len(values)} values for {len(self._enc)} signals"
+        return ProtocolError(f"{self.name}: cannot encode {values!r}: {why}")
 
     def encode(self, values: Mapping[str, float], *, counter: int) -> bytes:
         """Encode from a mapping of signal name to physical value (missing ones are 0)."""
@@ -339,7 +349,13 @@ def _compile_codec(layout: MessageLayout):
     saturated to [raw_min, raw_max]; value = raw·scale + offset — so the frames and values
     are identical (the tests check both against cantools)."""
     names = [f"v{i}" for i in range(len(layout._enc))]
-    pack = ["def pack(values, counter, frame_id):", f"    {', '.join(names)}, = values"]
+    pack = [
+        "def pack(values, counter, frame_id=None):",
+        "  try:",
+        "    if frame_id is None:",
+        f"        frame_id = {layout.frame_id}",
+        f"    {', '.join(names)}, = values",
+    ]
     terms = []
     for i, (start, mask, scale, offset, lo, hi) in enumerate(layout._enc):
         v = names[i]
@@ -362,6 +378,8 @@ def _compile_codec(layout: MessageLayout):
         "    c = _P[((word >> 32) & 65535) ^ c]",
         "    c = _T[((word >> 48) & 255) ^ c] ^ 255",
         f"    return (word | c << {CRC_START}).to_bytes(8, 'little')",
+        "  except (ValueError, OverflowError, TypeError) as err:",
+        "    raise _error(values, err) from err",
     ]
     unpack = ["def unpack(data):", "    w = int.from_bytes(data, 'little')"]
     outs = []
@@ -377,7 +395,7 @@ def _compile_codec(layout: MessageLayout):
         else:
             outs.append(f"r{i} * {scale!r} + {offset!r}")
     unpack.append(f"    return ({', '.join(outs)},)")
-    scope = {"_P": _CRC8_PAIRS, "_T": CRC8_TABLE}
+    scope = {"_P": _CRC8_PAIRS, "_T": CRC8_TABLE, "_error": layout._encode_error}
     exec("\n".join(pack) + "\n\n" + "\n".join(unpack), scope)  # noqa: S102 - own constants
     return scope["pack"], scope["unpack"]
 
@@ -785,6 +803,8 @@ class FrameAccounting:
         cid2, data2, _, ok2 = second
         if not (ok1 and ok2) or cid1 == cid2 or cid1 not in ids or cid2 not in ids:
             return False
+        if cid1 > 0x7FF or cid2 > 0x7FF:  # not 11-bit: not in the table below
+            return False
         if len(data1) != FRAME_LENGTH or len(data2) != FRAME_LENGTH:
             return False
         seqs = self._seq
@@ -797,16 +817,14 @@ class FrameAccounting:
         c2 = (w2 >> COUNTER_START) & 0xF
         if c1 != (seq1.last + 1) & 0xF or c2 != (seq2.last + 1) & 0xF:
             return False
-        # _word_crc of both, inlined
+        # _word_crc of both, inlined, the identifier's part looked up (11-bit: in ids)
         pairs, table = _CRC8_PAIRS, CRC8_TABLE
-        k = pairs[(cid1 & 0xFF) << 8 | (0xFF ^ ((cid1 >> 8) & 0xFF))]
-        k = pairs[(w1 & 0xFFFF) ^ k]
+        k = pairs[(w1 & 0xFFFF) ^ _ID_CRC[cid1]]
         k = pairs[((w1 >> 16) & 0xFFFF) ^ k]
         k = pairs[((w1 >> 32) & 0xFFFF) ^ k]
         if table[((w1 >> 48) & 0xFF) ^ k] ^ 0xFF != w1 >> CRC_START:
             return False
-        k = pairs[(cid2 & 0xFF) << 8 | (0xFF ^ ((cid2 >> 8) & 0xFF))]
-        k = pairs[(w2 & 0xFFFF) ^ k]
+        k = pairs[(w2 & 0xFFFF) ^ _ID_CRC[cid2]]
         k = pairs[((w2 >> 16) & 0xFFFF) ^ k]
         k = pairs[((w2 >> 32) & 0xFFFF) ^ k]
         if table[((w2 >> 48) & 0xFF) ^ k] ^ 0xFF != w2 >> CRC_START:

@@ -628,20 +628,29 @@ class StsiDevice(Device):
                     ref = self._ref_cycle
                     # unwrap(motion[0], 8, ref), inlined
                     cycle_m = ref + ((motion[0] - ref + 128) & 0xFF) - 128
-                    if cycle_m > self._delivered and cycle_m >= ref:
-                        if hydraulic[0] == motion[0]:  # the same cycle (unwrapped alike)
-                            # what _on_feedback does for the two frames in a row: the
-                            # reference moves to the cycle at the second's time
-                            self._ref_cycle = cycle_m
-                            self._ref_time = t
-                            self._ref_known = True
-                            self._assemble(cycle_m, motion, hydraulic, t)
-                        else:
-                            # the pair is not one cycle's: _handle's path for each (the
-                            # accounting is done)
-                            self._on_feedback(0, motion, frame[2])
-                            self._on_feedback(1, hydraulic, t)
+                    # the same cycle (unwrapped alike), after the last delivered and not
+                    # behind the reference
+                    if cycle_m > self._delivered and cycle_m >= ref and hydraulic[0] == motion[0]:
+                        # what _on_feedback does for the two frames in a row: the
+                        # reference moves to the cycle at the second's time
+                        self._ref_cycle = cycle_m
+                        self._ref_time = t
+                        self._ref_known = True
+                        self._assemble(cycle_m, motion, hydraulic, t)
+                        ready = self._ready
+                        if (
+                            len(ready) == 1
+                            and not self._renumbered
+                            and (cycle is None or cycle == cycle_m)
+                        ):
+                            # _take's common case: the one wanted, alone
+                            fb = ready.pop()
+                            self._delivered = cycle_m
+                            self._last_delivered = fb
+                            return fb
                     else:
+                        # not the next cycle's pair: _handle's path for each (the
+                        # accounting is done)
                         self._on_feedback(0, motion, frame[2])
                         self._on_feedback(1, hydraulic, t)
                     # (the motion frame alone completes nothing: no take between them)
@@ -890,8 +899,12 @@ class StsiDevice(Device):
             st = self.stats
             st.commands_held += held
             st.commands_refused += refused
-        if self.monitor is not None:
-            fb = self._check_plausibility(fb, period)
+        mon = self.monitor
+        if mon is not None:  # _check_plausibility, one call less
+            events = mon.check(fb, period)
+            if events:
+                self._report_findings(fb, events)
+            fb = mon.accepted
         ready = self._ready
         if not ready or ready[-1].cycle < cycle:
             ready.append(fb)
