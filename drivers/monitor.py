@@ -560,7 +560,9 @@ class FeedbackMonitor:
         if self._same[_P] == 0:
             span[0] = span[1] = a
             return
-        span[0], span[1] = min(span[0], a), max(span[1], a)
+        lo, hi = span  # min() and max() of each with a, in their order
+        span[0] = a if a < lo else lo
+        span[1] = a if a > hi else hi
         if self._same[_P] < self.stuck_cycles or self._stuck_reported[_P]:
             return
         if abs(fb.load_pressure) > 2.0 * mod.supply_pressure:
@@ -587,14 +589,22 @@ class FeedbackMonitor:
             return
         xs = self._x
         v = (xs[-1] - xs[-2]) / period if len(xs) == 2 else 0.0
-        s = max(abs(fb.spool), abs(self._s[-1]) if self._s else 0.0)
+        s = abs(fb.spool)  # max() of it and the last accepted one's, in its order
+        s_last = abs(self._s[-1]) if self._s else 0.0
+        if s_last > s:
+            s = s_last
         # the oil column: Ka·dp/dt = Q − A·v − Cl·p, with the orifice law's most flow at
         # that load, Q ≤ rated·|s|·√((P_s + |p|)/P_s)
         law = math.sqrt(1.0 + abs(p1) / mod.supply_pressure)
         rate = (
-            mod.rated_flow * min(s, 1.5) * law + mod.piston_area * abs(v) + mod.leakage * abs(p1)
+            mod.rated_flow * (1.5 if 1.5 < s else s) * law  # min(s, 1.5)
+            + mod.piston_area * abs(v)
+            + mod.leakage * abs(p1)
         ) / mod.compliance
-        bound = 2.0 * rate * period + max(PRESSURE_FLOOR, 20.0 * mod.pressure_resolution)
+        floor = 20.0 * mod.pressure_resolution
+        if not floor > PRESSURE_FLOOR:  # max(PRESSURE_FLOOR, floor)
+            floor = PRESSURE_FLOOR
+        bound = 2.0 * rate * period + floor
         if abs(p - p1) <= bound:
             self._episode[_P] = False
             self._rejected[_P] = 0
@@ -636,7 +646,7 @@ class FeedbackMonitor:
         # not known, every command sent lately and every applied one still known (a held
         # command may be older than the last eight sent)
         if applied is not None:
-            drove = list(self._applied)
+            drove = self._applied
         elif self._sample_held_from is not None:  # held, or ramping from it to zero
             drove = [*self._applied, self._sample_held_from, 0.0]
         else:
@@ -646,8 +656,15 @@ class FeedbackMonitor:
         if len(ss) == 2:
             cand.append(2.0 * s1 - ss[0])  # a valve's own momentum carries the last step on
         lo, hi = min(cand), max(cand)
-        off = max(lo - s, s - hi, 0.0)
-        tol = max(SPOOL_TOLERANCE, 20.0 * mod.spool_resolution)
+        off = lo - s  # max(lo - s, s - hi, 0.0), in its order
+        above = s - hi
+        if above > off:
+            off = above
+        if 0.0 > off:
+            off = 0.0
+        tol = 20.0 * mod.spool_resolution
+        if not tol > SPOOL_TOLERANCE:  # max(SPOOL_TOLERANCE, tol)
+            tol = SPOOL_TOLERANCE
         if self.stuck_cycles > 0:
             self._stuck_spool(fb, applied, alpha, events)
         if off <= tol:
@@ -682,7 +699,9 @@ class FeedbackMonitor:
             return
         # a valve of the declared lag driven by the commands applied, from the frozen value
         self._u_sum += alpha * (u - self._u_sum)
-        self._u_gap = max(self._u_gap, abs(self._u_sum - fb.spool))
+        gap = abs(self._u_sum - fb.spool)
+        if gap > self._u_gap:  # max(), in its order
+            self._u_gap = gap
         if self._same[_S] < self.stuck_cycles or self._stuck_reported[_S]:
             return
         travel = self._u_gap
