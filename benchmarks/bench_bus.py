@@ -30,6 +30,11 @@ simulated device).
    worst-case stuffing) and measured (frames counted on the virtual bus, stuffing exact),
    and the highest loop rate a 1 Mbit/s bus allows.
 
+With ``--baseline-tree DIR`` (a source tree of the project as it was when issue 15 was
+filed, e.g. ``git archive 8f96b20 | tar -x -C DIR``), each lockstep round also runs that
+tree's own lockstep loop over the virtual bus in a child process (the real plant, the
+loop timed inside the child): the issue's "lockstep >= 2.5x today", same run.
+
 The figures go to one table (``benchmarks/_report.py``); none is asserted.
 
 Run: python benchmarks/bench_bus.py [--cycles N] [--repeat R] [--quick] [--part P ...]
@@ -38,8 +43,10 @@ Run: python benchmarks/bench_bus.py [--cycles N] [--repeat R] [--quick] [--part 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import statistics
+import subprocess
 import sys
 import threading
 import time
@@ -341,6 +348,33 @@ def plant_step_cost(n: int = 20000) -> float:
 # ---------------------------------------------------------------------------- bus load
 
 
+_TREE_LOOP = """
+import json, sys
+sys.path.insert(0, sys.argv[1] + "/benchmarks")
+import bench_bus
+print(json.dumps(bench_bus.lockstep(int(sys.argv[2]))[0]))
+"""
+
+
+def tree_lockstep(tree: Path, n: int) -> float:
+    """Cycles/s of the lockstep loop (real plant, virtual bus) of another source tree of
+    the project (its own ``benchmarks/bench_bus.py``), in a child process."""
+    env = {**os.environ, "PYTHONPATH": str(tree)}
+    out = subprocess.run(
+        [sys.executable, "-c", _TREE_LOOP, str(tree), str(n)],
+        cwd=tree,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+        check=False,
+    )
+    if out.returncode != 0:
+        tail = (out.stderr.strip().splitlines() or ["no output"])[-1]
+        raise SystemExit(f"bench_bus: --baseline-tree {tree}: its lockstep loop failed: {tail}")
+    return float(json.loads(out.stdout.strip().splitlines()[-1]))
+
+
 def _crc15(bits: list[int]) -> list[int]:
     crc = 0
     for b in bits:
@@ -491,15 +525,20 @@ LOCKSTEP_CONFIGS = (
 )
 
 
-def lockstep_part(n: int, repeat: int, quick: bool) -> tuple[list[Row], dict]:
-    """The lockstep loop on every link, interleaved with the raw ping-pong, ``repeat``
-    rounds: rows and the runs (label -> list of runs)."""
+def lockstep_part(
+    n: int, repeat: int, quick: bool, baseline_tree: Path | None = None
+) -> tuple[list[Row], dict]:
+    """The lockstep loop on every link, interleaved with the raw ping-pong (and the loop of
+    ``baseline_tree``), ``repeat`` rounds: rows and the runs (label -> list of runs)."""
     runs: dict[str, list] = {label: [] for label, _, _ in LOCKSTEP_CONFIGS}
     pp: list[float] = []
+    day: list[float] = []
     loads: list[float] = []
     for _ in range(repeat):
         loads.append(os.getloadavg()[0])
         pp.append(raw_ping_pong(n)[0])
+        if baseline_tree is not None:
+            day.append(tree_lockstep(baseline_tree, n))
         for label, plant, transport in LOCKSTEP_CONFIGS:
             runs[label].append(
                 lockstep(
@@ -515,6 +554,8 @@ def lockstep_part(n: int, repeat: int, quick: bool) -> tuple[list[Row], dict]:
         f"load average {min(loads):.1f}-{max(loads[-1], load):.1f} =="
     )
     print(f"raw python-can ping-pong, same rounds: {_mmm(pp)} /s (min / median / max)")
+    if day:
+        print(f"the baseline tree's loop (virtual bus, real plant): {_mmm(day)} cycles/s")
     for label, _, _ in LOCKSTEP_CONFIGS:
         rates = [r[0] for r in runs[label]]
         rtt = np.concatenate([r[1] for r in runs[label]])
@@ -573,6 +614,20 @@ def lockstep_part(n: int, repeat: int, quick: bool) -> tuple[list[Row], dict]:
                 note=f"target {INPROC_OVER_PING_PONG}x the same-run ping-pong median",
             ),
         ]
+    if day:
+        rows.append(
+            Row(
+                BENCH,
+                "lockstep, in-process link, real plant, against the baseline tree's loop",
+                "cycles/s",
+                rates("real plant, in-process link"),
+                target=INPROC_OVER_VIRTUAL * statistics.median(day),
+                higher_is_better=True,
+                baseline=day,
+                baseline_name=f"{baseline_tree.name}: its own loop over the virtual bus",
+                note=f"target {INPROC_OVER_VIRTUAL}x the baseline tree's same-run median",
+            )
+        )
     rows.append(
         Row(
             BENCH,
@@ -702,7 +757,21 @@ def main(argv=None) -> int:
     ap.add_argument("--cycles", type=int, default=None, help="lockstep cycles per run")
     ap.add_argument("--repeat", type=int, default=None, help="interleaved rounds of each loop")
     ap.add_argument("--part", choices=PARTS, action="append", help="only these (repeatable)")
+    ap.add_argument(
+        "--baseline-tree",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="a source tree of the project (e.g. as issue 15 found it: git archive 8f96b20): "
+        "its lockstep loop over the virtual bus is run in each lockstep round",
+    )
     args = ap.parse_args(argv)
+    tree = args.baseline_tree
+    if tree is not None and not (tree / "benchmarks" / "bench_bus.py").is_file():
+        print(
+            f"bench_bus: --baseline-tree {tree}: no benchmarks/bench_bus.py there", file=sys.stderr
+        )
+        return 2
     n = args.cycles or (2000 if args.quick else 20000)
     repeat = args.repeat or (1 if args.quick else 3)
     parts = args.part or PARTS
@@ -720,7 +789,7 @@ def main(argv=None) -> int:
     if "codec" in parts:
         rows += codec_part(20_000 if args.quick else 100_000, repeat, args.quick)
     if "lockstep" in parts:
-        part_rows, runs = lockstep_part(n, repeat, args.quick)
+        part_rows, runs = lockstep_part(n, repeat, args.quick, tree)
         rows += part_rows
         bus_load_part(runs["real plant, CAN virtual"][0][2])
         own_rate = statistics.median(r[0] for r in runs["real plant, CAN virtual"])
