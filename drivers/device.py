@@ -285,13 +285,14 @@ class Device(abc.ABC):
             raise DriverValueError(
                 f"{self.url}: valve command for cycle {cycle} is not a number: {u!r}"
             ) from err
-        if not math.isfinite(u):
-            raise DriverValueError(f"{self.url}: valve command for cycle {cycle} is {u!r}")
-        if u > limit or u < -limit:
+        if not -limit <= u <= limit:  # beyond the limit, or not a finite number
+            if not math.isfinite(u):
+                raise DriverValueError(f"{self.url}: valve command for cycle {cycle} is {u!r}")
             self.stats.commands_clamped += 1
             u = math.copysign(limit, u)
-        if self.monitor is not None:
-            self.monitor.command(u, cycle)  # the spool check follows the valve's lag
+        mon = self.monitor
+        if mon is not None:
+            mon.command(u, cycle)  # the spool check follows the valve's lag
         return u
 
     @abc.abstractmethod
