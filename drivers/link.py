@@ -123,6 +123,10 @@ class FrameLink(abc.ABC):
     #: (:meth:`attach`; :class:`DirectLink`). A bus or a serial line cannot: its sender
     #: runs elsewhere
     hands_over = False
+    #: the re-entrant lock held around every handler call (links that hand over): the
+    #: handler's owner may take it to keep its other threads' work from running between
+    #: them, and need not take a lock of its own inside the handler; None here
+    handler_lock: threading.RLock | None = None
 
     def attach(self, handler) -> None:
         """Hand every frame received from now on to ``handler(frame)`` in the sender's
@@ -215,6 +219,35 @@ class MemoryLink(FrameLink):
             except RuntimeError:  # another sender gave it first
                 pass
 
+    # send, send_many and recv: FrameLink's, with the transport's part written in (one
+    # Python call less per frame on the in-process path; the same checks and results)
+    def send(self, can_id: int, data: bytes) -> bool:
+        if self._closed:
+            raise DriverStateError(f"{self.name}: link is closed")
+        peer = self._peer
+        if peer is None or peer._closed:
+            return True  # nobody listening: the frame is lost, the sender does not know
+        if peer._deliver(self, can_id, data):
+            return True
+        self.tx_dropped += 1
+        return False
+
+    def send_many(self, frames: Iterable[tuple[int, bytes]]) -> int:
+        if self._closed:
+            raise DriverStateError(f"{self.name}: link is closed")
+        peer = self._peer
+        if peer is None or peer._closed:
+            return sum(1 for _ in frames)
+        return peer._deliver_many(self, frames)
+
+    def recv(self, timeout: float | None) -> RawFrame | None:
+        if self._closed:
+            raise DriverStateError(f"{self.name}: link is closed")
+        inbox = self._inbox
+        if inbox:
+            return inbox.popleft()
+        return self._recv(timeout)
+
     def _send(self, can_id: int, data: bytes) -> bool:
         peer = self._peer
         if peer is None or peer._closed:
@@ -233,22 +266,26 @@ class MemoryLink(FrameLink):
         if len(inbox) >= self.capacity:
             return False
         inbox.append(_new_frame(RawFrame, (can_id, data, _monotonic(), True)))
-        self._give(self._wake)
+        wake = self._wake
+        if wake.locked():
+            self._give(wake)
         return True
 
     def _deliver_many(self, sender: MemoryLink, frames: Iterable[tuple[int, bytes]]) -> int:
-        inbox, room = self._inbox, self.capacity - len(self._inbox)
-        now = time.monotonic()
-        taken = dropped = 0
+        inbox = self._inbox
+        room = self.capacity - len(inbox)
+        now = _monotonic()
+        taken = 0
         for can_id, data in frames:
             if taken < room:
                 inbox.append(_new_frame(RawFrame, (can_id, data, now, True)))
                 taken += 1
             else:
-                dropped += 1
-        sender.tx_dropped += dropped
+                sender.tx_dropped += 1
         if taken:
-            self._give(self._wake)
+            wake = self._wake
+            if wake.locked():  # a receiver may be waiting: wake it
+                self._give(wake)
         return taken
 
     def _recv(self, timeout: float | None) -> RawFrame | None:
@@ -302,7 +339,7 @@ class DirectLink(MemoryLink):
     def __init__(self, name: str, *, capacity: int = 65536):
         super().__init__(name, capacity=capacity)
         self._handler = None
-        self._serial = threading.RLock()  # one handler call at a time
+        self._serial = self.handler_lock = threading.RLock()  # one handler call at a time
         self._depth = 0  # > 0 inside the handler (on the thread that holds _serial)
         self._pending: deque[RawFrame] = deque()
 

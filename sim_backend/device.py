@@ -85,6 +85,7 @@ from drivers.protocol import (
     check_frame,
     command_session,
     control_owner,
+    fused_packer,
     unwrap,
 )
 from drivers.stats import LinkStats
@@ -109,6 +110,26 @@ CHANNELS = {
     "spool": 0.5,
 }
 _PERIOD = HEARTBEAT.signals["period"]
+_monotonic = time.monotonic
+_isfinite = math.isfinite
+#: the feedback signals the device always gives as ints in range (cycle & 0xFF, the
+#: DeviceState, bools): encoded without rounding and saturation (fused_packer's ``exact``)
+_EXACT_FEEDBACK = ("cycle", "state", "saturated", "command_refused", "command_held", "supply_low")
+_feedback_packers: dict[tuple[int, int], object] = {}
+
+
+def _feedback_packer(motion_id: int, hydraulic_id: int):
+    """A cycle's two feedback frames, encoded and sealed in one call (one per node)."""
+    key = (motion_id, hydraulic_id)
+    packer = _feedback_packers.get(key)
+    if packer is None:
+        packer = _feedback_packers[key] = fused_packer(
+            ((FEEDBACK_MOTION, motion_id), (FEEDBACK_HYDRAULIC, hydraulic_id)),
+            exact=_EXACT_FEEDBACK,
+        )
+    return packer
+
+
 #: the states the per-cycle path compares with (an enum member lookup costs more)
 _ARMED, _DISARMED, _ESTOP = DeviceState.ARMED, DeviceState.DISARMED, DeviceState.ESTOP
 
@@ -351,6 +372,7 @@ class SimulatedServoController:
         self._control_id = self.ids["CONTROL"]
         self._motion_id = self.ids["FEEDBACK_MOTION"]
         self._hydraulic_id = self.ids["FEEDBACK_HYDRAULIC"]
+        self._pack_feedback = _feedback_packer(self._motion_id, self._hydraulic_id)
         self.params = params
         self.clock = clock
         self.lockstep = clock == "lockstep"
@@ -449,12 +471,18 @@ class SimulatedServoController:
         if self._thread is None and not self._closed:
             target = self._run
             if self.lockstep and self.link.hands_over:
+                handler = self._on_handed_frame
+                if self.link.handler_lock is not None:
+                    # the link's lock around its handler calls is the device's from now
+                    # on: a handed-over frame holds it already (one lock per frame)
+                    self._lock = self.link.handler_lock
+                    handler = self._on_handed_frame_held
                 with self._lock:
                     now = time.monotonic()
                     self._begin(now)
                     self._housekeep(now)
                 # frames sent meanwhile were queued: handed over now, in order
-                self.link.attach(self._on_handed_frame)
+                self.link.attach(handler)
                 target = self._keep_time
             self._thread = threading.Thread(
                 target=target, name=f"stsi-sim {self.link.name}", daemon=True
@@ -540,20 +568,50 @@ class SimulatedServoController:
         """A frame handed over in the sender's thread (an attached link): handled as
         :meth:`serve` would, after what fell due on the clock."""
         with self._lock:
-            if self._stop.is_set():
-                return  # closed, or stopped by an error: silent, as a dead device
-            try:
-                now = time.monotonic()
-                if now >= self._next_beat or (
-                    self.state == _ARMED and now - self._last_valid > self.lockstep_timeout
-                ):
-                    self._housekeep(now)
+            self._on_handed_frame_held(frame)
+
+    def _on_handed_frame_held(self, frame: RawFrame) -> None:
+        """:meth:`_on_handed_frame` with the device's lock held (by the link, whose
+        handler lock it is, or by :meth:`_on_handed_frame`)."""
+        if self._stop.is_set():
+            return  # closed, or stopped by an error: silent, as a dead device
+        try:
+            now = _monotonic()
+            if now >= self._next_beat or (
+                self.state == _ARMED and now - self._last_valid > self.lockstep_timeout
+            ):
+                self._housekeep(now)
+            cid, data, _, ok = frame
+            if (
+                cid != self._command_id
+                or not ok
+                or self._faults.command_drop
+                or (self.owner and command_session(data) != self._session)
+            ):
                 self._on_frame(frame)
-            except Exception as err:
-                if _raised_by_signal_handler(err):
-                    raise  # the sender's (its SIGALRM timeout ...), as a KeyboardInterrupt
-                self._died(err)  # the device's own: the sender sees a silent device
-            # a KeyboardInterrupt (or SystemExit) is the sender's: it goes on up there
+                return
+            # what _on_frame does with a command of the owner's session (or of anyone
+            # while nobody owns the device) on a link without command drops, written
+            # out here: the path of every lockstep cycle
+            acct = self._acct
+            if acct.accept(frame, self._controller_ids):
+                cycle16, u, _ = COMMAND.unpack(data)
+                if cycle16 == self.cycle & 0xFFFF:
+                    acct.stats.commands += 1
+                    self._last_valid = _monotonic()
+                    self._command = u
+                    self._tick()
+                else:
+                    self._on_command(cycle16, u)
+            if acct.fault:
+                acct.clear_fault()
+                if self.state == _ARMED:
+                    self._fault(FaultCode.LINK, detail=min(acct.stats.longest_bad_run, 0xFFFF))
+        except Exception as err:
+            if _raised_by_signal_handler(err):
+                raise  # the sender's (its SIGALRM timeout ...), as a KeyboardInterrupt
+            self._died(err)  # the device's own: the sender sees a silent device
+        # a KeyboardInterrupt (or SystemExit) is the sender's: it goes on up there
 
     def _keep_time(self) -> None:
         """The device's thread beside an attached link: heartbeats and the watchdog."""
@@ -608,13 +666,16 @@ class SimulatedServoController:
         m = None
         cycle = self.cycle + 1
         try:
-            m = self.plant.step(self._u_held * hyd.flow_factor(self.cycle))
+            u = self._u_held
+            if hyd.loss_at is not None:  # else the flow factor is 1 (no supply collapse)
+                u *= hyd.flow_factor(self.cycle)
+            m = self.plant.step(u)
             x, a, p, s = m.table_displacement, m.table_acceleration, m.load_pressure, m.spool
-            isfinite = math.isfinite
-            finite = isfinite(x) and isfinite(a) and isfinite(p) and isfinite(s)
+            finite = _isfinite(x) and _isfinite(a) and _isfinite(p) and _isfinite(s)
             if not finite:
                 x = a = p = s = 0.0
-            sample = (*self._sensors(x, a, p, s, cycle=cycle), bool(m.saturated))
+            xs, as_, ps, ss = self._sensors(x, a, p, s, cycle=cycle)
+            sample = (xs, as_, ps, ss, bool(m.saturated))
             # commit: cycle, command taken, counters, sample and flags together
             self.cycle = cycle
             self._command = None
@@ -656,7 +717,7 @@ class SimulatedServoController:
         if self.state == _ARMED:
             if held and self._missed >= self.watchdog_periods:
                 self._fault(FaultCode.WATCHDOG, detail=min(self._missed, 0xFFFF))
-            elif hyd.beyond_stroke(x):
+            elif hyd.stroke and abs(x) > hyd.stroke:  # hyd.beyond_stroke(x), written out
                 self._fault(FaultCode.STROKE_LIMIT, detail=min(int(abs(x) * 1e3), 0xFFFF))
         if hyd.supply_low and self.state in (_ARMED, _DISARMED):
             self._fault(FaultCode.SUPPLY_PRESSURE, detail=min(int(hyd.pressure / 1e5), 0xFFFF))
@@ -677,7 +738,7 @@ class SimulatedServoController:
 
     def _sensors(self, x: float, a: float, p: float, s: float, *, cycle: int) -> tuple[float, ...]:
         """The sensors' readings of cycle ``cycle`` (stuck, spiked as injected)."""
-        inj = self.faults
+        inj = self._faults
         if inj.stuck is None and inj.spike is None:
             return x, a, p, s
         values = dict(zip(CHANNELS, (x, a, p, s), strict=True))
@@ -704,7 +765,7 @@ class SimulatedServoController:
 
     # ------------------------------------------------------------------ frames in
     def _on_frame(self, frame: RawFrame) -> None:
-        inj = self.faults
+        inj = self._faults
         if (
             inj.command_drop
             and self.cycle >= inj.frames_from
@@ -713,16 +774,16 @@ class SimulatedServoController:
             self._count("command_drop")
             return
         acct = self._acct
-        cid, data = frame.can_id, frame.data
+        cid, data, _, ok = frame
         # the rolling counters are judged for the owner's frames only: another
         # controller's frames interleave with counters of their own
         judge = True
         if cid == self._control_id:
-            judge = self.owner != 0 and frame.ok and control_owner(data) == self.owner
+            judge = self.owner != 0 and ok and control_owner(data) == self.owner
         elif (
             cid == self._command_id
             and self.owner
-            and frame.ok
+            and ok
             and command_session(data) != self._session
             and check_frame(cid, data)
         ):
@@ -732,12 +793,21 @@ class SimulatedServoController:
         if acct.accept(frame, self._controller_ids, judge=judge):
             if cid == self._command_id:
                 cycle16, u, _ = COMMAND.unpack(data)
-                self._on_command(cycle16, u)
+                if cycle16 == self.cycle & 0xFFFF:
+                    # the command of the current cycle (what _on_command does first, with
+                    # unwrap(cycle16, 16, cycle) == cycle written out): one call less
+                    acct.stats.commands += 1
+                    self._last_valid = _monotonic()
+                    self._command = u
+                    if self.lockstep:
+                        self._tick()
+                else:
+                    self._on_command(cycle16, u)
             elif cid == self._control_id:
                 self._on_control(*CONTROL.unpack(data))
         if acct.fault:
             acct.clear_fault()
-            if self.state == DeviceState.ARMED:
+            if self.state == _ARMED:
                 self._fault(FaultCode.LINK, detail=min(acct.stats.longest_bad_run, 0xFFFF))
 
     def _on_command(self, cycle16: int, u: float) -> None:
@@ -856,23 +926,28 @@ class SimulatedServoController:
         x, a, p, s, sat = self._sample
         refused, held = self._flags
         c8 = self.cycle & 0xFF
+        if self._plain_frames and not self._held:
+            # what _emit does for each without faults to inject, once for the pair (frames
+            # a delay fault still holds go out through _emit's path, which releases them);
+            # the state goes in as the enum, the flags as bools (ints in range: the same
+            # bytes as int(state) and the rounded flags)
+            counters = self._tx_counter
+            mid, hid = self._motion_id, self._hydraulic_id
+            cm = counters[mid] = (counters.get(mid, -1) + 1) & 0xF
+            ch = counters[hid] = (counters.get(hid, -1) + 1) & 0xF
+            batch = self._pack_feedback(
+                c8, x, a, cm,
+                c8, p, s, self.state, sat, refused, held, self.hydraulics.supply_low, ch,
+            )  # fmt: skip
+            st = self._acct.stats
+            st.tx_frames += 2
+            taken = self.link.send_many(batch)
+            if taken != 2:
+                st.tx_dropped += 2 - taken
+            return
         motion = (c8, x, a)
         # the flags go in as bools (the encoder rounds them to 0/1: the same bytes)
         hydraulic = (c8, p, s, int(self.state), sat, refused, held, self.hydraulics.supply_low)
-        if self._plain_frames and not self._held:
-            # what _emit does for each without faults to inject, once for the pair (frames
-            # a delay fault still holds go out through _emit's path, which releases them)
-            mid, hid, counters = self._motion_id, self._hydraulic_id, self._tx_counter
-            cm = counters[mid] = (counters.get(mid, -1) + 1) & 0xF
-            ch = counters[hid] = (counters.get(hid, -1) + 1) & 0xF
-            batch = (
-                (mid, FEEDBACK_MOTION.pack(motion, cm, mid)),
-                (hid, FEEDBACK_HYDRAULIC.pack(hydraulic, ch, hid)),
-            )
-            st = self.stats
-            st.tx_frames += 2
-            st.tx_dropped += 2 - self.link.send_many(batch)
-            return
         batch = self._batch = []
         try:
             self._emit(FEEDBACK_MOTION, motion)
