@@ -13,6 +13,10 @@ Everything here works on flat arrays that :class:`sim_backend.plant.Plant` build
 * ``dbuf``/``istate``: ring buffer of the transport delay (in internal steps) and its index;
 * ``fb``/``fa``/``fz``: sensor-filter biquad coefficients and states (4 channels x 2).
 
+The real-time :func:`step` takes all of them packed in one float and one int buffer
+(:func:`pack`; the plant's arrays are views into them): numba's per-call cost grows with
+each array argument (about 1 µs for 19 arguments, 0.1 µs for these two and the command).
+
 The oil column, servovalve and flow law are :mod:`stsi_physics.mechanics`' own functions,
 compiled here. Compiled with ``cache=True`` so the compile cost (a few seconds) is paid once
 per machine.
@@ -22,7 +26,9 @@ from __future__ import annotations
 
 import math
 import zlib
+from collections import namedtuple
 
+import numba
 import numpy as np
 from numba import njit
 
@@ -68,10 +74,18 @@ if zlib.crc32(" ".join(SCALARS).encode()) != _LAYOUT_CRC:
         f"_LAYOUT_CRC = {zlib.crc32(' '.join(SCALARS).encode()):#010x} in {__file__}"
     )
 
-_orifice_flow = njit(cache=True)(mechanics.orifice_flow)
-_oil_column_rate = njit(cache=True)(mechanics.oil_column_rate)
-_valve_rate = njit(cache=True)(mechanics.valve_rate)
-_valve_acceleration = njit(cache=True)(mechanics.valve_acceleration)
+# Numba reference-counts every array it holds (two atomic updates per array and per pass
+# through an inlined function that passes it on, per call of a compiled one): in these
+# loops that was four fifths of a period's cost (2.7 of 3.3 µs with 10 RK4 steps). The
+# kernels never allocate — every array comes from the caller, who keeps it alive — so
+# they are compiled without numba's runtime (``_nrt=False``: no reference counts, views
+# and slices work as before), and the helpers are inlined ("always": no calls).
+_JIT = dict(cache=True, _nrt=False)
+
+_orifice_flow = njit(**_JIT, inline="always")(mechanics.orifice_flow)
+_oil_column_rate = njit(**_JIT, inline="always")(mechanics.oil_column_rate)
+_valve_rate = njit(**_JIT, inline="always")(mechanics.valve_rate)
+_valve_acceleration = njit(**_JIT, inline="always")(mechanics.valve_acceleration)
 
 # integer flags
 I_NM = 0  # mechanical DOFs
@@ -92,28 +106,68 @@ O_X, O_V, O_A, O_P, O_S, O_REL, O_SAT, O_XF = range(8)
 N_OUT = 8
 
 
-@njit(cache=True)
-def _forces(x, fp, ip):
+#: what one control period reads of ``ip`` and ``fp``, gathered once per call: the inner
+#: loops then keep them in registers instead of reloading ``fp``/``ip`` after every store
+#: into the state arrays (which may alias them as far as the compiler knows): this is most
+#: of the compiled step's cost otherwise. The same values, so the same arithmetic.
+_Config = namedtuple(
+    "_Config",
+    "nm ifd vorder sat flowlaw fric qlim chamber itop nd filt "
+    "A Ka Cl Td zv Qr smax Ps wv Fc Vs Cv Qlim Lh",
+)
+
+
+@njit(**_JIT, inline="always")
+def _config(fp, ip):
+    return _Config(
+        ip[I_NM],
+        ip[I_IFOUND],
+        ip[I_VORDER],
+        ip[I_SAT] != 0,
+        ip[I_FLOWLAW] != 0,
+        ip[I_FRIC] != 0,
+        ip[I_QLIM] != 0,
+        ip[I_CHAMBER] != 0,
+        ip[I_ITOP],
+        ip[I_ND],
+        ip[I_FILT] != 0,
+        fp[F_A],
+        fp[F_KA],
+        fp[F_CL],
+        fp[F_TD],
+        fp[F_ZV],
+        fp[F_QR],
+        fp[F_SMAX],
+        fp[F_PS],
+        fp[F_WV],
+        fp[F_FC],
+        fp[F_VS],
+        fp[F_CV],
+        fp[F_QLIM],
+        fp[F_LH],
+    )
+
+
+@njit(**_JIT, inline="always")
+def _forces(xt, vt, xf, vf, P, c):
     """Net actuator force (N) after friction, and piston position/velocity relative to the
-    cylinder (m, m/s)."""
-    nm = ip[I_NM]
-    ifd = ip[I_IFOUND]
-    xr = x[0]
-    vr = x[nm]
-    if ifd >= 0:
-        xr -= x[ifd]
-        vr -= x[nm + ifd]
-    F = fp[F_A] * x[2 * nm]
-    if ip[I_FRIC]:
-        F -= fp[F_FC] * math.tanh(vr / fp[F_VS]) + fp[F_CV] * vr
+    cylinder (m, m/s), from the table's position and velocity, the foundation's (unused on
+    rigid ground) and the load pressure."""
+    xr = xt
+    vr = vt
+    if c.ifd >= 0:
+        xr -= xf
+        vr -= vf
+    F = c.A * P
+    if c.fric:
+        F -= c.Fc * math.tanh(vr / c.Vs) + c.Cv * vr
     return F, xr, vr
 
 
-@njit(cache=True)
-def rhs(x, u, fp, ip, MK, MC, mb, dx):
-    """dx/dt for valve command ``u`` (fraction of full opening), written into ``dx``."""
-    nm = ip[I_NM]
-    F, xr, vr = _forces(x, fp, ip)
+@njit(**_JIT, inline="always")
+def _rhs(x, u, c, MK, MC, mb, dx):
+    nm = c.nm
+    F, xr, vr = _forces(x[0], x[nm], x[c.ifd], x[nm + c.ifd], x[2 * nm], c)
     for i in range(nm):
         dx[i] = x[nm + i]
         acc = mb[i] * F
@@ -123,8 +177,8 @@ def rhs(x, u, fp, ip, MK, MC, mb, dx):
     iP = 2 * nm
     P = x[iP]
     s = x[iP + 1]
-    smax = fp[F_SMAX]
-    if ip[I_SAT]:
+    smax = c.smax
+    if c.sat:
         # the spool's end stops limit the opening the flow sees
         if s > smax:
             s = smax
@@ -134,69 +188,63 @@ def rhs(x, u, fp, ip, MK, MC, mb, dx):
             u = smax
         elif u < -smax:
             u = -smax
-    if ip[I_FLOWLAW]:
-        Q = _orifice_flow(s, P, fp[F_QR], fp[F_PS])
+    if c.flowlaw:
+        Q = _orifice_flow(s, P, c.Qr, c.Ps)
     else:
-        Q = fp[F_QR] * s
-    if ip[I_QLIM]:
-        ql = fp[F_QLIM]
+        Q = c.Qr * s
+    if c.qlim:
+        ql = c.Qlim
         if Q > ql:
             Q = ql
         elif Q < -ql:
             Q = -ql
-    ka = fp[F_KA]
-    if ip[I_CHAMBER]:
+    ka = c.Ka
+    if c.chamber:
         # V1,2 = V0 ± A·x: the oil stiffens towards the ends, Ka_eff = Ka·(1 − (x/L)²)
-        r = xr / fp[F_LH]
+        r = xr / c.Lh
         f = 1.0 - r * r
         ka *= f if f > 0.05 else 0.05
-    dx[iP] = _oil_column_rate(Q, vr, P, fp[F_A], ka, fp[F_CL])
-    if ip[I_VORDER] == 1:
-        dx[iP + 1] = _valve_rate(u, x[iP + 1], fp[F_TD])
+    dx[iP] = _oil_column_rate(Q, vr, P, c.A, ka, c.Cl)
+    if c.vorder == 1:
+        dx[iP + 1] = _valve_rate(u, x[iP + 1], c.Td)
     else:
-        if ip[I_VORDER] == 3:  # a two-stage valve: the T_d pilot drives the main stage
-            dx[iP + 3] = _valve_rate(u, x[iP + 3], fp[F_TD])
+        if c.vorder == 3:  # a two-stage valve: the T_d pilot drives the main stage
+            dx[iP + 3] = _valve_rate(u, x[iP + 3], c.Td)
             u = x[iP + 3]
         dx[iP + 1] = x[iP + 2]
-        dx[iP + 2] = _valve_acceleration(u, x[iP + 1], x[iP + 2], fp[F_WV], fp[F_ZV])
+        dx[iP + 2] = _valve_acceleration(u, x[iP + 1], x[iP + 2], c.wv, c.zv)
 
 
-@njit(cache=True)
-def table_acceleration(x, fp, ip, MK, MC, mb):
-    """Absolute table acceleration (m/s²) of state ``x``."""
-    nm = ip[I_NM]
-    F, _, _ = _forces(x, fp, ip)
+@njit(**_JIT, inline="always")
+def _table_acceleration(x, c, MK, MC, mb):
+    nm = c.nm
+    F, _, _ = _forces(x[0], x[nm], x[c.ifd], x[nm + c.ifd], x[2 * nm], c)
     acc = mb[0] * F
     for j in range(nm):
         acc -= MK[0, j] * x[j] + MC[0, j] * x[nm + j]
     return acc
 
 
-@njit(cache=True)
-def rk4_step(x, u, h, fp, ip, MK, MC, mb, work):
-    """One classical Runge–Kutta step of length ``h`` in place; ``work`` is (5, nx)."""
+@njit(**_JIT, inline="always")
+def _rk4_step(x, u, h, c, MK, MC, mb, k1, k2, k3, k4, xt):
+    # the rows of ``work`` come in as views made once per period
     n = x.size
-    k1 = work[0]
-    k2 = work[1]
-    k3 = work[2]
-    k4 = work[3]
-    xt = work[4]
-    rhs(x, u, fp, ip, MK, MC, mb, k1)
+    _rhs(x, u, c, MK, MC, mb, k1)
     for i in range(n):
         xt[i] = x[i] + 0.5 * h * k1[i]
-    rhs(xt, u, fp, ip, MK, MC, mb, k2)
+    _rhs(xt, u, c, MK, MC, mb, k2)
     for i in range(n):
         xt[i] = x[i] + 0.5 * h * k2[i]
-    rhs(xt, u, fp, ip, MK, MC, mb, k3)
+    _rhs(xt, u, c, MK, MC, mb, k3)
     for i in range(n):
         xt[i] = x[i] + h * k3[i]
-    rhs(xt, u, fp, ip, MK, MC, mb, k4)
-    c = h / 6.0
+    _rhs(xt, u, c, MK, MC, mb, k4)
+    cc = h / 6.0
     for i in range(n):
-        x[i] += c * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
+        x[i] += cc * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
 
 
-@njit(cache=True)
+@njit(**_JIT, inline="always")
 def _filter(fb, fa, fz, c, v):
     # biquad, transposed direct form II
     y = fb[0] * v + fz[c, 0]
@@ -205,61 +253,62 @@ def _filter(fb, fa, fz, c, v):
     return y
 
 
-@njit(cache=True)
-def sample(x, sat, fp, ip, MK, MC, mb, fz, out):
-    """Fill ``out`` with the signals of state ``x`` (filtered channels from ``fz``)."""
-    nm = ip[I_NM]
+@njit(**_JIT, inline="always")
+def _sample(x, sat, c, MK, MC, mb, out):
+    nm = c.nm
     iP = 2 * nm
-    if not ip[I_FILT]:  # with the filter on, advance() has written the filtered channels
+    if not c.filt:  # with the filter on, advance() has written the filtered channels
         out[O_X] = x[0]
         out[O_V] = x[nm]
-        out[O_A] = table_acceleration(x, fp, ip, MK, MC, mb)
+        out[O_A] = _table_acceleration(x, c, MK, MC, mb)
         out[O_P] = x[iP]
     s = x[iP + 1]
-    if ip[I_SAT]:
-        smax = fp[F_SMAX]
+    if c.sat:
+        smax = c.smax
         s = min(max(s, -smax), smax)
     out[O_S] = s
-    it = ip[I_ITOP]
+    it = c.itop
     out[O_REL] = x[it] - x[0] if it >= 0 else 0.0
     out[O_SAT] = 1.0 if sat else 0.0
-    ifd = ip[I_IFOUND]
+    ifd = c.ifd
     out[O_XF] = x[ifd] if ifd >= 0 else 0.0
 
 
-@njit(cache=True)
-def advance(x, u, nsub, h, fp, ip, MK, MC, mb, dbuf, istate, fb, fa, fz, work, out):
-    """Advance one control period (``nsub`` internal steps, command held) and sample.
-
-    ``out`` receives the signals at the end of the period (indices ``O_*``) before
-    sensor noise and quantization.
-    """
-    nm = ip[I_NM]
+@njit(**_JIT, inline="always")
+def _advance(x, u, nsub, h, c, MK, MC, mb, dbuf, istate, fb, fa, fz, work, out):
+    nm = c.nm
     iP = 2 * nm
-    nd = ip[I_ND]
-    smax = fp[F_SMAX]
+    nd = c.nd
+    smax = c.smax
     sat = abs(u) >= smax
+    pos = istate[0]
+    k1 = work[0]
+    k2 = work[1]
+    k3 = work[2]
+    k4 = work[3]
+    xt = work[4]
     for _ in range(nsub):
         ud = u
         if nd > 0:
-            pos = istate[0]
             ud = dbuf[pos]
             dbuf[pos] = u
-            istate[0] = (pos + 1) % nd
-        rk4_step(x, ud, h, fp, ip, MK, MC, mb, work)
+            pos += 1
+            if pos == nd:  # the ring buffer wraps (pos < nd always)
+                pos = 0
+        _rk4_step(x, ud, h, c, MK, MC, mb, k1, k2, k3, k4, xt)
         if abs(x[iP + 1]) >= smax:
             sat = True
-        if ip[I_FILT]:
+        if c.filt:
             out[O_X] = _filter(fb, fa, fz, 0, x[0])
             out[O_V] = _filter(fb, fa, fz, 1, x[nm])
-            out[O_A] = _filter(fb, fa, fz, 2, table_acceleration(x, fp, ip, MK, MC, mb))
+            out[O_A] = _filter(fb, fa, fz, 2, _table_acceleration(x, c, MK, MC, mb))
             out[O_P] = _filter(fb, fa, fz, 3, x[iP])
-    sample(x, sat, fp, ip, MK, MC, mb, fz, out)
+    istate[0] = pos
+    _sample(x, sat, c, MK, MC, mb, out)
 
 
-@njit(cache=True)
-def measure(out, noise, qstep, meas):
-    """Measured channels: value + noise, quantized to ``qstep`` (0 = none)."""
+@njit(**_JIT, inline="always")
+def _measure(out, noise, qstep, meas):
     for c in range(4):
         v = out[c] + noise[c]
         if qstep[c] > 0.0:
@@ -269,26 +318,198 @@ def measure(out, noise, qstep, meas):
         meas[c] = out[c]
 
 
-@njit(cache=True)
-def step(
-    x, u, nsub, h, fp, ip, MK, MC, mb, dbuf, istate, fb, fa, fz, work, out, noise, qstep, meas
-):
-    """One control period as the real-time loop sees it: advance, then measure."""
-    advance(x, u, nsub, h, fp, ip, MK, MC, mb, dbuf, istate, fb, fa, fz, work, out)
-    measure(out, noise, qstep, meas)
+# ------------------------------------------------------------------ public kernels
 
 
-@njit(cache=True)
+@njit(**_JIT)
+def rhs(x, u, fp, ip, MK, MC, mb, dx):
+    """dx/dt for valve command ``u`` (fraction of full opening), written into ``dx``."""
+    _rhs(x, u, _config(fp, ip), MK, MC, mb, dx)
+
+
+@njit(**_JIT)
+def table_acceleration(x, fp, ip, MK, MC, mb):
+    """Absolute table acceleration (m/s²) of state ``x``."""
+    return _table_acceleration(x, _config(fp, ip), MK, MC, mb)
+
+
+@njit(**_JIT)
+def rk4_step(x, u, h, fp, ip, MK, MC, mb, work):
+    """One classical Runge–Kutta step of length ``h`` in place; ``work`` is (5, nx)."""
+    _rk4_step(x, u, h, _config(fp, ip), MK, MC, mb, work[0], work[1], work[2], work[3], work[4])
+
+
+@njit(**_JIT)
+def sample(x, sat, fp, ip, MK, MC, mb, fz, out):
+    """Fill ``out`` with the signals of state ``x`` (filtered channels from ``fz``)."""
+    _sample(x, sat, _config(fp, ip), MK, MC, mb, out)
+
+
+@njit(**_JIT)
+def advance(x, u, nsub, h, fp, ip, MK, MC, mb, dbuf, istate, fb, fa, fz, work, out):
+    """Advance one control period (``nsub`` internal steps, command held) and sample.
+
+    ``out`` receives the signals at the end of the period (indices ``O_*``) before
+    sensor noise and quantization.
+    """
+    c = _config(fp, ip)
+    _advance(x, u, nsub, h, c, MK, MC, mb, dbuf, istate, fb, fa, fz, work, out)
+
+
+@njit(**_JIT)
+def measure(out, noise, qstep, meas):
+    """Measured channels: value + noise, quantized to ``qstep`` (0 = none)."""
+    _measure(out, noise, qstep, meas)
+
+
+# ------------------------------------------------------------------ the packed real-time step
+
+#: the arrays :func:`step` and :func:`take` find in one float buffer, in this order (the
+#: names of :func:`pack`'s ``floats``); ``limits`` is [internal step h (s), pressure-limited
+#: load pressure (Pa), flow-limited |Q| (m³/s)]
+PACKED = (
+    "x",
+    "fp",
+    "MK",
+    "MC",
+    "mb",
+    "dbuf",
+    "fb",
+    "fa",
+    "fz",
+    "work",
+    "out",
+    "noise",
+    "qstep",
+    "meas",
+    "limits",
+)
+(P_X, P_FP, P_MK, P_MC, P_MB, P_DBUF, P_FB, P_FA, P_FZ, P_WORK, P_OUT, P_NOISE, P_QSTEP, P_MEAS,
+ P_LIM) = range(len(PACKED))  # fmt: skip
+# the int buffer: ip (N_IP), the delay line's index, the substeps per period, then where
+# each packed float array starts and where the last ends
+J_ISTATE = N_IP
+J_NSUB = N_IP + 1
+J_OFF = N_IP + 2
+
+
+def pack(floats: dict, ip: np.ndarray, nsub: int):
+    """The one float and one int buffer of :func:`step`, holding ``floats`` (arrays by the
+    names of :data:`PACKED`, copied in) and ``ip``; and views into them of the same shapes
+    (names of :data:`PACKED`, and ``ip``, ``istate``), which the other kernels take and the
+    plant reads and writes in place."""
+    sizes = [np.asarray(floats[name]).size for name in PACKED]
+    off = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+    F = np.zeros(int(off[-1]))
+    views = {}
+    for name, a, b in zip(PACKED, off[:-1], off[1:]):
+        shape = np.shape(floats[name])
+        F[a:b] = np.ravel(floats[name])
+        views[name] = F[a:b].reshape(shape)
+    I = np.concatenate([np.asarray(ip, dtype=np.int64), [0, nsub], off]).astype(np.int64)
+    views["ip"] = I[:N_IP]
+    views["istate"] = I[J_ISTATE : J_ISTATE + 1]
+    return F, I, views
+
+
+@njit(**_JIT, inline="always")
+def _segment(F, I, k):
+    return F[I[J_OFF + k] : I[J_OFF + k + 1]]
+
+
+@njit(**_JIT, inline="always")
+def _limited(meas, c, lim):
+    """The period's saturation verdict from the measured channels: the opening at its limit
+    (the kernels' flag), or pressure-limited flow (flow law on: the load pressure against
+    the flow above ``lim[1]``), or flow-limited flow (|Q| ≥ ``lim[2]``)."""
+    if meas[O_SAT] > 0.5:
+        return True
+    s = meas[O_S]
+    P = meas[O_P]
+    if c.flowlaw and s != 0 and math.copysign(1.0, s) * P > lim[1]:
+        return True
+    if c.qlim:
+        Q = _orifice_flow(s, P, c.Qr, c.Ps) if c.flowlaw else c.Qr * s
+        return abs(Q) >= lim[2]
+    return False
+
+
+@njit(**_JIT, inline="always")
+def _take(F, I, c):
+    out = _segment(F, I, P_OUT)
+    m = _segment(F, I, P_MEAS)
+    _measure(out, _segment(F, I, P_NOISE), _segment(F, I, P_QSTEP), m)
+    return m[O_X], m[O_V], m[O_A], m[O_P], m[O_S], m[O_REL], _limited(m, c, _segment(F, I, P_LIM))
+
+
+@njit(**_JIT)
+def step(F, I, u):
+    """One control period as the real-time loop sees it, on the buffers of :func:`pack`:
+    advance, then measure (noise from ``noise``, all channels into ``meas``).
+
+    Returns
+    -------
+    tuple
+        Displacement, velocity, acceleration, pressure, spool and specimen-relative
+        measurement (floats, as ``meas[:6]``), then the period's saturation verdict (bool):
+        the opening at its limit, or pressure- or flow-limited flow. The fields of
+        ``sim_backend.plant.Measurement``. Two array arguments: the call costs a fraction
+        of one with each array apart.
+    """
+    fp = _segment(F, I, P_FP)
+    c = _config(fp, I[:N_IP])
+    nm = c.nm
+    x = _segment(F, I, P_X)
+    nx = x.size
+    _advance(
+        x,
+        u,
+        I[J_NSUB],
+        _segment(F, I, P_LIM)[0],
+        c,
+        _segment(F, I, P_MK).reshape((nm, nm)),
+        _segment(F, I, P_MC).reshape((nm, nm)),
+        _segment(F, I, P_MB),
+        _segment(F, I, P_DBUF),
+        I[J_ISTATE : J_ISTATE + 1],
+        _segment(F, I, P_FB),
+        _segment(F, I, P_FA),
+        _segment(F, I, P_FZ).reshape((4, 2)),
+        _segment(F, I, P_WORK).reshape((5, nx)),
+        _segment(F, I, P_OUT),
+    )
+    return _take(F, I, c)
+
+
+@njit(**_JIT)
+def take(F, I):
+    """What :func:`step` returns, without advancing (noise from ``noise``)."""
+    return _take(F, I, _config(_segment(F, I, P_FP), I[:N_IP]))
+
+
+def entry(kernel, *args):
+    """``kernel``'s compiled function for the types of ``args``, compiled or loaded from the
+    cache now: calling it skips the dispatcher's type resolution on every call (0.12 µs
+    instead of 0.22 µs for two arrays and a float). The dispatcher itself where numba's
+    compilation is off (``NUMBA_DISABLE_JIT``)."""
+    compile_ = getattr(kernel, "compile", None)
+    if compile_ is None:
+        return kernel
+    return compile_(tuple(numba.typeof(a) for a in args))
+
+
+@njit(**_JIT)
 def run_open(
     x, useq, nsub, h, fp, ip, MK, MC, mb, dbuf, istate, fb, fa, fz, work, out, noise, qstep, res
 ):
     """Open-loop batch: row k of ``res`` (N, N_OUT) is what ``step(useq[k])`` returns."""
+    c = _config(fp, ip)
     for k in range(useq.size):
-        advance(x, useq[k], nsub, h, fp, ip, MK, MC, mb, dbuf, istate, fb, fa, fz, work, out)
-        measure(out, noise[k], qstep, res[k])
+        _advance(x, useq[k], nsub, h, c, MK, MC, mb, dbuf, istate, fb, fa, fz, work, out)
+        _measure(out, noise[k], qstep, res[k])
 
 
-@njit(cache=True)
+@njit(**_JIT)
 def run_closed(
     x,
     ref,
@@ -318,11 +539,12 @@ def run_closed(
     later (zero-order hold). Row k of ``res`` holds the measurement at t = k·T (``meas0`` for
     k = 0), ``ucmd[k]`` the command computed at k (fraction of full opening)."""
     n = ref.size
-    for c in range(N_OUT):
-        res[0, c] = meas0[c]
+    for i in range(N_OUT):
+        res[0, i] = meas0[i]
+    c = _config(fp, ip)
     for k in range(n):
         ucmd[k] = kc_u * (ref[k] - res[k, O_X])
         ua = ucmd[k - ncomp] if k >= ncomp else 0.0
         if k + 1 < n:
-            advance(x, ua, nsub, h, fp, ip, MK, MC, mb, dbuf, istate, fb, fa, fz, work, out)
-            measure(out, noise[k + 1], qstep, res[k + 1])
+            _advance(x, ua, nsub, h, c, MK, MC, mb, dbuf, istate, fb, fa, fz, work, out)
+            _measure(out, noise[k + 1], qstep, res[k + 1])

@@ -88,6 +88,10 @@ class Measurement(NamedTuple):
     saturated: bool
 
 
+#: ``_new_tuple(Measurement, fields)``: a Measurement from the kernels' tuple in one C call
+_new_tuple = tuple.__new__
+
+
 @dataclass(frozen=True)
 class PlantEffects:
     """Effects beyond the thesis' linear model; every one is off by default.
@@ -630,6 +634,62 @@ class Plant:
         )
         self._noisy = bool(np.any(self._noise_std > 0))
         self._check_stability()
+        self._allocate()
+
+    def _allocate(self) -> None:
+        """Every array the kernels take, inside the two buffers of the real-time step
+        (:func:`sim_backend._kernels.pack`); the attributes are views into them, only ever
+        written in place."""
+        n = self.n_states
+        F, I, v = _k.pack(
+            {
+                "x": np.zeros(n),
+                "fp": self._fp,
+                "MK": self._MK,
+                "MC": self._MC,
+                "mb": self._mb,
+                "dbuf": np.zeros(max(self.delay_steps, 1)),
+                "fb": self._fb,
+                "fa": self._fa,
+                "fz": np.zeros((4, 2)),
+                "work": np.zeros((5, n)),
+                "out": np.zeros(_k.N_OUT),
+                "noise": np.zeros(4),
+                "qstep": self._qstep,
+                "meas": np.zeros(_k.N_OUT),
+                "limits": [
+                    self.internal_step,
+                    self._p_limited,
+                    self.effects.flow_limit * (1 - 1e-9),
+                ],
+            },
+            self._ip,
+            self.n_substeps,
+        )
+        self._F, self._I = F, I
+        self._x, self._fp, self._ip = v["x"], v["fp"], v["ip"]
+        self._MK, self._MC, self._mb = v["MK"], v["MC"], v["mb"]
+        self._dbuf, self._istate, self._fb, self._fa = v["dbuf"], v["istate"], v["fb"], v["fa"]
+        self._fz, self._work, self._out = v["fz"], v["work"], v["out"]
+        self._noise_now, self._qstep, self._meas = v["noise"], v["qstep"], v["meas"]
+        # the parameter and state arrays the batch kernels take, in the kernels' order
+        self._kernel_state = (
+            self._fp,
+            self._ip,
+            self._MK,
+            self._MC,
+            self._mb,
+            self._dbuf,
+            self._istate,
+            self._fb,
+            self._fa,
+            self._fz,
+            self._work,
+            self._out,
+        )
+        # the compiled step itself (compiled or loaded from numba's cache now), called
+        # without the dispatcher's per-call type resolution
+        self._step_kernel = _k.entry(_k.step, F, I, 0.0)
 
     def _float_parameters(self) -> np.ndarray:
         """The kernels' parameter array: the parameter layout, then the plant's own values."""
@@ -676,30 +736,17 @@ class Plant:
     def reset(self) -> None:
         """Back to rest at t = 0: every state zero, delay line and filters empty, noise
         reseeded."""
-        self._x = np.zeros(self.n_states)
-        self._dbuf = np.zeros(max(self.delay_steps, 1))
-        self._istate = np.zeros(1, dtype=np.int64)
-        self._fz = np.zeros((4, 2))
-        self._work = np.zeros((5, self.n_states))
-        self._out = np.zeros(_k.N_OUT)
-        # the parameter and state arrays every kernel call takes, in the kernels' order
-        # (they are only ever replaced here and in _build, which runs before reset)
-        self._kernel_state = (
-            self._fp,
-            self._ip,
-            self._MK,
-            self._MC,
-            self._mb,
+        for a in (
+            self._x,
             self._dbuf,
             self._istate,
-            self._fb,
-            self._fa,
             self._fz,
             self._work,
             self._out,
-        )
-        self._meas = np.zeros(_k.N_OUT)
-        self._zero_noise = np.zeros(4)
+            self._noise_now,
+            self._meas,
+        ):
+            a[...] = 0
         self._rng = np.random.default_rng(self.seed)
         self._k = 0
         # signals at rest
@@ -717,33 +764,19 @@ class Plant:
         """A copy of the state vector (SI, order :attr:`state_names`)."""
         return self._x.copy()
 
-    def _noise(self) -> np.ndarray:
-        if not self._noisy:
-            return self._zero_noise
-        return self._rng.standard_normal(4) * self._noise_std
+    def _draw_noise(self) -> None:
+        """This period's sensor noise into the kernels' noise array (zero when noiseless)."""
+        noise = self._noise_now
+        self._rng.standard_normal(out=noise)
+        np.multiply(noise, self._noise_std, out=noise)
 
     def measure(self) -> Measurement:
         """The measured signals now, without advancing (draws new sensor noise)."""
-        _k.measure(self._out, self._noise(), self._qstep, self._meas)
-        return self._measurement(self._meas)
-
-    def _measurement(self, m: np.ndarray) -> Measurement:
-        v = m.tolist()  # Python floats in one call
-        return Measurement(v[0], v[1], v[2], v[3], v[4], v[5], self._saturated(v))
-
-    def _saturated(self, v: list) -> bool:
-        """One period's saturation: the opening at its limit (the kernels' flag) or
-        pressure- or flow-limited flow (:meth:`limited_flow`, here on floats)."""
-        if v[6] > 0.5:
-            return True
-        e, s, P = self.effects, v[4], v[3]
-        if e.flow_law and s != 0 and math.copysign(1.0, s) * P > self._p_limited:
-            return True
-        if e.flow_limit > 0:
-            rated = self.params.rated_flow
-            Q = float(orifice_flow(s, P, rated, self.supply_pressure)) if e.flow_law else rated * s
-            return abs(Q) >= e.flow_limit * (1 - 1e-9)
-        return False
+        if self._noisy:
+            self._draw_noise()
+        # the kernel's saturation verdict: the opening at its limit, or pressure- or
+        # flow-limited flow as limited_flow() judges it
+        return _new_tuple(Measurement, _k.take(self._F, self._I))
 
     # ------------------------------------------------------------------ stepping
     def step(self, u: float) -> Measurement:
@@ -759,18 +792,12 @@ class Plant:
         Measurement
             The signals at the end of the period.
         """
-        _k.step(
-            self._x,
-            float(u),
-            self.n_substeps,
-            self.internal_step,
-            *self._kernel_state,
-            self._noise(),
-            self._qstep,
-            self._meas,
-        )
+        if self._noisy:
+            self._draw_noise()
+        m = self._step_kernel(self._F, self._I, float(u))
         self._k += 1
-        return self._measurement(self._meas)
+        # Measurement's own __new__ is a Python function: a tenth of a microsecond more
+        return _new_tuple(Measurement, m)
 
     def run(self, u_sequence) -> dict[str, np.ndarray]:
         """Apply a sequence of commands, one per control period (the offline batch).
