@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import math
 import zlib
-from collections import namedtuple
 
 import numba
 import numpy as np
@@ -74,18 +73,19 @@ if zlib.crc32(" ".join(SCALARS).encode()) != _LAYOUT_CRC:
         f"_LAYOUT_CRC = {zlib.crc32(' '.join(SCALARS).encode()):#010x} in {__file__}"
     )
 
-# Numba reference-counts every array it holds (two atomic updates per array and per pass
-# through an inlined function that passes it on, per call of a compiled one): in these
-# loops that was four fifths of a period's cost (2.7 of 3.3 µs with 10 RK4 steps). The
-# kernels never allocate — every array comes from the caller, who keeps it alive — so
-# they are compiled without numba's runtime (``_nrt=False``: no reference counts, views
-# and slices work as before), and the helpers are inlined ("always": no calls).
+# Numba reference-counts the arrays a compiled function holds: two atomic updates per
+# array on every call between compiled functions and per inlined pass, which the loops
+# below make 40 times a period: 5 of the 6.2 µs a period (10 RK4 steps, nbut-sdof) went to
+# them. The kernels never allocate — every array comes from the caller, who keeps it alive
+# — so they are compiled without numba's runtime (``_nrt=False``: no reference counts;
+# views and slices work as before; a view cannot be returned from a compiled function,
+# only from an inlined one).
 _JIT = dict(cache=True, _nrt=False)
 
-_orifice_flow = njit(**_JIT, inline="always")(mechanics.orifice_flow)
-_oil_column_rate = njit(**_JIT, inline="always")(mechanics.oil_column_rate)
-_valve_rate = njit(**_JIT, inline="always")(mechanics.valve_rate)
-_valve_acceleration = njit(**_JIT, inline="always")(mechanics.valve_acceleration)
+_orifice_flow = njit(**_JIT)(mechanics.orifice_flow)
+_oil_column_rate = njit(**_JIT)(mechanics.oil_column_rate)
+_valve_rate = njit(**_JIT)(mechanics.valve_rate)
+_valve_acceleration = njit(**_JIT)(mechanics.valve_acceleration)
 
 # integer flags
 I_NM = 0  # mechanical DOFs
@@ -106,68 +106,28 @@ O_X, O_V, O_A, O_P, O_S, O_REL, O_SAT, O_XF = range(8)
 N_OUT = 8
 
 
-#: what one control period reads of ``ip`` and ``fp``, gathered once per call: the inner
-#: loops then keep them in registers instead of reloading ``fp``/``ip`` after every store
-#: into the state arrays (which may alias them as far as the compiler knows): this is most
-#: of the compiled step's cost otherwise. The same values, so the same arithmetic.
-_Config = namedtuple(
-    "_Config",
-    "nm ifd vorder sat flowlaw fric qlim chamber itop nd filt "
-    "A Ka Cl Td zv Qr smax Ps wv Fc Vs Cv Qlim Lh",
-)
-
-
-@njit(**_JIT, inline="always")
-def _config(fp, ip):
-    return _Config(
-        ip[I_NM],
-        ip[I_IFOUND],
-        ip[I_VORDER],
-        ip[I_SAT] != 0,
-        ip[I_FLOWLAW] != 0,
-        ip[I_FRIC] != 0,
-        ip[I_QLIM] != 0,
-        ip[I_CHAMBER] != 0,
-        ip[I_ITOP],
-        ip[I_ND],
-        ip[I_FILT] != 0,
-        fp[F_A],
-        fp[F_KA],
-        fp[F_CL],
-        fp[F_TD],
-        fp[F_ZV],
-        fp[F_QR],
-        fp[F_SMAX],
-        fp[F_PS],
-        fp[F_WV],
-        fp[F_FC],
-        fp[F_VS],
-        fp[F_CV],
-        fp[F_QLIM],
-        fp[F_LH],
-    )
-
-
-@njit(**_JIT, inline="always")
-def _forces(xt, vt, xf, vf, P, c):
+@njit(**_JIT)
+def _forces(x, fp, ip):
     """Net actuator force (N) after friction, and piston position/velocity relative to the
-    cylinder (m, m/s), from the table's position and velocity, the foundation's (unused on
-    rigid ground) and the load pressure."""
-    xr = xt
-    vr = vt
-    if c.ifd >= 0:
-        xr -= xf
-        vr -= vf
-    F = c.A * P
-    if c.fric:
-        F -= c.Fc * math.tanh(vr / c.Vs) + c.Cv * vr
+    cylinder (m, m/s)."""
+    nm = ip[I_NM]
+    ifd = ip[I_IFOUND]
+    xr = x[0]
+    vr = x[nm]
+    if ifd >= 0:
+        xr -= x[ifd]
+        vr -= x[nm + ifd]
+    F = fp[F_A] * x[2 * nm]
+    if ip[I_FRIC]:
+        F -= fp[F_FC] * math.tanh(vr / fp[F_VS]) + fp[F_CV] * vr
     return F, xr, vr
 
 
-@njit(**_JIT, inline="always")
-def _rhs(x, u, c, MK, MC, mb, dx):
-    nm = c.nm
-    F, xr, vr = _forces(x[0], x[nm], x[c.ifd], x[nm + c.ifd], x[2 * nm], c)
+@njit(**_JIT)
+def rhs(x, u, fp, ip, MK, MC, mb, dx):
+    """dx/dt for valve command ``u`` (fraction of full opening), written into ``dx``."""
+    nm = ip[I_NM]
+    F, xr, vr = _forces(x, fp, ip)
     for i in range(nm):
         dx[i] = x[nm + i]
         acc = mb[i] * F
@@ -177,8 +137,8 @@ def _rhs(x, u, c, MK, MC, mb, dx):
     iP = 2 * nm
     P = x[iP]
     s = x[iP + 1]
-    smax = c.smax
-    if c.sat:
+    smax = fp[F_SMAX]
+    if ip[I_SAT]:
         # the spool's end stops limit the opening the flow sees
         if s > smax:
             s = smax
@@ -188,63 +148,71 @@ def _rhs(x, u, c, MK, MC, mb, dx):
             u = smax
         elif u < -smax:
             u = -smax
-    if c.flowlaw:
-        Q = _orifice_flow(s, P, c.Qr, c.Ps)
+    if ip[I_FLOWLAW]:
+        Q = _orifice_flow(s, P, fp[F_QR], fp[F_PS])
     else:
-        Q = c.Qr * s
-    if c.qlim:
-        ql = c.Qlim
+        Q = fp[F_QR] * s
+    if ip[I_QLIM]:
+        ql = fp[F_QLIM]
         if Q > ql:
             Q = ql
         elif Q < -ql:
             Q = -ql
-    ka = c.Ka
-    if c.chamber:
+    ka = fp[F_KA]
+    if ip[I_CHAMBER]:
         # V1,2 = V0 ± A·x: the oil stiffens towards the ends, Ka_eff = Ka·(1 − (x/L)²)
-        r = xr / c.Lh
+        r = xr / fp[F_LH]
         f = 1.0 - r * r
         ka *= f if f > 0.05 else 0.05
-    dx[iP] = _oil_column_rate(Q, vr, P, c.A, ka, c.Cl)
-    if c.vorder == 1:
-        dx[iP + 1] = _valve_rate(u, x[iP + 1], c.Td)
+    dx[iP] = _oil_column_rate(Q, vr, P, fp[F_A], ka, fp[F_CL])
+    if ip[I_VORDER] == 1:
+        dx[iP + 1] = _valve_rate(u, x[iP + 1], fp[F_TD])
     else:
-        if c.vorder == 3:  # a two-stage valve: the T_d pilot drives the main stage
-            dx[iP + 3] = _valve_rate(u, x[iP + 3], c.Td)
+        if ip[I_VORDER] == 3:  # a two-stage valve: the T_d pilot drives the main stage
+            dx[iP + 3] = _valve_rate(u, x[iP + 3], fp[F_TD])
             u = x[iP + 3]
         dx[iP + 1] = x[iP + 2]
-        dx[iP + 2] = _valve_acceleration(u, x[iP + 1], x[iP + 2], c.wv, c.zv)
+        dx[iP + 2] = _valve_acceleration(u, x[iP + 1], x[iP + 2], fp[F_WV], fp[F_ZV])
 
 
-@njit(**_JIT, inline="always")
-def _table_acceleration(x, c, MK, MC, mb):
-    nm = c.nm
-    F, _, _ = _forces(x[0], x[nm], x[c.ifd], x[nm + c.ifd], x[2 * nm], c)
+@njit(**_JIT)
+def table_acceleration(x, fp, ip, MK, MC, mb):
+    """Absolute table acceleration (m/s²) of state ``x``."""
+    nm = ip[I_NM]
+    F, _, _ = _forces(x, fp, ip)
     acc = mb[0] * F
     for j in range(nm):
         acc -= MK[0, j] * x[j] + MC[0, j] * x[nm + j]
     return acc
 
 
+# inlined into advance()'s loop: 0.94 instead of 1.08 µs a period. Inlining rhs() into it
+# as well would make 0.66 µs, at twice the one-time compile (4.6 instead of 2.4 s).
 @njit(**_JIT, inline="always")
-def _rk4_step(x, u, h, c, MK, MC, mb, k1, k2, k3, k4, xt):
-    # the rows of ``work`` come in as views made once per period
+def rk4_step(x, u, h, fp, ip, MK, MC, mb, work):
+    """One classical Runge–Kutta step of length ``h`` in place; ``work`` is (5, nx)."""
     n = x.size
-    _rhs(x, u, c, MK, MC, mb, k1)
+    k1 = work[0]
+    k2 = work[1]
+    k3 = work[2]
+    k4 = work[3]
+    xt = work[4]
+    rhs(x, u, fp, ip, MK, MC, mb, k1)
     for i in range(n):
         xt[i] = x[i] + 0.5 * h * k1[i]
-    _rhs(xt, u, c, MK, MC, mb, k2)
+    rhs(xt, u, fp, ip, MK, MC, mb, k2)
     for i in range(n):
         xt[i] = x[i] + 0.5 * h * k2[i]
-    _rhs(xt, u, c, MK, MC, mb, k3)
+    rhs(xt, u, fp, ip, MK, MC, mb, k3)
     for i in range(n):
         xt[i] = x[i] + h * k3[i]
-    _rhs(xt, u, c, MK, MC, mb, k4)
-    cc = h / 6.0
+    rhs(xt, u, fp, ip, MK, MC, mb, k4)
+    c = h / 6.0
     for i in range(n):
-        x[i] += cc * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
+        x[i] += c * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
 
 
-@njit(**_JIT, inline="always")
+@njit(**_JIT)
 def _filter(fb, fa, fz, c, v):
     # biquad, transposed direct form II
     y = fb[0] * v + fz[c, 0]
@@ -253,96 +221,26 @@ def _filter(fb, fa, fz, c, v):
     return y
 
 
-@njit(**_JIT, inline="always")
-def _sample(x, sat, c, MK, MC, mb, out):
-    nm = c.nm
-    iP = 2 * nm
-    if not c.filt:  # with the filter on, advance() has written the filtered channels
-        out[O_X] = x[0]
-        out[O_V] = x[nm]
-        out[O_A] = _table_acceleration(x, c, MK, MC, mb)
-        out[O_P] = x[iP]
-    s = x[iP + 1]
-    if c.sat:
-        smax = c.smax
-        s = min(max(s, -smax), smax)
-    out[O_S] = s
-    it = c.itop
-    out[O_REL] = x[it] - x[0] if it >= 0 else 0.0
-    out[O_SAT] = 1.0 if sat else 0.0
-    ifd = c.ifd
-    out[O_XF] = x[ifd] if ifd >= 0 else 0.0
-
-
-@njit(**_JIT, inline="always")
-def _advance(x, u, nsub, h, c, MK, MC, mb, dbuf, istate, fb, fa, fz, work, out):
-    nm = c.nm
-    iP = 2 * nm
-    nd = c.nd
-    smax = c.smax
-    sat = abs(u) >= smax
-    pos = istate[0]
-    k1 = work[0]
-    k2 = work[1]
-    k3 = work[2]
-    k4 = work[3]
-    xt = work[4]
-    for _ in range(nsub):
-        ud = u
-        if nd > 0:
-            ud = dbuf[pos]
-            dbuf[pos] = u
-            pos += 1
-            if pos == nd:  # the ring buffer wraps (pos < nd always)
-                pos = 0
-        _rk4_step(x, ud, h, c, MK, MC, mb, k1, k2, k3, k4, xt)
-        if abs(x[iP + 1]) >= smax:
-            sat = True
-        if c.filt:
-            out[O_X] = _filter(fb, fa, fz, 0, x[0])
-            out[O_V] = _filter(fb, fa, fz, 1, x[nm])
-            out[O_A] = _filter(fb, fa, fz, 2, _table_acceleration(x, c, MK, MC, mb))
-            out[O_P] = _filter(fb, fa, fz, 3, x[iP])
-    istate[0] = pos
-    _sample(x, sat, c, MK, MC, mb, out)
-
-
-@njit(**_JIT, inline="always")
-def _measure(out, noise, qstep, meas):
-    for c in range(4):
-        v = out[c] + noise[c]
-        if qstep[c] > 0.0:
-            v = qstep[c] * np.round(v / qstep[c])
-        meas[c] = v
-    for c in range(4, N_OUT):
-        meas[c] = out[c]
-
-
-# ------------------------------------------------------------------ public kernels
-
-
-@njit(**_JIT)
-def rhs(x, u, fp, ip, MK, MC, mb, dx):
-    """dx/dt for valve command ``u`` (fraction of full opening), written into ``dx``."""
-    _rhs(x, u, _config(fp, ip), MK, MC, mb, dx)
-
-
-@njit(**_JIT)
-def table_acceleration(x, fp, ip, MK, MC, mb):
-    """Absolute table acceleration (m/s²) of state ``x``."""
-    return _table_acceleration(x, _config(fp, ip), MK, MC, mb)
-
-
-@njit(**_JIT)
-def rk4_step(x, u, h, fp, ip, MK, MC, mb, work):
-    """One classical Runge–Kutta step of length ``h`` in place; ``work`` is (5, nx)."""
-    _rk4_step(x, u, h, _config(fp, ip), MK, MC, mb, work[0], work[1], work[2], work[3], work[4])
-
-
 @njit(**_JIT)
 def sample(x, sat, fp, ip, MK, MC, mb, fz, out):
     """Fill ``out`` with the signals of state ``x`` (filtered channels from ``fz``)."""
-    _sample(x, sat, _config(fp, ip), MK, MC, mb, out)
+    nm = ip[I_NM]
+    iP = 2 * nm
+    if not ip[I_FILT]:  # with the filter on, advance() has written the filtered channels
+        out[O_X] = x[0]
+        out[O_V] = x[nm]
+        out[O_A] = table_acceleration(x, fp, ip, MK, MC, mb)
+        out[O_P] = x[iP]
+    s = x[iP + 1]
+    if ip[I_SAT]:
+        smax = fp[F_SMAX]
+        s = min(max(s, -smax), smax)
+    out[O_S] = s
+    it = ip[I_ITOP]
+    out[O_REL] = x[it] - x[0] if it >= 0 else 0.0
+    out[O_SAT] = 1.0 if sat else 0.0
+    ifd = ip[I_IFOUND]
+    out[O_XF] = x[ifd] if ifd >= 0 else 0.0
 
 
 @njit(**_JIT)
@@ -352,14 +250,42 @@ def advance(x, u, nsub, h, fp, ip, MK, MC, mb, dbuf, istate, fb, fa, fz, work, o
     ``out`` receives the signals at the end of the period (indices ``O_*``) before
     sensor noise and quantization.
     """
-    c = _config(fp, ip)
-    _advance(x, u, nsub, h, c, MK, MC, mb, dbuf, istate, fb, fa, fz, work, out)
+    nm = ip[I_NM]
+    iP = 2 * nm
+    nd = ip[I_ND]
+    smax = fp[F_SMAX]
+    sat = abs(u) >= smax
+    pos = istate[0]
+    for _ in range(nsub):
+        ud = u
+        if nd > 0:
+            ud = dbuf[pos]
+            dbuf[pos] = u
+            pos += 1
+            if pos == nd:  # the ring wraps (pos < nd always)
+                pos = 0
+        rk4_step(x, ud, h, fp, ip, MK, MC, mb, work)
+        if abs(x[iP + 1]) >= smax:
+            sat = True
+        if ip[I_FILT]:
+            out[O_X] = _filter(fb, fa, fz, 0, x[0])
+            out[O_V] = _filter(fb, fa, fz, 1, x[nm])
+            out[O_A] = _filter(fb, fa, fz, 2, table_acceleration(x, fp, ip, MK, MC, mb))
+            out[O_P] = _filter(fb, fa, fz, 3, x[iP])
+    istate[0] = pos
+    sample(x, sat, fp, ip, MK, MC, mb, fz, out)
 
 
 @njit(**_JIT)
 def measure(out, noise, qstep, meas):
     """Measured channels: value + noise, quantized to ``qstep`` (0 = none)."""
-    _measure(out, noise, qstep, meas)
+    for c in range(4):
+        v = out[c] + noise[c]
+        if qstep[c] > 0.0:
+            v = qstep[c] * np.round(v / qstep[c])
+        meas[c] = v
+    for c in range(4, N_OUT):
+        meas[c] = out[c]
 
 
 # ------------------------------------------------------------------ the packed real-time step
@@ -398,14 +324,13 @@ def pack(floats: dict, ip: np.ndarray, nsub: int):
     names of :data:`PACKED`, copied in) and ``ip``; and views into them of the same shapes
     (names of :data:`PACKED`, and ``ip``, ``istate``), which the other kernels take and the
     plant reads and writes in place."""
-    sizes = [np.asarray(floats[name]).size for name in PACKED]
+    sizes = [np.size(floats[name]) for name in PACKED]
     off = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
     F = np.zeros(int(off[-1]))
     views = {}
     for name, a, b in zip(PACKED, off[:-1], off[1:]):
-        shape = np.shape(floats[name])
         F[a:b] = np.ravel(floats[name])
-        views[name] = F[a:b].reshape(shape)
+        views[name] = F[a:b].reshape(np.shape(floats[name]))
     I = np.concatenate([np.asarray(ip, dtype=np.int64), [0, nsub], off]).astype(np.int64)
     views["ip"] = I[:N_IP]
     views["istate"] = I[J_ISTATE : J_ISTATE + 1]
@@ -417,56 +342,53 @@ def _segment(F, I, k):
     return F[I[J_OFF + k] : I[J_OFF + k + 1]]
 
 
-@njit(**_JIT, inline="always")
-def _limited(meas, c, lim):
+@njit(**_JIT)
+def _limited(meas, fp, ip, lim):
     """The period's saturation verdict from the measured channels: the opening at its limit
     (the kernels' flag), or pressure-limited flow (flow law on: the load pressure against
-    the flow above ``lim[1]``), or flow-limited flow (|Q| ≥ ``lim[2]``)."""
+    the flow above ``lim[1]``), or flow-limited flow (|Q| at least ``lim[2]``)."""
     if meas[O_SAT] > 0.5:
         return True
     s = meas[O_S]
     P = meas[O_P]
-    if c.flowlaw and s != 0 and math.copysign(1.0, s) * P > lim[1]:
+    if ip[I_FLOWLAW] and s != 0 and math.copysign(1.0, s) * P > lim[1]:
         return True
-    if c.qlim:
-        Q = _orifice_flow(s, P, c.Qr, c.Ps) if c.flowlaw else c.Qr * s
+    if ip[I_QLIM]:
+        Q = _orifice_flow(s, P, fp[F_QR], fp[F_PS]) if ip[I_FLOWLAW] else fp[F_QR] * s
         return abs(Q) >= lim[2]
     return False
 
 
 @njit(**_JIT, inline="always")
-def _take(F, I, c):
-    out = _segment(F, I, P_OUT)
+def _take(F, I):
     m = _segment(F, I, P_MEAS)
-    _measure(out, _segment(F, I, P_NOISE), _segment(F, I, P_QSTEP), m)
-    return m[O_X], m[O_V], m[O_A], m[O_P], m[O_S], m[O_REL], _limited(m, c, _segment(F, I, P_LIM))
+    measure(_segment(F, I, P_OUT), _segment(F, I, P_NOISE), _segment(F, I, P_QSTEP), m)
+    verdict = _limited(m, _segment(F, I, P_FP), I[:N_IP], _segment(F, I, P_LIM))
+    return m[O_X], m[O_V], m[O_A], m[O_P], m[O_S], m[O_REL], verdict
 
 
 @njit(**_JIT)
 def step(F, I, u):
     """One control period as the real-time loop sees it, on the buffers of :func:`pack`:
-    advance, then measure (noise from ``noise``, all channels into ``meas``).
+    advance, then measure (noise from ``noise``; every channel into ``meas``).
 
     Returns
     -------
     tuple
-        Displacement, velocity, acceleration, pressure, spool and specimen-relative
-        measurement (floats, as ``meas[:6]``), then the period's saturation verdict (bool):
-        the opening at its limit, or pressure- or flow-limited flow. The fields of
-        ``sim_backend.plant.Measurement``. Two array arguments: the call costs a fraction
-        of one with each array apart.
+        The fields of ``sim_backend.plant.Measurement``: displacement, velocity,
+        acceleration, pressure, spool and specimen-relative measurement (floats,
+        ``meas[:6]``), then the period's saturation verdict (bool): the opening at its
+        limit, or pressure- or flow-limited flow.
     """
-    fp = _segment(F, I, P_FP)
-    c = _config(fp, I[:N_IP])
-    nm = c.nm
+    nm = I[I_NM]
     x = _segment(F, I, P_X)
-    nx = x.size
-    _advance(
+    advance(
         x,
         u,
         I[J_NSUB],
         _segment(F, I, P_LIM)[0],
-        c,
+        _segment(F, I, P_FP),
+        I[:N_IP],
         _segment(F, I, P_MK).reshape((nm, nm)),
         _segment(F, I, P_MC).reshape((nm, nm)),
         _segment(F, I, P_MB),
@@ -475,16 +397,16 @@ def step(F, I, u):
         _segment(F, I, P_FB),
         _segment(F, I, P_FA),
         _segment(F, I, P_FZ).reshape((4, 2)),
-        _segment(F, I, P_WORK).reshape((5, nx)),
+        _segment(F, I, P_WORK).reshape((5, x.size)),
         _segment(F, I, P_OUT),
     )
-    return _take(F, I, c)
+    return _take(F, I)
 
 
 @njit(**_JIT)
 def take(F, I):
     """What :func:`step` returns, without advancing (noise from ``noise``)."""
-    return _take(F, I, _config(_segment(F, I, P_FP), I[:N_IP]))
+    return _take(F, I)
 
 
 def entry(kernel, *args):
@@ -503,10 +425,9 @@ def run_open(
     x, useq, nsub, h, fp, ip, MK, MC, mb, dbuf, istate, fb, fa, fz, work, out, noise, qstep, res
 ):
     """Open-loop batch: row k of ``res`` (N, N_OUT) is what ``step(useq[k])`` returns."""
-    c = _config(fp, ip)
     for k in range(useq.size):
-        _advance(x, useq[k], nsub, h, c, MK, MC, mb, dbuf, istate, fb, fa, fz, work, out)
-        _measure(out, noise[k], qstep, res[k])
+        advance(x, useq[k], nsub, h, fp, ip, MK, MC, mb, dbuf, istate, fb, fa, fz, work, out)
+        measure(out, noise[k], qstep, res[k])
 
 
 @njit(**_JIT)
@@ -539,12 +460,11 @@ def run_closed(
     later (zero-order hold). Row k of ``res`` holds the measurement at t = k·T (``meas0`` for
     k = 0), ``ucmd[k]`` the command computed at k (fraction of full opening)."""
     n = ref.size
-    for i in range(N_OUT):
-        res[0, i] = meas0[i]
-    c = _config(fp, ip)
+    for c in range(N_OUT):
+        res[0, c] = meas0[c]
     for k in range(n):
         ucmd[k] = kc_u * (ref[k] - res[k, O_X])
         ua = ucmd[k - ncomp] if k >= ncomp else 0.0
         if k + 1 < n:
-            _advance(x, ua, nsub, h, c, MK, MC, mb, dbuf, istate, fb, fa, fz, work, out)
-            _measure(out, noise[k + 1], qstep, res[k + 1])
+            advance(x, ua, nsub, h, fp, ip, MK, MC, mb, dbuf, istate, fb, fa, fz, work, out)
+            measure(out, noise[k + 1], qstep, res[k + 1])
