@@ -8,8 +8,11 @@ Parts (``--part``, repeatable; default all):
   side, the same zero-order-hold command, sensor filter, noise and quantization —
   restarted every control period because the command is piecewise constant, timed on the
   first ``--ivp-seconds`` and scaled to 60 s; the two solutions are compared there.
-* ``step``: ``Plant.step(u)`` per control period, its 10 internal steps included (target
-  ≤ 50 µs); baseline the same periods through the batch ``Plant.run``.
+* ``step``: ``Plant.step(u)`` per control period, its 10 internal steps included, thread
+  CPU time: the lockstep loop's plant (NBUT + nbut-sdof, no effects; target ≤ 4.5 µs) and
+  the all-effects plant below (target ≤ 50 µs), each beside the compiled step called alone
+  (what the Python around it costs); baseline the same periods through the batch
+  ``Plant.run``.
 * ``setup``: a fresh process that builds this plant (sensor filter included) and steps it
   once, compiled kernels cached: whole-process wall time; baseline ``python -c pass``,
   and beside it what importing ``scipy.signal`` alone costs (the set-up imported it for
@@ -217,35 +220,58 @@ def part_offline(p, eff, ref, seed, repeat, ivp_seconds, quick) -> list[Row]:
 
 def part_step(p, eff, seed, repeat, steps, quick) -> list[Row]:
     from sim_backend.plant import Plant
+    from stsi_physics.profiles import load_system
 
-    pl = Plant(p, effects=eff, seed=seed)
-    u = 0.2 * np.sin(2 * np.pi * 2.0 * np.arange(steps) * 1e-3)
-    for x in u[:1000]:
-        pl.step(x)
-    step_us, run_us = [], []
-    for _ in range(repeat):
-        pl.reset()
-        t0 = time.perf_counter()
-        for x in u:
+    u = (0.2 * np.sin(2 * np.pi * 2.0 * np.arange(steps) * 1e-3)).tolist()
+    rows = []
+    for label, pl, target in (
+        # the plant of the simulated device in the lockstep loop (benchmarks/bench_bus.py)
+        ("NBUT + nbut-sdof, no effects", Plant(load_system("nbut", "nbut-sdof")), 4.5),
+        ("all effects", Plant(p, effects=eff, seed=seed), 50.0),
+    ):
+        for x in u[:1000]:
             pl.step(x)
-        step_us.append((time.perf_counter() - t0) / steps * 1e6)
-        pl.reset()
-        t0 = time.perf_counter()
-        pl.run(u)
-        run_us.append((time.perf_counter() - t0) / steps * 1e6)
-    return [
-        Row(
-            BENCH,
-            "Plant.step(), one 1 ms period (10 internal steps)",
-            "µs",
-            step_us,
-            target=50.0,
-            baseline=run_us,
-            baseline_name="the same periods through Plant.run",
-            note=f"{steps} steps",
-            quick=quick,
-        ),
-    ]
+        step_us, kernel_us, run_us = [], [], []
+        kernel, F, I = pl._step_kernel, pl._F, pl._I
+        for _ in range(repeat):  # interleaved: all three see the same load
+            pl.reset()
+            t0 = time.thread_time()
+            for x in u:
+                pl.step(x)
+            step_us.append((time.thread_time() - t0) / steps * 1e6)
+            pl.reset()
+            t0 = time.thread_time()
+            for x in u:
+                kernel(F, I, x)
+            kernel_us.append((time.thread_time() - t0) / steps * 1e6)
+            pl.reset()
+            t0 = time.thread_time()
+            pl.run(u)
+            run_us.append((time.thread_time() - t0) / steps * 1e6)
+        rows += [
+            Row(
+                BENCH,
+                f"Plant.step(), one 1 ms period (10 internal steps), {label}",
+                "µs CPU",
+                step_us,
+                target=target,
+                baseline=run_us,
+                baseline_name="the same periods through Plant.run",
+                note=f"{steps} steps, thread CPU time",
+                quick=quick,
+            ),
+            Row(
+                BENCH,
+                f"the compiled step alone (no noise draw, no Measurement), {label}",
+                "µs CPU",
+                kernel_us,
+                baseline=run_us,
+                baseline_name="the same periods through Plant.run",
+                note="the call from Python included",
+                quick=quick,
+            ),
+        ]
+    return rows
 
 
 def part_setup(repeat, quick) -> list[Row]:
