@@ -235,6 +235,65 @@ def test_step_and_run_agree_and_reset_restarts():
     np.testing.assert_array_equal(again["table_displacement"], res["table_displacement"])
 
 
+def _random_plant(rng):
+    """A seeded random configuration of the plant over its declared options and effects."""
+    table, specimen = [("nbut", "nbut-sdof"), ("nbut", "nbut-2dof"), ("eerc", None)][
+        rng.integers(3)
+    ]
+    p = load_system(table, specimen) if specimen else load_system(table)
+    ch = {}
+    if rng.random() < 0.5:
+        ch.update(valve_fn=float(rng.uniform(50, 150)), valve_zeta=0.7)
+    if rng.random() < 0.5:
+        ch.update(delay=float(rng.integers(1, 15)) * 1e-4)
+    if rng.random() < 0.3:
+        mf, w = 5e4, 2 * np.pi * 25.0
+        ch.update(Mf=mf, Kf=mf * w * w, Cf=2 * 0.1 * mf * w)
+    p = p.with_(**ch)
+    on = [bool(rng.random() < 0.5) for _ in range(8)]
+    eff = PlantEffects(
+        spool_saturation=on[0],
+        flow_law=on[1],
+        supply_pressure=float(rng.uniform(5e6, 2e7)) if on[1] else None,
+        flow_limit=float(rng.uniform(0.2, 0.9)) * p.rated_flow if on[2] else 0.0,
+        coulomb_force=0.01 * (p.Mt + p.specimen_mass) * 9.81 if on[3] else 0.0,
+        chamber_half_length=1.1 * float(p.limits.get("stroke", 0.1)) if on[4] else 0.0,
+        displacement_noise=1e-6 if on[5] else 0.0,
+        pressure_resolution=1e3 if on[5] else 0.0,
+        sensor_filter_hz=300.0 if on[6] else 0.0,
+        valve_pilot=on[7],
+    )
+    return p, eff
+
+
+def test_step_and_run_agree_over_random_configurations():
+    # step() takes the packed buffers and judges saturation in the compiled kernel; run()
+    # takes the plant's arrays one by one and judges it with limited_flow() on numpy
+    # arrays: the same numbers, bit for bit, and the types a Measurement promises
+    rng = np.random.default_rng(15)
+    limited = 0
+    for _ in range(12):
+        p, eff = _random_plant(rng)
+        seed = int(rng.integers(1000))
+        u = float(rng.uniform(0.1, 1.5)) * np.sin(2 * np.pi * 8.0 * np.arange(300) * 1e-3)
+        a = Plant(p, effects=eff, seed=seed)
+        a.run(u[:50])  # a used plant: reset must restart it in place
+        a.step(0.5)
+        a.measure()
+        a.reset()
+        steps = [a.step(x) for x in u]
+        b = Plant(p, effects=eff, seed=seed)
+        res = b.run(u)
+        for i, name in enumerate(Measurement._fields):
+            np.testing.assert_array_equal([s[i] for s in steps], res[name], err_msg=name)
+        assert all(type(v) is float for s in steps for v in s[:6])
+        assert all(type(s.saturated) is bool for s in steps)
+        np.testing.assert_array_equal(a.state, b.state)
+        assert a.time == b.time
+        limited += int(res["pressure_limited"].any() or res["flow_limited"].any())
+    assert limited >= 2  # the verdict's flow-law and flow-limit branches were exercised
+
+
 def test_control_period_and_internal_steps():
     p = load_system("nbut")
     pl = Plant(p, control_period=2.5e-4, internal_rate=10_000.0)  # a 4 kHz loop
