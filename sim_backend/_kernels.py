@@ -291,8 +291,9 @@ def measure(out, noise, qstep, meas):
 # ------------------------------------------------------------------ the packed real-time step
 
 #: the arrays :func:`step` and :func:`take` find in one float buffer, in this order (the
-#: names of :func:`pack`'s ``floats``); ``limits`` is [internal step h (s), pressure-limited
-#: load pressure (Pa), flow-limited |Q| (m³/s)]
+#: names of :func:`pack`'s ``floats``); ``noise`` is rows of the four channels' sensor
+#: noise, the period's row at ``I[J_NOISE_ROW]``; ``limits`` is [internal step h (s),
+#: pressure-limited load pressure (Pa), flow-limited |Q| (m³/s)]
 PACKED = (
     "x",
     "fp",
@@ -312,11 +313,12 @@ PACKED = (
 )
 (P_X, P_FP, P_MK, P_MC, P_MB, P_DBUF, P_FB, P_FA, P_FZ, P_WORK, P_OUT, P_NOISE, P_QSTEP, P_MEAS,
  P_LIM) = range(len(PACKED))  # fmt: skip
-# the int buffer: ip (N_IP), the delay line's index, the substeps per period, then where
-# each packed float array starts and where the last ends
+# the int buffer: ip (N_IP), the delay line's index, the substeps per period, the noise
+# row, then where each packed float array starts and where the last ends
 J_ISTATE = N_IP
 J_NSUB = N_IP + 1
-J_OFF = N_IP + 2
+J_NOISE_ROW = N_IP + 2
+J_OFF = N_IP + 3
 
 
 def pack(floats: dict, ip: np.ndarray, nsub: int):
@@ -331,7 +333,7 @@ def pack(floats: dict, ip: np.ndarray, nsub: int):
     for name, a, b in zip(PACKED, off[:-1], off[1:]):
         F[a:b] = np.ravel(floats[name])
         views[name] = F[a:b].reshape(np.shape(floats[name]))
-    I = np.concatenate([np.asarray(ip, dtype=np.int64), [0, nsub], off]).astype(np.int64)
+    I = np.concatenate([np.asarray(ip, dtype=np.int64), [0, nsub, 0], off]).astype(np.int64)
     views["ip"] = I[:N_IP]
     views["istate"] = I[J_ISTATE : J_ISTATE + 1]
     return F, I, views
@@ -362,7 +364,9 @@ def _limited(meas, fp, ip, lim):
 @njit(**_JIT, inline="always")
 def _take(F, I):
     m = _segment(F, I, P_MEAS)
-    measure(_segment(F, I, P_OUT), _segment(F, I, P_NOISE), _segment(F, I, P_QSTEP), m)
+    r = 4 * I[J_NOISE_ROW]
+    noise = _segment(F, I, P_NOISE)[r : r + 4]
+    measure(_segment(F, I, P_OUT), noise, _segment(F, I, P_QSTEP), m)
     verdict = _limited(m, _segment(F, I, P_FP), I[:N_IP], _segment(F, I, P_LIM))
     return m[O_X], m[O_V], m[O_A], m[O_P], m[O_S], m[O_REL], verdict
 
@@ -370,7 +374,8 @@ def _take(F, I):
 @njit(**_JIT)
 def step(F, I, u):
     """One control period as the real-time loop sees it, on the buffers of :func:`pack`:
-    advance, then measure (noise from ``noise``; every channel into ``meas``).
+    advance, then measure (noise from row ``I[J_NOISE_ROW]`` of ``noise``; every channel
+    into ``meas``).
 
     Returns
     -------
@@ -405,7 +410,7 @@ def step(F, I, u):
 
 @njit(**_JIT)
 def take(F, I):
-    """What :func:`step` returns, without advancing (noise from ``noise``)."""
+    """What :func:`step` returns, without advancing (the same noise row)."""
     return _take(F, I)
 
 

@@ -60,6 +60,8 @@ __all__ = [
     "fixed_base_response",
 ]
 
+#: Rows of sensor noise drawn at once for :meth:`Plant.step` (4 channels each)
+_NOISE_ROWS = 256
 #: Supply pressure used by the flow law when the table profile declares none (Pa). The
 #: thesis gives none; 21 MPa (3000 psi) is the common industrial supply of such tables.
 DEFAULT_SUPPLY_PRESSURE = 21.0e6
@@ -654,7 +656,7 @@ class Plant:
                 "fz": np.zeros((4, 2)),
                 "work": np.zeros((5, n)),
                 "out": np.zeros(_k.N_OUT),
-                "noise": np.zeros(4),
+                "noise": np.zeros((_NOISE_ROWS if self._noisy else 1, 4)),
                 "qstep": self._qstep,
                 "meas": np.zeros(_k.N_OUT),
                 "limits": [
@@ -671,7 +673,7 @@ class Plant:
         self._MK, self._MC, self._mb = v["MK"], v["MC"], v["mb"]
         self._dbuf, self._istate, self._fb, self._fa = v["dbuf"], v["istate"], v["fb"], v["fa"]
         self._fz, self._work, self._out = v["fz"], v["work"], v["out"]
-        self._noise_now, self._qstep, self._meas = v["noise"], v["qstep"], v["meas"]
+        self._noise_rows, self._qstep, self._meas = v["noise"], v["qstep"], v["meas"]
         # the parameter and state arrays the batch kernels take, in the kernels' order
         self._kernel_state = (
             self._fp,
@@ -743,11 +745,12 @@ class Plant:
             self._fz,
             self._work,
             self._out,
-            self._noise_now,
+            self._noise_rows,
             self._meas,
         ):
             a[...] = 0
         self._rng = np.random.default_rng(self.seed)
+        self._noise_row = len(self._noise_rows) - 1  # the last row used: none drawn
         self._k = 0
         # signals at rest
         _k.sample(
@@ -765,10 +768,18 @@ class Plant:
         return self._x.copy()
 
     def _draw_noise(self) -> None:
-        """This period's sensor noise into the kernels' noise array (zero when noiseless)."""
-        noise = self._noise_now
-        self._rng.standard_normal(out=noise)
-        np.multiply(noise, self._noise_std, out=noise)
+        """Point the kernels at the next row of sensor noise, drawing _NOISE_ROWS at once
+        when none is left (one draw of 4 values per period cost 0.9 µs; a generator's
+        stream does not depend on how it is cut, so the rows are the values 4 at a time
+        would be)."""
+        r = self._noise_row + 1
+        if r == len(self._noise_rows):
+            rows = self._noise_rows
+            self._rng.standard_normal(out=rows)
+            np.multiply(rows, self._noise_std, out=rows)
+            r = 0
+        self._noise_row = r
+        self._I[_k.J_NOISE_ROW] = r
 
     def measure(self) -> Measurement:
         """The measured signals now, without advancing (draws new sensor noise)."""
@@ -834,9 +845,14 @@ class Plant:
         return self._pack(t, res, command=u)
 
     def _noise_block(self, n: int) -> np.ndarray:
+        """Sensor noise of the next ``n`` periods: the rows drawn for :meth:`step` and not
+        used yet, then new draws (the same stream as one period at a time)."""
         if not self._noisy:
             return np.zeros((n, 4))
-        return self._rng.standard_normal((n, 4)) * self._noise_std
+        left = self._noise_rows[self._noise_row + 1 :][:n]
+        self._noise_row += len(left)
+        new = self._rng.standard_normal((n - len(left), 4)) * self._noise_std
+        return np.concatenate([left, new]) if len(left) else new
 
     def limited_flow(self, spool, pressure) -> tuple[np.ndarray, np.ndarray]:
         """Which samples of a run had pressure-limited and flow-limited valve flow.
