@@ -27,9 +27,8 @@ from __future__ import annotations
 import math
 import zlib
 
-import numba
 import numpy as np
-from numba import njit
+from numba import njit, typeof
 
 from stsi_physics import mechanics
 from stsi_physics.parameters import INDEX, SCALARS
@@ -79,7 +78,8 @@ if zlib.crc32(" ".join(SCALARS).encode()) != _LAYOUT_CRC:
 # them. The kernels never allocate — every array comes from the caller, who keeps it alive
 # — so they are compiled without numba's runtime (``_nrt=False``: no reference counts;
 # views and slices work as before; a view cannot be returned from a compiled function,
-# only from an inlined one).
+# only from an inlined one). ``_nrt`` is an underscored numba option, outside its
+# documented API: after a numba upgrade, run the plant's tests.
 _JIT = dict(cache=True, _nrt=False)
 
 _orifice_flow = njit(**_JIT)(mechanics.orifice_flow)
@@ -422,7 +422,7 @@ def entry(kernel, *args):
     compile_ = getattr(kernel, "compile", None)
     if compile_ is None:
         return kernel
-    return compile_(tuple(numba.typeof(a) for a in args))
+    return compile_(tuple(typeof(a) for a in args))
 
 
 @njit(**_JIT)
