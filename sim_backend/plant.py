@@ -751,6 +751,7 @@ class Plant:
             a[...] = 0
         self._rng = np.random.default_rng(self.seed)
         self._noise_row = len(self._noise_rows) - 1  # the last row used: none drawn
+        self._I[_k.J_NOISE_ROW] = 0
         self._k = 0
         # signals at rest
         _k.sample(
