@@ -285,13 +285,14 @@ class Device(abc.ABC):
             raise DriverValueError(
                 f"{self.url}: valve command for cycle {cycle} is not a number: {u!r}"
             ) from err
-        if not math.isfinite(u):
-            raise DriverValueError(f"{self.url}: valve command for cycle {cycle} is {u!r}")
-        if u > limit or u < -limit:
+        if not -limit <= u <= limit:  # beyond the limit, or not a finite number
+            if not math.isfinite(u):
+                raise DriverValueError(f"{self.url}: valve command for cycle {cycle} is {u!r}")
             self.stats.commands_clamped += 1
             u = math.copysign(limit, u)
-        if self.monitor is not None:
-            self.monitor.command(u, cycle)  # the spool check follows the valve's lag
+        mon = self.monitor
+        if mon is not None:
+            mon.command(u, cycle)  # the spool check follows the valve's lag
         return u
 
     @abc.abstractmethod
@@ -397,14 +398,21 @@ class Device(abc.ABC):
         mon = self.monitor
         if mon is None:
             return fb
+        events = mon.check(fb, period)
+        if events:
+            self._report_findings(fb, events)
+        return mon.accepted
+
+    def _report_findings(self, fb: Feedback, events: list[tuple[str, str, int]]) -> None:
+        """The monitor's findings on ``fb`` (:meth:`FeedbackMonitor.check`'s reports) as
+        driver faults and counts (:meth:`_check_plausibility`)."""
         st = self.stats
-        for code, message, detail in mon.check(fb, period):
+        for code, message, detail in events:
             if code == "STUCK_SENSOR":
                 st.stuck += 1
             else:
                 st.implausible += 1
             self._report(FaultReport("driver", code, fb.cycle, detail, message, fb.received))
-        return mon.accepted
 
     @property
     def device_seconds(self) -> float:
