@@ -13,6 +13,10 @@ Everything here works on flat arrays that :class:`sim_backend.plant.Plant` build
 * ``dbuf``/``istate``: ring buffer of the transport delay (in internal steps) and its index;
 * ``fb``/``fa``/``fz``: sensor-filter biquad coefficients and states (4 channels x 2).
 
+The real-time :func:`step` takes all of them packed in one float and one int buffer
+(:func:`pack`; the plant's arrays are views into them): numba's per-call cost grows with
+each array argument (about 1 µs for 19 arguments, 0.1 µs for these two and the command).
+
 The oil column, servovalve and flow law are :mod:`stsi_physics.mechanics`' own functions,
 compiled here. Compiled with ``cache=True`` so the compile cost (a few seconds) is paid once
 per machine.
@@ -24,7 +28,7 @@ import math
 import zlib
 
 import numpy as np
-from numba import njit
+from numba import njit, typeof
 
 from stsi_physics import mechanics
 from stsi_physics.parameters import INDEX, SCALARS
@@ -68,10 +72,20 @@ if zlib.crc32(" ".join(SCALARS).encode()) != _LAYOUT_CRC:
         f"_LAYOUT_CRC = {zlib.crc32(' '.join(SCALARS).encode()):#010x} in {__file__}"
     )
 
-_orifice_flow = njit(cache=True)(mechanics.orifice_flow)
-_oil_column_rate = njit(cache=True)(mechanics.oil_column_rate)
-_valve_rate = njit(cache=True)(mechanics.valve_rate)
-_valve_acceleration = njit(cache=True)(mechanics.valve_acceleration)
+# Numba reference-counts the arrays a compiled function holds: two atomic updates per
+# array on every call between compiled functions and per inlined pass, which the loops
+# below make 40 times a period: 5 of the 6.2 µs a period (10 RK4 steps, nbut-sdof) went to
+# them. The kernels never allocate — every array comes from the caller, who keeps it alive
+# — so they are compiled without numba's runtime (``_nrt=False``: no reference counts;
+# views and slices work as before; a view cannot be returned from a compiled function,
+# only from an inlined one). ``_nrt`` is an underscored numba option, outside its
+# documented API: after a numba upgrade, run the plant's tests.
+_JIT = dict(cache=True, _nrt=False)
+
+_orifice_flow = njit(**_JIT)(mechanics.orifice_flow)
+_oil_column_rate = njit(**_JIT)(mechanics.oil_column_rate)
+_valve_rate = njit(**_JIT)(mechanics.valve_rate)
+_valve_acceleration = njit(**_JIT)(mechanics.valve_acceleration)
 
 # integer flags
 I_NM = 0  # mechanical DOFs
@@ -92,7 +106,7 @@ O_X, O_V, O_A, O_P, O_S, O_REL, O_SAT, O_XF = range(8)
 N_OUT = 8
 
 
-@njit(cache=True)
+@njit(**_JIT)
 def _forces(x, fp, ip):
     """Net actuator force (N) after friction, and piston position/velocity relative to the
     cylinder (m, m/s)."""
@@ -109,7 +123,7 @@ def _forces(x, fp, ip):
     return F, xr, vr
 
 
-@njit(cache=True)
+@njit(**_JIT)
 def rhs(x, u, fp, ip, MK, MC, mb, dx):
     """dx/dt for valve command ``u`` (fraction of full opening), written into ``dx``."""
     nm = ip[I_NM]
@@ -161,7 +175,7 @@ def rhs(x, u, fp, ip, MK, MC, mb, dx):
         dx[iP + 2] = _valve_acceleration(u, x[iP + 1], x[iP + 2], fp[F_WV], fp[F_ZV])
 
 
-@njit(cache=True)
+@njit(**_JIT)
 def table_acceleration(x, fp, ip, MK, MC, mb):
     """Absolute table acceleration (m/s²) of state ``x``."""
     nm = ip[I_NM]
@@ -172,7 +186,9 @@ def table_acceleration(x, fp, ip, MK, MC, mb):
     return acc
 
 
-@njit(cache=True)
+# inlined into advance()'s loop: 0.94 instead of 1.08 µs a period. Inlining rhs() into it
+# as well would make 0.66 µs, at twice the one-time compile (4.6 instead of 2.4 s).
+@njit(**_JIT, inline="always")
 def rk4_step(x, u, h, fp, ip, MK, MC, mb, work):
     """One classical Runge–Kutta step of length ``h`` in place; ``work`` is (5, nx)."""
     n = x.size
@@ -196,7 +212,7 @@ def rk4_step(x, u, h, fp, ip, MK, MC, mb, work):
         x[i] += c * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
 
 
-@njit(cache=True)
+@njit(**_JIT)
 def _filter(fb, fa, fz, c, v):
     # biquad, transposed direct form II
     y = fb[0] * v + fz[c, 0]
@@ -205,7 +221,7 @@ def _filter(fb, fa, fz, c, v):
     return y
 
 
-@njit(cache=True)
+@njit(**_JIT)
 def sample(x, sat, fp, ip, MK, MC, mb, fz, out):
     """Fill ``out`` with the signals of state ``x`` (filtered channels from ``fz``)."""
     nm = ip[I_NM]
@@ -227,7 +243,7 @@ def sample(x, sat, fp, ip, MK, MC, mb, fz, out):
     out[O_XF] = x[ifd] if ifd >= 0 else 0.0
 
 
-@njit(cache=True)
+@njit(**_JIT)
 def advance(x, u, nsub, h, fp, ip, MK, MC, mb, dbuf, istate, fb, fa, fz, work, out):
     """Advance one control period (``nsub`` internal steps, command held) and sample.
 
@@ -239,13 +255,15 @@ def advance(x, u, nsub, h, fp, ip, MK, MC, mb, dbuf, istate, fb, fa, fz, work, o
     nd = ip[I_ND]
     smax = fp[F_SMAX]
     sat = abs(u) >= smax
+    pos = istate[0]
     for _ in range(nsub):
         ud = u
         if nd > 0:
-            pos = istate[0]
             ud = dbuf[pos]
             dbuf[pos] = u
-            istate[0] = (pos + 1) % nd
+            pos += 1
+            if pos == nd:  # the ring wraps (pos < nd always)
+                pos = 0
         rk4_step(x, ud, h, fp, ip, MK, MC, mb, work)
         if abs(x[iP + 1]) >= smax:
             sat = True
@@ -254,10 +272,11 @@ def advance(x, u, nsub, h, fp, ip, MK, MC, mb, dbuf, istate, fb, fa, fz, work, o
             out[O_V] = _filter(fb, fa, fz, 1, x[nm])
             out[O_A] = _filter(fb, fa, fz, 2, table_acceleration(x, fp, ip, MK, MC, mb))
             out[O_P] = _filter(fb, fa, fz, 3, x[iP])
+    istate[0] = pos
     sample(x, sat, fp, ip, MK, MC, mb, fz, out)
 
 
-@njit(cache=True)
+@njit(**_JIT)
 def measure(out, noise, qstep, meas):
     """Measured channels: value + noise, quantized to ``qstep`` (0 = none)."""
     for c in range(4):
@@ -269,16 +288,144 @@ def measure(out, noise, qstep, meas):
         meas[c] = out[c]
 
 
-@njit(cache=True)
-def step(
-    x, u, nsub, h, fp, ip, MK, MC, mb, dbuf, istate, fb, fa, fz, work, out, noise, qstep, meas
-):
-    """One control period as the real-time loop sees it: advance, then measure."""
-    advance(x, u, nsub, h, fp, ip, MK, MC, mb, dbuf, istate, fb, fa, fz, work, out)
-    measure(out, noise, qstep, meas)
+# ------------------------------------------------------------------ the packed real-time step
+
+#: the arrays :func:`step` and :func:`take` find in one float buffer, in this order (the
+#: names of :func:`pack`'s ``floats``); ``noise`` is rows of the four channels' sensor
+#: noise, the period's row at ``I[J_NOISE_ROW]``; ``limits`` is [internal step h (s),
+#: pressure-limited load pressure (Pa), flow-limited |Q| (m³/s)]
+PACKED = (
+    "x",
+    "fp",
+    "MK",
+    "MC",
+    "mb",
+    "dbuf",
+    "fb",
+    "fa",
+    "fz",
+    "work",
+    "out",
+    "noise",
+    "qstep",
+    "meas",
+    "limits",
+)
+(P_X, P_FP, P_MK, P_MC, P_MB, P_DBUF, P_FB, P_FA, P_FZ, P_WORK, P_OUT, P_NOISE, P_QSTEP, P_MEAS,
+ P_LIM) = range(len(PACKED))  # fmt: skip
+# the int buffer: ip (N_IP), the delay line's index, the substeps per period, the noise
+# row, then where each packed float array starts and where the last ends
+J_ISTATE = N_IP
+J_NSUB = N_IP + 1
+J_NOISE_ROW = N_IP + 2
+J_OFF = N_IP + 3
 
 
-@njit(cache=True)
+def pack(floats: dict, ip: np.ndarray, nsub: int):
+    """The one float and one int buffer of :func:`step`, holding ``floats`` (arrays by the
+    names of :data:`PACKED`, copied in) and ``ip``; and views into them of the same shapes
+    (names of :data:`PACKED`, and ``ip``, ``istate``), which the other kernels take and the
+    plant reads and writes in place."""
+    sizes = [np.size(floats[name]) for name in PACKED]
+    off = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+    F = np.zeros(int(off[-1]))
+    views = {}
+    for name, a, b in zip(PACKED, off[:-1], off[1:]):
+        F[a:b] = np.ravel(floats[name])
+        views[name] = F[a:b].reshape(np.shape(floats[name]))
+    I = np.concatenate([np.asarray(ip, dtype=np.int64), [0, nsub, 0], off]).astype(np.int64)
+    views["ip"] = I[:N_IP]
+    views["istate"] = I[J_ISTATE : J_ISTATE + 1]
+    return F, I, views
+
+
+@njit(**_JIT, inline="always")
+def _segment(F, I, k):
+    return F[I[J_OFF + k] : I[J_OFF + k + 1]]
+
+
+@njit(**_JIT)
+def _limited(meas, fp, ip, lim):
+    """The period's saturation verdict from the measured channels: the opening at its limit
+    (the kernels' flag), or pressure-limited flow (flow law on: the load pressure against
+    the flow above ``lim[1]``), or flow-limited flow (|Q| at least ``lim[2]``)."""
+    if meas[O_SAT] > 0.5:
+        return True
+    s = meas[O_S]
+    P = meas[O_P]
+    if ip[I_FLOWLAW] and s != 0 and math.copysign(1.0, s) * P > lim[1]:
+        return True
+    if ip[I_QLIM]:
+        Q = _orifice_flow(s, P, fp[F_QR], fp[F_PS]) if ip[I_FLOWLAW] else fp[F_QR] * s
+        return abs(Q) >= lim[2]
+    return False
+
+
+@njit(**_JIT, inline="always")
+def _take(F, I):
+    m = _segment(F, I, P_MEAS)
+    r = 4 * I[J_NOISE_ROW]
+    noise = _segment(F, I, P_NOISE)[r : r + 4]
+    measure(_segment(F, I, P_OUT), noise, _segment(F, I, P_QSTEP), m)
+    verdict = _limited(m, _segment(F, I, P_FP), I[:N_IP], _segment(F, I, P_LIM))
+    return m[O_X], m[O_V], m[O_A], m[O_P], m[O_S], m[O_REL], verdict
+
+
+@njit(**_JIT)
+def step(F, I, u):
+    """One control period as the real-time loop sees it, on the buffers of :func:`pack`:
+    advance, then measure (noise from row ``I[J_NOISE_ROW]`` of ``noise``; every channel
+    into ``meas``).
+
+    Returns
+    -------
+    tuple
+        The fields of ``sim_backend.plant.Measurement``: displacement, velocity,
+        acceleration, pressure, spool and specimen-relative measurement (floats,
+        ``meas[:6]``), then the period's saturation verdict (bool): the opening at its
+        limit, or pressure- or flow-limited flow.
+    """
+    nm = I[I_NM]
+    x = _segment(F, I, P_X)
+    advance(
+        x,
+        u,
+        I[J_NSUB],
+        _segment(F, I, P_LIM)[0],
+        _segment(F, I, P_FP),
+        I[:N_IP],
+        _segment(F, I, P_MK).reshape((nm, nm)),
+        _segment(F, I, P_MC).reshape((nm, nm)),
+        _segment(F, I, P_MB),
+        _segment(F, I, P_DBUF),
+        I[J_ISTATE : J_ISTATE + 1],
+        _segment(F, I, P_FB),
+        _segment(F, I, P_FA),
+        _segment(F, I, P_FZ).reshape((4, 2)),
+        _segment(F, I, P_WORK).reshape((5, x.size)),
+        _segment(F, I, P_OUT),
+    )
+    return _take(F, I)
+
+
+@njit(**_JIT)
+def take(F, I):
+    """What :func:`step` returns, without advancing (the same noise row)."""
+    return _take(F, I)
+
+
+def entry(kernel, *args):
+    """``kernel``'s compiled function for the types of ``args``, compiled or loaded from the
+    cache now: calling it skips the dispatcher's type resolution on every call (0.12 µs
+    instead of 0.22 µs for two arrays and a float). The dispatcher itself where numba's
+    compilation is off (``NUMBA_DISABLE_JIT``)."""
+    compile_ = getattr(kernel, "compile", None)
+    if compile_ is None:
+        return kernel
+    return compile_(tuple(typeof(a) for a in args))
+
+
+@njit(**_JIT)
 def run_open(
     x, useq, nsub, h, fp, ip, MK, MC, mb, dbuf, istate, fb, fa, fz, work, out, noise, qstep, res
 ):
@@ -288,7 +435,7 @@ def run_open(
         measure(out, noise[k], qstep, res[k])
 
 
-@njit(cache=True)
+@njit(**_JIT)
 def run_closed(
     x,
     ref,

@@ -60,6 +60,8 @@ __all__ = [
     "fixed_base_response",
 ]
 
+#: Rows of sensor noise drawn at once for :meth:`Plant.step` (4 channels each)
+_NOISE_ROWS = 256
 #: Supply pressure used by the flow law when the table profile declares none (Pa). The
 #: thesis gives none; 21 MPa (3000 psi) is the common industrial supply of such tables.
 DEFAULT_SUPPLY_PRESSURE = 21.0e6
@@ -86,6 +88,10 @@ class Measurement(NamedTuple):
     #: the valve could not pass more flow at the end of the period: command or spool at
     #: ±max_opening during it, or pressure- or flow-limited flow (:meth:`Plant.limited_flow`)
     saturated: bool
+
+
+#: ``_new_tuple(Measurement, fields)``: a Measurement from the kernels' tuple in one C call
+_new_tuple = tuple.__new__
 
 
 @dataclass(frozen=True)
@@ -630,6 +636,62 @@ class Plant:
         )
         self._noisy = bool(np.any(self._noise_std > 0))
         self._check_stability()
+        self._allocate()
+
+    def _allocate(self) -> None:
+        """Every array the kernels take, inside the two buffers of the real-time step
+        (:func:`sim_backend._kernels.pack`); the attributes are views into them, only ever
+        written in place."""
+        n = self.n_states
+        F, I, v = _k.pack(
+            {
+                "x": np.zeros(n),
+                "fp": self._fp,
+                "MK": self._MK,
+                "MC": self._MC,
+                "mb": self._mb,
+                "dbuf": np.zeros(max(self.delay_steps, 1)),
+                "fb": self._fb,
+                "fa": self._fa,
+                "fz": np.zeros((4, 2)),
+                "work": np.zeros((5, n)),
+                "out": np.zeros(_k.N_OUT),
+                "noise": np.zeros((_NOISE_ROWS if self._noisy else 1, 4)),
+                "qstep": self._qstep,
+                "meas": np.zeros(_k.N_OUT),
+                "limits": [
+                    self.internal_step,
+                    self._p_limited,
+                    self.effects.flow_limit * (1 - 1e-9),
+                ],
+            },
+            self._ip,
+            self.n_substeps,
+        )
+        self._F, self._I = F, I
+        self._x, self._fp, self._ip = v["x"], v["fp"], v["ip"]
+        self._MK, self._MC, self._mb = v["MK"], v["MC"], v["mb"]
+        self._dbuf, self._istate, self._fb, self._fa = v["dbuf"], v["istate"], v["fb"], v["fa"]
+        self._fz, self._work, self._out = v["fz"], v["work"], v["out"]
+        self._noise_rows, self._qstep, self._meas = v["noise"], v["qstep"], v["meas"]
+        # the parameter and state arrays the batch kernels take, in the kernels' order
+        self._kernel_state = (
+            self._fp,
+            self._ip,
+            self._MK,
+            self._MC,
+            self._mb,
+            self._dbuf,
+            self._istate,
+            self._fb,
+            self._fa,
+            self._fz,
+            self._work,
+            self._out,
+        )
+        # the compiled step itself (compiled or loaded from numba's cache now), called
+        # without the dispatcher's per-call type resolution
+        self._step_kernel = _k.entry(_k.step, F, I, 0.0)
 
     def _float_parameters(self) -> np.ndarray:
         """The kernels' parameter array: the parameter layout, then the plant's own values."""
@@ -676,31 +738,20 @@ class Plant:
     def reset(self) -> None:
         """Back to rest at t = 0: every state zero, delay line and filters empty, noise
         reseeded."""
-        self._x = np.zeros(self.n_states)
-        self._dbuf = np.zeros(max(self.delay_steps, 1))
-        self._istate = np.zeros(1, dtype=np.int64)
-        self._fz = np.zeros((4, 2))
-        self._work = np.zeros((5, self.n_states))
-        self._out = np.zeros(_k.N_OUT)
-        # the parameter and state arrays every kernel call takes, in the kernels' order
-        # (they are only ever replaced here and in _build, which runs before reset)
-        self._kernel_state = (
-            self._fp,
-            self._ip,
-            self._MK,
-            self._MC,
-            self._mb,
+        for a in (
+            self._x,
             self._dbuf,
             self._istate,
-            self._fb,
-            self._fa,
             self._fz,
             self._work,
             self._out,
-        )
-        self._meas = np.zeros(_k.N_OUT)
-        self._zero_noise = np.zeros(4)
+            self._noise_rows,
+            self._meas,
+        ):
+            a[...] = 0
         self._rng = np.random.default_rng(self.seed)
+        self._noise_row = len(self._noise_rows) - 1  # the last row used: none drawn
+        self._I[_k.J_NOISE_ROW] = 0
         self._k = 0
         # signals at rest
         _k.sample(
@@ -717,33 +768,27 @@ class Plant:
         """A copy of the state vector (SI, order :attr:`state_names`)."""
         return self._x.copy()
 
-    def _noise(self) -> np.ndarray:
-        if not self._noisy:
-            return self._zero_noise
-        return self._rng.standard_normal(4) * self._noise_std
+    def _draw_noise(self) -> None:
+        """Point the kernels at the next row of sensor noise, drawing _NOISE_ROWS at once
+        when none is left (one draw of 4 values per period cost 0.9 µs; a generator's
+        stream does not depend on how it is cut, so the rows are the values 4 at a time
+        would be)."""
+        r = self._noise_row + 1
+        if r == len(self._noise_rows):
+            rows = self._noise_rows
+            self._rng.standard_normal(out=rows)
+            np.multiply(rows, self._noise_std, out=rows)
+            r = 0
+        self._noise_row = r
+        self._I[_k.J_NOISE_ROW] = r
 
     def measure(self) -> Measurement:
         """The measured signals now, without advancing (draws new sensor noise)."""
-        _k.measure(self._out, self._noise(), self._qstep, self._meas)
-        return self._measurement(self._meas)
-
-    def _measurement(self, m: np.ndarray) -> Measurement:
-        v = m.tolist()  # Python floats in one call
-        return Measurement(v[0], v[1], v[2], v[3], v[4], v[5], self._saturated(v))
-
-    def _saturated(self, v: list) -> bool:
-        """One period's saturation: the opening at its limit (the kernels' flag) or
-        pressure- or flow-limited flow (:meth:`limited_flow`, here on floats)."""
-        if v[6] > 0.5:
-            return True
-        e, s, P = self.effects, v[4], v[3]
-        if e.flow_law and s != 0 and math.copysign(1.0, s) * P > self._p_limited:
-            return True
-        if e.flow_limit > 0:
-            rated = self.params.rated_flow
-            Q = float(orifice_flow(s, P, rated, self.supply_pressure)) if e.flow_law else rated * s
-            return abs(Q) >= e.flow_limit * (1 - 1e-9)
-        return False
+        if self._noisy:
+            self._draw_noise()
+        # the kernel's saturation verdict: the opening at its limit, or pressure- or
+        # flow-limited flow as limited_flow() judges it
+        return _new_tuple(Measurement, _k.take(self._F, self._I))
 
     # ------------------------------------------------------------------ stepping
     def step(self, u: float) -> Measurement:
@@ -759,18 +804,12 @@ class Plant:
         Measurement
             The signals at the end of the period.
         """
-        _k.step(
-            self._x,
-            float(u),
-            self.n_substeps,
-            self.internal_step,
-            *self._kernel_state,
-            self._noise(),
-            self._qstep,
-            self._meas,
-        )
+        if self._noisy:
+            self._draw_noise()
+        m = self._step_kernel(self._F, self._I, float(u))
         self._k += 1
-        return self._measurement(self._meas)
+        # Measurement's own __new__ is a Python function: a tenth of a microsecond more
+        return _new_tuple(Measurement, m)
 
     def run(self, u_sequence) -> dict[str, np.ndarray]:
         """Apply a sequence of commands, one per control period (the offline batch).
@@ -807,9 +846,14 @@ class Plant:
         return self._pack(t, res, command=u)
 
     def _noise_block(self, n: int) -> np.ndarray:
+        """Sensor noise of the next ``n`` periods: the rows drawn for :meth:`step` and not
+        used yet, then new draws (the same stream as one period at a time)."""
         if not self._noisy:
             return np.zeros((n, 4))
-        return self._rng.standard_normal((n, 4)) * self._noise_std
+        left = self._noise_rows[self._noise_row + 1 :][:n]
+        self._noise_row += len(left)
+        new = self._rng.standard_normal((n - len(left), 4)) * self._noise_std
+        return np.concatenate([left, new]) if len(left) else new
 
     def limited_flow(self, spool, pressure) -> tuple[np.ndarray, np.ndarray]:
         """Which samples of a run had pressure-limited and flow-limited valve flow.
