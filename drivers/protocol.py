@@ -871,49 +871,56 @@ class FrameAccounting:
             return True
         return self.counter(cid, counter) != Verdict.REPEATED
 
-    def accept_pair(self, first, second, ids) -> bool:
-        """Account for two received frames of two different identifiers at once, if both
-        are good frames of ``ids`` next in their sequences with nothing missing: True, and
-        the counts are those two :meth:`accept` calls (judged) would make. Otherwise
-        False and nothing is counted: the caller hands each frame to :meth:`accept`.
+    def next_good(self, frame, ids) -> int:
+        """The rolling counter of ``frame`` if it is a good frame of ``ids`` (11-bit, 8
+        bytes, its CRC right) next in its sequence with nothing missing, else -1. Nothing
+        is counted: such a frame, handed to :meth:`accept` alone, is accepted and cannot
+        latch a fault (the receive path checks the first frame of a pair with it before it
+        takes the second from the link)."""
+        cid, data, _, ok = frame
+        if not ok or cid not in ids or cid > 0x7FF or len(data) != FRAME_LENGTH:
+            return -1  # (not 11-bit: not in the identifier table below)
+        seq = self._seq.get(cid)
+        if seq is None or seq.missing:
+            return -1
+        w = int.from_bytes(data, "little")
+        c = (w >> COUNTER_START) & 0xF
+        if c != (seq.last + 1) & 0xF:
+            return -1
+        # _word_crc, inlined, the identifier's part looked up
+        pairs = _CRC8_PAIRS
+        k = pairs[(w & 0xFFFF) ^ _ID_CRC[cid]]
+        k = pairs[((w >> 16) & 0xFFFF) ^ k]
+        k = pairs[((w >> 32) & 0xFFFF) ^ k]
+        if CRC8_TABLE[((w >> 48) & 0xFF) ^ k] ^ 0xFF != w >> CRC_START:
+            return -1
+        return c
 
-        The receive path's common case (a lockstep cycle's two feedback frames) in one
-        call instead of two."""
-        cid1, data1, _, ok1 = first
-        cid2, data2, _, ok2 = second
-        if not (ok1 and ok2) or cid1 == cid2 or cid1 not in ids or cid2 not in ids:
-            return False
-        if cid1 > 0x7FF or cid2 > 0x7FF:  # not 11-bit: not in the table below
-            return False
-        if len(data1) != FRAME_LENGTH or len(data2) != FRAME_LENGTH:
-            return False
+    def take_pair(self, cid1: int, c1: int, cid2: int, c2: int) -> None:
+        """Count two frames of two different identifiers that :meth:`next_good` passed
+        (their counters ``c1``, ``c2``): what two :meth:`accept` calls would count."""
         seqs = self._seq
-        seq1, seq2 = seqs.get(cid1), seqs.get(cid2)
-        if seq1 is None or seq2 is None or seq1.missing or seq2.missing:
-            return False
-        w1 = int.from_bytes(data1, "little")
-        w2 = int.from_bytes(data2, "little")
-        c1 = (w1 >> COUNTER_START) & 0xF
-        c2 = (w2 >> COUNTER_START) & 0xF
-        if c1 != (seq1.last + 1) & 0xF or c2 != (seq2.last + 1) & 0xF:
-            return False
-        # _word_crc of both, inlined, the identifier's part looked up (11-bit: in ids)
-        pairs, table = _CRC8_PAIRS, CRC8_TABLE
-        k = pairs[(w1 & 0xFFFF) ^ _ID_CRC[cid1]]
-        k = pairs[((w1 >> 16) & 0xFFFF) ^ k]
-        k = pairs[((w1 >> 32) & 0xFFFF) ^ k]
-        if table[((w1 >> 48) & 0xFF) ^ k] ^ 0xFF != w1 >> CRC_START:
-            return False
-        k = pairs[(w2 & 0xFFFF) ^ _ID_CRC[cid2]]
-        k = pairs[((w2 >> 16) & 0xFFFF) ^ k]
-        k = pairs[((w2 >> 32) & 0xFFFF) ^ k]
-        if table[((w2 >> 48) & 0xFF) ^ k] ^ 0xFF != w2 >> CRC_START:
-            return False
-        seq1.last = c1
-        seq2.last = c2
+        seqs[cid1].last = c1
+        seqs[cid2].last = c2
         st = self.stats
         st.rx_frames += 2
         st.bad_run = 0
+
+    def accept_pair(self, first, second, ids) -> bool:
+        """Account for two received frames of two different identifiers at once, if both
+        are good frames of ``ids`` next in their sequences with nothing missing
+        (:meth:`next_good`): True, and the counts are those two :meth:`accept` calls
+        (judged) would make. Otherwise False and nothing is counted: the caller hands
+        each frame to :meth:`accept`."""
+        if first[0] == second[0]:
+            return False
+        c1 = self.next_good(first, ids)
+        if c1 < 0:
+            return False
+        c2 = self.next_good(second, ids)
+        if c2 < 0:
+            return False
+        self.take_pair(first[0], c1, second[0], c2)
         return True
 
     def counter(self, can_id: int, counter: int) -> Verdict:

@@ -612,16 +612,23 @@ class StsiDevice(Device):
         whose cycles are not the next one's, take :meth:`_handle`'s path frame by frame,
         in the same order, with the same counts."""
         n = 0
+        acct = self._acct
+        # the second frame is taken from the link only after the first is known good and
+        # next in its sequence: handled alone, such a frame cannot latch the link fault,
+        # so the second is never taken and then left unhandled by a fault's early return
         if (
             frame[0] == self._motion_id
             and not self._partial
             and not self._syncing
             and not self._draining
-            and not self._acct.fault
+            and not acct.fault
+            and (c1 := acct.next_good(frame, self._device_ids)) >= 0
         ):
             second = self._recv_frame(0.0)
             if second is not None and second[0] == self._hydraulic_id:
-                if self._acct.accept_pair(frame, second, self._device_ids):
+                c2 = acct.next_good(second, self._device_ids)
+                if c2 >= 0:
+                    acct.take_pair(frame[0], c1, second[0], c2)
                     motion = FEEDBACK_MOTION.unpack(frame[1])
                     hydraulic = FEEDBACK_HYDRAULIC.unpack(second[1])
                     t = second[2]

@@ -7,10 +7,15 @@ from __future__ import annotations
 
 import random
 
+import pytest
 from crccheck.crc import Crc8Autosar
 
 from drivers import protocol as P
-from drivers.link import RawFrame
+from drivers.errors import DriverFaultError
+from drivers.link import DirectLink, RawFrame
+from drivers.stsi_device import LinkDevice
+from sim_backend.device import SimulatedServoController
+from stsi_physics.profiles import load_system
 
 IDS = P.ProtocolIds(2)
 MOTION, HYDRAULIC = IDS["FEEDBACK_MOTION"], IDS["FEEDBACK_HYDRAULIC"]
@@ -70,3 +75,37 @@ def test_accept_pair_counts_what_two_accepts_count():
             assert pair.fault == single.fault
     # both ways were exercised, the common one most
     assert taken > 1500 and fallback > 1500, (taken, fallback)
+
+
+def test_a_frame_behind_one_that_latches_the_link_fault_is_not_lost():
+    """Lockstep over the in-process link to the simulated device: a corrupted motion frame
+    that completes the bad run (``max_bad_run=1``) latches the link fault; the device's
+    FAULT frame queued right behind it must still reach the driver (its report, after the
+    reset), not be taken from the link and dropped."""
+    ids = P.ProtocolIds(1)
+    device_end, controller_end = DirectLink.pair("test (device)", "test (controller)")
+    dev = LinkDevice("test", lambda: controller_end, max_bad_run=1)
+    sim = SimulatedServoController(device_end, load_system("nbut", "nbut-sdof")).start()
+    try:
+        dev.open()
+        dev.arm()
+        fb = dev.recv_feedback()
+        dev.send_command(fb.cycle, 0.0)
+        fb = dev.recv_feedback(fb.cycle + 1)
+        bad = bytearray(
+            P.FEEDBACK_MOTION.pack((fb.cycle + 1 & 0xFF, 0.0, 0.0), 0, ids["FEEDBACK_MOTION"])
+        )
+        bad[0] ^= 1  # the CRC no longer matches
+        code = P.FaultCode.TRANSDUCER
+        fault = P.FAULT.pack((int(code), 0, 7, 3), 0, ids["FAULT"])
+        device_end.send(ids["FEEDBACK_MOTION"], bytes(bad))
+        device_end.send(ids["FAULT"], fault)
+        with pytest.raises(DriverFaultError):
+            dev.recv_feedback(fb.cycle + 1, timeout=0.2)
+        dev.poll()
+        names = [f.code for f in dev.faults]
+        assert "LINK_ERRORS" in names
+        assert code.name in names, names
+    finally:
+        dev.close()
+        sim.close()
