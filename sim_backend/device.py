@@ -73,6 +73,7 @@ from drivers.protocol import (
     FAULT,
     FEEDBACK_HYDRAULIC,
     FEEDBACK_MOTION,
+    FRAME_LENGTH,
     HEARTBEAT,
     OWNER,
     SESSION_MASK,
@@ -586,6 +587,7 @@ class SimulatedServoController:
                 cid != self._command_id
                 or not ok
                 or self._faults.command_drop
+                or len(data) != FRAME_LENGTH  # short: not read in place (corrupted there)
                 or (self.owner and command_session(data) != self._session)
             ):
                 self._on_frame(frame)
@@ -779,13 +781,18 @@ class SimulatedServoController:
         # controller's frames interleave with counters of their own
         judge = True
         if cid == self._control_id:
-            judge = self.owner != 0 and ok and control_owner(data) == self.owner
+            judge = (
+                self.owner != 0
+                and ok
+                and len(data) == FRAME_LENGTH  # a short frame is judged corrupted below
+                and control_owner(data) == self.owner
+            )
         elif (
             cid == self._command_id
             and self.owner
             and ok
+            and check_frame(cid, data)  # first: it checks the length too
             and command_session(data) != self._session
-            and check_frame(cid, data)
         ):
             acct.accept(frame, self._controller_ids, judge=False)
             self._on_foreign_command()

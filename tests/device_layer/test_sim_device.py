@@ -11,7 +11,9 @@ import pytest
 from device_layer.drivertools import run_p_loop, wait_for
 from drivers import DeviceState, FaultCode, open_device
 from drivers.can_driver import CanLink
-from drivers.protocol import COMMAND, CONTROLLER_IDS
+from drivers.link import DirectLink, MemoryLink
+from drivers.protocol import COMMAND, CONTROL, CONTROLLER_IDS
+from drivers.stsi_device import LinkDevice
 from sim_backend.device import FaultInjection, SimulatedServoController
 from stsi_hil.errors import ModelError
 
@@ -203,3 +205,27 @@ def test_realtime_command_loss_holds_then_ramps_the_valve_to_centre(sim_device, 
     on, stop = _travel(held_on, done), _travel(out, done)
     assert on > 2e-3, f"{on * 1e3:.2f} mm"
     assert stop < 0.15 * on, f"{stop * 1e3:.3f} mm vs {on * 1e3:.3f} mm held open"
+
+
+@pytest.mark.parametrize("pair", [DirectLink.pair, MemoryLink.pair], ids=["handed", "threaded"])
+def test_short_frames_to_an_owned_device_are_corrupted_frames_not_its_death(pair, params):
+    """A COMMAND or CONTROL frame of fewer than 8 bytes, sent to a device that has an
+    owner, counts as corrupted; the device answers the next good command as before (it
+    used to read the session or owner bytes of the short frame and die of it)."""
+    device_end, controller_end = pair("test (device)", "test (controller)")
+    dev = LinkDevice("test", lambda: controller_end, max_bad_run=8)
+    sim = SimulatedServoController(device_end, params).start()
+    try:
+        dev.open()
+        dev.arm()
+        fb = dev.recv_feedback()
+        controller_end.send(COMMAND.frame_id, bytes(3))
+        controller_end.send(CONTROL.frame_id, bytes(2))
+        for _ in range(5):
+            dev.send_command(fb.cycle, 0.0)
+            fb = dev.recv_feedback(fb.cycle + 1, timeout=2.0)
+        assert sim.error is None
+        assert sim.stats.corrupted >= 2
+    finally:
+        dev.close()
+        sim.close()
