@@ -28,7 +28,7 @@ import math
 import zlib
 
 import numpy as np
-from numba import njit, typeof
+from numba import config, njit, typeof
 
 from stsi_physics import mechanics
 from stsi_physics.parameters import INDEX, SCALARS
@@ -329,14 +329,20 @@ def pack(floats: dict, ip: np.ndarray, nsub: int):
     sizes = [np.size(floats[name]) for name in PACKED]
     off = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
     F = np.zeros(int(off[-1]))
-    views = {}
     for name, a, b in zip(PACKED, off[:-1], off[1:]):
         F[a:b] = np.ravel(floats[name])
-        views[name] = F[a:b].reshape(np.shape(floats[name]))
     I = np.concatenate([np.asarray(ip, dtype=np.int64), [0, nsub, 0], off]).astype(np.int64)
-    views["ip"] = I[:N_IP]
-    views["istate"] = I[J_ISTATE : J_ISTATE + 1]
-    return F, I, views
+    return F, I, views(F, I, {name: np.shape(floats[name]) for name in PACKED})
+
+
+def views(F: np.ndarray, I: np.ndarray, shapes: dict) -> dict:
+    """The views of :func:`pack` into buffers ``F`` and ``I`` (a copy's own buffers, say):
+    the arrays of :data:`PACKED` in ``shapes``, and ``ip``, ``istate``."""
+    off = I[J_OFF : J_OFF + len(PACKED) + 1]
+    v = {name: F[off[k] : off[k + 1]].reshape(shapes[name]) for k, name in enumerate(PACKED)}
+    v["ip"] = I[:N_IP]
+    v["istate"] = I[J_ISTATE : J_ISTATE + 1]
+    return v
 
 
 @njit(**_JIT, inline="always")
@@ -412,6 +418,20 @@ def step(F, I, u):
 def take(F, I):
     """What :func:`step` returns, without advancing (the same noise row)."""
     return _take(F, I)
+
+
+if config.DISABLE_JIT:
+    # numba's compilation off (a debugging mode): the two kernels the plant calls run as
+    # Python on numpy scalars; their results become Python floats and bools, as compiled
+    def _python_scalars(kernel):
+        def call(*args):
+            return tuple(v.item() if isinstance(v, np.generic) else v for v in kernel(*args))
+
+        call.__doc__ = kernel.__doc__
+        return call
+
+    step = _python_scalars(step)
+    take = _python_scalars(take)
 
 
 def entry(kernel, *args):

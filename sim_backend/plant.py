@@ -32,6 +32,7 @@ Example
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import asdict, dataclass, field, fields, replace
 from typing import NamedTuple
@@ -668,6 +669,34 @@ class Plant:
             self._ip,
             self.n_substeps,
         )
+        self._shapes = {name: v[name].shape for name in _k.PACKED}
+        self._wire(F, I, v)
+
+    #: the attributes that are views into the buffers (and the compiled step): not part of
+    #: a pickled or copied plant's state, made again from its own buffers
+    _VIEWS = (
+        "_x",
+        "_fp",
+        "_ip",
+        "_MK",
+        "_MC",
+        "_mb",
+        "_dbuf",
+        "_istate",
+        "_fb",
+        "_fa",
+        "_fz",
+        "_work",
+        "_out",
+        "_noise_rows",
+        "_qstep",
+        "_meas",
+        "_kernel_state",
+        "_step_kernel",
+    )
+
+    def _wire(self, F: np.ndarray, I: np.ndarray, v: dict) -> None:
+        """Point the plant at buffers ``F``, ``I`` and their views ``v``."""
         self._F, self._I = F, I
         self._x, self._fp, self._ip = v["x"], v["fp"], v["ip"]
         self._MK, self._MC, self._mb = v["MK"], v["MC"], v["mb"]
@@ -692,6 +721,24 @@ class Plant:
         # the compiled step itself (compiled or loaded from numba's cache now), called
         # without the dispatcher's per-call type resolution
         self._step_kernel = _k.entry(_k.step, F, I, 0.0)
+
+    def __getstate__(self) -> dict:
+        return {k: v for k, v in self.__dict__.items() if k not in self._VIEWS}
+
+    def __setstate__(self, state: dict) -> None:
+        # a pickled or deep-copied plant: its own buffers, its views made again (copied
+        # one by one, views would come apart from the buffers the kernels step)
+        self.__dict__.update(state)
+        self._wire(self._F, self._I, _k.views(self._F, self._I, self._shapes))
+
+    def __copy__(self) -> Plant:
+        """An independent plant in the same state: the buffers are the plant's state, so
+        a copy that shared them would step (and reset) the original with it."""
+        new = type(self).__new__(type(self))
+        state = self.__getstate__()
+        state.update(_F=self._F.copy(), _I=self._I.copy(), _rng=copy.deepcopy(self._rng))
+        new.__setstate__(state)
+        return new
 
     def _float_parameters(self) -> np.ndarray:
         """The kernels' parameter array: the parameter layout, then the plant's own values."""

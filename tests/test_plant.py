@@ -4,7 +4,9 @@ the nonlinear effects."""
 
 from __future__ import annotations
 
+import copy
 import math
+import pickle
 
 import numpy as np
 import pytest
@@ -407,3 +409,34 @@ def test_effects_validate():
     with pytest.raises(ModelError, match="unknown plant effect"):
         PlantEffects().with_(colomb_force=1.0)
     assert not PlantEffects().any_on and PlantEffects.valve_nonlinear().any_on
+
+
+@pytest.mark.parametrize("how", ["copy", "deepcopy", "pickle"])
+def test_a_copied_plant_is_independent_and_steps_as_its_twin(how):
+    """A copy (shallow, deep or through pickle) of a plant that has run continues as a
+    twin plant given the same commands does, resets to a fresh plant, and leaves the
+    original alone: the copy has buffers of its own, its views into them made again."""
+    effects = PlantEffects(
+        flow_law=True, flow_limit=1e-3, spool_saturation=True, displacement_noise=1e-5
+    )
+
+    def plant():
+        return Plant(load_system("nbut", "nbut-sdof"), effects=effects, seed=3)
+
+    u = 0.3 * np.sin(np.arange(150) * 0.05)
+    original, twin = plant(), plant()
+    for k in range(20):
+        original.step(u[k])
+        twin.step(u[k])
+    dup = {
+        "copy": copy.copy,
+        "deepcopy": copy.deepcopy,
+        "pickle": lambda p: pickle.loads(pickle.dumps(p)),
+    }[how](original)
+    expected = [twin.step(x) for x in u[20:]]
+    assert [dup.step(x) for x in u[20:]] == expected
+    assert np.any(dup.state != 0)
+    dup.reset()
+    fresh = plant()
+    assert [dup.step(x) for x in u] == [fresh.step(x) for x in u]
+    assert [original.step(x) for x in u[20:]] == expected  # the copy's reset left it alone
