@@ -131,6 +131,7 @@ NAMED_POSITIONS = ("zero", "start")
 _ARMED = DeviceState.ARMED
 _LEVEL_EPS = 1e-9
 _sched_yield = getattr(os, "sched_yield", None)  # POSIX
+_perf_counter = time.perf_counter
 
 
 class _Cancelled(Exception):
@@ -420,6 +421,7 @@ class RunEngine:
         )
         self.status = LoopStatus(total_cycles=self.reference.size, fs=self.fs, level=self.level)
         self.timing = LoopTiming()
+        self._work = self.timing.work  # the cycle's one call for its timing
         self.phase = Phase.IDLE
         self._init_loop_state()
 
@@ -683,14 +685,15 @@ class RunEngine:
     def _cycle(self, gen) -> None:
         """One control cycle on reference generator ``gen``."""
         fb = self._fb
-        w0 = time.perf_counter()
-        d0 = self.dev.device_seconds  # an in-process device ticking in our send: not ours
+        dev = self.dev
+        w0 = _perf_counter()
+        d0 = dev.device_seconds  # an in-process device ticking in our send: not ours
         r = gen.step()
         x = fb.table_displacement
         a = fb.table_acceleration
         u = self.pid.update(r, x, gen.rd, gen.rdd)
-        bank = self._bank
-        bank.measure(
+        # every declared check, every cycle: measured and evaluated in one call
+        hit = self._bank.cycle(
             r,
             x,
             a,
@@ -698,31 +701,33 @@ class RunEngine:
             fb.state == _ARMED,
             fb.command_held,
             fb.supply_low,
-            None,
             self._skipped,
         )
-        hit = bank.evaluate()
         if hit >= 0:
             u = self._on_trip(hit, u)
+        cycle = fb.cycle
         try:
-            self.dev.send_command(fb.cycle, u)
+            dev.send_command(cycle, u)
         except DriverFaultError:
             if not self._close_valve:  # the link check closes the valve this very cycle
                 raise
-        self._sent_cycle = fb.cycle
-        row = (self._k * self.T, r, u, x, a, fb.load_pressure, fb.spool, self._state_f)
+        self._sent_cycle = cycle
+        k = self._k
+        t = k * self.T
+        p, spool = fb.load_pressure, fb.spool
+        row = (t, r, u, x, a, p, spool, self._state_f)
         for f in self._cycle_fns:
             f(row)
-        self._k += 1
+        self._k = k + 1
         st = self.status
-        st.time, st.reference, st.displacement, st.command = row[0], r, x, u
-        st.acceleration, st.pressure, st.spool, st.error = a, fb.load_pressure, fb.spool, r - x
+        st.time, st.reference, st.displacement, st.command = t, r, x, u
+        st.acceleration, st.pressure, st.spool, st.error = a, p, spool, r - x
         st.device_state, st.supply_low = fb.state, fb.supply_low
         if self._record_work:
             # the device's CPU in our send is its work: recorded apart, not in ours
-            dev_s = self.dev.device_seconds - d0
-            self.timing.work(time.perf_counter() - w0 - dev_s, dev_s)
-        if bank.indicated:
+            dev_s = dev.device_seconds - d0
+            self._work(_perf_counter() - w0 - dev_s, dev_s)
+        if self._bank.indicated:
             self._indications()
         if self._close_valve:
             raise _Leave

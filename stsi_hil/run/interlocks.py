@@ -54,7 +54,6 @@ import math
 from dataclasses import dataclass
 
 from drivers.monitor import CHANNELS, PERSISTENT, SensorModel
-from stsi_hil.run.program import Brake
 
 #: Pa assumed when a table declares no ``[limits] supply_pressure`` (3000 psi, as the
 #: simulated plant assumes)
@@ -406,6 +405,42 @@ def default_checks(limits, *, period: float) -> list[Check]:
     return _limit_checks(limits) + _loop_checks(limits, period)
 
 
+_PI2 = math.pi * math.pi  # Brake.distance's π²
+
+
+def _evaluator(trips, indicators):
+    """The checks of one bank as one straight-line function ``(value, peak, latched,
+    indicated) -> index of the first tripped check or -1``: per check, its signal's peak
+    kept, its bound compared (a float written by ``repr``: the same double), in the bank's
+    order (highest tier first); the ``INDICATE`` checks latch and queue their crossing.
+    The same tests as a loop over ``(check, signal, bound)`` rows, without the loop."""
+    lines = ["def evaluate(s, pk, latched, indicated):"]
+    for i, j, bound in trips:
+        lines += [
+            f"    v = s[{j}]",
+            f"    if v > pk[{i}]:",
+            f"        pk[{i}] = v",
+            f"    if v > {float(bound)!r}:",
+            f"        return {i}",
+        ]
+    for i, j, bound in indicators:
+        lines += [
+            f"    v = s[{j}]",
+            f"    if v > pk[{i}]:",
+            f"        pk[{i}] = v",
+            f"    if v > {float(bound)!r}:",
+            f"        if not latched[{i}]:",
+            f"            latched[{i}] = True",
+            f"            indicated.append({i})",
+            f"    elif latched[{i}]:",
+            f"        latched[{i}] = False",
+        ]
+    lines.append("    return -1")
+    scope: dict = {}
+    exec("\n".join(lines), scope)  # noqa: S102 - the bank's own checks, no input text
+    return scope["evaluate"]
+
+
 class InterlockBank:
     """The declared checks evaluated once per cycle.
 
@@ -467,6 +502,7 @@ class InterlockBank:
         "velocity",
         "_brake",
         "_margin",
+        "_eval",
     )
 
     def __init__(
@@ -506,6 +542,7 @@ class InterlockBank:
             if self.checks[i].tier == Tier.INDICATE
         )
         self._latched = [False] * len(self.checks)
+        self._eval = _evaluator(self._trips, self._indicators)
         self._device = device
         self._stats = getattr(device, "stats", None)
         mon = getattr(device, "monitor", None)
@@ -549,19 +586,36 @@ class InterlockBank:
         self._x_prev = x
         self._primed = True
         self.velocity = v
-        if self._brake is not None:
+        av = abs(v)
+        brake = self._brake
+        if brake is not None:
             # where the stroke stop's brake from here would bring the table to rest (on
             # the other side, when moving inward fast enough)
             # (the table's own deceleration of the moment is not counted on: the check
-            # must not jump with the accelerometer; the brake then stops the shorter)
-            d = Brake.distance(v, a if a * v > 0.0 else 0.0, *self._brake)
-            d += self._margin * abs(v)
-            s[0] = max(abs(x), abs(x + d if v > 0.0 else x - d))
+            # must not jump with the accelerometer; the brake then stops the shorter).
+            # Brake.distance written out (the same operations in the same order: the
+            # same bits; min/max as the builtins choose between two): a call less
+            acc, shortest = brake
+            a0 = a if a * v > 0.0 else 0.0
+            d = -a0 * (1.0 if v >= 0 else -1.0)
+            lo = -0.5 * acc
+            if lo > d:
+                d = lo
+            if acc < d:
+                d = acc
+            tb = 2.0 * av / (acc + d)
+            if shortest > tb:
+                tb = shortest
+            dist = 0.5 * av * tb - d * tb * tb / _PI2
+            dist += self._margin * av
+            ax = abs(x)
+            far = abs(x + dist if v > 0.0 else x - dist)
+            s[0] = far if far > ax else ax
         elif x * v <= 0.0:
             s[0] = abs(x)
         else:
             s[0] = abs(x) + v * v * self._inv_2a
-        s[1] = abs(v)
+        s[1] = av
         s[2] = abs(a)
         s[3] = abs(r - x)
         self._sat = self._sat + 1 if saturated else 0
@@ -582,26 +636,27 @@ class InterlockBank:
 
     def evaluate(self) -> int:
         """Index (into :attr:`checks`) of the first tripped check, highest tier first, or
-        -1. ``INDICATE`` checks that crossed their bound go to :attr:`indicated`."""
-        s, pk = self.value, self.peak
-        for i, j, bound in self._trips:
-            val = s[j]
-            if val > pk[i]:
-                pk[i] = val
-            if val > bound:
-                return i
-        latched = self._latched
-        for i, j, bound in self._indicators:
-            val = s[j]
-            if val > pk[i]:
-                pk[i] = val
-            if val > bound:
-                if not latched[i]:
-                    latched[i] = True
-                    self.indicated.append(i)
-            elif latched[i]:
-                latched[i] = False
-        return -1
+        -1. ``INDICATE`` checks that crossed their bound go to :attr:`indicated`.
+
+        Every check, every call: the bank's checks written out once as straight-line
+        code (:func:`_evaluator`), no loop over a table."""
+        return self._eval(self.value, self.peak, self._latched, self.indicated)
+
+    def cycle(
+        self,
+        r: float,
+        x: float,
+        a: float,
+        saturated: bool,
+        armed: bool,
+        held: bool,
+        supply_low: bool,
+        skipped: int,
+    ) -> int:
+        """:meth:`measure` (velocity from ``x``) then :meth:`evaluate`, in one call (the
+        engine's cycle)."""
+        self.measure(r, x, a, saturated, armed, held, supply_low, None, skipped)
+        return self._eval(self.value, self.peak, self._latched, self.indicated)
 
     # ------------------------------------------------------------------ slow paths
     def _sensor_reports(self) -> None:
