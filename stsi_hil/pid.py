@@ -53,7 +53,23 @@ class PID:
         Valve command limit (fraction of full opening).
     """
 
-    __slots__ = ("g", "T", "v_full", "u_max", "_i", "_d", "_y_prev", "_a", "_kd_coef", "saturated")
+    __slots__ = (
+        "g",
+        "T",
+        "v_full",
+        "u_max",
+        "_i",
+        "_d",
+        "_y_prev",
+        "_a",
+        "_kd_coef",
+        "saturated",
+        "_cf",
+        "_gp",
+        "_ki_t",
+        "_kvf",
+        "_kaf",
+    )
 
     def __init__(
         self, gains: PIDGains, *, period: float, volts_per_full_opening: float, u_max: float = 1.0
@@ -67,6 +83,9 @@ class PID:
         tf = max(gains.Tf, 0.0)
         self._a = tf / (tf + self.T)
         self._kd_coef = gains.Kd / (tf + self.T)
+        # the gains as the step uses them (Ki·T as its product Ki·T·e groups them)
+        self._cf, self._gp, self._kvf, self._kaf = gains.CF, gains.Gp, gains.Kvf, gains.Kaf
+        self._ki_t = gains.Ki * self.T
         self.reset()
 
     def reset(self, y: float | None = None) -> None:
@@ -83,24 +102,28 @@ class PID:
 
     def update(self, r: float, y: float, r_dot: float = 0.0, r_ddot: float = 0.0) -> float:
         """One control step; returns the valve command u (fraction of full opening)."""
-        g = self.g
         e = r - y
-        if self._y_prev is None:
-            self._y_prev = y
-        self._d = self._a * self._d - self._kd_coef * (y - self._y_prev)
+        y_prev = self._y_prev
+        if y_prev is None:
+            y_prev = y
+        d = self._d = self._a * self._d - self._kd_coef * (y - y_prev)
         self._y_prev = y
-        i_next = self._i + g.Ki * self.T * e
-        v = g.CF * (g.Gp * e + i_next + self._d + g.Kvf * r_dot + g.Kaf * r_ddot)
+        i = self._i
+        i_next = i + self._ki_t * e
+        cf, gp, ff = self._cf, self._gp, self._kvf * r_dot
+        kaf_r = self._kaf * r_ddot
+        v = cf * (gp * e + i_next + d + ff + kaf_r)
         u = v / self.v_full
-        if u > self.u_max or u < -self.u_max:
+        u_max = self.u_max
+        if u > u_max or u < -u_max:
             self.saturated = True
             if (u > 0) == (e > 0):
                 # clamp: keep the integrator where it was, recompute with it
-                v = g.CF * (g.Gp * e + self._i + self._d + g.Kvf * r_dot + g.Kaf * r_ddot)
+                v = cf * (gp * e + i + d + ff + kaf_r)
                 u = v / self.v_full
             else:
                 self._i = i_next
-            return max(-self.u_max, min(self.u_max, u))
+            return max(-u_max, min(u_max, u))
         self.saturated = False
         self._i = i_next
         return u

@@ -692,8 +692,8 @@ class RunEngine:
         x = fb.table_displacement
         a = fb.table_acceleration
         u = self.pid.update(r, x, gen.rd, gen.rdd)
-        # every declared check, every cycle: measured and evaluated in one call
-        hit = self._bank.cycle(
+        bank = self._bank
+        bank.measure(
             r,
             x,
             a,
@@ -701,8 +701,10 @@ class RunEngine:
             fb.state == _ARMED,
             fb.command_held,
             fb.supply_low,
+            None,
             self._skipped,
         )
+        hit = bank.evaluate()  # every declared check, every cycle
         if hit >= 0:
             u = self._on_trip(hit, u)
         cycle = fb.cycle
@@ -727,7 +729,7 @@ class RunEngine:
             # the device's CPU in our send is its work: recorded apart, not in ours
             dev_s = dev.device_seconds - d0
             self._work(_perf_counter() - w0 - dev_s, dev_s)
-        if self._bank.indicated:
+        if bank.indicated:
             self._indications()
         if self._close_valve:
             raise _Leave

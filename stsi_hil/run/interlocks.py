@@ -50,6 +50,7 @@ The per-cycle path is two small functions on plain floats and lists allocated on
 from __future__ import annotations
 
 import enum
+import functools
 import math
 from dataclasses import dataclass
 
@@ -410,33 +411,46 @@ _PI2 = math.pi * math.pi  # Brake.distance's π²
 
 def _evaluator(trips, indicators):
     """The checks of one bank as one straight-line function ``(value, peak, latched,
-    indicated) -> index of the first tripped check or -1``: per check, its signal's peak
-    kept, its bound compared (a float written by ``repr``: the same double), in the bank's
-    order (highest tier first); the ``INDICATE`` checks latch and queue their crossing.
-    The same tests as a loop over ``(check, signal, bound)`` rows, without the loop."""
-    lines = ["def evaluate(s, pk, latched, indicated):"]
+    indicated, floor) -> index of the first tripped check or -1``, in the bank's order
+    (highest tier first): per check, its signal's peak kept and its bound compared (a
+    float written by ``repr``: the same double); the ``INDICATE`` checks latch and queue
+    their crossing. The same tests as a loop over ``(check, signal, bound)`` rows.
+
+    ``floor[i]`` is min(peak, bound) of check i (-inf while an indication is latched): a
+    value at or below it changes neither the peak nor trips nor unlatches, so the usual
+    cycle costs one comparison per check; above it, the peak and the bound are compared
+    as before."""
+    lines = ["def evaluate(s, pk, latched, indicated, fl):"]
     for i, j, bound in trips:
+        b = repr(float(bound))
         lines += [
-            f"    v = s[{j}]",
-            f"    if v > pk[{i}]:",
-            f"        pk[{i}] = v",
-            f"    if v > {float(bound)!r}:",
-            f"        return {i}",
+            f"    if s[{j}] > fl[{i}]:",
+            f"        v = s[{j}]",
+            f"        if v > pk[{i}]:",
+            f"            pk[{i}] = v",
+            f"            fl[{i}] = v if v < {b} else {b}",
+            f"        if v > {b}:",
+            f"            return {i}",
         ]
     for i, j, bound in indicators:
+        b = repr(float(bound))
         lines += [
-            f"    v = s[{j}]",
-            f"    if v > pk[{i}]:",
-            f"        pk[{i}] = v",
-            f"    if v > {float(bound)!r}:",
-            f"        if not latched[{i}]:",
-            f"            latched[{i}] = True",
-            f"            indicated.append({i})",
-            f"    elif latched[{i}]:",
-            f"        latched[{i}] = False",
+            f"    if s[{j}] > fl[{i}]:",
+            f"        v = s[{j}]",
+            f"        if v > pk[{i}]:",
+            f"            pk[{i}] = v",
+            f"            fl[{i}] = v if v < {b} else {b}",
+            f"        if v > {b}:",
+            f"            if not latched[{i}]:",
+            f"                latched[{i}] = True",
+            f"                indicated.append({i})",
+            f"            fl[{i}] = -inf",
+            f"        elif latched[{i}]:",
+            f"            latched[{i}] = False",
+            f"            fl[{i}] = pk[{i}] if pk[{i}] < {b} else {b}",
         ]
     lines.append("    return -1")
-    scope: dict = {}
+    scope: dict = {"inf": math.inf}
     exec("\n".join(lines), scope)  # noqa: S102 - the bank's own checks, no input text
     return scope["evaluate"]
 
@@ -477,6 +491,10 @@ class InterlockBank:
     indicated : list of int
         Indices of ``INDICATE`` checks that crossed their bound and were not yet reported
         (the engine empties it).
+    evaluate : callable
+        ``evaluate()``: index of the first tripped check (highest tier first) or -1, the
+        peaks and indications updated (set up per bank; ``value``, ``peak`` and
+        ``indicated`` are its lists, changed in place, never replaced).
     """
 
     __slots__ = (
@@ -502,7 +520,7 @@ class InterlockBank:
         "velocity",
         "_brake",
         "_margin",
-        "_eval",
+        "evaluate",
     )
 
     def __init__(
@@ -542,7 +560,18 @@ class InterlockBank:
             if self.checks[i].tier == Tier.INDICATE
         )
         self._latched = [False] * len(self.checks)
-        self._eval = _evaluator(self._trips, self._indicators)
+        #: () -> index (into :attr:`checks`) of the first tripped check, highest tier
+        #: first, or -1; ``INDICATE`` checks that crossed their bound go to
+        #: :attr:`indicated`. Every check, every call: the bank's checks written out once
+        #: as straight-line code (:func:`_evaluator`) on this bank's lists
+        self.evaluate = functools.partial(
+            _evaluator(self._trips, self._indicators),
+            self.value,
+            self.peak,
+            self._latched,
+            self.indicated,
+            [min(0.0, c.bound) for c in self.checks],  # min(peak, bound)
+        )
         self._device = device
         self._stats = getattr(device, "stats", None)
         mon = getattr(device, "monitor", None)
@@ -633,30 +662,6 @@ class InterlockBank:
                 self._sensor_reports()
             if self._device.link_fault is not None:
                 s[12] = 1.0
-
-    def evaluate(self) -> int:
-        """Index (into :attr:`checks`) of the first tripped check, highest tier first, or
-        -1. ``INDICATE`` checks that crossed their bound go to :attr:`indicated`.
-
-        Every check, every call: the bank's checks written out once as straight-line
-        code (:func:`_evaluator`), no loop over a table."""
-        return self._eval(self.value, self.peak, self._latched, self.indicated)
-
-    def cycle(
-        self,
-        r: float,
-        x: float,
-        a: float,
-        saturated: bool,
-        armed: bool,
-        held: bool,
-        supply_low: bool,
-        skipped: int,
-    ) -> int:
-        """:meth:`measure` (velocity from ``x``) then :meth:`evaluate`, in one call (the
-        engine's cycle)."""
-        self.measure(r, x, a, saturated, armed, held, supply_low, None, skipped)
-        return self._eval(self.value, self.peak, self._latched, self.indicated)
 
     # ------------------------------------------------------------------ slow paths
     def _sensor_reports(self) -> None:

@@ -133,6 +133,7 @@ class Program:
         "_freeze",
         "stopping",
         "_brake",
+        "_last",
     )
 
     def __init__(
@@ -165,6 +166,7 @@ class Program:
         self.p = array.array("d", full)
         self.pd = array.array("d", pd)
         self.pdd = array.array("d", np.gradient(pd, self.T))
+        self._last = len(self.p) - 1  # the last index step() reads
         self.mean = float(p.mean())
         self._cs = np.concatenate([[0.0], np.cumsum(full)])
         self._run_len = max(1, int(running_mean_samples))
@@ -194,41 +196,44 @@ class Program:
             r = b.step()
             self.rd, self.rdd = b.rd, b.rdd
             return r
-        k = self.k
-        last = len(self.p) - 1
-        if k > last:
-            k = last
+        n = self.k
+        k = n if n <= self._last else self._last
         if self.advancing:
             p, pd, pdd = self.p[k], self.pd[k], self.pdd[k]
-            self.k += 1
+            self.k = n + 1
         else:
             p, pd, pdd = self.p[k], 0.0, 0.0
         if self._fading:
-            self._i += 1
-            if self._i >= self._len:
-                self._fading = False
-                self.g, self.m = self._g1, self._m1
-                self.gd = self.md = self.gdd = self.mdd = 0.0
-                if self._freeze:
-                    self.advancing = False
-            else:
-                ph = _PI * self._i / self._len
-                c = math.cos(ph)
-                w = 0.5 * (1.0 + c)
-                wd = -0.5 * _PI * math.sin(ph) * self._inv_d
-                wdd = -0.5 * _PI * _PI * c * self._inv_d * self._inv_d
-                dg, dm = self._g0 - self._g1, self._m0 - self._m1
-                self.g = self._g1 + w * dg
-                self.m = self._m1 + w * dm
-                self.gd, self.gdd = wd * dg, wdd * dg
-                self.md, self.mdd = wd * dm, wdd * dm
+            self._fade_step()
         g, m, gd, md = self.g, self.m, self.gd, self.md
         dev = p - m
-        self.rd = md * (1.0 - g) + gd * dev + g * pd
-        self.rdd = self.mdd * (1.0 - g) - 2.0 * md * gd + self.gdd * dev + 2.0 * gd * pd + g * pdd
+        one_g = 1.0 - g
+        self.rd = md * one_g + gd * dev + g * pd
+        self.rdd = self.mdd * one_g - 2.0 * md * gd + self.gdd * dev + 2.0 * gd * pd + g * pdd
         if g == 1.0:  # the test as written: x0 + p exactly (no rounding through m)
             return self.x0 + p
         return self.x0 + m + g * dev
+
+    def _fade_step(self) -> None:
+        """Advance a fade one sample: g, m and their derivatives."""
+        self._i += 1
+        if self._i >= self._len:
+            self._fading = False
+            self.g, self.m = self._g1, self._m1
+            self.gd = self.md = self.gdd = self.mdd = 0.0
+            if self._freeze:
+                self.advancing = False
+        else:
+            ph = _PI * self._i / self._len
+            c = math.cos(ph)
+            w = 0.5 * (1.0 + c)
+            wd = -0.5 * _PI * math.sin(ph) * self._inv_d
+            wdd = -0.5 * _PI * _PI * c * self._inv_d * self._inv_d
+            dg, dm = self._g0 - self._g1, self._m0 - self._m1
+            self.g = self._g1 + w * dg
+            self.m = self._m1 + w * dm
+            self.gd, self.gdd = wd * dg, wdd * dg
+            self.md, self.mdd = wd * dm, wdd * dm
 
     # ------------------------------------------------------------------ requests
     def fade(self, gain: float, centre: float, window: float, *, freeze: bool = False) -> None:
