@@ -50,11 +50,11 @@ The per-cycle path is two small functions on plain floats and lists allocated on
 from __future__ import annotations
 
 import enum
+import functools
 import math
 from dataclasses import dataclass
 
 from drivers.monitor import CHANNELS, PERSISTENT, SensorModel
-from stsi_hil.run.program import Brake
 
 #: Pa assumed when a table declares no ``[limits] supply_pressure`` (3000 psi, as the
 #: simulated plant assumes)
@@ -406,6 +406,55 @@ def default_checks(limits, *, period: float) -> list[Check]:
     return _limit_checks(limits) + _loop_checks(limits, period)
 
 
+_PI2 = math.pi * math.pi  # Brake.distance's π²
+
+
+def _evaluator(trips, indicators):
+    """The checks of one bank as one straight-line function ``(value, peak, latched,
+    indicated, floor) -> index of the first tripped check or -1``, in the bank's order
+    (highest tier first): per check, its signal's peak kept and its bound compared (a
+    float written by ``repr``: the same double); the ``INDICATE`` checks latch and queue
+    their crossing. The same tests as a loop over ``(check, signal, bound)`` rows.
+
+    ``floor[i]`` is min(peak, bound) of check i (-inf while an indication is latched): a
+    value at or below it changes neither the peak nor trips nor unlatches, so the usual
+    cycle costs one comparison per check; above it, the peak and the bound are compared
+    as before."""
+    lines = ["def evaluate(s, pk, latched, indicated, fl):"]
+    for i, j, bound in trips:
+        b = repr(float(bound))
+        lines += [
+            f"    if s[{j}] > fl[{i}]:",
+            f"        v = s[{j}]",
+            f"        if v > pk[{i}]:",
+            f"            pk[{i}] = v",
+            f"            fl[{i}] = v if v < {b} else {b}",
+            f"        if v > {b}:",
+            f"            return {i}",
+        ]
+    for i, j, bound in indicators:
+        b = repr(float(bound))
+        lines += [
+            f"    if s[{j}] > fl[{i}]:",
+            f"        v = s[{j}]",
+            f"        if v > pk[{i}]:",
+            f"            pk[{i}] = v",
+            f"            fl[{i}] = v if v < {b} else {b}",
+            f"        if v > {b}:",
+            f"            if not latched[{i}]:",
+            f"                latched[{i}] = True",
+            f"                indicated.append({i})",
+            f"            fl[{i}] = -inf",
+            f"        elif latched[{i}]:",
+            f"            latched[{i}] = False",
+            f"            fl[{i}] = pk[{i}] if pk[{i}] < {b} else {b}",
+        ]
+    lines.append("    return -1")
+    scope: dict = {"inf": math.inf}
+    exec("\n".join(lines), scope)  # noqa: S102 - the bank's own checks, no input text
+    return scope["evaluate"]
+
+
 class InterlockBank:
     """The declared checks evaluated once per cycle.
 
@@ -442,6 +491,10 @@ class InterlockBank:
     indicated : list of int
         Indices of ``INDICATE`` checks that crossed their bound and were not yet reported
         (the engine empties it).
+    evaluate : callable
+        ``evaluate()``: index of the first tripped check (highest tier first) or -1, the
+        peaks and indications updated (set up per bank; ``value``, ``peak`` and
+        ``indicated`` are its lists, changed in place, never replaced).
     """
 
     __slots__ = (
@@ -467,6 +520,7 @@ class InterlockBank:
         "velocity",
         "_brake",
         "_margin",
+        "evaluate",
     )
 
     def __init__(
@@ -506,6 +560,18 @@ class InterlockBank:
             if self.checks[i].tier == Tier.INDICATE
         )
         self._latched = [False] * len(self.checks)
+        #: () -> index (into :attr:`checks`) of the first tripped check, highest tier
+        #: first, or -1; ``INDICATE`` checks that crossed their bound go to
+        #: :attr:`indicated`. Every check, every call: the bank's checks written out once
+        #: as straight-line code (:func:`_evaluator`) on this bank's lists
+        self.evaluate = functools.partial(
+            _evaluator(self._trips, self._indicators),
+            self.value,
+            self.peak,
+            self._latched,
+            self.indicated,
+            [min(0.0, c.bound) for c in self.checks],  # min(peak, bound)
+        )
         self._device = device
         self._stats = getattr(device, "stats", None)
         mon = getattr(device, "monitor", None)
@@ -549,19 +615,36 @@ class InterlockBank:
         self._x_prev = x
         self._primed = True
         self.velocity = v
-        if self._brake is not None:
+        av = abs(v)
+        brake = self._brake
+        if brake is not None:
             # where the stroke stop's brake from here would bring the table to rest (on
             # the other side, when moving inward fast enough)
             # (the table's own deceleration of the moment is not counted on: the check
-            # must not jump with the accelerometer; the brake then stops the shorter)
-            d = Brake.distance(v, a if a * v > 0.0 else 0.0, *self._brake)
-            d += self._margin * abs(v)
-            s[0] = max(abs(x), abs(x + d if v > 0.0 else x - d))
+            # must not jump with the accelerometer; the brake then stops the shorter).
+            # Brake.distance written out (the same operations in the same order: the
+            # same bits; min/max as the builtins choose between two): a call less
+            acc, shortest = brake
+            a0 = a if a * v > 0.0 else 0.0
+            d = -a0 * (1.0 if v >= 0 else -1.0)
+            lo = -0.5 * acc
+            if lo > d:
+                d = lo
+            if acc < d:
+                d = acc
+            tb = 2.0 * av / (acc + d)
+            if shortest > tb:
+                tb = shortest
+            dist = 0.5 * av * tb - d * tb * tb / _PI2
+            dist += self._margin * av
+            ax = abs(x)
+            far = abs(x + dist if v > 0.0 else x - dist)
+            s[0] = far if far > ax else ax
         elif x * v <= 0.0:
             s[0] = abs(x)
         else:
             s[0] = abs(x) + v * v * self._inv_2a
-        s[1] = abs(v)
+        s[1] = av
         s[2] = abs(a)
         s[3] = abs(r - x)
         self._sat = self._sat + 1 if saturated else 0
@@ -579,29 +662,6 @@ class InterlockBank:
                 self._sensor_reports()
             if self._device.link_fault is not None:
                 s[12] = 1.0
-
-    def evaluate(self) -> int:
-        """Index (into :attr:`checks`) of the first tripped check, highest tier first, or
-        -1. ``INDICATE`` checks that crossed their bound go to :attr:`indicated`."""
-        s, pk = self.value, self.peak
-        for i, j, bound in self._trips:
-            val = s[j]
-            if val > pk[i]:
-                pk[i] = val
-            if val > bound:
-                return i
-        latched = self._latched
-        for i, j, bound in self._indicators:
-            val = s[j]
-            if val > pk[i]:
-                pk[i] = val
-            if val > bound:
-                if not latched[i]:
-                    latched[i] = True
-                    self.indicated.append(i)
-            elif latched[i]:
-                latched[i] = False
-        return -1
 
     # ------------------------------------------------------------------ slow paths
     def _sensor_reports(self) -> None:
