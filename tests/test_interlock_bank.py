@@ -44,7 +44,7 @@ class Referee:
             if v > c.bound and not self.latched[i]:
                 self.latched[i] = True
                 self.indicated.append(i)
-            elif v <= c.bound:
+            elif not v > c.bound:  # not above: a NaN or -inf value unlatches too
                 self.latched[i] = False
         return -1
 
@@ -69,10 +69,16 @@ def test_evaluate_matches_a_plain_loop_over_the_checks_seeded():
         for _ in range(60):
             cases += 1
             for j in range(6):
-                # mostly below the bounds, sometimes above, sometimes a repeat or NaN
+                # mostly below the bounds, sometimes above, sometimes a repeat, NaN or -inf
                 u = rng.random()
                 bank.value[j] = (
-                    math.nan if u < 0.02 else bank.value[j] if u < 0.3 else rng.uniform(0, 1.2)
+                    math.nan
+                    if u < 0.02
+                    else -math.inf
+                    if u < 0.03
+                    else bank.value[j]
+                    if u < 0.3
+                    else rng.uniform(0, 1.2)
                 )
             got = bank.evaluate()
             want = ref.evaluate(bank.value)

@@ -416,10 +416,10 @@ def _evaluator(trips, indicators):
     float written by ``repr``: the same double); the ``INDICATE`` checks latch and queue
     their crossing. The same tests as a loop over ``(check, signal, bound)`` rows.
 
-    ``floor[i]`` is min(peak, bound) of check i (-inf while an indication is latched): a
+    ``floor[i]`` is min(peak, bound) of check i (NaN while an indication is latched): a
     value at or below it changes neither the peak nor trips nor unlatches, so the usual
-    cycle costs one comparison per check; above it, the peak and the bound are compared
-    as before."""
+    cycle costs one comparison per check; above it (or not comparable: NaN, and every
+    value while latched), the peak and the bound are compared as before."""
     lines = ["def evaluate(s, pk, latched, indicated, fl):"]
     for i, j, bound in trips:
         b = repr(float(bound))
@@ -434,8 +434,10 @@ def _evaluator(trips, indicators):
         ]
     for i, j, bound in indicators:
         b = repr(float(bound))
+        # "not <=": while latched the floor is NaN, so every value (a NaN or -inf one
+        # too) reaches the unlatch below, as in the loop: not above the bound unlatches
         lines += [
-            f"    if s[{j}] > fl[{i}]:",
+            f"    if not s[{j}] <= fl[{i}]:",
             f"        v = s[{j}]",
             f"        if v > pk[{i}]:",
             f"            pk[{i}] = v",
@@ -444,13 +446,13 @@ def _evaluator(trips, indicators):
             f"            if not latched[{i}]:",
             f"                latched[{i}] = True",
             f"                indicated.append({i})",
-            f"            fl[{i}] = -inf",
+            f"            fl[{i}] = nan",
             f"        elif latched[{i}]:",
             f"            latched[{i}] = False",
             f"            fl[{i}] = pk[{i}] if pk[{i}] < {b} else {b}",
         ]
     lines.append("    return -1")
-    scope: dict = {"inf": math.inf}
+    scope: dict = {"nan": math.nan}
     exec("\n".join(lines), scope)  # noqa: S102 - the bank's own checks, no input text
     return scope["evaluate"]
 

@@ -75,22 +75,14 @@ class EventLog(Listener):
         return self.events[-n:]
 
 
-#: cycles the loop's work samples are buffered for before they are binned
-WORK_BLOCK = 4096
-
-
 class LoopTiming:
     """Histograms (1 µs bins up to ``max_us``) of the loop's work per cycle, response time
     (device-paced), lateness (host-paced) and the CPU an in-process device's tick took
     inside the loop's send (``device``, not in ``work``): constant memory whatever the
     run's length.
-
-    :meth:`work` (every cycle) only stores its two samples in a buffer allocated once;
-    every :data:`WORK_BLOCK` cycles, and before any figure is read, the buffer is binned
-    in one numpy pass (the same bins, maximum and sum as one sample at a time).
     """
 
-    __slots__ = ("_h", "_max", "_n", "_sum", "max_us", "_wbuf", "_dbuf", "_nbuf")
+    __slots__ = ("_h", "_max", "_n", "_sum", "max_us", "_work_h", "_device_h")
 
     def __init__(self, max_us: int = 50_000):
         self.max_us = int(max_us)
@@ -98,15 +90,11 @@ class LoopTiming:
         self._max = {k: 0.0 for k in self._h}
         self._n = {k: 0 for k in self._h}
         self._sum = {k: 0.0 for k in self._h}  # µs, for the mean
-        # the work and device samples (s) not binned yet: plain float slots, written in place
-        self._wbuf = [0.0] * WORK_BLOCK
-        self._dbuf = [0.0] * WORK_BLOCK
-        self._nbuf = 0
+        self._work_h = self._h["work"]
+        self._device_h = self._h["device"]
 
     def add(self, kind: str, seconds: float) -> None:
         """One sample (s) of ``kind`` (``work``, ``response``, ``late``, ``device``)."""
-        if kind == "work" or kind == "device":
-            self._bin()  # in order after the buffered ones
         us = seconds * 1e6
         i = int(us) if us > 0 else 0
         h = self._h[kind]
@@ -118,48 +106,30 @@ class LoopTiming:
 
     def work(self, seconds: float, device: float = 0.0) -> None:
         """One cycle's work (s) and, when > 0, the in-process device's CPU in it
-        (``device``, s): two stores, binned later (:meth:`add` for both)."""
-        j = self._nbuf
-        self._wbuf[j] = seconds
-        self._dbuf[j] = device
-        j += 1
-        self._nbuf = j
-        if j == WORK_BLOCK:
-            self._bin()
-
-    def _bin(self) -> None:
-        """Bin the buffered work and device samples (as :meth:`add` one by one would:
-        the same µs values, bins, maximum, and sum added in the same order)."""
-        n = self._nbuf
-        if not n:
-            return
-        self._nbuf = 0
-        top = self.max_us
-        for kind, buf in (("work", self._wbuf), ("device", self._dbuf)):
-            s = np.array(buf[:n])
-            if kind == "device":
-                s = s[s > 0.0]
-                if not s.size:
-                    continue
-            us = s * 1e6
-            i = np.clip(us, 0, None).astype(np.int64)  # int(us) if us > 0 else 0
-            np.minimum(i, top, out=i)
-            h = self._h[kind]
-            for b, c in zip(*np.unique(i, return_counts=True)):
-                h[int(b)] += int(c)
-            mx = float(us.max())
-            if mx > self._max[kind]:
-                self._max[kind] = mx
-            self._n[kind] += int(us.size)
-            self._sum[kind] = sum(us.tolist(), self._sum[kind])
+        (``device``, s): :meth:`add` for both, in one call, without the lookups."""
+        top, mx, n = self.max_us, self._max, self._n
+        us = seconds * 1e6
+        i = int(us) if us > 0 else 0
+        self._work_h[i if i < top else top] += 1
+        if us > mx["work"]:
+            mx["work"] = us
+        n["work"] += 1
+        sm = self._sum
+        sm["work"] += us
+        if device > 0.0:
+            us = device * 1e6
+            i = int(us)
+            self._device_h[i if i < top else top] += 1
+            if us > mx["device"]:
+                mx["device"] = us
+            n["device"] += 1
+            sm["device"] += us
 
     def count(self, kind: str) -> int:
-        self._bin()
         return self._n[kind]
 
     def percentile(self, kind: str, q: float) -> float:
         """The ``q``-th percentile (µs, bin centre; nearest rank)."""
-        self._bin()
         n = self._n[kind]
         if n == 0:
             return float("nan")
@@ -168,24 +138,20 @@ class LoopTiming:
         return min(i + 0.5, self._max[kind]) if i < self.max_us else self._max[kind]
 
     def maximum(self, kind: str) -> float:
-        self._bin()
         return self._max[kind]
 
     def mean(self, kind: str) -> float:
         """The mean (µs): what the rare slow cycles cost on average, which no percentile
         below them shows."""
-        self._bin()
         n = self._n[kind]
         return self._sum[kind] / n if n else float("nan")
 
     def fraction_below(self, kind: str, us: float) -> float:
         """Share of samples below ``us`` µs (to the bin)."""
-        self._bin()
         n = self._n[kind]
         if n == 0:
             return float("nan")
         return float(sum(self._h[kind][: int(us)])) / n
 
     def count_above(self, kind: str, us: float) -> int:
-        self._bin()
         return int(sum(self._h[kind][int(us) + 1 :]))
