@@ -343,6 +343,17 @@ class MessageLayout:
         return values
 
 
+def _raw_expr(v: str, scale: float, offset: float) -> str:
+    """The generated codecs' expression of the raw integer of physical value ``v`` (a
+    name): ``round((v - offset) / scale)``, the terms that are no-ops left out (the same
+    doubles as :meth:`SignalLayout.to_raw`)."""
+    if scale == 1 and offset == 0:
+        return f"round({v})"
+    if offset == 0:
+        return f"round({v} / {scale!r})"
+    return f"round(({v} - {offset!r}) / {scale!r})"
+
+
 def _compile_codec(layout: MessageLayout):
     """The layout's ``pack(values, counter, frame_id)`` and ``unpack(data)`` as straight-line
     code, one line per signal, the DBC's constants folded in (the way :mod:`dataclasses`
@@ -361,13 +372,7 @@ def _compile_codec(layout: MessageLayout):
     terms = []
     for i, (start, mask, scale, offset, lo, hi) in enumerate(layout._enc):
         v = names[i]
-        if scale == 1 and offset == 0:
-            expr = f"round({v})"
-        elif offset == 0:
-            expr = f"round({v} / {scale!r})"
-        else:
-            expr = f"round(({v} - {offset!r}) / {scale!r})"
-        pack.append(f"    r = {expr}")
+        pack.append(f"    r = {_raw_expr(v, scale, offset)}")
         pack.append(f"    r{i} = {lo} if r < {lo} else {hi} if r > {hi} else r")
         terms.append(f"(r{i} & {mask}) << {start}" if start else f"(r{i} & {mask})")
     terms.append(f"(counter & 15) << {COUNTER_START}")
@@ -430,13 +435,7 @@ def fused_packer(frames, exact=()):
                     raise ProtocolError(f"{layout.name}.{name}: not an integer signal")
                 body.append(f"        m{i} = {v} & {mask}")
             else:
-                if scale == 1 and offset == 0:
-                    expr = f"round({v})"
-                elif offset == 0:
-                    expr = f"round({v} / {scale!r})"
-                else:
-                    expr = f"round(({v} - {offset!r}) / {scale!r})"
-                body.append(f"        r = {expr}")
+                body.append(f"        r = {_raw_expr(v, scale, offset)}")
                 body.append(
                     f"        m{i} = ({lo} if r < {lo} else {hi} if r > {hi} else r) & {mask}"
                 )

@@ -625,64 +625,58 @@ class StsiDevice(Device):
             and (c1 := acct.next_good(frame, self._device_ids)) >= 0
         ):
             second = self._recv_frame(0.0)
-            if second is not None and second[0] == self._hydraulic_id:
-                c2 = acct.next_good(second, self._device_ids)
-                if c2 >= 0:
-                    acct.take_pair(frame[0], c1, second[0], c2)
-                    motion = FEEDBACK_MOTION.unpack(frame[1])
-                    hydraulic = FEEDBACK_HYDRAULIC.unpack(second[1])
-                    t = second[2]
-                    ref = self._ref_cycle
-                    # unwrap(motion[0], 8, ref), inlined
-                    cycle_m = ref + ((motion[0] - ref + 128) & 0xFF) - 128
-                    # the same cycle (unwrapped alike), after the last delivered and not
-                    # behind the reference
-                    if cycle_m > self._delivered and cycle_m >= ref and hydraulic[0] == motion[0]:
-                        # what _on_feedback does for the two frames in a row: the
-                        # reference moves to the cycle at the second's time
-                        self._ref_cycle = cycle_m
-                        self._ref_time = t
-                        self._ref_known = True
-                        self._assemble(cycle_m, motion, hydraulic, t)
-                        ready = self._ready
-                        if (
-                            len(ready) == 1
-                            and not self._renumbered
-                            and (cycle is None or cycle == cycle_m)
-                        ):
-                            # _take's common case: the one wanted, alone
-                            fb = ready.pop()
-                            self._delivered = cycle_m
-                            self._last_delivered = fb
-                            return fb
-                    else:
-                        # not the next cycle's pair: _handle's path for each (the
-                        # accounting is done)
-                        self._on_feedback(0, motion, frame[2])
-                        self._on_feedback(1, hydraulic, t)
-                    # (the motion frame alone completes nothing: no take between them)
-                    fb = self._take(cycle)
-                    if fb is not None:
+            c2 = (
+                acct.next_good(second, self._device_ids)
+                if second is not None and second[0] == self._hydraulic_id
+                else -1
+            )
+            if c2 >= 0:
+                acct.take_pair(frame[0], c1, second[0], c2)
+                motion = FEEDBACK_MOTION.unpack(frame[1])
+                hydraulic = FEEDBACK_HYDRAULIC.unpack(second[1])
+                t = second[2]
+                ref = self._ref_cycle
+                # unwrap(motion[0], 8, ref), inlined
+                cycle_m = ref + ((motion[0] - ref + 128) & 0xFF) - 128
+                # the same cycle (unwrapped alike), after the last delivered and not
+                # behind the reference
+                if cycle_m > self._delivered and cycle_m >= ref and hydraulic[0] == motion[0]:
+                    # what _on_feedback does for the two frames in a row: the
+                    # reference moves to the cycle at the second's time
+                    self._ref_cycle = cycle_m
+                    self._ref_time = t
+                    self._ref_known = True
+                    self._assemble(cycle_m, motion, hydraulic, t)
+                    ready = self._ready
+                    if (
+                        len(ready) == 1
+                        and not self._renumbered
+                        and (cycle is None or cycle == cycle_m)
+                    ):
+                        # _take's common case: the one wanted, alone
+                        fb = ready.pop()
+                        self._delivered = cycle_m
+                        self._last_delivered = fb
                         return fb
-                    n = 2
-                    frame = self._recv_frame(0.0)
                 else:
-                    # the first on its own, then the second as the next frame
-                    self._handle(frame)
-                    if self._link_fault is not None:
-                        return None
-                    fb = self._take(cycle)
-                    if fb is not None:
-                        return fb  # not reached: the motion frame alone completes nothing
-                    n = 1
-                    frame = second
+                    # not the next cycle's pair: _handle's path for each (the
+                    # accounting is done)
+                    self._on_feedback(0, motion, frame[2])
+                    self._on_feedback(1, hydraulic, t)
+                # (the motion frame alone completes nothing: no take between them)
+                fb = self._take(cycle)
+                if fb is not None:
+                    return fb
+                n = 2
+                frame = self._recv_frame(0.0)
             else:
+                # the first on its own, then the second (if any) as the next frame
                 self._handle(frame)
                 if self._link_fault is not None:
                     return None
                 fb = self._take(cycle)
                 if fb is not None:
-                    return fb
+                    return fb  # not reached: the motion frame alone completes nothing
                 n = 1
                 frame = second
         while frame is not None:
