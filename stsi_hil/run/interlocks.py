@@ -420,29 +420,27 @@ def _evaluator(trips, indicators):
     value at or below it changes neither the peak nor trips nor unlatches, so the usual
     cycle costs one comparison per check; above it (or not comparable: NaN, and every
     value while latched), the peak and the bound are compared as before."""
-    lines = ["def evaluate(s, pk, latched, indicated, fl):"]
-    for i, j, bound in trips:
-        b = repr(float(bound))
-        lines += [
-            f"    if s[{j}] > fl[{i}]:",
+
+    def head(test: str, i: int, j: int, b: str) -> list[str]:
+        # past the floor: the value, the peak kept (and the floor with it), then the bound
+        return [
+            f"    if {test}:",
             f"        v = s[{j}]",
             f"        if v > pk[{i}]:",
             f"            pk[{i}] = v",
             f"            fl[{i}] = v if v < {b} else {b}",
             f"        if v > {b}:",
-            f"            return {i}",
         ]
+
+    lines = ["def evaluate(s, pk, latched, indicated, fl):"]
+    for i, j, bound in trips:
+        b = repr(float(bound))
+        lines += head(f"s[{j}] > fl[{i}]", i, j, b) + [f"            return {i}"]
     for i, j, bound in indicators:
         b = repr(float(bound))
         # "not <=": while latched the floor is NaN, so every value (a NaN or -inf one
         # too) reaches the unlatch below, as in the loop: not above the bound unlatches
-        lines += [
-            f"    if not s[{j}] <= fl[{i}]:",
-            f"        v = s[{j}]",
-            f"        if v > pk[{i}]:",
-            f"            pk[{i}] = v",
-            f"            fl[{i}] = v if v < {b} else {b}",
-            f"        if v > {b}:",
+        lines += head(f"not s[{j}] <= fl[{i}]", i, j, b) + [
             f"            if not latched[{i}]:",
             f"                latched[{i}] = True",
             f"                indicated.append({i})",
