@@ -249,16 +249,11 @@ class MemoryLink(FrameLink):
         return self._recv(timeout)
 
     def _send(self, can_id: int, data: bytes) -> bool:
+        # FrameLink's transport part, for completeness: send above does it in place
         peer = self._peer
         if peer is None or peer._closed:
-            return True  # nobody listening: the frame is lost, the sender does not know
+            return True
         return peer._deliver(self, can_id, data)
-
-    def _send_many(self, frames: Iterable[tuple[int, bytes]]) -> int:
-        peer = self._peer
-        if peer is None or peer._closed:
-            return sum(1 for _ in frames)
-        return peer._deliver_many(self, frames)
 
     def _deliver(self, sender: MemoryLink, can_id: int, data: bytes) -> bool:
         """Take one frame from ``sender`` (the receiving end's part of a send)."""

@@ -291,7 +291,6 @@ class FeedbackMonitor:
         # the displacement against the accelerometer (_displacement), an accepted sample
         # inline: the residual and the limit are _displacement's, term by term
         xs = self._x
-        judged = False  # two samples, a period and a threshold: the velocity is known too
         if self._out or not (self.spike_threshold > 0 and len(xs) == 2 and period > 0):
             xs.append(x)
             self._a.append(a)
@@ -314,7 +313,6 @@ class FeedbackMonitor:
                 xs.append(x)
                 self._a.append(a)
                 self.accepted = fb  # (a NaN sample is not within the limit)
-                judged = True
             else:
                 xh = self._displacement(fb, period, events)
                 self.accepted = fb if xh == x else _with_x(fb, xh)
@@ -358,13 +356,7 @@ class FeedbackMonitor:
                     self._open = 0
                     self._acc.append(a)
             # the accelerometer against the displacement's velocity (_stuck_acceleration)
-            if judged:  # xs[-2], xs[-1] are x1, x: the velocity below, known
-                vs = self._v
-                vs.append((x - x1) / period)
-                w = self.stuck_cycles
-                if same[_A] >= w and not self._stuck_reported[_A] and len(vs) > w:
-                    self._stuck_acceleration(fb, period, events)
-            elif not (len(xs) < 2 or period <= 0 or self.spike_threshold <= 0):
+            if not (len(xs) < 2 or period <= 0 or self.spike_threshold <= 0):
                 vs = self._v
                 vs.append((xs[-1] - xs[-2]) / period)
                 w = self.stuck_cycles

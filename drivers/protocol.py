@@ -158,8 +158,15 @@ def _crc8_pair_table(table: tuple[int, ...]) -> bytes:
 
 
 _CRC8_PAIRS = _crc8_pair_table(CRC8_TABLE)
-#: the CRC state after an 11-bit identifier's two bytes, by identifier
-_ID_CRC = tuple(_CRC8_PAIRS[(i & 0xFF) << 8 | (0xFF ^ (i >> 8))] for i in range(0x800))
+
+
+def _id_crc(can_id: int) -> int:
+    """The CRC state after the identifier's two bytes (the first step of :func:`_word_crc`)."""
+    return _CRC8_PAIRS[(can_id & 0xFF) << 8 | (0xFF ^ ((can_id >> 8) & 0xFF))]
+
+
+#: :func:`_id_crc` of every 11-bit identifier, looked up on the receive path
+_ID_CRC = tuple(_id_crc(i) for i in range(0x800))
 
 
 def _word_crc(can_id: int, word: int) -> int:
@@ -451,7 +458,7 @@ def fused_packer(frames, exact=()):
         params.append(n)
         pieces[3].append(f"({n} & 15) << {COUNTER_START - 48}")
         body += [f"        k{q} = {' | '.join(piece) or '0'}" for q, piece in enumerate(pieces)]
-        init = _CRC8_PAIRS[(frame_id & 0xFF) << 8 | (0xFF ^ ((frame_id >> 8) & 0xFF))]
+        init = _id_crc(frame_id)
         body += [  # _word_crc on the pieces, its first step folded
             f"        c = _P[k0 ^ {init}]",
             "        c = _P[k1 ^ c]",
@@ -904,23 +911,6 @@ class FrameAccounting:
         st = self.stats
         st.rx_frames += 2
         st.bad_run = 0
-
-    def accept_pair(self, first, second, ids) -> bool:
-        """Account for two received frames of two different identifiers at once, if both
-        are good frames of ``ids`` next in their sequences with nothing missing
-        (:meth:`next_good`): True, and the counts are those two :meth:`accept` calls
-        (judged) would make. Otherwise False and nothing is counted: the caller hands
-        each frame to :meth:`accept`."""
-        if first[0] == second[0]:
-            return False
-        c1 = self.next_good(first, ids)
-        if c1 < 0:
-            return False
-        c2 = self.next_good(second, ids)
-        if c2 < 0:
-            return False
-        self.take_pair(first[0], c1, second[0], c2)
-        return True
 
     def counter(self, can_id: int, counter: int) -> Verdict:
         """Record a frame with a good CRC and judge its rolling counter."""

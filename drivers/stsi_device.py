@@ -607,8 +607,8 @@ class StsiDevice(Device):
         frames) until the feedback wanted is complete; it, or None.
 
         The common case, a cycle's two feedback frames in order and in sequence, is
-        accounted and assembled at once (:meth:`FrameAccounting.accept_pair`, no
-        :attr:`_partial` slot); the first frame of anything else, and both of a pair
+        accounted and assembled at once (:meth:`FrameAccounting.next_good` and
+        :meth:`~FrameAccounting.take_pair`; no :attr:`_partial` slot); the first frame of anything else, and both of a pair
         whose cycles are not the next one's, take :meth:`_handle`'s path frame by frame,
         in the same order, with the same counts."""
         n = 0

@@ -13,8 +13,8 @@ On a link that hands frames over in the sender's thread (:attr:`FrameLink.hands_
 <drivers.link.FrameLink.hands_over>`: the :class:`~drivers.link.DirectLink` of lockstep
 ``sim:`` URLs), a lockstep device handles each frame there and then: command k makes tick
 k+1 inside the controller's send, and the device's own thread only keeps time (heartbeats,
-the lockstep watchdog), sleeping until the next heartbeat or watchdog deadline. On every other link, and in real
-time, the device's thread receives and handles the frames itself (:meth:`serve`).
+the lockstep watchdog), sleeping until the next heartbeat or watchdog deadline. On every
+other link, and in real time, the device's thread receives and handles the frames itself (:meth:`serve`).
 
 Clock modes
 -----------
@@ -800,16 +800,7 @@ class SimulatedServoController:
         if acct.accept(frame, self._controller_ids, judge=judge):
             if cid == self._command_id:
                 cycle16, u, _ = COMMAND.unpack(data)
-                if cycle16 == self.cycle & 0xFFFF:
-                    # the command of the current cycle (what _on_command does first, with
-                    # unwrap(cycle16, 16, cycle) == cycle written out): one call less
-                    acct.stats.commands += 1
-                    self._last_valid = _monotonic()
-                    self._command = u
-                    if self.lockstep:
-                        self._tick()
-                else:
-                    self._on_command(cycle16, u)
+                self._on_command(cycle16, u)
             elif cid == self._control_id:
                 self._on_control(*CONTROL.unpack(data))
         if acct.fault:

@@ -1,7 +1,7 @@
-"""FrameAccounting.accept_pair, the receive path's two-frames-at-once accounting, against
-two frame-by-frame :meth:`FrameAccounting.accept` calls: a seeded random matrix of frame
-pairs (in sequence, gaps, repeats, counters behind, swapped, corrupted, transport errors,
-foreign identifiers), sealed with a catalogue CRC (crccheck), not the module's own."""
+"""FrameAccounting.next_good + take_pair, the receive path's two-frames-at-once
+accounting, against two frame-by-frame :meth:`FrameAccounting.accept` calls: a seeded
+random matrix of frame pairs (in sequence, gaps, repeats, counters behind, swapped,
+corrupted, transport errors, foreign identifiers), sealed with a catalogue CRC (crccheck), not the module's own."""
 
 from __future__ import annotations
 
@@ -41,6 +41,19 @@ def _frame(rng: random.Random, can_id: int, counter: int) -> RawFrame:
     return RawFrame(can_id, data, 0.0, ok)
 
 
+def accept_pair(acct: P.FrameAccounting, first, second, ids) -> bool:
+    """The receive path's use of the pair accounting: both frames next and good, then
+    both counted at once; otherwise nothing counted."""
+    if first[0] == second[0]:
+        return False
+    c1 = acct.next_good(first, ids)
+    c2 = acct.next_good(second, ids) if c1 >= 0 else -1
+    if c2 < 0:
+        return False
+    acct.take_pair(first[0], c1, second[0], c2)
+    return True
+
+
 def test_accept_pair_counts_what_two_accepts_count():
     rng = random.Random(15)
     taken = fallback = 0
@@ -64,7 +77,7 @@ def test_accept_pair_counts_what_two_accepts_count():
                 frames.reverse()
             first, second = frames
             expect = (single.accept(first, IDS.device), single.accept(second, IDS.device))
-            if pair.accept_pair(first, second, IDS.device):
+            if accept_pair(pair, first, second, IDS.device):
                 taken += 1
                 assert expect == (True, True)
             else:
