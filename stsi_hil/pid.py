@@ -54,8 +54,8 @@ class PID:
     """
 
     __slots__ = (
-        "g",
-        "T",
+        "_g",
+        "_T",
         "v_full",
         "u_max",
         "_i",
@@ -76,8 +76,8 @@ class PID:
     ):
         if period <= 0 or volts_per_full_opening <= 0 or u_max <= 0:
             raise ValueError("period, volts_per_full_opening and u_max must be positive")
-        self.g = gains
-        self.T = float(period)
+        self._g = gains
+        self._T = float(period)
         self.v_full = float(volts_per_full_opening)
         self.u_max = float(u_max)
         tf = max(gains.Tf, 0.0)
@@ -87,6 +87,17 @@ class PID:
         self._cf, self._gp, self._kvf, self._kaf = gains.CF, gains.Gp, gains.Kvf, gains.Kaf
         self._ki_t = gains.Ki * self.T
         self.reset()
+
+    # read-only: the step uses them through the values derived from them above
+    @property
+    def g(self) -> PIDGains:
+        """The gains."""
+        return self._g
+
+    @property
+    def T(self) -> float:
+        """Control period (s)."""
+        return self._T
 
     def reset(self, y: float | None = None) -> None:
         """Clear the integrator and the derivative filter (``y``: current measurement)."""

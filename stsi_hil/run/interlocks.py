@@ -55,6 +55,7 @@ import math
 from dataclasses import dataclass
 
 from drivers.monitor import CHANNELS, PERSISTENT, SensorModel
+from stsi_hil.run.program import Brake
 
 #: Pa assumed when a table declares no ``[limits] supply_pressure`` (3000 psi, as the
 #: simulated plant assumes)
@@ -406,9 +407,6 @@ def default_checks(limits, *, period: float) -> list[Check]:
     return _limit_checks(limits) + _loop_checks(limits, period)
 
 
-_PI2 = math.pi * math.pi  # Brake.distance's π²
-
-
 def _evaluator(trips, indicators):
     """The checks of one bank as one straight-line function ``(value, peak, latched,
     indicated, floor) -> index of the first tripped check or -1``, in the bank's order
@@ -621,25 +619,10 @@ class InterlockBank:
             # where the stroke stop's brake from here would bring the table to rest (on
             # the other side, when moving inward fast enough)
             # (the table's own deceleration of the moment is not counted on: the check
-            # must not jump with the accelerometer; the brake then stops the shorter).
-            # Brake.distance written out (the same operations in the same order: the
-            # same bits; min/max as the builtins choose between two): a call less
-            acc, shortest = brake
-            a0 = a if a * v > 0.0 else 0.0
-            d = -a0 * (1.0 if v >= 0 else -1.0)
-            lo = -0.5 * acc
-            if lo > d:
-                d = lo
-            if acc < d:
-                d = acc
-            tb = 2.0 * av / (acc + d)
-            if shortest > tb:
-                tb = shortest
-            dist = 0.5 * av * tb - d * tb * tb / _PI2
-            dist += self._margin * av
-            ax = abs(x)
-            far = abs(x + dist if v > 0.0 else x - dist)
-            s[0] = far if far > ax else ax
+            # must not jump with the accelerometer; the brake then stops the shorter)
+            d = Brake.distance(v, a if a * v > 0.0 else 0.0, *brake)
+            d += self._margin * av
+            s[0] = max(abs(x), abs(x + d if v > 0.0 else x - d))
         elif x * v <= 0.0:
             s[0] = abs(x)
         else:
