@@ -525,15 +525,23 @@ class Brake:
         when it is braking already; at most ``acceleration``, at least −half of it) and the
         brake's duration tb (s): what takes |v| away with the sin² part's peak at
         ``acceleration``, never shorter than ``shortest``."""
-        sgn = 1.0 if v >= 0 else -1.0
-        d = min(max(-a0 * sgn, -0.5 * acceleration), acceleration)
-        return d, max(2.0 * abs(v) / (acceleration + d), shortest)
+        # min(max(-a0·sgn, -acceleration/2), acceleration) and max(tb, shortest), as
+        # comparisons in the builtins' order (the same results, NaN included; the stroke
+        # check calls distance() every cycle)
+        d = -a0 * (1.0 if v >= 0 else -1.0)
+        lo = -0.5 * acceleration
+        if lo > d:
+            d = lo
+        if acceleration < d:
+            d = acceleration
+        tb = 2.0 * abs(v) / (acceleration + d)
+        return d, (shortest if shortest > tb else tb)
 
-    @classmethod
-    def distance(cls, v: float, a0: float, acceleration: float, shortest: float) -> float:
+    @staticmethod
+    def distance(v: float, a0: float, acceleration: float, shortest: float) -> float:
         """m the table travels in a brake from velocity ``v`` (m/s) and acceleration
         ``a0`` (m/s²): |v|·tb/2 − d·tb²/π² (the plan's double integral)."""
-        d, tb = cls.duration(v, a0, acceleration, shortest)
+        d, tb = Brake.duration(v, a0, acceleration, shortest)
         return 0.5 * abs(v) * tb - d * tb * tb / (_PI * _PI)
 
     def _plan(self, t: float) -> tuple[float, float, float, float, float]:
