@@ -371,7 +371,10 @@ def tree_lockstep(tree: Path, n: int) -> float:
     )
     if out.returncode != 0:
         tail = (out.stderr.strip().splitlines() or ["no output"])[-1]
-        raise SystemExit(f"bench_bus: --baseline-tree {tree}: its lockstep loop failed: {tail}")
+        print(
+            f"bench_bus: --baseline-tree {tree}: its lockstep loop failed: {tail}", file=sys.stderr
+        )
+        raise SystemExit(2)
     return float(json.loads(out.stdout.strip().splitlines()[-1]))
 
 
